@@ -1,0 +1,1 @@
+"""Tube MPC design and controllers: pure computation, no I/O, no MAVLink."""

@@ -1,0 +1,1 @@
+"""sets: polytopes and invariant sets (pure math: no control, no I/O)."""

@@ -1,0 +1,1 @@
+"""sim: a MAVLink-speaking quadrotor simulator (never imports `offboard`)."""
