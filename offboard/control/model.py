@@ -1,0 +1,65 @@
+"""The sampled double integrator of eq. (6) and its gains: pole placement / LQR for K and K_f, Q_f of (14).
+
+Paper state order x = (p_x, v_x, p_y, v_y, p_z, v_z), input u = (u_x, u_y, u_z) in m/s^2, paper axes (z up).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+AXES = ("x", "y", "z")
+AXIS_STATES = {"x": (0, 1), "y": (2, 3), "z": (4, 5)}  # indices of (p, v) of each axis in the 6-vector
+
+
+def double_integrator(dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """One axis of eq. (6): zero-order hold of p' = v, v' = u with period dt -> (A (2,2), B (2,1))."""
+    A = np.array([[1.0, dt], [0.0, 1.0]])
+    B = np.array([[dt * dt / 2.0], [dt]])
+    return A, B
+
+
+def coupled_model(dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (6) for the three axes together: (A (6,6), B (6,3)), block diagonal in the paper's order."""
+    A2, B2 = double_integrator(dt)
+    return scipy.linalg.block_diag(A2, A2, A2), scipy.linalg.block_diag(B2, B2, B2)
+
+
+def place_poles(A: np.ndarray, B: np.ndarray, poles) -> np.ndarray:
+    """K with eig(A + B K) = poles (u = K x convention of eq. 8); single input by Ackermann's formula."""
+    A = np.asarray(A, float)
+    B = np.asarray(B, float)
+    n, m = B.shape
+    poles = np.asarray(poles, float)
+    if m == 1:
+        C = np.hstack([np.linalg.matrix_power(A, i) @ B for i in range(n)])
+        coeffs = np.real(np.poly(poles))
+        phi = sum(c * np.linalg.matrix_power(A, n - i) for i, c in enumerate(coeffs))
+        e = np.zeros((1, n))
+        e[0, -1] = 1.0
+        return -e @ np.linalg.solve(C, phi)
+    return -scipy.signal.place_poles(A, B, poles).gain_matrix
+
+
+def block_gain(K_axis: np.ndarray) -> np.ndarray:
+    """The 3x6 gain that applies the same 1x2 per-axis gain on each axis."""
+    return scipy.linalg.block_diag(K_axis, K_axis, K_axis)
+
+
+def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Discrete LQR gain K (u = K x) from the Riccati equation with weights (Q, R)."""
+    S = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    return -np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A)
+
+
+def terminal_cost(A: np.ndarray, B: np.ndarray, K_f: np.ndarray, Q: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Q_f of condition (14): the Lyapunov solution A_f' Q_f A_f - Q_f + Q + K_f' P K_f = 0, A_f = A + B K_f.
+
+    Then (A_f x)' Q_f (A_f x) + (K_f x)' P (K_f x) - x' Q_f x = -x' Q x <= 0 for every x (so on X_f too).
+    """
+    Af = A + B @ K_f
+    if np.max(np.abs(np.linalg.eigvals(Af))) >= 1.0:
+        raise ValueError("A + B K_f must be Schur (all eigenvalues inside the unit circle)")
+    Qf = scipy.linalg.solve_discrete_lyapunov(Af.T, Q + K_f.T @ P @ K_f)
+    return 0.5 * (Qf + Qf.T)

@@ -1,0 +1,327 @@
+"""Scenario files: TOML -> a validated `Scenario` (paper axes x, y, z up, about the reference point; SI).
+
+Every problem raises `offboard.errors.ConfigError("scenario <file>: [section] key: what is wrong; what to do")`.
+The shipped default is the paper's scenario, `offboard/scenarios/paper.toml`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from offboard.errors import ConfigError
+
+AXES = ("x", "y", "z")
+PAPER_SCENARIO = "paper.toml"
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """The [disturbance] section: accelerations per unit mass, paper axes, about the reference point."""
+
+    wall_normal: np.ndarray | None  # (3,) unit normal from the wall into free space; None: no wall
+    wall_point_m: np.ndarray | None  # (3,) a point of the wall plane
+    wall_accel_max_mps2: float
+    wall_decay_m: float
+    random_accel_max_mps2: float
+    random_hold_s: float
+    tracking_accel_max_mps2: float
+    arc_facets: int
+    wall_axis: str | None = None  # "x" | "y" | "z" when the wall is normal to a paper axis
+    wall_position_m: float | None = None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario (see offboard/scenarios/paper.toml for every field, with units)."""
+
+    name: str
+    source: str
+    dt: float
+    N: int
+    Q: np.ndarray  # (6, 6) diagonal state weight
+    P: np.ndarray  # (3, 3) diagonal input weight
+    x_lower: np.ndarray  # (6,) X box, paper axes, about the reference point
+    x_upper: np.ndarray
+    u_lower: np.ndarray  # (3,) U box
+    u_upper: np.ndarray
+    halfspaces_A: np.ndarray  # (h, 6) extra state half-spaces a.x <= b (coupled 6-D model when h > 0)
+    halfspaces_b: np.ndarray  # (h,)
+    k_poles: tuple[float, float] | None  # None: LQR with (Q, P)
+    kf_poles: tuple[float, float] | None
+    tube_method: str  # "rpi_sequence" | "mrpi_outer"
+    tube_iterations: int
+    tube_eps: float
+    terminal_rule: str  # "exact" | "hausdorff"
+    terminal_tol: float
+    terminal_max_iter: int
+    x0: np.ndarray  # (6,) initial state, paper axes, relative to the reference
+    reference: np.ndarray  # (3,) reference position, paper axes, about the reference point
+    disturbance: Disturbance
+    model: str = "auto"  # "auto" | "per_axis" | "coupled"
+
+    @property
+    def coupled(self) -> bool:
+        """True when the 6-D coupled model is used (general half-spaces, or model = "coupled")."""
+        return self.model == "coupled" or (self.model == "auto" and len(self.halfspaces_b) > 0)
+
+    def with_poles(self, k_poles=None, kf_poles=None) -> "Scenario":
+        """A copy with other pole sets for A + BK and/or A + BK_f (None keeps the current one)."""
+        s = self
+        if k_poles is not None:
+            s = replace(s, k_poles=_check_poles(s.name, "feedback", "k_poles", k_poles))
+        if kf_poles is not None:
+            s = replace(s, kf_poles=_check_poles(s.name, "feedback", "kf_poles", kf_poles))
+        return s
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    """Read and validate a scenario TOML file (None: the paper's scenario shipped with the package)."""
+    if path is None:
+        text = resources.files("offboard").joinpath("scenarios", PAPER_SCENARIO).read_text()
+        source = PAPER_SCENARIO
+    else:
+        p = Path(path)
+        source = p.name
+        try:
+            text = p.read_text()
+        except FileNotFoundError:
+            raise ConfigError(f"scenario {path}: file not found; give an existing TOML file") from None
+        except OSError as exc:
+            raise ConfigError(f"scenario {path}: cannot read ({exc.strerror}); check the path") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scenario {source}: not valid TOML ({exc}); fix the syntax") from None
+    return parse_scenario(data, source)
+
+
+class _Reader:
+    def __init__(self, source: str, data: dict):
+        self.source = source
+        self.data = data
+
+    def fail(self, section: str, key: str, what: str) -> None:
+        where = f"[{section}] {key}" if section else key
+        raise ConfigError(f"scenario {self.source}: {where}: {what}")
+
+    def table(self, section: str, required: bool = True) -> dict:
+        t = self.data.get(section)
+        if t is None:
+            if required:
+                raise ConfigError(f"scenario {self.source}: [{section}]: missing section; add it (see paper.toml)")
+            return {}
+        if not isinstance(t, dict):
+            raise ConfigError(f"scenario {self.source}: [{section}]: must be a table; write [{section}]")
+        return t
+
+    def number(self, t: dict, section: str, key: str, default=None, lo=None, hi=None, lo_open=False):
+        v = t.get(key, default)
+        if v is None:
+            self.fail(section, key, "missing; add it (see offboard/scenarios/paper.toml)")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            self.fail(section, key, f"must be a finite number, got {v!r}")
+        v = float(v)
+        if lo is not None and (v < lo or (lo_open and v == lo)):
+            self.fail(section, key, f"must be {'>' if lo_open else '>='} {lo}, got {v}")
+        if hi is not None and v > hi:
+            self.fail(section, key, f"must be <= {hi}, got {v}")
+        return v
+
+    def integer(self, t: dict, section: str, key: str, default=None, lo=None, hi=None):
+        v = t.get(key, default)
+        if v is None:
+            self.fail(section, key, "missing; add it (see offboard/scenarios/paper.toml)")
+        if isinstance(v, bool) or not isinstance(v, int):
+            self.fail(section, key, f"must be an integer, got {v!r}")
+        if lo is not None and v < lo:
+            self.fail(section, key, f"must be >= {lo}, got {v}")
+        if hi is not None and v > hi:
+            self.fail(section, key, f"must be <= {hi}, got {v}")
+        return int(v)
+
+    def vector(self, t: dict, section: str, key: str, sizes: tuple[int, ...], default=None) -> np.ndarray:
+        v = t.get(key, default)
+        if v is None:
+            self.fail(section, key, f"missing; give {' or '.join(map(str, sizes))} numbers")
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and 1 in sizes:
+            v = [v]
+        if not isinstance(v, list) or len(v) not in sizes:
+            self.fail(section, key, f"must be a list of {' or '.join(map(str, sizes))} numbers, got {v!r}")
+        out = []
+        for e in v:
+            if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e):
+                self.fail(section, key, f"entries must be finite numbers, got {e!r}")
+            out.append(float(e))
+        return np.array(out)
+
+    def choice(self, t: dict, section: str, key: str, options: tuple[str, ...], default=None) -> str:
+        v = t.get(key, default)
+        if v not in options:
+            self.fail(section, key, f"must be one of {', '.join(repr(o) for o in options)}, got {v!r}")
+        return v
+
+
+def _check_poles(source, section, key, poles) -> tuple[float, float]:
+    try:
+        p = tuple(float(x) for x in poles)
+    except (TypeError, ValueError):
+        raise ConfigError(f"scenario {source}: [{section}] {key}: must be two numbers, got {poles!r}") from None
+    if len(p) != 2 or not all(math.isfinite(x) for x in p):
+        raise ConfigError(f"scenario {source}: [{section}] {key}: must be two finite numbers, got {poles!r}")
+    if not all(-1.0 < x < 1.0 for x in p):
+        raise ConfigError(f"scenario {source}: [{section}] {key}: poles {p} must lie in (-1, 1) for a Schur "
+                          "closed loop; choose e.g. [0.7, 0.6]")
+    if p[0] == p[1]:
+        raise ConfigError(f"scenario {source}: [{section}] {key}: poles must be distinct, got {p}; "
+                          "e.g. [0.7, 0.6]")
+    return p
+
+
+def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
+    """Validate the TOML data of a scenario (see load_scenario)."""
+    r = _Reader(source, data)
+    known = {"name", "dt", "horizon", "model", "weights", "constraints", "feedback", "tube", "terminal",
+             "initial", "disturbance"}
+    for k in data:
+        if k not in known:
+            r.fail("", k, f"unknown key; expected one of {', '.join(sorted(known))}")
+    name = data.get("name", Path(source).stem)
+    if not isinstance(name, str):
+        r.fail("", "name", f"must be a string, got {name!r}")
+    dt = r.number(data, "", "dt", lo=0.0, lo_open=True, hi=10.0)
+    N = r.integer(data, "", "horizon", lo=1, hi=200)
+    model = r.choice(data, "", "model", ("auto", "per_axis", "coupled"), default="auto")
+
+    w = r.table("weights")
+    q = r.vector(w, "weights", "Q", (2, 6))
+    if np.any(q <= 0):
+        r.fail("weights", "Q", f"entries must be > 0 (Q positive definite), got {q.tolist()}")
+    Q = np.diag(np.tile(q, 3) if len(q) == 2 else q)
+    p = r.vector(w, "weights", "P", (1, 3))
+    if np.any(p <= 0):
+        r.fail("weights", "P", f"entries must be > 0 (P positive definite), got {p.tolist()}")
+    P = np.diag(np.repeat(p, 3) if len(p) == 1 else p)
+
+    c = r.table("constraints")
+    xl = r.vector(c, "constraints", "x_lower", (6,))
+    xu = r.vector(c, "constraints", "x_upper", (6,))
+    ul = r.vector(c, "constraints", "u_lower", (3,))
+    uu = r.vector(c, "constraints", "u_upper", (3,))
+    for lo, hi, kl, ku in ((xl, xu, "x_lower", "x_upper"), (ul, uu, "u_lower", "u_upper")):
+        if np.any(lo >= 0) or np.any(hi <= 0):
+            r.fail("constraints", f"{kl}/{ku}", f"the box must contain the origin (the reference) in its "
+                   f"interior: need {kl} < 0 < {ku}, got {lo.tolist()} / {hi.tolist()}")
+    hs = c.get("halfspace", [])
+    if not isinstance(hs, list):
+        r.fail("constraints", "halfspace", "must be an array of tables [[constraints.halfspace]] with a, b")
+    HA, Hb = [], []
+    for i, h in enumerate(hs):
+        key = f"halfspace[{i}]"
+        if not isinstance(h, dict):
+            r.fail("constraints", key, "must be a table with a = [6 numbers], b = number")
+        a = r.vector(h, "constraints", f"{key}.a", (6,))
+        b = r.number(h, "constraints", f"{key}.b")
+        if np.linalg.norm(a) == 0:
+            r.fail("constraints", f"{key}.a", "must not be all zeros")
+        if b <= 0:
+            r.fail("constraints", f"{key}.b", f"must be > 0 so that the origin is inside, got {b}")
+        HA.append(a)
+        Hb.append(b)
+    HA = np.array(HA).reshape(-1, 6)
+    Hb = np.array(Hb)
+
+    f = r.table("feedback")
+    k_poles = kf_poles = None
+    if f.get("k") == "lqr":
+        pass
+    elif "k_poles" in f:
+        k_poles = _check_poles(source, "feedback", "k_poles", r.vector(f, "feedback", "k_poles", (2,)))
+    else:
+        r.fail("feedback", "k_poles", "missing; give k_poles = [a, b] or k = \"lqr\"")
+    if f.get("kf") == "lqr":
+        pass
+    elif "kf_poles" in f:
+        kf_poles = _check_poles(source, "feedback", "kf_poles", r.vector(f, "feedback", "kf_poles", (2,)))
+    else:
+        r.fail("feedback", "kf_poles", "missing; give kf_poles = [a, b] or kf = \"lqr\"")
+
+    t = r.table("tube", required=False)
+    method = r.choice(t, "tube", "method", ("rpi_sequence", "mrpi_outer"), default="rpi_sequence")
+    iters = r.integer(t, "tube", "iterations", default=6, lo=0, hi=50)
+    eps = r.number(t, "tube", "eps", default=0.01, lo=0.0, lo_open=True, hi=1.0)
+
+    te = r.table("terminal", required=False)
+    rule = r.choice(te, "terminal", "rule", ("exact", "hausdorff"), default="exact")
+    tol = r.number(te, "terminal", "tol", default=1e-6, lo=0.0, lo_open=True)
+    max_iter = r.integer(te, "terminal", "max_iter", default=200, lo=1, hi=10000)
+
+    ini = r.table("initial")
+    x0 = r.vector(ini, "initial", "x0", (6,))
+    ref = r.vector(ini, "initial", "reference", (3,), default=[0.0, 0.0, 0.0])
+
+    d = r.table("disturbance")
+    dk = {"wall_axis", "wall_position_m", "wall_normal", "wall_point_m", "wall_accel_max_mps2", "wall_decay_m",
+          "random_accel_max_mps2", "random_hold_s", "tracking_accel_max_mps2", "arc_facets"}
+    for k in d:
+        if k not in dk:
+            r.fail("disturbance", k, f"unknown key; expected one of {', '.join(sorted(dk))}")
+    wall_accel = r.number(d, "disturbance", "wall_accel_max_mps2", default=0.0, lo=0.0)
+    wall_decay = r.number(d, "disturbance", "wall_decay_m", default=0.3, lo=0.0, lo_open=True)
+    wall_axis = d.get("wall_axis", "none")
+    wall_pos = None
+    if "wall_normal" in d:
+        n = r.vector(d, "disturbance", "wall_normal", (3,))
+        if np.linalg.norm(n) < 1e-9:
+            r.fail("disturbance", "wall_normal", "must be a nonzero vector (from the wall into free space)")
+        n = n / np.linalg.norm(n)
+        pt = r.vector(d, "disturbance", "wall_point_m", (3,))
+        if float(n @ (np.zeros(3) - pt)) <= 0:
+            r.fail("disturbance", "wall_normal", "must point from the wall toward the reference (free space); "
+                   "flip its sign")
+        wall_axis = None
+    elif wall_axis in AXES:
+        wall_pos = r.number(d, "disturbance", "wall_position_m")
+        if wall_pos == 0:
+            r.fail("disturbance", "wall_position_m", "the wall cannot pass through the reference; move it")
+        i = AXES.index(wall_axis)
+        n = np.zeros(3)
+        n[i] = -math.copysign(1.0, wall_pos)
+        pt = np.zeros(3)
+        pt[i] = wall_pos
+    elif wall_axis == "none":
+        n = pt = None
+        wall_axis = None
+    else:
+        r.fail("disturbance", "wall_axis", f"must be one of 'x', 'y', 'z', 'none', got {wall_axis!r}")
+    if n is not None:
+        # X must stay on the free side of the wall (the pull is bounded only there)
+        corners_min = sum(min(n[k] * xl[2 * k], n[k] * xu[2 * k]) for k in range(3))
+        if corners_min - float(n @ pt) <= 0:
+            r.fail("disturbance", "wall_position_m" if wall_axis else "wall_point_m",
+                   "the state box X reaches the wall; move the wall outside X or shrink X")
+    dist = Disturbance(
+        wall_normal=n, wall_point_m=pt, wall_accel_max_mps2=wall_accel if n is not None else 0.0,
+        wall_decay_m=wall_decay,
+        random_accel_max_mps2=r.number(d, "disturbance", "random_accel_max_mps2", default=0.0, lo=0.0),
+        random_hold_s=r.number(d, "disturbance", "random_hold_s", default=dt, lo=0.0, lo_open=True),
+        tracking_accel_max_mps2=r.number(d, "disturbance", "tracking_accel_max_mps2", default=0.0, lo=0.0),
+        arc_facets=r.integer(d, "disturbance", "arc_facets", default=4, lo=1, hi=64),
+        wall_axis=wall_axis, wall_position_m=wall_pos,
+    )
+    if dist.random_accel_max_mps2 + dist.tracking_accel_max_mps2 <= 0:
+        r.fail("disturbance", "random_accel_max_mps2",
+               "random + tracking allowance must be > 0 (W needs the origin in its interior)")
+
+    # x0 (relative to the reference) is checked against X_N by the design, the reference by check_reference
+    return Scenario(
+        name=name, source=source, dt=dt, N=N, Q=Q, P=P, x_lower=xl, x_upper=xu, u_lower=ul, u_upper=uu,
+        halfspaces_A=HA, halfspaces_b=Hb, k_poles=k_poles, kf_poles=kf_poles, tube_method=method,
+        tube_iterations=iters, tube_eps=eps, terminal_rule=rule, terminal_tol=tol, terminal_max_iter=max_iter,
+        x0=x0, reference=ref, disturbance=dist, model=model,
+    )
