@@ -1,0 +1,610 @@
+"""The offboard agent: flies a tube MPC over a MAVLink `Link`, one asyncio task per concern.
+
+Tasks (all explicit, all cancelled cleanly on exit):
+  reader      takes the link's messages; keeps only the newest LOCAL_POSITION_NED by the vehicle's
+              time_boot_ms (duplicates and older ones are dropped) and wakes the control task when vehicle
+              time crosses the next dt boundary
+  control     answers EVERY boundary state in every phase (so a lockstep simulator advances): zero
+              acceleration before offboard, a gentle PD to x0 in transit, a TubeMPC / ModifiedTubeMPC step
+              in the tube phase; every acceleration sent is finite and inside U
+  streamer    sends each new setpoint at once, stamped with the answered state's time_boot_ms, and re-sends
+              the last one at `setpoint_rate_hz` (>= 10 Hz) in between
+  supervisor  stale state (no fresh estimate within `stale_timeout_s` wall seconds), tlog flushing, status
+  mission     the flight sequence (PX4: stream >= 1 s, arm, take off, OFFBOARD; ArduPilot: GUIDED, arm,
+              NAV_TAKEOFF), transit to x0, the tube phase over the reference sequence, landing
+
+Safety (DESIGN.md, "Errors, three kinds"): a stale state stops the MPC, commands zero acceleration, then
+Hold; an infeasible QP uses the controller's safe fallback and says so; a vehicle that leaves OFFBOARD
+(GUIDED on ArduPilot) is not fought: the agent stops commanding and reports. Ctrl-C (``interrupt()``)
+commands zero acceleration and Hold (PX4) / Brake (ArduPilot).
+
+Frames: the controller's state is the paper's (p_x, v_x, p_y, v_y, p_z, v_z), z up, relative to the
+current reference; the wire is local NED (offboard.frames).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from offboard.errors import ConfigError
+from offboard.frames import ReferenceFrame, paper_accel_to_ned, paper_state_relative
+from offboard.link import Link, LinkError
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+COMMANDING_PHASES = ("offboard", "transit", "tube", "tube_done")
+
+
+class FlightRefused(ConfigError):
+    """The flight cannot start safely (e.g. x0 outside X_N); raised before arming."""
+
+
+@dataclass
+class AgentConfig:
+    """How the agent flies (the scenario says what to regulate; this says how to get there)."""
+
+    controller: str = "tube"                 # "tube" (TubeMPC) | "modified" (ModifiedTubeMPC)
+    references: list | None = None           # paper positions (x, y, z) about the scenario origin; None: scenario's
+    hold_s: float = 10.0                     # vehicle seconds of tube MPC per reference
+    reference_ned: tuple | None = None       # absolute NED of the scenario origin; None: see default_reference_ned
+    altitude_m: float = 2.0                  # default origin: this high above the local NED origin
+    setpoint_rate_hz: float = 20.0           # re-send rate of the last setpoint (>= 10 Hz)
+    stale_timeout_s: float = 1.0             # wall seconds without a fresh state -> zero accel, then Hold
+    state_rate_hz: float = 50.0              # LOCAL_POSITION_NED rate requested
+    pre_offboard_stream_s: float = 1.0       # vehicle seconds of streaming before switching to OFFBOARD
+    transit_tol_m: float = 0.05              # arrival at x0: position error norm
+    transit_tol_mps: float = 0.05            # arrival at x0: speed
+    transit_timeout_s: float = 30.0          # vehicle seconds
+    takeoff_timeout_s: float = 40.0
+    land_timeout_s: float = 60.0
+    land: bool = True
+    heartbeat_timeout_s: float = 10.0
+    status: object = None                    # callable(str) for the live one-line status, or None
+    log: object = None                       # callable(str) for events, or None (print to stderr)
+
+    def __post_init__(self):
+        if self.controller not in ("tube", "modified"):
+            raise ValueError(f"controller must be 'tube' or 'modified' (got {self.controller!r})")
+        if not self.setpoint_rate_hz >= 10.0:
+            raise ValueError("setpoint_rate_hz must be >= 10 (PX4 needs a steady setpoint stream)")
+        if not self.hold_s > 0:
+            raise ValueError("hold_s must be > 0 vehicle seconds")
+
+
+def default_reference_ned(x0, altitude_m: float) -> tuple[float, float, float]:
+    """The scenario origin in absolute NED when none is given: chosen so that x0's position lies straight
+    above the local NED origin (the usual take-off point), with the origin ``altitude_m`` above it."""
+    x0 = np.asarray(x0, dtype=float)
+    return (float(-x0[0]), float(-x0[2]), float(-altitude_m))
+
+
+@dataclass
+class State:
+    """The newest vehicle state: LOCAL_POSITION_NED (NED, m, m/s) and its time_boot_ms."""
+
+    time_boot_ms: int = -1
+    pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    wall_s: float = 0.0
+
+
+@dataclass
+class FlightReport:
+    """What happened: the outcome, the tube window in vehicle time, and the vehicle's own telemetry."""
+
+    outcome: str = "error"        # completed | stale_state | left_offboard | interrupted | refused | error
+    message: str = ""
+    autopilot: str = ""
+    controller: str = ""
+    tube_start_ms: int | None = None
+    tube_end_ms: int | None = None
+    steps: int = 0
+    statuses: collections.Counter = field(default_factory=collections.Counter)
+    solve_times_s: list = field(default_factory=list)
+    in_tube: list = field(default_factory=list)
+    lpn: list = field(default_factory=list)          # (time_boot_ms, n, e, d, vn, ve, vd) accepted states
+    targets: list = field(default_factory=list)      # (time_boot_ms, afx, afy, afz, type_mask) vehicle echo
+    sent: list = field(default_factory=list)         # (time_boot_ms, a_n, a_e, a_d) each new setpoint
+    events: list = field(default_factory=list)       # (wall_s, text)
+    counters: dict = field(default_factory=dict)
+    reference_ned: tuple | None = None
+    references_ned: list = field(default_factory=list)
+    wall_s: float = 0.0
+    tube_wall_s: float | None = None  # wall seconds from the first to the last MPC step of the window
+    first_boot_ms: int | None = None
+    last_boot_ms: int | None = None
+
+
+class SetpointStreamer:
+    """Sends each new setpoint at once; re-sends the last one at ``rate_hz`` (wall) until stopped."""
+
+    def __init__(self, link: Link, rate_hz: float):
+        self.link = link
+        self.period = 1.0 / rate_hz
+        self.time_boot_ms = None
+        self.accel_ned = (0.0, 0.0, 0.0)
+        self.enabled = True
+        self._last = 0.0
+        self.resent = 0
+
+    def publish(self, time_boot_ms: int, accel_ned) -> None:
+        if not self.enabled:
+            return
+        self.time_boot_ms = time_boot_ms
+        self.accel_ned = accel_ned
+        self.link.send_accel_setpoint(time_boot_ms, accel_ned)
+        self._last = time.monotonic()
+
+    def stop(self) -> None:
+        self.enabled = False
+
+    async def run(self) -> None:
+        while True:
+            await asyncio.sleep(max(0.001, self._last + self.period - time.monotonic()))
+            if self.enabled and self.time_boot_ms is not None and time.monotonic() - self._last >= self.period * 0.99:
+                self.link.send_accel_setpoint(self.time_boot_ms, self.accel_ned)
+                self._last = time.monotonic()
+                self.resent += 1
+
+
+class Agent:
+    """Flies one tube MPC flight over ``link`` (opened by the caller) with ``design`` (a TubeDesign)."""
+
+    def __init__(self, link: Link, design, config: AgentConfig | None = None, steplog=None):
+        self.link = link
+        self.design = design
+        self.cfg = config or AgentConfig()
+        self.steplog = steplog
+        sc = design.scenario
+        self.dt_ms = int(round(sc.dt * 1000))
+        self.x0 = np.asarray(sc.x0, dtype=float)
+        refs = self.cfg.references if self.cfg.references else [np.asarray(sc.reference, dtype=float)]
+        self.references = [np.asarray(r, dtype=float).reshape(3) for r in refs]
+        ref_ned = self.cfg.reference_ned or default_reference_ned(self.x0, self.cfg.altitude_m)
+        self.frame = ReferenceFrame(tuple(float(v) for v in ref_ned))
+        self.u_lo = np.asarray(sc.u_lower, dtype=float)
+        self.u_hi = np.asarray(sc.u_upper, dtype=float)
+        self.report = FlightReport(controller=self.cfg.controller, reference_ned=self.frame.reference_ned)
+        self.report.references_ned = [tuple(self.frame.paper_position_to_ned(r)) for r in self.references]
+        self.phase = "connect"
+        self.state = State()
+        self.ctrl = None
+        self.streamer = SetpointStreamer(link, self.cfg.setpoint_rate_hz)
+        self._boundary = asyncio.Event()
+        self._next_boundary_ms = 0
+        self._waiters: list = []
+        self._abort_reason = None
+        self._abort_event = asyncio.Event()
+        self._tube_done = None
+        self._ref_index = 0
+        self._ref_end_ms = 0
+        self._hold_ms = int(round(self.cfg.hold_s * 1000))
+        self._offboard_seen = False
+        self._releasing = False  # True once we hand the vehicle to its own LAND mode
+        self._first_answer_ms = None
+        self._last_hb_vehicle_ms = 0
+        self._last_status = ""
+        self._last_step = None
+        self._fallback_said = False
+        self._home_amsl_m = None
+        self._ground_d = None
+        self._x0_ned = self.frame.paper_position_to_ned(self.x0[0::2])
+        self._t0 = time.monotonic()
+        self.stale_drops = 0
+
+    # ------------------------------------------------------------------ checks
+    def preflight_check(self) -> None:
+        """Refuse (FlightRefused) before anything is armed when the flight cannot start safely."""
+        d = self.design
+        for r in self.references:
+            if hasattr(d, "check_reference"):
+                try:
+                    d.check_reference(r)
+                except ValueError as exc:
+                    raise FlightRefused(f"reference {tuple(r)} refused: {exc}") from None
+        x0_rel = paper_state_relative(self.x0, self.references[0])
+        if not d.contains_initial_state(x0_rel):
+            raise FlightRefused(
+                f"x0 = {tuple(round(float(v), 3) for v in self.x0)} (paper axes, relative to the reference "
+                f"{tuple(float(v) for v in self.references[0])}) is outside X_N, the set the tube MPC can start "
+                "from: refusing before arming; choose an x0 inside X_N (see `offboard design`)")
+
+    # ------------------------------------------------------------------ events
+    def _event(self, text: str) -> None:
+        self.report.events.append((time.monotonic() - self._t0, text))
+        if self.cfg.log is not None:
+            self.cfg.log(text)
+
+    def abort(self, reason: str, message: str) -> None:
+        """End the flight for ``reason`` (stale_state, left_offboard, interrupted, error); idempotent."""
+        if self._abort_reason is None:
+            self._abort_reason = reason
+            self.report.message = message
+            self._event(message)
+            self._abort_event.set()
+
+    def interrupt(self) -> None:
+        """Ctrl-C: stop the MPC, zero acceleration, Hold/Brake, exit with a clear message."""
+        self.abort("interrupted", "interrupted by the operator: stopping the MPC and commanding "
+                   + ("BRAKE" if self.link.vehicle.autopilot == "ardupilot" else "HOLD"))
+
+    # ------------------------------------------------------------------ reader
+    async def _reader(self) -> None:
+        link = self.link
+        while True:
+            m = await link.recv()
+            while m is not None:
+                self._dispatch(m)
+                m = link.recv_nowait()
+            if link.closed_by_peer:
+                self.abort("stale_state", "the vehicle closed the connection")
+                return
+
+    def _dispatch(self, m) -> None:
+        t = m._type
+        if t == "LOCAL_POSITION_NED":
+            st = self.state
+            tb = m.time_boot_ms
+            if tb <= st.time_boot_ms and st.time_boot_ms - tb < 10_000:
+                self.stale_drops += 1  # duplicate or older: keep only the newest
+                return
+            if tb < st.time_boot_ms:  # the vehicle rebooted: its clock restarted
+                self._next_boundary_ms = 0
+            st.time_boot_ms = tb
+            st.pos = np.array((m.x, m.y, m.z))
+            st.vel = np.array((m.vx, m.vy, m.vz))
+            st.wall_s = time.monotonic()
+            self.report.lpn.append((tb, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+            if tb >= self._next_boundary_ms:
+                self._boundary.set()
+            if self._waiters:
+                self._check_waiters()
+        elif t == "HEARTBEAT":
+            v = self.link.vehicle
+            if m._header.srcComponent == 1 and self.phase in COMMANDING_PHASES and not self._releasing:
+                if v.is_offboard():
+                    self._offboard_seen = True
+                elif self._offboard_seen:
+                    self.abort("left_offboard", f"the vehicle left offboard control (now {v.mode}): "
+                               "not fighting it; MPC stopped, no more setpoints")
+        elif t == "POSITION_TARGET_LOCAL_NED":
+            self.report.targets.append((m.time_boot_ms, m.afx, m.afy, m.afz, m.type_mask))
+        elif t == "GLOBAL_POSITION_INT":
+            self._home_amsl_m = (m.alt - m.relative_alt) / 1000.0
+        elif t == "STATUSTEXT":
+            self._event(f"vehicle: {m.text}")
+
+    def _check_waiters(self) -> None:
+        st = self.state
+        keep = []
+        for pred, deadline_ms, fut in self._waiters:
+            if fut.done():
+                continue
+            if pred(st):
+                fut.set_result(True)
+            elif st.time_boot_ms >= deadline_ms:
+                fut.set_result(False)
+            else:
+                keep.append((pred, deadline_ms, fut))
+        self._waiters = keep
+
+    async def wait_state(self, pred, timeout_vehicle_s: float, what: str, wall_timeout_s: float | None = None) -> bool:
+        """Wait (no polling) until ``pred(state)`` holds, checked on every new state; False after
+        ``timeout_vehicle_s`` of vehicle time (or the wall timeout, a backstop when the vehicle is silent)."""
+        if self.state.time_boot_ms >= 0 and pred(self.state):
+            return True
+        fut = asyncio.get_running_loop().create_future()
+        start = max(self.state.time_boot_ms, 0)
+        self._waiters.append((pred, start + int(timeout_vehicle_s * 1000), fut))
+        wall = wall_timeout_s if wall_timeout_s is not None else 3.0 * timeout_vehicle_s + 10.0
+        try:
+            return await asyncio.wait_for(fut, wall)
+        except asyncio.TimeoutError:
+            raise LinkError(f"{what}: no progress in {wall:g} s of wall time") from None
+
+    async def wait_vehicle_time(self, seconds: float) -> None:
+        target = self.state.time_boot_ms + int(seconds * 1000)
+        await self.wait_state(lambda s: s.time_boot_ms >= target, seconds + 1.0, f"waiting {seconds:g} s")
+
+    # ----------------------------------------------------------------- control
+    async def _control(self) -> None:
+        ev = self._boundary
+        dt_ms = self.dt_ms
+        while True:
+            await ev.wait()
+            ev.clear()
+            st = self.state
+            tb = st.time_boot_ms
+            if tb < self._next_boundary_ms:
+                continue
+            self._next_boundary_ms = (tb // dt_ms + 1) * dt_ms
+            if not self.streamer.enabled:
+                continue
+            phase = self.phase
+            if phase in ("tube", "tube_done") or (phase == "transit" and self._arrived(st, tb)):
+                accel, log = self._mpc_step(st, tb)
+            elif phase in ("offboard", "transit"):
+                accel, log = self._pd_to_x0(st), None
+            else:
+                accel, log = (0.0, 0.0, 0.0), None
+            self.streamer.publish(tb, accel)
+            # --- after the setpoint left: bookkeeping off the latency path
+            self.report.sent.append((tb, accel[0], accel[1], accel[2]))
+            if self._first_answer_ms is None:
+                self._first_answer_ms = tb
+            if tb - self._last_hb_vehicle_ms >= 1000:  # also 1 Hz in vehicle time (lockstep runs fast)
+                self._last_hb_vehicle_ms = tb
+                self.link.send_heartbeat()
+            if log is not None:
+                self._log_step(tb, *log, accel)
+
+    def _safe_accel(self, u) -> tuple:
+        """u (paper axes) -> NED acceleration, finite and inside U (a non-finite u becomes zero)."""
+        u = np.asarray(u, dtype=float)
+        if not np.all(np.isfinite(u)):
+            self.report.counters["nonfinite_u"] = self.report.counters.get("nonfinite_u", 0) + 1
+            u = np.zeros(3)
+        a = paper_accel_to_ned(np.minimum(np.maximum(u, self.u_lo), self.u_hi))
+        return (float(a[0]), float(a[1]), float(a[2]))
+
+    def _pd_to_x0(self, st: State) -> tuple:
+        """Transit (outside the tube phase): a PD acceleration toward x0's absolute point, inside U."""
+        e = self._x0_ned - st.pos
+        a_ned = 1.0 * e - 1.8 * st.vel
+        return self._safe_accel(paper_accel_to_ned(a_ned))  # NED -> paper is the same sign flip
+
+    def _arrived(self, st: State, tb: int) -> bool:
+        """At x0 (within tolerance) and inside X_N: start the tube phase now."""
+        if np.linalg.norm(self._x0_ned - st.pos) > self.cfg.transit_tol_m or \
+                np.linalg.norm(st.vel) > self.cfg.transit_tol_mps:
+            return False
+        x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), self.references[0])
+        if not self.design.contains_initial_state(x_rel):
+            return False
+        self._start_tube(x_rel, tb)
+        return True
+
+    def _make_controller(self, x_rel):
+        from offboard import ModifiedTubeMPC, TubeMPC
+
+        if self.cfg.controller == "modified":
+            return ModifiedTubeMPC(self.design)
+        return TubeMPC(self.design, x_rel)
+
+    def _start_tube(self, x_rel, tb: int) -> None:
+        self.ctrl = self._make_controller(x_rel)
+        self._ref_index = 0
+        if hasattr(self.ctrl, "set_reference"):
+            self.ctrl.set_reference(self.references[0])
+        self.phase = "tube"
+        self.report.tube_start_ms = tb
+        self._tube_wall0 = time.monotonic()
+        self._ref_end_ms = tb + self._hold_ms
+        self._event(f"tube phase: {self.cfg.controller} MPC in command at t_boot = {tb / 1000:.2f} s")
+
+    def _mpc_step(self, st: State, tb: int):
+        if self.phase == "tube" and tb >= self._ref_end_ms:
+            if self._ref_index + 1 < len(self.references):
+                self._ref_index += 1
+                r = self.references[self._ref_index]
+                if hasattr(self.ctrl, "set_reference"):
+                    self.ctrl.set_reference(r)
+                self._ref_end_ms += self._hold_ms
+                self._event(f"reference {self._ref_index + 1}/{len(self.references)}: {tuple(r)}")
+            else:
+                self.phase = "tube_done"
+                self.report.tube_end_ms = tb
+                self.report.tube_wall_s = time.monotonic() - self._tube_wall0
+                if self._tube_done is not None and not self._tube_done.done():
+                    self._tube_done.set_result(tb)
+        ref = self.references[self._ref_index]
+        x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), ref)
+        res = self.ctrl.step(x_rel)
+        accel = self._safe_accel(res.u)
+        if res.status != "optimal" and not self._fallback_said:
+            self._fallback_said = True
+            self._event(f"QP {res.status} at t_boot = {tb / 1000:.2f} s: using the controller's safe fallback")
+        elif res.status == "optimal":
+            self._fallback_said = False
+        return accel, (x_rel, res, ref)
+
+    def _log_step(self, tb, x_rel, res, ref, accel) -> None:
+        rep = self.report
+        in_window = self.phase == "tube" or tb == rep.tube_end_ms
+        if in_window:
+            rep.steps += 1
+            rep.statuses[res.status] += 1
+            rep.solve_times_s.append(res.solve_time_s)
+            rep.in_tube.append(bool(res.in_tube))
+        self._last_step = (tb, x_rel, res)
+        if self.steplog is not None:
+            self.steplog.write(tb, self.phase if in_window else "tube_done", res.status, res.in_tube,
+                               res.tube_distance, res.solve_time_s, x_rel, res.x_bar, res.u, res.u_bar, ref, accel)
+
+    # -------------------------------------------------------------- supervisor
+    async def _supervisor(self) -> None:
+        last_flush = last_status = time.monotonic()
+        while True:
+            await asyncio.sleep(0.05)
+            now = time.monotonic()
+            st = self.state
+            if st.time_boot_ms >= 0 and now - st.wall_s > self.cfg.stale_timeout_s and self.phase not in ("landed",):
+                self.abort("stale_state", f"stale state: no LOCAL_POSITION_NED for {now - st.wall_s:.2f} s "
+                           f"(> {self.cfg.stale_timeout_s:g} s): MPC stopped, zero acceleration, then Hold")
+            if now - last_flush >= 0.25 and self.link.tlog is not None:
+                self.link.tlog.flush()
+                last_flush = now
+            if self.cfg.status is not None and now - last_status >= 0.25:
+                last_status = now
+                self.cfg.status(self.status_line())
+
+    def status_line(self) -> str:
+        v, st = self.link.vehicle, self.state
+        p = st.pos
+        s = f"[{self.phase:>9}] {v.mode or '?':>8} {'ARMED' if v.armed else 'disarmed':>8} " \
+            f"t={max(st.time_boot_ms, 0) / 1000:7.2f}s NED=({p[0]:+6.2f},{p[1]:+6.2f},{p[2]:+6.2f})"
+        if self._last_step is not None and self.phase in ("tube", "tube_done"):
+            _, x_rel, res = self._last_step
+            s += f" |e|={np.linalg.norm(x_rel[0::2]):.3f}m tube={res.tube_distance:+.3f} " \
+                 f"solve={res.solve_time_s * 1e3:.2f}ms {res.status}"
+        return s
+
+    # ----------------------------------------------------------------- mission
+    async def _mission(self) -> None:
+        link, cfg = self.link, self.cfg
+        v = await link.wait_heartbeat(cfg.heartbeat_timeout_s)
+        self.report.autopilot = v.autopilot
+        self._event(f"connected: system {v.system}, {v.autopilot}, mode {v.mode}, "
+                    f"{'armed' if v.armed else 'disarmed'}")
+        self.phase = "stream"
+        await self._request_streams()
+        await self.wait_state(lambda s: True, 5.0, "first LOCAL_POSITION_NED", wall_timeout_s=10.0)
+        airborne = v.armed and (v.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR or
+                                self.state.pos[2] < -0.3)
+        if not airborne:
+            self._ground_d = float(self.state.pos[2])
+        # stream >= 1 s of vehicle time before any switch (PX4 offboard needs a live stream)
+        await self.wait_state(lambda s: self._first_answer_ms is not None and
+                              s.time_boot_ms - self._first_answer_ms >= cfg.pre_offboard_stream_s * 1000,
+                              cfg.pre_offboard_stream_s + 5.0, "pre-offboard streaming")
+        ardu = v.autopilot == "ardupilot"
+        if airborne:
+            self._event(f"vehicle already armed and in the air ({v.mode}): picking it up")
+        if ardu:
+            self.phase = "offboard" if airborne else "arm"
+            await link.set_mode("GUIDED")
+        if not airborne:
+            self.phase = "arm"
+            await link.arm(True)
+            self._event("armed")
+            height = -(float(self._x0_ned[2]) - self._ground_d)
+            self.phase = "takeoff"
+            await link.takeoff(height, self._home_amsl_m)
+            self._event(f"taking off to {height:.2f} m above the ground")
+            target_d = float(self._x0_ned[2])
+            ok = await self.wait_state(lambda s: abs(s.pos[2] - target_d) < 0.15 and abs(s.vel[2]) < 0.2,
+                                       cfg.takeoff_timeout_s, "take-off")
+            if not ok:
+                raise LinkError(f"take-off did not reach {height:.2f} m in {cfg.takeoff_timeout_s:g} s")
+        self.phase = "offboard"
+        if not ardu:
+            await link.set_mode("OFFBOARD")
+        ok = await self.wait_state(lambda s: link.vehicle.is_offboard(), 3.0, "mode switch")
+        if not ok:
+            raise LinkError(f"the vehicle did not enter {'GUIDED' if ardu else 'OFFBOARD'} (mode {v.mode})")
+        self._offboard_seen = True
+        self._event(f"{v.mode}: transit to x0 at NED {tuple(round(float(c), 3) for c in self._x0_ned)}")
+        self._tube_done = asyncio.get_running_loop().create_future()
+        self.phase = "transit"
+        ok = await self.wait_state(lambda s: self.phase != "transit", cfg.transit_timeout_s, "transit to x0")
+        if not ok:
+            raise LinkError(f"did not settle at x0 inside X_N within {cfg.transit_timeout_s:g} s")
+        total_s = cfg.hold_s * len(self.references)
+        await self.wait_state(lambda s: self._tube_done.done(), total_s + 5.0, "tube phase")
+        self._event(f"tube phase done at t_boot = {self.report.tube_end_ms / 1000:.2f} s")
+        if cfg.land:
+            self._releasing = True
+            if ardu:
+                await link.set_mode("LAND")
+            else:
+                await link.land()
+            self.phase = "land"
+            self._event("landing")
+            ground = self._ground_d if self._ground_d is not None else 0.0
+            ok = await self.wait_state(
+                lambda s: (not link.vehicle.armed) or link.vehicle.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+                or (s.pos[2] > ground - 0.05 and abs(s.vel[2]) < 0.05),
+                cfg.land_timeout_s, "landing")
+            if not ok:
+                raise LinkError(f"not landed within {cfg.land_timeout_s:g} s")
+            self.phase = "landed"
+            if link.vehicle.armed:
+                await self.wait_state(lambda s: not link.vehicle.armed, 3.0, "auto-disarm")
+            if link.vehicle.armed:
+                try:
+                    await link.arm(False)
+                except LinkError as exc:
+                    self._event(f"disarm: {exc}")
+            self._event("landed")
+        self.report.outcome = "completed"
+        self.report.message = "flight completed"
+
+    async def _request_streams(self) -> None:
+        L = self.link
+        want = [(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.state_rate_hz),
+                (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, self.cfg.state_rate_hz),
+                (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
+                (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0)]
+        for msg_id, hz in want:
+            if not await L.set_message_interval(msg_id, hz):
+                name = mavlink.mavlink_map[msg_id].msgname if msg_id in mavlink.mavlink_map else msg_id
+                self._event(f"the vehicle refused SET_MESSAGE_INTERVAL for {name} at {hz:g} Hz")
+
+    # ---------------------------------------------------------------- run/stop
+    async def _safe_stop(self, reason: str) -> None:
+        """The documented safe action for an abort."""
+        v = self.link.vehicle
+        phase = self.phase
+        if reason == "left_offboard":
+            self.streamer.stop()
+            return
+        self.phase = "stopped"
+        tb = max(self.state.time_boot_ms, 0)
+        self.streamer.publish(tb, (0.0, 0.0, 0.0))
+        airborne = v.armed and v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
+        if phase in COMMANDING_PHASES or (reason == "interrupted" and airborne and phase not in ("landed", "land")):
+            try:
+                await self.link.hold()
+                self._event("vehicle commanded to " + ("BRAKE" if v.autopilot == "ardupilot" else "HOLD"))
+            except LinkError as exc:
+                self._event(f"could not command Hold: {exc}")
+        self.streamer.stop()
+
+    async def run(self) -> FlightReport:
+        """Fly the whole sequence; always returns a report (outcome says how it ended)."""
+        self.preflight_check()
+        t_start = time.monotonic()
+        tasks = [asyncio.create_task(self._reader(), name="reader"),
+                 asyncio.create_task(self._control(), name="control"),
+                 asyncio.create_task(self.streamer.run(), name="streamer"),
+                 asyncio.create_task(self._supervisor(), name="supervisor")]
+        mission = asyncio.create_task(self._mission(), name="mission")
+        aborted = asyncio.create_task(self._abort_event.wait(), name="abort")
+        try:
+            done, _ = await asyncio.wait([mission, aborted, *tasks], return_when=asyncio.FIRST_COMPLETED)
+            if mission in done and mission.exception() is None and self._abort_reason is None:
+                pass
+            else:
+                if mission in done and mission.exception() is not None:
+                    exc = mission.exception()
+                    self.abort("error", f"flight stopped: {exc}")
+                for t in tasks:
+                    if t in done and t.exception() is not None:
+                        self.abort("error", f"internal error in {t.get_name()}: {t.exception()!r}")
+                mission.cancel()
+                try:
+                    await mission
+                except (asyncio.CancelledError, Exception):
+                    pass
+                self.report.outcome = self._abort_reason or "error"
+                await asyncio.wait_for(self._safe_stop(self.report.outcome), 10.0)
+        finally:
+            for t in (mission, aborted, *tasks):
+                t.cancel()
+            await asyncio.gather(mission, aborted, *tasks, return_exceptions=True)
+            if self.steplog is not None:
+                self.steplog.close()
+        rep = self.report
+        rep.wall_s = time.monotonic() - t_start
+        rep.autopilot = rep.autopilot or self.link.vehicle.autopilot
+        rep.counters.update(dict(self.link.counters), stale_drops=self.stale_drops, resent=self.streamer.resent)
+        if rep.lpn:
+            rep.first_boot_ms, rep.last_boot_ms = rep.lpn[0][0], rep.lpn[-1][0]
+        if rep.tube_start_ms is not None and rep.tube_end_ms is None:
+            rep.tube_end_ms = self._last_step[0] if self._last_step else rep.tube_start_ms
+        return rep

@@ -1,0 +1,339 @@
+"""`offboard demo`: the whole loop. Starts the simulator (its own process, UDP on 127.0.0.1) with the
+scenario's near-wall disturbances, flies the agent from x0 to the reference with the tube MPC, lands,
+and writes DIR/flight.tlog, DIR/steps.csv, DIR/*.png and DIR/summary.json.
+
+Default: lockstep (fast and reproducible), seed 0, the paper's scenario, PX4 flavour, --out ./demo-out.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from offboard.errors import ConfigError
+
+DEFAULT_OUT = "demo-out"
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("demo", help="fly the tube MPC against the bundled simulator and write the logs",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--controller", choices=("tube", "modified"), default="tube",
+                   help="TubeMPC (Mayne et al.) or ModifiedTubeMPC (the paper's section 4.2); default tube")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", action="store_true", help="lockstep simulation (the default)")
+    g.add_argument("--speedup", type=float, default=None, metavar="S",
+                   help="free-running simulation at S x real time (1 = real time) instead of lockstep")
+    p.add_argument("--seed", type=int, default=0, help="simulator random seed (default 0)")
+    p.add_argument("--out", default=None, metavar="DIR", help=f"output directory (default ./{DEFAULT_OUT})")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--scenario", default=None, metavar="FILE", help="scenario TOML (default: the paper's)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4", help="simulator flavour")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S",
+                   help="vehicle seconds of tube MPC regulation (default 10, the paper's)")
+    p.add_argument("--altitude", type=float, default=2.0, metavar="M",
+                   help="height of the reference point above the take-off point (default 2 m)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.set_defaults(func=run)
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _vec(v) -> str:
+    return ",".join(f"{float(x):.6g}" for x in v)
+
+
+def sim_disturbance_args(scenario, frame) -> list[str]:
+    """The scenario's [disturbance] (paper axes about the reference) -> the simulator's NED flags."""
+    from offboard.frames import paper_plane_to_ned
+
+    d = scenario.disturbance
+    args = []
+    if d.wall_normal is not None and d.wall_accel_max_mps2 > 0:
+        point, normal = paper_plane_to_ned(frame, d.wall_point_m, d.wall_normal)
+        args += ["--wall-point", _vec(point), "--wall-normal", _vec(normal),
+                 "--wall-accel", f"{d.wall_accel_max_mps2:g}", "--wall-decay", f"{d.wall_decay_m:g}"]
+    if d.random_accel_max_mps2 > 0:
+        args += ["--random-accel", f"{d.random_accel_max_mps2:g}", "--random-hold", f"{d.random_hold_s:g}"]
+    return args
+
+
+class SimProcess:
+    """`python -m sim` as a child process on free 127.0.0.1 ports; ``url`` is the agent's side."""
+
+    def __init__(self, autopilot="px4", lockstep=True, speedup=None, seed=0, period_s=0.1, extra=(),
+                 start_ned=(0.0, 0.0, 0.0), gcs_remote_port=None, agent_port=None):
+        self.agent_port = agent_port or _free_udp_port()
+        self.sim_port = _free_udp_port()
+        self.gcs_listen = _free_udp_port()
+        self.gcs_remote = gcs_remote_port or _free_udp_port()
+        self.url = f"udpin:127.0.0.1:{self.agent_port}"
+        self.argv = [sys.executable, "-m", "sim", "--autopilot", autopilot,
+                     "--udp-listen", f"127.0.0.1:{self.sim_port}", "--udp-remote", f"127.0.0.1:{self.agent_port}",
+                     "--gcs-listen", f"127.0.0.1:{self.gcs_listen}", "--gcs-remote", f"127.0.0.1:{self.gcs_remote}",
+                     "--seed", str(seed), "--start-ned", _vec(start_ned), "--quiet"]
+        if speedup is not None:
+            self.argv += ["--speedup", f"{speedup:g}"]
+        else:
+            self.argv += ["--lockstep", "--lockstep-period", f"{period_s:g}"]
+        self.argv += list(extra)
+        self.proc = None
+        self.ready_line = ""
+        self.output: list[str] = []
+        self._drain = None
+
+    async def start(self, timeout_s: float = 30.0) -> "SimProcess":
+        self.proc = await asyncio.create_subprocess_exec(
+            *self.argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT,
+            env={**os.environ, "MAVLINK20": "1"}, start_new_session=True)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                line = await asyncio.wait_for(self.proc.stdout.readline(), max(0.1, deadline - time.monotonic()))
+            except asyncio.TimeoutError:
+                await self.stop()
+                raise RuntimeError(f"the simulator did not say 'sim ready' within {timeout_s:g} s: "
+                                   + " | ".join(self.output[-5:])) from None
+            if not line:
+                await self.stop()
+                raise RuntimeError("the simulator exited before it was ready: " + " | ".join(self.output[-10:]))
+            text = line.decode(errors="replace").rstrip()
+            self.output.append(text)
+            if text.startswith("sim ready"):
+                self.ready_line = text
+                break
+        self._drain = asyncio.create_task(self._drain_output())
+        return self
+
+    async def _drain_output(self):
+        while True:
+            line = await self.proc.stdout.readline()
+            if not line:
+                return
+            self.output.append(line.decode(errors="replace").rstrip())
+            del self.output[:-200]
+
+    async def stop(self, timeout_s: float = 5.0) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.returncode is None:
+            try:
+                self.proc.send_signal(signal.SIGINT)
+                await asyncio.wait_for(self.proc.wait(), timeout_s)
+            except (asyncio.TimeoutError, ProcessLookupError):
+                try:
+                    self.proc.kill()
+                except ProcessLookupError:
+                    pass
+                await self.proc.wait()
+        if self._drain is not None:
+            self._drain.cancel()
+            await asyncio.gather(self._drain, return_exceptions=True)
+        return self.proc.returncode
+
+    async def __aenter__(self):
+        return await self.start()
+
+    async def __aexit__(self, *exc):
+        await self.stop()
+
+
+def state_input_boxes_ned(scenario, frame) -> tuple[dict, dict]:
+    """X and U of the scenario in absolute NED: X over (n, e, d, v_n, v_e, v_d), U over (a_n, a_e, a_d)."""
+    from offboard.frames import paper_box_to_ned
+
+    xlo, xhi = frame.paper_state_box_to_ned(scenario.x_lower, scenario.x_upper)
+    ulo, uhi = paper_box_to_ned(scenario.u_lower, scenario.u_upper)
+    return ({"lower": [float(v) for v in xlo], "upper": [float(v) for v in xhi]},
+            {"lower": [float(v) for v in ulo], "upper": [float(v) for v in uhi]})
+
+
+def count_violations(report, X_ned: dict, U_ned: dict, tol_state=1e-4, tol_input=1e-5) -> dict:
+    """State and input violations over the tube window, from the vehicle's own telemetry:
+    LOCAL_POSITION_NED against X, the vehicle's POSITION_TARGET_LOCAL_NED echo against U (or, when the
+    vehicle does not stream it, the setpoints sent)."""
+    t0, t1 = report.tube_start_ms, report.tube_end_ms
+    out = {"state": 0, "input": 0, "state_samples": 0, "input_samples": 0, "input_source": "vehicle"}
+    if t0 is None:
+        return out
+    lo, hi = np.array(X_ned["lower"]), np.array(X_ned["upper"])
+    S = np.array([r[1:] for r in report.lpn if t0 <= r[0] <= t1]).reshape(-1, 6)
+    out["state"] = int(np.sum(np.any((S < lo - tol_state) | (S > hi + tol_state), axis=1)))
+    out["state_samples"] = len(S)
+    ulo, uhi = np.array(U_ned["lower"]), np.array(U_ned["upper"])
+    T = np.array([r[1:4] for r in report.targets if t0 <= r[0] <= t1]).reshape(-1, 3)
+    if len(T) == 0:
+        out["input_source"] = "sent"
+        T = np.array([r[1:4] for r in report.sent if t0 <= r[0] <= t1]).reshape(-1, 3)
+    out["input"] = int(np.sum(np.any((T < ulo - tol_input) | (T > uhi + tol_input), axis=1)))
+    out["input_samples"] = len(T)
+    return out
+
+
+def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s) -> dict:
+    """The demo's summary (the --json object): see issue 5 for the required fields."""
+    X_ned, U_ned = state_input_boxes_ned(scenario, frame)
+    viol = count_violations(report, X_ned, U_ned)
+    ref_ned = list(report.references_ned[-1]) if report.references_ned else list(frame.reference_ned)
+    t0, t1 = report.tube_start_ms, report.tube_end_ms
+    final_err = None
+    if t0 is not None:
+        window = [r for r in report.lpn if t0 <= r[0] <= t1]
+        if window:
+            final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
+    st = np.array(report.solve_times_s) * 1e3
+    return {
+        "controller": report.controller,
+        "autopilot": report.autopilot,
+        "seed": seed,
+        "outcome": report.outcome,
+        "message": report.message,
+        "mode": mode,
+        "duration_s": (t1 - t0) / 1000.0 if t0 is not None else 0.0,
+        "reference_ned": [float(v) for v in ref_ned],
+        "origin_ned": [float(v) for v in frame.reference_ned],
+        "X_ned": X_ned,
+        "U_ned": U_ned,
+        "tube_phase": {"start_boot_ms": t0, "end_boot_ms": t1},
+        "violations": {"state": viol["state"], "input": viol["input"]},
+        "telemetry_samples": {"state": viol["state_samples"], "input": viol["input_samples"],
+                              "input_source": viol["input_source"]},
+        "final_error_m": final_err,
+        "in_tube_fraction": float(np.mean(report.in_tube)) if report.in_tube else None,
+        "solve_time_ms": {"median": float(np.median(st)) if len(st) else None,
+                          "p99": float(np.percentile(st, 99)) if len(st) else None},
+        "steps": report.steps,
+        "statuses": dict(report.statuses),
+        "flight_s": ((report.last_boot_ms - report.first_boot_ms) / 1000.0) if report.lpn else 0.0,
+        "wall_s": wall_s,
+        "tlog": str(tlog_path),
+        "out_dir": str(out_dir),
+        "scenario": getattr(scenario, "source_path", None),
+    }
+
+
+async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup=None, seed=0, out=DEFAULT_OUT,
+                   scenario_path=None, duration_s=10.0, altitude_m=2.0, plots=True, log=None, status=None,
+                   agent_overrides=None) -> dict:
+    """Start the simulator, fly, land, write the logs; returns the summary dict."""
+    from offboard import TubeDesign, load_scenario
+    from offboard.agent import Agent, AgentConfig, default_reference_ned
+    from offboard.frames import ReferenceFrame
+    from offboard.link import Link
+    from offboard.logs import StepLog, TlogWriter
+
+    t_wall = time.monotonic()
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scenario = load_scenario(scenario_path)
+    cfg = AgentConfig(controller=controller, hold_s=duration_s, altitude_m=altitude_m, log=log, status=status,
+                      **(agent_overrides or {}))
+    frame = ReferenceFrame(cfg.reference_ned or default_reference_ned(scenario.x0, altitude_m))
+    design = TubeDesign.from_scenario(scenario_path)
+    _preflight(design, cfg, scenario)
+    sim = SimProcess(autopilot=autopilot, lockstep=speedup is None, speedup=speedup, seed=seed,
+                     period_s=scenario.dt, extra=sim_disturbance_args(scenario, frame))
+    tlog_path = out_dir / "flight.tlog"
+    if tlog_path.exists():
+        tlog_path.unlink()
+    tlog = TlogWriter(tlog_path)
+    steplog = StepLog(out_dir / "steps.csv")
+    await sim.start()
+    try:
+        link = Link(sim.url, tlog=tlog)
+        await link.open()
+        try:
+            agent = Agent(link, design, cfg, steplog=steplog)
+            loop = asyncio.get_running_loop()
+            loop.add_signal_handler(signal.SIGINT, agent.interrupt)
+            try:
+                report = await agent.run()
+            finally:
+                loop.remove_signal_handler(signal.SIGINT)
+        finally:
+            await link.close()
+    finally:
+        tlog.close()
+        steplog.close()
+        await sim.stop()
+    mode = "lockstep" if speedup is None else f"speedup {speedup:g}"
+    summary = summarize(report, scenario, frame, seed=seed, tlog_path=tlog_path, out_dir=out_dir, mode=mode,
+                        wall_s=time.monotonic() - t_wall)
+    summary["tube_wall_s"] = report.tube_wall_s
+    summary["scenario"] = str(Path(scenario_path).resolve()) if scenario_path else None
+    if plots:
+        from offboard.plots import plot_flight
+
+        summary["plots"] = [str(p) for p in plot_flight(out_dir, design=design, report=report, frame=frame)]
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _preflight(design, cfg, scenario) -> None:
+    """x0 in X_N and references admissible, before any process is started (raises ConfigError)."""
+    from offboard.frames import paper_state_relative
+
+    refs = cfg.references or [np.asarray(scenario.reference, dtype=float)]
+    for r in refs:
+        if hasattr(design, "check_reference"):
+            try:
+                design.check_reference(np.asarray(r, dtype=float))
+            except ValueError as exc:
+                raise ConfigError(f"reference {tuple(r)}: {exc}") from None
+    if not design.contains_initial_state(paper_state_relative(scenario.x0, refs[0])):
+        raise ConfigError(f"[initial] x0 = {tuple(float(v) for v in scenario.x0)} is outside X_N, the set the tube "
+                          "MPC can start from: refusing before arming; choose an x0 inside X_N")
+
+
+def format_summary(s: dict) -> str:
+    v = s["violations"]
+    lines = [
+        f"demo: {s['controller']} tube MPC on the {s['autopilot']} simulator ({s['mode']}, seed {s['seed']}): "
+        f"{s['outcome']}",
+        f"  tube phase: {s['duration_s']:.1f} s of vehicle time "
+        f"(boot {s['tube_phase']['start_boot_ms']} .. {s['tube_phase']['end_boot_ms']} ms), {s['steps']} MPC steps",
+        f"  violations in the vehicle's telemetry: state {v['state']}, input {v['input']} "
+        f"({s['telemetry_samples']['state']} state samples, {s['telemetry_samples']['input']} input samples)",
+    ]
+    if s["final_error_m"] is not None:
+        lines.append(f"  final error {s['final_error_m']:.3f} m; in tube {100 * (s['in_tube_fraction'] or 0):.0f}% "
+                     f"of steps; solve time median {s['solve_time_ms']['median']:.2f} ms, "
+                     f"p99 {s['solve_time_ms']['p99']:.2f} ms")
+    lines.append(f"  wall time {s['wall_s']:.1f} s; logs in {s['out_dir']} (flight.tlog, steps.csv, summary.json"
+                 + (", plots" if s.get("plots") else "") + ")")
+    if s["outcome"] != "completed":
+        lines.append(f"  {s['message']}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    if args.duration <= 0:
+        raise ConfigError("--duration: must be > 0 seconds; e.g. --duration 10")
+    if args.speedup is not None and not (0 < args.speedup <= 1000):
+        raise ConfigError("--speedup: must be in (0, 1000]; e.g. --speedup 1 for real time")
+    if not 0.5 <= args.altitude <= 100:
+        raise ConfigError("--altitude: must be in [0.5, 100] m")
+    quiet = args.json
+    log = None if quiet else (lambda text: print(f"  {text}", file=sys.stderr))
+    summary = asyncio.run(fly_demo(
+        controller=args.controller, autopilot=args.autopilot, lockstep=args.speedup is None, speedup=args.speedup,
+        seed=args.seed, out=args.out or DEFAULT_OUT, scenario_path=args.scenario, duration_s=args.duration,
+        altitude_m=args.altitude, plots=not args.no_plots, log=log))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_summary(summary))
+    return 0 if summary["outcome"] == "completed" else 1

@@ -1,0 +1,104 @@
+"""`offboard fly`: fly the tube MPC on a MAVLink vehicle (PX4 or ArduPilot, real or simulated).
+
+Connects, waits for the autopilot's heartbeat, refuses before arming when x0 is outside X_N, then
+(PX4) streams setpoints >= 1 s, arms, takes off to x0, switches to OFFBOARD / (ArduPilot) GUIDED, arms,
+takes off; regulates to the reference(s) with the tube MPC and lands. A one-line live status shows the
+mode, position, distance to the tube and the solve time. Ctrl-C: zero acceleration, then Hold/Brake.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import sys
+
+from offboard.errors import ConfigError
+
+
+def _triple(text: str, what: str) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(s) for s in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3:
+        raise ConfigError(f"{what}: must be three numbers x,y,z (got {text!r}); e.g. {what} 0,0,0")
+    return v
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("fly", help="fly the tube MPC on a MAVLink vehicle", description=__doc__.split("\n\n")[0])
+    p.add_argument("--connect", default="udpin:0.0.0.0:14540", metavar="URL",
+                   help="udpin:HOST:PORT (default udpin:0.0.0.0:14540), udpout:HOST:PORT, tcp:HOST:PORT, DEV,BAUD")
+    p.add_argument("--scenario", default=None, metavar="FILE", help="scenario TOML (default: the paper's)")
+    p.add_argument("--controller", choices=("tube", "modified"), default="tube")
+    p.add_argument("--reference", action="append", default=None, metavar="x,y,z",
+                   help="reference position, paper axes (z up) about the scenario origin; repeat for a sequence")
+    p.add_argument("--hold", type=float, default=10.0, metavar="S", help="vehicle seconds per reference (default 10)")
+    p.add_argument("--origin-ned", default=None, metavar="n,e,d",
+                   help="absolute local NED of the scenario origin (default: x0 straight above the NED origin, "
+                        "the origin --altitude up)")
+    p.add_argument("--altitude", type=float, default=2.0, metavar="M", help="see --origin-ned (default 2 m)")
+    p.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="setpoint re-send rate (>= 10 Hz)")
+    p.add_argument("--stale-timeout", type=float, default=1.0, metavar="S",
+                   help="no fresh state for this long (wall s): zero acceleration, then Hold (default 1)")
+    p.add_argument("--no-land", action="store_true", help="stay in offboard at the last reference (then Ctrl-C)")
+    p.add_argument("--tlog", default="flight.tlog", metavar="FILE", help="telemetry log (default flight.tlog)")
+    p.add_argument("--steps", default="steps.csv", metavar="FILE", help="per-step CSV (default steps.csv)")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.set_defaults(func=run)
+
+
+async def fly(args) -> int:
+    from offboard import TubeDesign
+    from offboard.agent import Agent, AgentConfig
+    from offboard.link import Link, LinkError
+    from offboard.logs import StepLog, TlogWriter
+
+    if args.rate < 10:
+        raise ConfigError("--rate: must be >= 10 Hz (PX4 needs a steady setpoint stream)")
+    if args.hold <= 0:
+        raise ConfigError("--hold: must be > 0 seconds")
+    refs = [_triple(r, "--reference") for r in args.reference] if args.reference else None
+    origin = _triple(args.origin_ned, "--origin-ned") if args.origin_ned else None
+    tty = sys.stderr.isatty()
+
+    def status(line):
+        if tty:
+            print("\r" + line[:150].ljust(150), end="", file=sys.stderr, flush=True)
+
+    def log(text):
+        print(("\n" if tty else "") + text, file=sys.stderr, flush=True)
+
+    cfg = AgentConfig(controller=args.controller, references=refs, hold_s=args.hold, reference_ned=origin,
+                      altitude_m=args.altitude, setpoint_rate_hz=args.rate, stale_timeout_s=args.stale_timeout,
+                      land=not args.no_land, status=None if args.quiet else status, log=log)
+    design = TubeDesign.from_scenario(args.scenario)
+    link = Link(args.connect, tlog=TlogWriter(args.tlog))
+    agent = Agent(link, design, cfg, steplog=StepLog(args.steps))
+    agent.preflight_check()  # x0 in X_N, references admissible: before connecting/arming
+    try:
+        await link.open()
+    except (LinkError, OSError) as exc:
+        raise ConfigError(f"--connect: {exc}") from None
+    loop = asyncio.get_running_loop()
+    loop.add_signal_handler(signal.SIGINT, agent.interrupt)
+    loop.add_signal_handler(signal.SIGTERM, agent.interrupt)
+    try:
+        report = await agent.run()
+    finally:
+        loop.remove_signal_handler(signal.SIGINT)
+        loop.remove_signal_handler(signal.SIGTERM)
+        await link.close()
+        link.tlog.close()
+    if tty:
+        print(file=sys.stderr)
+    print(f"offboard fly: {report.outcome}: {report.message}", file=sys.stderr)
+    if report.tube_start_ms is not None:
+        print(f"offboard fly: tube phase boot {report.tube_start_ms} .. {report.tube_end_ms} ms, "
+              f"{report.steps} MPC steps, {sum(v for k, v in report.statuses.items() if k != 'optimal')} not optimal",
+              file=sys.stderr)
+    return {"completed": 0, "interrupted": 130}.get(report.outcome, 3)
+
+
+def run(args) -> int:
+    return asyncio.run(fly(args))

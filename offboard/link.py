@@ -1,0 +1,442 @@
+"""The MAVLink 2 link to one vehicle: asyncio transports with pymavlink's codec.
+
+Connection strings (as PX4/ArduPilot tools spell them):
+  udpin:HOST:PORT    listen on HOST:PORT, answer whoever sends (default udpin:0.0.0.0:14540, PX4 SITL offboard)
+  udpout:HOST:PORT   send to HOST:PORT from an ephemeral port (a heartbeat goes out at once so we are heard)
+  tcp:HOST:PORT      TCP client (ArduPilot SITL: tcp:127.0.0.1:5760)
+  DEV,BAUD           serial device, e.g. /dev/ttyACM0,921600 (also serial:DEV:BAUD)
+
+Every frame sent and received is written to the tlog (if one is given). Incoming bytes are parsed in the
+transport callback; messages from the vehicle update ``link.vehicle`` (heartbeat mode, armed, landed state),
+resolve pending COMMAND_ACKs, and are queued for the agent's reader task (``await link.recv()``).
+Traffic that is corrupt or from another system is dropped and counted (``link.counters``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.errors import ConfigError
+
+TYPE_MASK_ACCEL = 0x0C3F  # ignore position, velocity, yaw, yaw rate: acceleration-only setpoint
+
+# PX4 custom_mode = (main_mode << 16) | (sub_mode << 24)
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
+PX4_MODES = {  # agent-facing name -> (main, sub)
+    "OFFBOARD": (6, 0), "HOLD": (4, 3), "TAKEOFF": (4, 2), "LAND": (4, 6), "RTL": (4, 5),
+    "MISSION": (4, 4), "POSCTL": (3, 0), "ALTCTL": (2, 0), "MANUAL": (1, 0), "STABILIZED": (7, 0),
+}
+ARDUCOPTER_MODES = {
+    "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "CIRCLE": 7,
+    "LAND": 9, "DRIFT": 11, "SPORT": 13, "FLIP": 14, "AUTOTUNE": 15, "POSHOLD": 16, "BRAKE": 17,
+}
+_ARDU_NAMES = {v: k for k, v in ARDUCOPTER_MODES.items()}
+
+
+class LinkError(RuntimeError):
+    """The link could not do what was asked (no heartbeat, command rejected or unanswered)."""
+
+
+class CommandRejected(LinkError):
+    def __init__(self, command: int, result: int):
+        name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] else str(command)
+        rname = mavlink.enums["MAV_RESULT"][result].name if result in mavlink.enums["MAV_RESULT"] else str(result)
+        super().__init__(f"{name} rejected by the vehicle: {rname}")
+        self.command, self.result = command, result
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    for name, (m, s) in PX4_MODES.items():
+        if m == main and (s == sub or (s == 0 and main != 4)):
+            return name
+    return f"PX4({main},{sub})"
+
+
+@dataclass
+class VehicleStatus:
+    """What the link knows of the vehicle from its own messages."""
+
+    system: int = 0
+    component: int = 1
+    autopilot: str = ""            # "px4" | "ardupilot" | "other"
+    custom_mode: int = -1
+    base_mode: int = 0
+    armed: bool = False
+    mode: str = ""
+    landed_state: int = 0          # MAV_LANDED_STATE (0 undefined, 1 on ground, 2 in air, 3 taking off, 4 landing)
+    heartbeat_wall_s: float = 0.0
+    statustext: collections.deque = field(default_factory=lambda: collections.deque(maxlen=50))
+
+    def is_offboard(self) -> bool:
+        """PX4: OFFBOARD main mode; ArduPilot: GUIDED."""
+        if self.autopilot == "ardupilot":
+            return self.custom_mode == ARDUCOPTER_MODES["GUIDED"]
+        return ((self.custom_mode >> 16) & 0xFF) == PX4_MAIN["OFFBOARD"]
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """A connection string -> (kind, host-or-device, port-or-baud). Raises ConfigError when malformed."""
+    u = url.strip()
+    hint = "use udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or DEV,BAUD"
+    if "," in u and not u.startswith(("udp", "tcp")):
+        dev, _, baud = u.rpartition(",")
+        if dev.startswith("serial:"):
+            dev = dev[len("serial:"):]
+        try:
+            return "serial", dev, int(baud)
+        except ValueError:
+            raise ConfigError(f"--connect: bad baud rate in {url!r}; {hint}") from None
+    kind, sep, rest = u.partition(":")
+    if not sep:
+        raise ConfigError(f"--connect: {url!r} is not a connection string; {hint}")
+    if kind == "serial":
+        dev, _, baud = rest.rpartition(":")
+        try:
+            return "serial", dev, int(baud)
+        except ValueError:
+            raise ConfigError(f"--connect: bad baud rate in {url!r}; {hint}") from None
+    if kind == "udp":
+        kind = "udpin"
+    if kind not in ("udpin", "udpout", "tcp"):
+        raise ConfigError(f"--connect: unknown scheme {kind!r} in {url!r}; {hint}")
+    host, _, port = rest.rpartition(":")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ConfigError(f"--connect: bad port in {url!r}; {hint}") from None
+    if not host or not 0 < p < 65536:
+        raise ConfigError(f"--connect: need HOST:PORT in {url!r}; {hint}")
+    return kind, host, p
+
+
+class _Wire:
+    """The file-like object pymavlink's codec writes packed frames to: sends, and logs to the tlog."""
+
+    __slots__ = ("link",)
+
+    def __init__(self, link: "Link"):
+        self.link = link
+
+    def write(self, buf: bytes) -> None:
+        self.link._write(buf)
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, link):
+        self.link = link
+
+    def datagram_received(self, data, addr):
+        self.link._peer = self.link._peer if self.link._fixed_peer else addr
+        self.link._on_bytes(data)
+
+    def error_received(self, exc):
+        self.link.counters["io_errors"] += 1
+
+
+class _Tcp(asyncio.Protocol):
+    def __init__(self, link):
+        self.link = link
+
+    def data_received(self, data):
+        self.link._on_bytes(data)
+
+    def connection_lost(self, exc):
+        self.link.closed_by_peer = True
+        self.link._queue.put_nowait(None)
+
+
+class Link:
+    """One MAVLink 2 connection to one vehicle (system found from its autopilot heartbeat, component 1)."""
+
+    def __init__(self, url: str = "udpin:0.0.0.0:14540", *, tlog=None, source_system: int = 255,
+                 source_component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER, heartbeat_hz: float = 1.0):
+        self.url = url
+        self.kind, self.host, self.port = parse_url(url)
+        self.tlog = tlog
+        self.mav = mavlink.MAVLink(_Wire(self), srcSystem=source_system, srcComponent=source_component)
+        self.mav.robust_parsing = True
+        self.vehicle = VehicleStatus()
+        self.counters = collections.Counter()
+        self.heartbeat_hz = heartbeat_hz
+        self.closed_by_peer = False
+        self._queue: asyncio.Queue = asyncio.Queue()
+        self._transport = None
+        self._peer = None
+        self._fixed_peer = False
+        self._serial_fd = None
+        self._acks: dict[int, asyncio.Future] = {}
+        self._heartbeat_seen: asyncio.Event | None = None
+        self._hb_task: asyncio.Task | None = None
+        self._last_own_heartbeat = 0.0
+
+    # ----------------------------------------------------------------- transport
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._heartbeat_seen = asyncio.Event()
+        if self.kind == "udpin":
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Udp(self), local_addr=(self.host, self.port))
+        elif self.kind == "udpout":
+            self._peer = (self.host, self.port)
+            self._fixed_peer = True
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Udp(self), remote_addr=(self.host, self.port))
+        elif self.kind == "tcp":
+            try:
+                self._transport, _ = await loop.create_connection(lambda: _Tcp(self), self.host, self.port)
+            except OSError as exc:
+                raise LinkError(f"cannot connect to {self.url}: {exc}; is the vehicle/SITL running?") from None
+        else:
+            self._open_serial(loop)
+        self._hb_task = asyncio.create_task(self._heartbeat_loop(), name="link-heartbeat")
+        if self.kind in ("udpout", "tcp", "serial"):
+            self.send_heartbeat()
+
+    def _open_serial(self, loop) -> None:
+        import termios
+        import tty
+
+        try:
+            fd = os.open(self.host, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError as exc:
+            raise LinkError(f"cannot open serial device {self.host}: {exc}") from None
+        tty.setraw(fd)
+        attrs = termios.tcgetattr(fd)
+        speed = getattr(termios, f"B{self.port}", None)
+        if speed is None:
+            os.close(fd)
+            raise ConfigError(f"--connect: unsupported baud rate {self.port}")
+        attrs[4] = attrs[5] = speed
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        self._serial_fd = fd
+
+        def readable():
+            try:
+                data = os.read(fd, 4096)
+            except BlockingIOError:
+                return
+            except OSError:
+                self.counters["io_errors"] += 1
+                return
+            self._on_bytes(data)
+
+        loop.add_reader(fd, readable)
+
+    async def close(self) -> None:
+        if self._hb_task is not None:
+            self._hb_task.cancel()
+            try:
+                await self._hb_task
+            except asyncio.CancelledError:
+                pass
+            self._hb_task = None
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        if self._serial_fd is not None:
+            asyncio.get_running_loop().remove_reader(self._serial_fd)
+            os.close(self._serial_fd)
+            self._serial_fd = None
+        if self.tlog is not None:
+            self.tlog.flush()
+
+    async def __aenter__(self):
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc):
+        await self.close()
+
+    def _write(self, buf: bytes) -> None:
+        if self.tlog is not None:
+            self.tlog.write(buf)
+        if self.kind in ("udpin", "udpout"):
+            if self._peer is None or self._transport is None:
+                self.counters["unsent_no_peer"] += 1
+                return
+            self._transport.sendto(buf, self._peer)
+        elif self.kind == "tcp":
+            if self._transport is not None:
+                self._transport.write(buf)
+        elif self._serial_fd is not None:
+            try:
+                os.write(self._serial_fd, buf)
+            except OSError:
+                self.counters["io_errors"] += 1
+        self.counters["sent"] += 1
+
+    # ------------------------------------------------------------------ receive
+    def _on_bytes(self, data: bytes) -> None:
+        try:
+            msgs = self.mav.parse_buffer(data)
+        except Exception:  # the codec's own errors on garbage: drop, count
+            self.counters["bad_data"] += 1
+            return
+        if not msgs:
+            return
+        now = time.time()
+        tlog = self.tlog
+        for m in msgs:
+            if m._type == "BAD_DATA":
+                self.counters["bad_data"] += 1
+                continue
+            if tlog is not None:
+                tlog.write(m.get_msgbuf(), now)
+            src = m._header.srcSystem
+            v = self.vehicle
+            if v.system and src != v.system:
+                self.counters["other_system"] += 1
+                continue
+            t = m._type
+            if t == "HEARTBEAT":
+                if m._header.srcComponent != 1 or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                    continue
+                if not v.system:
+                    v.system = src
+                    v.component = m._header.srcComponent
+                    v.autopilot = {mavlink.MAV_AUTOPILOT_PX4: "px4",
+                                   mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}.get(m.autopilot, "other")
+                v.custom_mode = m.custom_mode
+                v.base_mode = m.base_mode
+                v.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                v.mode = (_ARDU_NAMES.get(m.custom_mode, f"MODE{m.custom_mode}") if v.autopilot == "ardupilot"
+                          else px4_mode_name(m.custom_mode))
+                v.heartbeat_wall_s = time.monotonic()
+                self._heartbeat_seen.set()
+            elif not v.system:
+                self.counters["before_heartbeat"] += 1
+                continue
+            elif t == "COMMAND_ACK":
+                fut = self._acks.get(m.command)
+                if fut is not None and not fut.done() and m.result != mavlink.MAV_RESULT_IN_PROGRESS:
+                    fut.set_result(m.result)
+            elif t == "EXTENDED_SYS_STATE":
+                v.landed_state = m.landed_state
+            elif t == "STATUSTEXT":
+                v.statustext.append(m.text)
+            self.counters["received"] += 1
+            self._queue.put_nowait(m)
+
+    async def recv(self):
+        """The next message from the vehicle (None when a stream connection closed)."""
+        return await self._queue.get()
+
+    def recv_nowait(self):
+        """The next queued message or None when the queue is empty (for draining bursts)."""
+        try:
+            return self._queue.get_nowait()
+        except asyncio.QueueEmpty:
+            return None
+
+    async def wait_heartbeat(self, timeout_s: float = 10.0) -> VehicleStatus:
+        """Wait for a heartbeat from an autopilot (component 1); detects PX4 or ArduPilot from it."""
+        try:
+            await asyncio.wait_for(self._heartbeat_seen.wait(), timeout_s)
+        except asyncio.TimeoutError:
+            raise LinkError(f"no autopilot heartbeat on {self.url} within {timeout_s:g} s; "
+                            "check the connection string and that the vehicle is running") from None
+        return self.vehicle
+
+    # --------------------------------------------------------------------- send
+    def send(self, msg) -> None:
+        self.mav.send(msg)
+
+    def send_heartbeat(self) -> None:
+        self._last_own_heartbeat = time.monotonic()
+        self.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
+
+    async def _heartbeat_loop(self) -> None:
+        period = 1.0 / self.heartbeat_hz
+        while True:
+            await asyncio.sleep(max(0.0, self._last_own_heartbeat + period - time.monotonic()))
+            if time.monotonic() - self._last_own_heartbeat >= period * 0.999:
+                self.send_heartbeat()
+
+    def send_accel_setpoint(self, time_boot_ms: int, accel_ned) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_LOCAL_NED, type_mask 0x0C3F: a kinematic NED acceleration."""
+        v = self.vehicle
+        self.mav.send(mavlink.MAVLink_set_position_target_local_ned_message(
+            int(time_boot_ms) & 0xFFFFFFFF, v.system, v.component, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_ACCEL,
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(accel_ned[0]), float(accel_ned[1]), float(accel_ned[2]), 0.0, 0.0))
+
+    async def command(self, command: int, *params: float, retries: int = 4, timeout_s: float = 1.0,
+                      allow_denied: bool = False) -> int:
+        """COMMAND_LONG with ACK handling: re-sent (confirmation + 1) when unanswered or temporarily
+        rejected; returns the MAV_RESULT. Raises CommandRejected on denial/failure, LinkError on silence."""
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        v = self.vehicle
+        result = None
+        for attempt in range(retries + 1):
+            fut = asyncio.get_running_loop().create_future()
+            self._acks[command] = fut
+            self.mav.command_long_send(v.system, v.component, command, attempt, *p)
+            try:
+                result = await asyncio.wait_for(fut, timeout_s)
+            except asyncio.TimeoutError:
+                continue
+            finally:
+                if self._acks.get(command) is fut:
+                    del self._acks[command]
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                return result
+            if result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED:
+                await asyncio.sleep(0.2)
+                continue
+            if allow_denied:
+                return result
+            raise CommandRejected(command, result)
+        if result is not None:
+            raise CommandRejected(command, result)
+        name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] else str(command)
+        raise LinkError(f"{name}: no COMMAND_ACK from the vehicle after {retries + 1} tries")
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> bool:
+        """MAV_CMD_SET_MESSAGE_INTERVAL; False (not an exception) when the vehicle refuses."""
+        interval_us = -1 if rate_hz <= 0 else int(round(1e6 / rate_hz))
+        try:
+            await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us, retries=2, timeout_s=0.5)
+            return True
+        except LinkError:
+            return False
+
+    async def set_mode(self, name: str) -> None:
+        """Switch flight mode by name: PX4 (OFFBOARD, HOLD, LAND, ...) or ArduCopter (GUIDED, BRAKE, LAND, ...)."""
+        flag = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.vehicle.autopilot == "ardupilot":
+            if name not in ARDUCOPTER_MODES:
+                raise ValueError(f"unknown ArduCopter mode {name!r}")
+            await self.command(mavlink.MAV_CMD_DO_SET_MODE, flag, ARDUCOPTER_MODES[name])
+        else:
+            if name not in PX4_MODES:
+                raise ValueError(f"unknown PX4 mode {name!r}")
+            main, sub = PX4_MODES[name]
+            await self.command(mavlink.MAV_CMD_DO_SET_MODE, flag, main, sub)
+
+    async def arm(self, arm: bool = True) -> None:
+        await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
+
+    async def takeoff(self, height_m: float, home_amsl_m: float | None = None) -> None:
+        """MAV_CMD_NAV_TAKEOFF to ``height_m`` above home. PX4 takes an AMSL altitude (param 7), so
+        ``home_amsl_m`` is added when known; ArduPilot takes the height above home."""
+        if self.vehicle.autopilot == "ardupilot":
+            alt = height_m
+        else:
+            alt = (home_amsl_m + height_m) if home_amsl_m is not None else math.nan
+        await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
+
+    async def land(self) -> None:
+        await self.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+
+    async def hold(self) -> None:
+        """PX4: HOLD (AUTO_LOITER); ArduPilot: BRAKE."""
+        await self.set_mode("BRAKE" if self.vehicle.autopilot == "ardupilot" else "HOLD")
