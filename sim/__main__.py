@@ -1,0 +1,151 @@
+"""`python -m sim [options]`: run the simulated MAVLink vehicle (CONTRACTS.md D).
+
+Prints one line beginning "sim ready" (where it listens and sends), then flies until SIGINT/SIGTERM
+(clean exit 0) or --duration sim seconds. Bad options: one line on stderr, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+
+def _vec3(text: str, what: str) -> tuple[float, float, float]:
+    try:
+        parts = [float(x) for x in str(text).replace(" ", "").split(",")]
+    except ValueError:
+        raise ValueError(f"{what}: {text!r} is not three numbers n,e,d; give e.g. 0,0,-1") from None
+    if len(parts) != 3 or not all(math.isfinite(v) for v in parts):
+        raise ValueError(f"{what}: {text!r} must be three finite numbers n,e,d (NED)")
+    return tuple(parts)
+
+
+def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description="A MAVLink 2 quadrotor that PX4/ArduPilot clients fly (NED, SI units).")
+    add_arguments(p)
+    return p
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The sim's options (shared with `offboard sim`, which passes them through unchanged)."""
+    g = p.add_argument_group("autopilot and links")
+    g.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4", help="flavour (default px4)")
+    g.add_argument("--instance", type=int, default=0, help="I: offsets ports and system id (sysid 1+I)")
+    g.add_argument("--udp-listen", metavar="HOST:PORT", help="offboard link listen (default 127.0.0.1:14580+I)")
+    g.add_argument("--udp-remote", metavar="HOST:PORT", help="offboard link remote (default 127.0.0.1:14540+I)")
+    g.add_argument("--gcs-listen", metavar="HOST:PORT", help="GCS link listen (default 127.0.0.1:18570+I; 'off' disables the GCS link)")
+    g.add_argument("--gcs-remote", metavar="HOST:PORT", help="GCS link remote (default 127.0.0.1:14550)")
+    g.add_argument("--tcp", metavar="HOST:PORT", help="TCP endpoint (ardupilot default 127.0.0.1:5760+10*I; 'off' disables)")
+    g.add_argument("--home", metavar="LAT,LON,ALT", help="home (deg, deg, m AMSL) of the NED origin (default PX4 SITL 47.397742,8.545594,488)")
+    c = p.add_argument_group("clock")
+    m = c.add_mutually_exclusive_group()
+    m.add_argument("--speedup", type=float, default=None, help="run S times faster than real time (default 1)")
+    m.add_argument("--lockstep", action="store_true", help="hold at each lockstep boundary until the setpoint answering it arrives")
+    c.add_argument("--lockstep-period", type=float, default=0.1, help="sim seconds between lockstep boundaries (default 0.1)")
+    c.add_argument("--lockstep-timeout", type=float, default=0.5, help="wall seconds to wait for an answer (default 0.5)")
+    c.add_argument("--seed", type=int, default=0, help="random disturbance seed (default 0)")
+    c.add_argument("--duration", type=float, default=None, help="exit after S sim seconds")
+    v = p.add_argument_group("vehicle and disturbances (NED, per unit mass)")
+    v.add_argument("--vehicle", default="x500", help="x500 | crazyflie | path to a parameter .toml (default x500)")
+    v.add_argument("--start-ned", metavar="N,E,D", default="0,0,0", help="start position (m); D < 0 starts armed, hovering in Hold")
+    v.add_argument("--start-yaw", type=float, default=0.0, help="start yaw (deg)")
+    v.add_argument("--wall-point", metavar="N,E,D", help="a point of the wall plane (m)")
+    v.add_argument("--wall-normal", metavar="N,E,D", help="unit normal from the wall into free space")
+    v.add_argument("--wall-accel", type=float, default=0.0, help="peak pull toward the wall at the wall (m/s^2)")
+    v.add_argument("--wall-decay", type=float, default=0.0, help="decay length of the pull (m)")
+    v.add_argument("--random-accel", type=float, default=0.0, help="uniform random accel per axis in [-R, R] (m/s^2)")
+    v.add_argument("--random-hold", type=float, default=0.02, help="hold time of each random draw (s)")
+    v.add_argument("--wind", metavar="N,E,D", help="constant wind (m/s)")
+    v.add_argument("--drag", type=float, default=0.0, help="linear drag coefficient on air-relative velocity (1/s)")
+    p.add_argument("--quiet", action="store_true", help="only the ready line on stdout; no event log on stderr")
+
+
+def config_from_args(args):
+    """argparse namespace -> sim.app.SimConfig; ValueError with the option name on bad input."""
+    from sim.app import DEFAULT_HOME, SimConfig
+    from sim.mavlink_io import parse_hostport
+
+    def addr(value, what):
+        return None if value is None else parse_hostport(value, what)
+
+    def off(value):
+        return value is not None and str(value).strip().lower() in ("off", "none", "0")
+
+    if args.instance < 0 or args.instance > 200:
+        raise ValueError("--instance: must be in 0..200")
+    speedup = 1.0 if args.speedup is None else args.speedup
+    if not (math.isfinite(speedup) and speedup > 0):
+        raise ValueError("--speedup: must be > 0 (e.g. 10 for ten times real time)")
+    if args.lockstep_period <= 0 or abs(args.lockstep_period * 1000 - round(args.lockstep_period * 1000)) > 1e-6:
+        raise ValueError("--lockstep-period: must be a positive multiple of 0.001 s (e.g. 0.1)")
+    if not args.lockstep_timeout > 0:
+        raise ValueError("--lockstep-timeout: must be > 0 s")
+    if args.duration is not None and not args.duration > 0:
+        raise ValueError("--duration: must be > 0 sim seconds")
+    home = DEFAULT_HOME
+    if args.home:
+        home = _vec3(args.home, "--home")
+        if not (-90 <= home[0] <= 90 and -180 <= home[1] <= 180):
+            raise ValueError("--home: latitude must be in [-90, 90] and longitude in [-180, 180] degrees")
+    start = _vec3(args.start_ned, "--start-ned")
+    disturbances = _disturbances(args)
+    return SimConfig(
+        autopilot=args.autopilot, instance=args.instance,
+        udp_listen=addr(args.udp_listen, "--udp-listen"), udp_remote=addr(args.udp_remote, "--udp-remote"),
+        gcs_listen=None if off(args.gcs_listen) else addr(args.gcs_listen, "--gcs-listen"),
+        gcs_remote=addr(args.gcs_remote, "--gcs-remote"), gcs_enabled=not off(args.gcs_listen),
+        tcp=None if off(args.tcp) else addr(args.tcp, "--tcp"),
+        tcp_enabled=False if off(args.tcp) else (True if args.tcp else None),
+        speedup=speedup, lockstep=args.lockstep, lockstep_period_s=args.lockstep_period,
+        lockstep_timeout_s=args.lockstep_timeout, seed=args.seed, vehicle=args.vehicle, start_ned=start,
+        start_yaw_rad=math.radians(args.start_yaw), home=home, disturbances=disturbances,
+        duration_s=args.duration, quiet=args.quiet,
+    )
+
+
+def _disturbances(args):
+    wall = args.wall_accel and args.wall_accel > 0
+    any_set = wall or args.random_accel > 0 or args.wind is not None or args.drag > 0
+    for name in ("wall_accel", "wall_decay", "random_accel", "drag"):
+        val = getattr(args, name)
+        if not (math.isfinite(val) and val >= 0):
+            raise ValueError(f"--{name.replace('_', '-')}: must be a finite number >= 0")
+    if wall and (args.wall_point is None or args.wall_normal is None or not args.wall_decay > 0):
+        raise ValueError("--wall-accel: needs --wall-point N,E,D, --wall-normal N,E,D and --wall-decay L > 0")
+    if not any_set:
+        return None
+    try:
+        from sim.disturbances import DisturbanceConfig
+    except ImportError:
+        raise ValueError("disturbance flags: sim.disturbances is not available in this build") from None
+    return DisturbanceConfig(
+        wall_point_ned=_vec3(args.wall_point, "--wall-point") if args.wall_point else None,
+        wall_normal_ned=_vec3(args.wall_normal, "--wall-normal") if args.wall_normal else None,
+        wall_accel_max_mps2=args.wall_accel, wall_decay_m=args.wall_decay,
+        random_accel_max_mps2=args.random_accel, random_hold_s=args.random_hold,
+        wind_ned_mps=_vec3(args.wind, "--wind") if args.wind else None, drag_coeff=args.drag,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        from sim.app import Vehicle, install_signal_handlers
+
+        vehicle = Vehicle(cfg)
+    except OSError as exc:
+        print(f"sim: error: cannot open a socket: {exc}; choose free ports (--udp-listen, --gcs-listen, --tcp) or another --instance",
+              file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"sim: error: {exc}", file=sys.stderr)
+        return 2
+    install_signal_handlers(vehicle)
+    return vehicle.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,680 @@
+"""The vehicle process: a Quadrotor flown by an Autopilot, spoken to over MAVLink links, paced by a Clock.
+
+Loop (sim time in integer microseconds, physics on the 1 ms grid):
+  at each event time t (a stream due, the 100 Hz autopilot tick, a lockstep boundary):
+    read every socket without blocking and handle the messages,
+    send the telemetry due at t (state at t, time_boot_ms = t // 1000),
+    at a lockstep boundary send LOCAL_POSITION_NED on the offboard link and, if engaged, hold the clock
+      until the answering setpoint arrives (select() on the sockets) or the wall timeout passes,
+    run the autopilot tick (mode logic -> acceleration and yaw setpoint),
+    wait (select() on the sockets) until the wall clock allows the next event, unless lockstep is engaged,
+    step the physics in one chunk to the next event.
+Nothing a peer sends can stop the loop: every handler is wrapped, errors are counted (`stats`).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import select
+import signal
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.autopilot import (
+    MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4, MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_FAILED,
+    MAV_RESULT_UNSUPPORTED, MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING, Autopilot,
+)
+from sim.clock import Clock, Lockstep, wall_now
+from sim.mavlink_io import TcpServer, UdpLink, mavlink, ned_to_geodetic
+from sim.params_mavlink import ParamTable
+from sim.quadrotor import Quadrotor
+
+TICK_US = 10_000  # autopilot (position controller / mode logic) at 100 Hz
+STEP_US = 1_000  # event grid: the physics step
+UINT16_MAX = 65535
+
+M = mavlink
+MSG_IDS = {
+    "HEARTBEAT": M.MAVLINK_MSG_ID_HEARTBEAT,
+    "SYS_STATUS": M.MAVLINK_MSG_ID_SYS_STATUS,
+    "EXTENDED_SYS_STATE": M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    "LOCAL_POSITION_NED": M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "ATTITUDE_QUATERNION": M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    "ATTITUDE": M.MAVLINK_MSG_ID_ATTITUDE,
+    "ODOMETRY": M.MAVLINK_MSG_ID_ODOMETRY,
+    "GLOBAL_POSITION_INT": M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "HOME_POSITION": M.MAVLINK_MSG_ID_HOME_POSITION,
+    "BATTERY_STATUS": M.MAVLINK_MSG_ID_BATTERY_STATUS,
+    "TIMESYNC": M.MAVLINK_MSG_ID_TIMESYNC,
+    "AUTOPILOT_VERSION": M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+    "VFR_HUD": M.MAVLINK_MSG_ID_VFR_HUD,
+    "SYSTEM_TIME": M.MAVLINK_MSG_ID_SYSTEM_TIME,
+}
+MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
+
+# PX4-like default rates (Hz) per link kind. PX4 "onboard" mode on the offboard link, "normal" on the GCS link.
+PX4_RATES = {
+    "offboard": {"HEARTBEAT": 1, "SYS_STATUS": 5, "EXTENDED_SYS_STATE": 5, "LOCAL_POSITION_NED": 50,
+                 "ATTITUDE_QUATERNION": 50, "ATTITUDE": 25, "ODOMETRY": 30, "GLOBAL_POSITION_INT": 50,
+                 "HOME_POSITION": 0.5, "BATTERY_STATUS": 1, "VFR_HUD": 4, "SYSTEM_TIME": 1},
+    "gcs": {"HEARTBEAT": 1, "SYS_STATUS": 1, "EXTENDED_SYS_STATE": 1, "LOCAL_POSITION_NED": 10,
+            "ATTITUDE_QUATERNION": 10, "ATTITUDE": 20, "GLOBAL_POSITION_INT": 5, "HOME_POSITION": 0.5,
+            "BATTERY_STATUS": 0.5, "VFR_HUD": 4, "SYSTEM_TIME": 1},
+}
+# ArduPilot sends only HEARTBEAT until asked (REQUEST_DATA_STREAM or SET_MESSAGE_INTERVAL)
+ARDUPILOT_RATES = {"HEARTBEAT": 1}
+# REQUEST_DATA_STREAM groups (MAV_DATA_STREAM_*) -> messages, as ArduPilot groups them
+DATA_STREAM_GROUPS = {
+    2: ("SYS_STATUS",),  # EXTENDED_STATUS
+    6: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),  # POSITION
+    10: ("ATTITUDE",),  # EXTRA1
+    11: ("VFR_HUD",),  # EXTRA2
+    12: ("BATTERY_STATUS", "EXTENDED_SYS_STATE", "SYSTEM_TIME"),  # EXTRA3
+}
+DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (lat deg, lon deg, alt m AMSL)
+
+# SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR)
+_SENSORS = (1 | 2 | 4 | 8 | 32 | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000 | 0x8000 | 0x200000 | 0x2000000)
+_PREARM = 0x10000000
+
+
+@dataclass
+class SimConfig:
+    """Everything `python -m sim` takes (see sim/__main__.py for the flags). Addresses are (host, port)."""
+
+    autopilot: str = "px4"
+    instance: int = 0
+    udp_listen: tuple[str, int] | None = None
+    udp_remote: tuple[str, int] | None = None
+    gcs_listen: tuple[str, int] | None = None  # None: default; ("", 0) off
+    gcs_remote: tuple[str, int] | None = None
+    tcp: tuple[str, int] | None = None
+    gcs_enabled: bool = True
+    tcp_enabled: bool | None = None  # None: on for ardupilot only
+    speedup: float = 1.0
+    lockstep: bool = False
+    lockstep_period_s: float = 0.1
+    lockstep_timeout_s: float = 0.5
+    seed: int = 0
+    vehicle: str = "x500"
+    start_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start_yaw_rad: float = 0.0
+    home: tuple[float, float, float] = DEFAULT_HOME
+    disturbances: object = None  # sim.disturbances.DisturbanceConfig or None
+    duration_s: float | None = None
+    quiet: bool = False
+
+    def resolved(self) -> "SimConfig":
+        """Fill the instance-dependent defaults (PX4 SITL / ArduPilot SITL port conventions)."""
+        i = int(self.instance)
+        if not 0 <= i <= 200:
+            raise ValueError("instance must be in 0..200")
+        c = SimConfig(**self.__dict__)
+        c.udp_listen = c.udp_listen or ("127.0.0.1", 14580 + i)
+        c.udp_remote = c.udp_remote or ("127.0.0.1", 14540 + i)
+        c.gcs_listen = c.gcs_listen or ("127.0.0.1", 18570 + i)
+        c.gcs_remote = c.gcs_remote or ("127.0.0.1", 14550)
+        if c.tcp_enabled is None:
+            c.tcp_enabled = c.autopilot == "ardupilot" or self.tcp is not None
+        c.tcp = c.tcp or ("127.0.0.1", 5760 + 10 * i)
+        return c
+
+    @property
+    def system_id(self) -> int:
+        return 1 + int(self.instance)
+
+
+class Stream:
+    """One periodic message on one link: due at multiples of interval_us (on the 1 ms grid)."""
+
+    __slots__ = ("name", "interval_us", "next_us", "k")
+
+    def __init__(self, name: str, interval_us: int, now_us: int):
+        self.name = name
+        self.set_interval(interval_us, now_us)
+
+    def set_interval(self, interval_us: int, now_us: int) -> None:
+        self.interval_us = int(interval_us)
+        if self.interval_us <= 0:
+            self.next_us = math.inf
+            return
+        self.k = -(-now_us // self.interval_us)  # ceil: the first multiple at or after now
+        self.next_us = _on_grid(self.k * self.interval_us)
+
+    def advance(self) -> None:
+        self.k += 1
+        self.next_us = _on_grid(self.k * self.interval_us)
+
+
+def _on_grid(t_us: int) -> int:
+    return -(-int(t_us) // STEP_US) * STEP_US
+
+
+class LinkState:
+    """A link plus its stream table (stream rates are per link, as in PX4 and ArduPilot)."""
+
+    def __init__(self, link, kind: str, rates: dict[str, float], now_us: int):
+        self.link = link
+        self.kind = kind
+        self.defaults = {n: int(round(1e6 / hz)) for n, hz in rates.items() if hz > 0}
+        self.streams: dict[str, Stream] = {}
+        for n, iv in self.defaults.items():
+            self.streams[n] = Stream(n, iv, now_us)
+
+    def set_rate(self, name: str, interval_us: int, now_us: int) -> None:
+        """interval_us: > 0 the interval, 0 this link's default, < 0 off."""
+        if interval_us == 0:
+            interval_us = self.defaults.get(name, -1)
+        if interval_us > 0:
+            interval_us = max(interval_us, STEP_US)
+        s = self.streams.get(name)
+        if s is None:
+            s = self.streams[name] = Stream(name, interval_us, now_us)
+        else:
+            s.set_interval(interval_us, now_us)
+
+    def next_due(self) -> float:
+        return min((s.next_us for s in self.streams.values()), default=math.inf)
+
+
+@dataclass
+class SimStats:
+    handler_errors: int = 0
+    last_error: str = ""
+    messages_in: int = 0
+    messages_out: int = 0
+    chunks: int = 0
+    lockstep_holds: int = 0
+    lockstep_misses: int = 0
+
+
+def _make_quadrotor(cfg: SimConfig) -> Quadrotor:
+    """Build the Quadrotor with whatever of the documented keywords its constructor takes."""
+    accepted = inspect.signature(Quadrotor.__init__).parameters
+    kwargs = dict(position_ned=tuple(cfg.start_ned), yaw=cfg.start_yaw_rad, seed=cfg.seed, ground_z_ned=0.0)
+    if "params" in accepted:
+        kwargs["params"] = cfg.vehicle
+    if "disturbances" in accepted and cfg.disturbances is not None:
+        kwargs["disturbances"] = cfg.disturbances
+    in_air = cfg.start_ned[2] < -1e-6
+    if in_air and "hover" in accepted:
+        kwargs["hover"] = True
+    return Quadrotor(**kwargs)
+
+
+class Vehicle:
+    """The whole simulated vehicle process (without the CLI): build with a SimConfig, then `run()`."""
+
+    def __init__(self, cfg: SimConfig, out=None):
+        self.cfg = cfg = cfg.resolved()
+        self.out = out if out is not None else sys.stdout
+        self.flavour = cfg.autopilot
+        if self.flavour not in ("px4", "ardupilot"):
+            raise ValueError(f"autopilot must be px4 or ardupilot, not {self.flavour!r}")
+        self.system_id = cfg.system_id
+        self.quad = _make_quadrotor(cfg)
+        self.params = ParamTable(self.flavour, self.system_id)
+        self.autopilot = Autopilot(self.quad, self.params, self.flavour, self.system_id, 1)
+        self.autopilot.home_alt_amsl_m = cfg.home[2]
+        self.autopilot.home_ned = np.array([cfg.start_ned[0], cfg.start_ned[1], 0.0])
+        if cfg.start_ned[2] < -1e-6:  # starting in the air: armed, holding there
+            self.quad.armed = True
+            self.autopilot.armed_since_us = 0
+            self.autopilot.has_flown = True
+            self.autopilot.mode = "HOLD" if self.flavour == "px4" else "LOITER"
+            self.autopilot.hold_point = np.array(cfg.start_ned, dtype=float)
+        self.clock = Clock(cfg.speedup if not cfg.lockstep else 1.0)
+        self.lockstep = Lockstep(period_us=int(round(cfg.lockstep_period_s * 1e6)), timeout_s=cfg.lockstep_timeout_s)
+        if cfg.lockstep:
+            if self.lockstep.period_us < STEP_US or self.lockstep.period_us % STEP_US:
+                raise ValueError("lockstep period must be a positive multiple of 0.001 s")
+            if not cfg.lockstep_timeout_s > 0:
+                raise ValueError("lockstep timeout must be > 0 s")
+        self.stats = SimStats()
+        self.links: list[LinkState] = []
+        rates_for = (lambda kind: PX4_RATES[kind]) if self.flavour == "px4" else (lambda kind: ARDUPILOT_RATES)
+        self.offboard = LinkState(UdpLink("offboard", cfg.udp_listen, cfg.udp_remote, self.system_id), "offboard",
+                                  rates_for("offboard"), 0)
+        self.links.append(self.offboard)
+        self.gcs = None
+        if cfg.gcs_enabled:
+            self.gcs = LinkState(UdpLink("gcs", cfg.gcs_listen, cfg.gcs_remote, self.system_id), "gcs",
+                                 rates_for("gcs"), 0)
+            self.links.append(self.gcs)
+        self.tcp_server = TcpServer(cfg.tcp, self.system_id) if cfg.tcp_enabled else None
+        self.accel_sp = np.array([0.0, 0.0, 9.80665])
+        self.yaw_sp = float(self.quad.euler[2])
+        self._next_tick_us = 0
+        self._lpn_sent_at: dict[int, int] = {}
+        self._stop = False
+        self._boundary_done_us = -1
+        self._rng = np.random.default_rng(cfg.seed)
+
+    # ---------------------------------------------------------------- lifecycle
+    def ready_line(self) -> str:
+        c = self.cfg
+        parts = [f"sim ready: {self.flavour} instance {c.instance} sysid {self.system_id} compid 1",
+                 f"offboard udp listen {c.udp_listen[0]}:{self.offboard.link.listen[1]} send {c.udp_remote[0]}:{c.udp_remote[1]}"]
+        if self.gcs:
+            parts.append(f"gcs udp listen {c.gcs_listen[0]}:{self.gcs.link.listen[1]} send {c.gcs_remote[0]}:{c.gcs_remote[1]}")
+        if self.tcp_server:
+            parts.append(f"tcp listen {c.tcp[0]}:{self.tcp_server.listen[1]}")
+        if c.lockstep:
+            clock = f"lockstep period {c.lockstep_period_s:g} s timeout {c.lockstep_timeout_s:g} s"
+        else:
+            clock = f"speedup {c.speedup:g}"
+        parts.append(f"clock {clock}")
+        parts.append(f"vehicle {c.vehicle} seed {c.seed}")
+        return ", ".join(parts)
+
+    def request_stop(self, *_args) -> None:
+        self._stop = True
+
+    def close(self) -> None:
+        for ls in self.links:
+            try:
+                ls.link.close()
+            except Exception:
+                pass
+        if self.tcp_server:
+            self.tcp_server.close()
+
+    # ---------------------------------------------------------------- I/O helpers
+    def _fds(self) -> list:
+        fds = [ls.link for ls in self.links if not ls.link.closed]
+        if self.tcp_server:
+            fds.append(self.tcp_server)
+        return fds
+
+    def poll(self, timeout_s: float = 0.0) -> int:
+        """Wait up to timeout_s for traffic on any socket, then handle everything that arrived."""
+        fds = self._fds()
+        if timeout_s > 0:
+            try:
+                readable, _, _ = select.select(fds, [], [], timeout_s)
+            except InterruptedError:
+                return 0
+            except ValueError:
+                readable = fds
+            if not readable:
+                return 0
+        else:
+            readable = fds
+        n = 0
+        if self.tcp_server and self.tcp_server in readable:
+            for tl in self.tcp_server.accept():
+                rates = PX4_RATES["gcs"] if self.flavour == "px4" else ARDUPILOT_RATES
+                self.links.append(LinkState(tl, "tcp", rates, self.clock.t_us))
+        for ls in list(self.links):
+            if ls.link not in readable and timeout_s > 0:
+                continue
+            try:
+                msgs = ls.link.receive()
+            except Exception as exc:  # socket trouble must not end the vehicle
+                self._error(f"receive on {ls.link.name}: {exc}")
+                continue
+            for m in msgs:
+                n += 1
+                self.stats.messages_in += 1
+                try:
+                    self.handle(m, ls)
+                except Exception as exc:
+                    self._error(f"{m.get_type()}: {type(exc).__name__}: {exc}")
+        self.links = [ls for ls in self.links if not (ls.kind == "tcp" and ls.link.closed)]
+        return n
+
+    def _error(self, text: str) -> None:
+        self.stats.handler_errors += 1
+        self.stats.last_error = text
+        if not self.cfg.quiet:
+            print(f"sim: handler error: {text}", file=sys.stderr)
+
+    def send(self, ls: LinkState, msg) -> None:
+        ls.link.send(msg)
+        self.stats.messages_out += 1
+
+    def send_all(self, make) -> None:
+        for ls in self.links:
+            self.send(ls, make(ls.link.mav))
+
+    def flush_events(self) -> None:
+        ev = self.autopilot.events
+        while ev:
+            e = ev.pop(0)
+            text = e.text.encode("ascii", "replace")[:50]
+            self.send_all(lambda mav: mav.statustext_encode(e.severity, text))
+            if not self.cfg.quiet:
+                print(f"sim: [{self.clock.t_s:9.3f}] {e.text}", file=sys.stderr)
+
+    # ---------------------------------------------------------------- message handling
+    def _for_me(self, target_system: int, target_component: int) -> bool:
+        return target_system in (0, self.system_id) and target_component in (0, 1)
+
+    def handle(self, m, ls: LinkState) -> None:
+        t = m.get_type()
+        ap = self.autopilot
+        if t == "SET_POSITION_TARGET_LOCAL_NED":
+            if ls is self.offboard and self.cfg.lockstep and math.isfinite(m.time_boot_ms):
+                self.lockstep.answer(int(m.time_boot_ms), wall_now())
+            ap.setpoint_local_ned(m.time_boot_ms, m.target_system, m.target_component, m.coordinate_frame, m.type_mask,
+                                  (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate)
+        elif t == "COMMAND_LONG":
+            if self._for_me(m.target_system, m.target_component):
+                p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+                self._command(m.command, p, m, ls)
+        elif t == "COMMAND_INT":
+            if self._for_me(m.target_system, m.target_component):
+                p = [m.param1, m.param2, m.param3, m.param4, m.x * 1e-7, m.y * 1e-7, m.z]
+                self._command(m.command, p, m, ls, is_int=True, frame=m.frame)
+        elif t == "SET_MODE":
+            if m.target_system in (0, self.system_id):
+                res, text = ap.set_mode_word(m.base_mode, m.custom_mode)
+                self._ack(ls, 176 if self.flavour == "px4" else 11, res, m)
+                self._say_result(res, text)
+        elif t == "PARAM_REQUEST_LIST":
+            if self._for_me(m.target_system, m.target_component):
+                for i, p in enumerate(self.params):
+                    self._param_value(ls, p, i)
+        elif t == "PARAM_REQUEST_READ":
+            if self._for_me(m.target_system, m.target_component):
+                if m.param_index >= 0:
+                    p = self.params.at(m.param_index)
+                else:
+                    p = self.params.get(_param_name(m.param_id))
+                if p is not None:
+                    self._param_value(ls, p, self.params.index(p.name))
+        elif t == "PARAM_SET":
+            if self._for_me(m.target_system, m.target_component):
+                name = _param_name(m.param_id)
+                p = self.params.get(name)
+                try:
+                    p = self.params.set(name, m.param_value, m.param_type)
+                except (KeyError, ValueError) as exc:
+                    ap._say_limited("param:" + name, MAV_SEVERITY_WARNING, f"Param set rejected: {exc}"[:50])
+                if p is not None:
+                    self._param_value(ls, p, self.params.index(p.name))
+        elif t == "SET_MESSAGE_INTERVAL":  # not a real message; handled as the command below
+            pass
+        elif t == "REQUEST_DATA_STREAM":
+            if self.flavour == "ardupilot" and m.target_system in (0, self.system_id):
+                groups = list(DATA_STREAM_GROUPS) if m.req_stream_id == 0 else [m.req_stream_id]
+                for g in groups:
+                    for name in DATA_STREAM_GROUPS.get(g, ()):
+                        iv = int(1e6 / m.req_message_rate) if (m.start_stop and m.req_message_rate > 0) else -1
+                        ls.set_rate(name, iv, self.clock.t_us)
+        elif t == "TIMESYNC":
+            if m.tc1 == 0:
+                self.send(ls, ls.link.mav.timesync_encode(self.clock.t_us * 1000, m.ts1))
+        elif t == "MISSION_REQUEST_LIST":
+            if self._for_me(m.target_system, m.target_component):
+                self.send(ls, ls.link.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(), 0,
+                                                               getattr(m, "mission_type", 0)))
+        # HEARTBEAT and everything else: nothing to do
+        self.flush_events()
+
+    def _say_result(self, res: int, text: str) -> None:
+        if text:
+            sev = MAV_SEVERITY_INFO if res == MAV_RESULT_ACCEPTED else MAV_SEVERITY_WARNING
+            self.autopilot.say(sev, text)
+
+    def _ack(self, ls: LinkState, command: int, result: int, m) -> None:
+        self.send(ls, ls.link.mav.command_ack_encode(command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+
+    def _command(self, command: int, p: list[float], m, ls: LinkState, is_int: bool = False, frame: int = 0) -> None:
+        now = self.clock.t_us
+        follow = None
+        if command == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
+            name = MSG_NAMES.get(int(p[0]))
+            if name is None or name in ("AUTOPILOT_VERSION",):
+                res = MAV_RESULT_UNSUPPORTED
+            elif not math.isfinite(p[1]):
+                res = MAV_RESULT_DENIED
+            else:
+                ls.set_rate(name, int(p[1]), now)
+                res = MAV_RESULT_ACCEPTED
+        elif command == 510:  # MAV_CMD_GET_MESSAGE_INTERVAL
+            name = MSG_NAMES.get(int(p[0]))
+            if name is None:
+                res = MAV_RESULT_UNSUPPORTED
+            else:
+                s = ls.streams.get(name)
+                iv = s.interval_us if (s and s.interval_us > 0) else -1
+                res = MAV_RESULT_ACCEPTED
+                follow = lambda mav: mav.message_interval_encode(int(p[0]), iv)  # noqa: E731
+        elif command in (512, 520, 410):  # REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION
+            msg_id = int(p[0]) if command == 512 and math.isfinite(p[0]) else (148 if command == 520 else 242)
+            name = MSG_NAMES.get(msg_id)
+            if name is None:
+                res = MAV_RESULT_UNSUPPORTED
+            else:
+                res = MAV_RESULT_ACCEPTED
+                follow = lambda mav: self.encode(name, mav)  # noqa: E731
+        elif command == 192 and is_int:  # MAV_CMD_DO_REPOSITION (COMMAND_INT, global frame)
+            res, text = self._reposition(p, frame)
+            self._say_result(res, text)
+        else:
+            res, text = self.autopilot.command(command, p)
+            self._say_result(res, text)
+        self._ack(ls, command, res, m)
+        if follow is not None:
+            self.send(ls, follow(ls.link.mav))
+
+    def _reposition(self, p: list[float], frame: int) -> tuple[int, str]:
+        ap = self.autopilot
+        if not ap.armed or self.quad.landed:
+            return MAV_RESULT_DENIED, "Reposition denied: not flying"
+        lat, lon, alt = p[4], p[5], p[6]
+        h_lat, h_lon, h_alt = self.cfg.home
+        cur = np.array(self.quad.position_ned, dtype=float)
+        n = (lat - h_lat) * math.pi / 180 * 6378137.0 if math.isfinite(lat) and lat != 0 else cur[0]
+        e = ((lon - h_lon) * math.pi / 180 * 6378137.0 * math.cos(math.radians(h_lat))
+             if math.isfinite(lon) and lon != 0 else cur[1])
+        if math.isfinite(alt):
+            d = -(alt - h_alt) if frame in (0, 5) else -alt  # GLOBAL(_INT): AMSL; RELATIVE_ALT(_INT): above home
+        else:
+            d = cur[2]
+        if self.flavour == "px4":
+            res, text = ap.set_mode(1, 4, 3)
+        else:
+            res, text = ap.request_mode_ardupilot(4)
+        if res == MAV_RESULT_ACCEPTED:
+            ap.hold_point = np.array([n, e, d])
+        return res, text
+
+    def _param_value(self, ls: LinkState, p, index: int) -> None:
+        self.send(ls, ls.link.mav.param_value_encode(p.name.encode(), self.params.encode(p), p.type,
+                                                     len(self.params), index))
+
+    # ---------------------------------------------------------------- telemetry
+    def encode(self, name: str, mav):
+        q = self.quad
+        ap = self.autopilot
+        t_ms = self.clock.t_us // 1000
+        if name == "HEARTBEAT":
+            return mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR,
+                                        MAV_AUTOPILOT_PX4 if self.flavour == "px4" else MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                        ap.base_mode, ap.custom_mode, ap.system_status, 3)
+        if name == "LOCAL_POSITION_NED":
+            p, v = q.position_ned, q.velocity_ned
+            return mav.local_position_ned_encode(t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+        if name == "ATTITUDE_QUATERNION":
+            w = q.quaternion
+            r = q.angular_velocity_body
+            return mav.attitude_quaternion_encode(t_ms, w[0], w[1], w[2], w[3], r[0], r[1], r[2], (0.0, 0.0, 0.0, 0.0))
+        if name == "ATTITUDE":
+            e = q.euler
+            r = q.angular_velocity_body
+            return mav.attitude_encode(t_ms, e[0], e[1], e[2], r[0], r[1], r[2])
+        if name == "EXTENDED_SYS_STATE":
+            return mav.extended_sys_state_encode(0, ap.landed_state)
+        if name == "ODOMETRY":
+            p, v, w = q.position_ned, q.velocity_ned, q.quaternion
+            vb = np.asarray(q.R).T @ np.asarray(v)  # child frame BODY_FRD: velocity in the body
+            r = q.angular_velocity_body
+            nan21 = [math.nan] + [0.0] * 20
+            return mav.odometry_encode(self.clock.t_us, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, p[0], p[1], p[2],
+                                       [w[0], w[1], w[2], w[3]], vb[0], vb[1], vb[2], r[0], r[1], r[2], nan21, nan21,
+                                       0, M.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
+        if name == "GLOBAL_POSITION_INT":
+            p, v = q.position_ned, q.velocity_ned
+            lat, lon, alt = ned_to_geodetic(*self.cfg.home, p)
+            hdg = int(round(math.degrees(q.euler[2]) * 100)) % 36000
+            rel = (ap.home_ned[2] - p[2]) * 1000.0
+            return mav.global_position_int_encode(t_ms, _i32(lat * 1e7), _i32(lon * 1e7), _i32(alt * 1000), _i32(rel),
+                                                  _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), hdg)
+        if name == "HOME_POSITION":
+            h = ap.home_ned
+            lat, lon, alt = ned_to_geodetic(*self.cfg.home, h)
+            return mav.home_position_encode(_i32(lat * 1e7), _i32(lon * 1e7), _i32(alt * 1000), h[0], h[1], h[2],
+                                            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.clock.t_us)
+        if name == "SYS_STATUS":
+            volt, cur, rem = self._battery()
+            health = _SENSORS | (0 if ap.prearm_failure() else _PREARM)
+            return mav.sys_status_encode(_SENSORS | _PREARM, _SENSORS | _PREARM, health, 200, int(volt * 1000),
+                                         int(cur * 100), rem, 0, 0, 0, 0, 0, 0)
+        if name == "BATTERY_STATUS":
+            volt, cur, rem = self._battery()
+            cell = int(volt * 1000 / 4)
+            cells = [cell] * 4 + [UINT16_MAX] * 6
+            used_mah = int((1.0 - ap.battery_remaining) * 5000)
+            return mav.battery_status_encode(0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, cells,
+                                             int(cur * 100), used_mah, -1, rem)
+        if name == "VFR_HUD":
+            v = q.velocity_ned
+            alt = self.cfg.home[2] - q.position_ned[2]
+            return mav.vfr_hud_encode(math.hypot(v[0], v[1]), math.hypot(v[0], v[1]),
+                                      int(round(math.degrees(q.euler[2]))) % 360, 50 if ap.armed else 0, alt, -v[2])
+        if name == "SYSTEM_TIME":
+            return mav.system_time_encode(0, t_ms)
+        if name == "TIMESYNC":
+            return mav.timesync_encode(0, self.clock.t_us * 1000)
+        if name == "AUTOPILOT_VERSION":
+            return self._autopilot_version(mav)
+        raise KeyError(name)
+
+    def _battery(self) -> tuple[float, float, int]:
+        rem = self.autopilot.battery_remaining
+        volt = 4 * (3.5 + 0.7 * rem)
+        cur = 18.0 if (self.autopilot.armed and not self.quad.landed) else (2.0 if self.autopilot.armed else 0.3)
+        return volt, cur, int(round(rem * 100))
+
+    def _autopilot_version(self, mav):
+        caps = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+        if self.flavour == "px4":
+            caps |= M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            version = (1 << 24) | (15 << 16) | (0 << 8) | 255
+        else:
+            caps |= M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+            version = (4 << 24) | (5 << 16) | (0 << 8) | 255
+        uid = 0x7475626566000000 + self.system_id
+        return mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18)
+
+    def send_due_streams(self) -> None:
+        t = self.clock.t_us
+        for ls in self.links:
+            for s in ls.streams.values():
+                if s.next_us <= t:
+                    if s.name == "LOCAL_POSITION_NED" and ls is self.offboard:
+                        self._lpn_sent_at = {id(ls): t}
+                    self.send(ls, self.encode(s.name, ls.link.mav))
+                    while s.next_us <= t:
+                        s.advance()
+
+    # ---------------------------------------------------------------- main loop
+    def next_event_us(self) -> int:
+        t = self.clock.t_us
+        nxt = min(self._next_tick_us, min(ls.next_due() for ls in self.links))
+        if self.cfg.lockstep:
+            nxt = min(nxt, self.lockstep.next_boundary_us(t))
+        if self.cfg.duration_s is not None:
+            nxt = min(nxt, int(round(self.cfg.duration_s * 1e6)))
+        return max(int(nxt), t + STEP_US) if nxt <= t else int(nxt)
+
+    def _lockstep_boundary(self) -> None:
+        t = self.clock.t_us
+        if not (self.cfg.lockstep and self.lockstep.is_boundary(t)) or self._boundary_done_us == t:
+            return
+        self._boundary_done_us = t
+        if self._lpn_sent_at.get(id(self.offboard)) != t:
+            self.send(self.offboard, self.encode("LOCAL_POSITION_NED", self.offboard.link.mav))
+            self._lpn_sent_at = {id(self.offboard): t}
+        if not self.lockstep.at_boundary(t // 1000, wall_now()):
+            return
+        self.stats.lockstep_holds += 1
+        while self.lockstep.holding and not self._stop:
+            remaining = self.lockstep.wall_deadline() - wall_now()
+            if remaining <= 0:
+                self.lockstep.timed_out(wall_now())
+                self.stats.lockstep_misses += 1
+                self.clock.rebase()
+                break
+            self.poll(min(remaining, 0.05))
+
+    def step_once(self) -> None:
+        """Handle the event at the current sim time, then advance physics to the next event."""
+        self.poll(0.0)
+        self.send_due_streams()
+        self._lockstep_boundary()
+        t = self.clock.t_us
+        if t >= self._next_tick_us:
+            self.accel_sp, self.yaw_sp = self.autopilot.update(t, TICK_US * 1e-6)
+            self._next_tick_us = t + TICK_US
+            self.flush_events()
+        t_next = self.next_event_us()
+        if not (self.cfg.lockstep and self.lockstep.engaged):
+            while not self._stop:
+                delay = self.clock.wall_delay_until(t_next)
+                if delay <= 0:
+                    break
+                self.poll(min(delay, 0.05))
+        self.quad.step((t_next - t) * 1e-6, self.accel_sp, self.yaw_sp)
+        self.clock.advance_to(t_next)
+        self.stats.chunks += 1
+
+    def run(self) -> int:
+        """Print the ready line and fly until stopped (SIGINT/SIGTERM or --duration). Returns the exit code."""
+        print(self.ready_line(), file=self.out, flush=True)
+        self.clock.rebase()
+        end_us = None if self.cfg.duration_s is None else int(round(self.cfg.duration_s * 1e6))
+        try:
+            while not self._stop:
+                if end_us is not None and self.clock.t_us >= end_us:
+                    break
+                self.step_once()
+        finally:
+            self.stats.lockstep_misses = self.lockstep.misses
+            if not self.cfg.quiet:
+                s = self.stats
+                print(f"sim: stopped at t={self.clock.t_s:.3f} s; messages in {s.messages_in} out {s.messages_out}; "
+                      f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; handler errors {s.handler_errors}",
+                      file=sys.stderr, flush=True)
+            self.close()
+        return 0
+
+
+def _param_name(raw) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).split("\x00")[0]
+
+
+def _i32(x: float) -> int:
+    if not math.isfinite(x):
+        return 0
+    return int(max(-(2**31), min(2**31 - 1, round(x))))
+
+
+def _i16(x: float) -> int:
+    if not math.isfinite(x):
+        return 0
+    return int(max(-32768, min(32767, round(x))))
+
+
+def install_signal_handlers(vehicle: Vehicle) -> None:
+    signal.signal(signal.SIGINT, vehicle.request_stop)
+    signal.signal(signal.SIGTERM, vehicle.request_stop)

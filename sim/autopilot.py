@@ -1,0 +1,618 @@
+"""Autopilot behaviour as PX4 (or ArduPilot copter) shows it over MAVLink: modes, arming, commands, setpoints.
+
+The autopilot turns flight modes and offboard/guided setpoints into the vehicle's inputs: a kinematic NED
+acceleration setpoint (gravity excluded, negative z is up) and a yaw setpoint for `Quadrotor.step`.
+It knows MAVLink numbers (commands, custom modes, type_mask bits) but does no I/O: the vehicle process
+(sim/app.py) decodes messages, calls the handlers here, and sends the acks and STATUSTEXTs queued in
+`events`.
+
+Frames: everything here is NED (local origin at the start position's ground point), SI units.
+Times: `now_us` is sim time in microseconds (sim/clock.py).
+
+PX4 custom_mode encoding: main mode in bits 16-23, sub mode in bits 24-31.
+  POSCTL = main 3; AUTO = main 4 with sub TAKEOFF 2, LOITER 3 (Hold), RTL 5, LAND 6; OFFBOARD = main 6.
+ArduPilot copter custom modes: STABILIZE 0, ALT_HOLD 2, GUIDED 4, LOITER 5, RTL 6, LAND 9, BRAKE 17.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.params_mavlink import ParamTable
+
+GRAVITY = 9.80665
+
+# MAVLink numbers (common.xml)
+MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_DENIED = 0, 1, 2
+MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 3, 4
+MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_RETURN_TO_LAUNCH, MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF = 17, 20, 21, 22
+MAV_CMD_DO_SET_MODE, MAV_CMD_DO_CHANGE_SPEED, MAV_CMD_COMPONENT_ARM_DISARM = 176, 178, 400
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_AUTO_ENABLED, MAV_MODE_FLAG_GUIDED_ENABLED = 1, 4, 8
+MAV_MODE_FLAG_STABILIZE_ENABLED, MAV_MODE_FLAG_MANUAL_INPUT_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED = 16, 64, 128
+MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
+MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR = 1, 2
+MAV_LANDED_STATE_TAKEOFF, MAV_LANDED_STATE_LANDING = 3, 4
+MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED = 1, 8
+MAV_SEVERITY_CRITICAL, MAV_SEVERITY_WARNING, MAV_SEVERITY_NOTICE, MAV_SEVERITY_INFO = 2, 4, 5, 6
+MAV_AUTOPILOT_PX4, MAV_AUTOPILOT_ARDUPILOTMEGA = 12, 3
+FORCE_DISARM_MAGIC = 21196
+
+# SET_POSITION_TARGET_*.type_mask bits (set = ignore)
+POS_IGNORE = (1, 2, 4)
+VEL_IGNORE = (8, 16, 32)
+ACC_IGNORE = (64, 128, 256)
+FORCE_SET = 512
+YAW_IGNORE, YAW_RATE_IGNORE = 1024, 2048
+
+# internal mode names -> (PX4 main, sub) / ArduPilot number
+PX4_MODES = {"POSCTL": (3, 0), "HOLD": (4, 3), "TAKEOFF": (4, 2), "RTL": (4, 5), "LAND": (4, 6), "OFFBOARD": (6, 0)}
+PX4_MAIN_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED", 8: "RATTITUDE"}
+ARDUPILOT_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
+ARDUPILOT_NUMBERS = {v: k for k, v in ARDUPILOT_MODES.items()}
+# modes that hold a position point
+_HOLDING = {"POSCTL", "HOLD", "LOITER", "BRAKE"}
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """PX4's custom_mode word: main mode in bits 16-23, sub mode in bits 24-31."""
+    return ((main & 0xFF) << 16) | ((sub & 0xFF) << 24)
+
+
+def px4_decode_custom_mode(custom_mode: int) -> tuple[int, int]:
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+@dataclass
+class Setpoint:
+    """An offboard/guided setpoint in NED (NaN entries: not controlled on that axis)."""
+
+    received_us: int
+    time_boot_ms: int
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    yaw: float | None
+    yaw_rate: float | None
+
+    @property
+    def kind(self) -> str:
+        if np.isfinite(self.position).any():
+            return "position"
+        if np.isfinite(self.velocity).any():
+            return "velocity"
+        return "acceleration"
+
+
+@dataclass
+class Event:
+    """A STATUSTEXT to send."""
+
+    severity: int
+    text: str
+
+
+@dataclass
+class AutopilotCounters:
+    setpoints_accepted: int = 0
+    setpoints_rejected: int = 0
+    commands: int = 0
+    commands_denied: int = 0
+    commands_unsupported: int = 0
+    failsafes: int = 0
+
+
+class Autopilot:
+    """PX4-like (flavour "px4") or ArduPilot-copter-like (flavour "ardupilot") flight modes for a Quadrotor."""
+
+    def __init__(self, quad, params: ParamTable, flavour: str = "px4", system_id: int = 1, component_id: int = 1):
+        if flavour not in ("px4", "ardupilot"):
+            raise ValueError(f"autopilot flavour must be 'px4' or 'ardupilot', not {flavour!r}")
+        self.quad = quad
+        self.params = params
+        self.flavour = flavour
+        self.system_id = system_id
+        self.component_id = component_id
+        self.mode = "HOLD" if flavour == "px4" else "STABILIZE"
+        self.events: list[Event] = []
+        self.counters = AutopilotCounters()
+        self.setpoint: Setpoint | None = None
+        self.home_ned = np.array(quad.position_ned, dtype=float)
+        self.hold_point = np.array(quad.position_ned, dtype=float)
+        self.yaw_sp = float(quad.euler[2])
+        self.takeoff_target_ned: np.ndarray | None = None
+        self.guided_takeoff = False
+        self.guided_stopped = False
+        self.rtl_phase = ""
+        self.battery_remaining = 1.0
+        self.armed_since_us: int | None = None
+        self.landed_since_us: int | None = 0
+        self.has_flown = False
+        self.now_us = 0
+        self._last_reject_text_us: dict[str, int] = {}
+        self.speed_limit_mps: float | None = None
+
+    # ---------------------------------------------------------------- state for telemetry
+    @property
+    def armed(self) -> bool:
+        return bool(self.quad.armed)
+
+    @property
+    def custom_mode(self) -> int:
+        if self.flavour == "px4":
+            return px4_custom_mode(*PX4_MODES[self.mode])
+        return ARDUPILOT_MODES[self.mode]
+
+    @property
+    def base_mode(self) -> int:
+        flags = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.mode in ("POSCTL", "ALT_HOLD", "LOITER", "STABILIZE"):
+            flags |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if self.mode in ("POSCTL", "HOLD", "TAKEOFF", "RTL", "LAND", "OFFBOARD", "GUIDED", "LOITER", "BRAKE"):
+            flags |= MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.mode in ("HOLD", "TAKEOFF", "RTL", "LAND", "OFFBOARD"):
+            flags |= MAV_MODE_FLAG_AUTO_ENABLED
+        if self.armed:
+            flags |= MAV_MODE_FLAG_SAFETY_ARMED
+        return flags
+
+    @property
+    def system_status(self) -> int:
+        return MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
+
+    @property
+    def landed_state(self) -> int:
+        if self.quad.landed:
+            return MAV_LANDED_STATE_ON_GROUND
+        if self.mode == "TAKEOFF" or self.guided_takeoff:
+            return MAV_LANDED_STATE_TAKEOFF
+        if self.mode == "LAND" or (self.mode == "RTL" and self.rtl_phase == "land"):
+            return MAV_LANDED_STATE_LANDING
+        return MAV_LANDED_STATE_IN_AIR
+
+    @property
+    def mode_name(self) -> str:
+        return self.mode
+
+    def say(self, severity: int, text: str) -> None:
+        self.events.append(Event(severity, text[:50]))
+
+    def _say_limited(self, key: str, severity: int, text: str, every_s: float = 2.0) -> None:
+        last = self._last_reject_text_us.get(key)
+        if last is None or self.now_us - last >= every_s * 1e6:
+            self._last_reject_text_us[key] = self.now_us
+            self.say(severity, text)
+
+    # ---------------------------------------------------------------- mode changes
+    def _offboard_fresh(self) -> bool:
+        sp = self.setpoint
+        return sp is not None and (self.now_us - sp.received_us) <= self.params.si("offboard_loss_s") * 1e6
+
+    def _enter(self, mode: str) -> None:
+        q = self.quad
+        p = np.array(q.position_ned, dtype=float)
+        v = np.array(q.velocity_ned, dtype=float)
+        if mode in _HOLDING or mode in ("GUIDED", "ALT_HOLD"):
+            gain = max(self.params.si("xy_pos_gain"), 0.1)
+            self.hold_point = p + np.clip(v / gain, -5.0, 5.0)  # the stopping point: no lurch back
+            if q.landed:
+                self.hold_point = p.copy()
+        if mode == "RTL":
+            self.rtl_phase = "climb"
+        self.guided_takeoff = False if mode != "GUIDED" else self.guided_takeoff
+        self.guided_stopped = False
+        if mode != self.mode:
+            self.yaw_sp = float(q.euler[2])
+        self.mode = mode
+
+    def request_mode_px4(self, main: int, sub: int) -> tuple[int, str]:
+        """DO_SET_MODE / SET_MODE for PX4: (MAV_RESULT, reason)."""
+        target = None
+        for name, (m, s) in PX4_MODES.items():
+            if m == main and (s == sub or (main != 4 and sub == 0)):
+                target = name
+        if main == 4 and sub in (0, 1):  # AUTO / AUTO_READY: PX4 treats as loiter
+            target = "HOLD"
+        if target is None:
+            name = PX4_MAIN_NAMES.get(main, f"main mode {main}")
+            if main in (1, 2, 5, 7, 8):
+                return MAV_RESULT_DENIED, f"{name} denied: no RC input"
+            return MAV_RESULT_UNSUPPORTED, f"mode {main}/{sub} not supported"
+        if target == "OFFBOARD" and not self._offboard_fresh():
+            return MAV_RESULT_DENIED, "Switching to Offboard is currently not available"
+        if target == "TAKEOFF":
+            if not self.armed:
+                return MAV_RESULT_DENIED, "Takeoff denied: disarmed"
+            self._start_takeoff(self.params.si("takeoff_alt_m"))
+            return MAV_RESULT_ACCEPTED, ""
+        if target == "LAND" and not self.armed:
+            return MAV_RESULT_DENIED, "Land denied: disarmed"
+        if target == "RTL" and not self.armed:
+            return MAV_RESULT_DENIED, "RTL denied: disarmed"
+        self._enter(target)
+        return MAV_RESULT_ACCEPTED, ""
+
+    def request_mode_ardupilot(self, number: int) -> tuple[int, str]:
+        target = ARDUPILOT_NUMBERS.get(int(number))
+        if target is None:
+            return MAV_RESULT_UNSUPPORTED, f"Mode change to {number} failed: unsupported"
+        if target in ("RTL", "LAND") and not self.armed and target == "RTL":
+            return MAV_RESULT_FAILED, "Mode change to RTL failed: disarmed"
+        self._enter(target)
+        return MAV_RESULT_ACCEPTED, ""
+
+    def set_mode(self, base_mode: int, custom_main_or_number: float, custom_sub: float = 0.0) -> tuple[int, str]:
+        if not int(base_mode) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return MAV_RESULT_UNSUPPORTED, "only custom modes are supported"
+        if self.flavour == "px4":
+            return self.request_mode_px4(int(custom_main_or_number), int(custom_sub))
+        return self.request_mode_ardupilot(int(custom_main_or_number))
+
+    def set_mode_word(self, base_mode: int, custom_mode: int) -> tuple[int, str]:
+        """SET_MODE message (custom_mode as the 32-bit word)."""
+        if self.flavour == "px4":
+            main, sub = px4_decode_custom_mode(int(custom_mode))
+            return self.set_mode(base_mode, main, sub)
+        return self.set_mode(base_mode, custom_mode)
+
+    # ---------------------------------------------------------------- commands
+    def command(self, command: int, p: list[float]) -> tuple[int, str]:
+        """A COMMAND_LONG/COMMAND_INT for the flight stack: (MAV_RESULT, text for STATUSTEXT or '')."""
+        self.counters.commands += 1
+        if command == MAV_CMD_COMPONENT_ARM_DISARM:
+            result = self.arm(p[0] > 0.5, int(round(p[1])) == FORCE_DISARM_MAGIC if math.isfinite(p[1]) else False)
+        elif command == MAV_CMD_DO_SET_MODE:
+            result = self.set_mode(p[0], p[1], p[2] if math.isfinite(p[2]) else 0.0)
+        elif command == MAV_CMD_NAV_TAKEOFF:
+            result = self.takeoff_command(p[6])
+        elif command == MAV_CMD_NAV_LAND:
+            result = self.land_command()
+        elif command == MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = self.set_mode(1, 4, 5) if self.flavour == "px4" else self.request_mode_ardupilot(6)
+        elif command == MAV_CMD_NAV_LOITER_UNLIM:
+            result = self.set_mode(1, 4, 3) if self.flavour == "px4" else self.request_mode_ardupilot(5)
+        elif command == MAV_CMD_DO_CHANGE_SPEED:
+            speed = p[1]
+            if not (math.isfinite(speed) and speed != 0.0):
+                result = (MAV_RESULT_DENIED, "Change speed denied: bad speed")
+            else:
+                self.speed_limit_mps = None if speed < 0 else float(speed)
+                result = (MAV_RESULT_ACCEPTED, "")
+        else:
+            self.counters.commands_unsupported += 1
+            return MAV_RESULT_UNSUPPORTED, ""
+        if result[0] != MAV_RESULT_ACCEPTED:
+            self.counters.commands_denied += 1
+        return result
+
+    def arm(self, arm: bool, force: bool = False) -> tuple[int, str]:
+        q = self.quad
+        if arm:
+            if self.armed:
+                return MAV_RESULT_ACCEPTED, ""
+            if not force:
+                reason = self.prearm_failure()
+                if reason:
+                    self.say(MAV_SEVERITY_CRITICAL, reason)
+                    return MAV_RESULT_DENIED, ""
+            q.armed = True
+            self.armed_since_us = self.now_us
+            self.has_flown = False
+            self.hold_point = np.array(q.position_ned, dtype=float)
+            self.yaw_sp = float(q.euler[2])
+            self.say(MAV_SEVERITY_INFO, "Armed by external command")
+            return MAV_RESULT_ACCEPTED, ""
+        if not self.armed:
+            return MAV_RESULT_ACCEPTED, ""
+        if not q.landed and not force:
+            text = "Disarming denied: not landed" if self.flavour == "px4" else "PreArm: Disarm denied: flying"
+            self.say(MAV_SEVERITY_CRITICAL, text)
+            return MAV_RESULT_DENIED, ""
+        self._disarm("Disarmed by external command")
+        return MAV_RESULT_ACCEPTED, ""
+
+    def _disarm(self, text: str) -> None:
+        self.quad.armed = False
+        self.armed_since_us = None
+        self.guided_takeoff = False
+        self.say(MAV_SEVERITY_INFO, text)
+
+    def prearm_failure(self) -> str:
+        """'' when arming is allowed, else the PX4/ArduPilot-style reason."""
+        q = self.quad
+        ap = self.flavour == "ardupilot"
+        prefix = "PreArm: " if ap else "Arming denied: "
+        if not q.landed:
+            return prefix + "vehicle not landed"
+        roll, pitch, _ = q.euler
+        if abs(roll) > math.radians(50) or abs(pitch) > math.radians(50):
+            return prefix + "vehicle not level"
+        if self.battery_remaining < self.params.si("battery_low_frac"):
+            return prefix + "battery low"
+        if not np.all(np.isfinite(q.position_ned)):
+            return prefix + "no position estimate"
+        if not ap:
+            if self.mode == "OFFBOARD" and not self._offboard_fresh():
+                return prefix + "offboard signal lost"
+            if self.mode in ("LAND", "RTL"):
+                return prefix + f"not allowed in {self.mode.title()} mode"
+        else:
+            if self.mode in ("LAND", "RTL"):
+                return prefix + f"Mode not armable ({self.mode})"
+        return ""
+
+    def _start_takeoff(self, alt_above_home_m: float) -> None:
+        q = self.quad
+        p = np.array(q.position_ned, dtype=float)
+        z = self.home_ned[2] - max(alt_above_home_m, 0.5)
+        self.takeoff_target_ned = np.array([p[0], p[1], min(z, p[2])])
+        self.has_flown = True
+        if self.flavour == "px4":
+            self._enter("TAKEOFF")
+        else:
+            self.guided_takeoff = True
+            self.setpoint = None
+        self.say(MAV_SEVERITY_INFO, f"Takeoff to {max(alt_above_home_m, 0.5):.1f} m above home")
+
+    def takeoff_command(self, param7: float) -> tuple[int, str]:
+        """MAV_CMD_NAV_TAKEOFF. PX4: param7 = altitude AMSL (NaN: MIS_TAKEOFF_ALT above home); ArduPilot: param7
+        = altitude above home (GUIDED only)."""
+        if not self.armed:
+            self.say(MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed" if self.flavour == "px4" else "Takeoff: disarmed")
+            return MAV_RESULT_DENIED, ""
+        if self.flavour == "px4":
+            default = self.params.si("takeoff_alt_m")
+            alt = default
+            if math.isfinite(param7):
+                rel = param7 - self.home_alt_amsl_m
+                alt = rel if rel >= 0.5 else default
+            self._start_takeoff(alt)
+            return MAV_RESULT_ACCEPTED, ""
+        if self.mode != "GUIDED":
+            return MAV_RESULT_FAILED, "Takeoff: only in GUIDED"
+        if not self.quad.landed:
+            return MAV_RESULT_FAILED, "Takeoff: already flying"
+        alt = param7 if math.isfinite(param7) and param7 > 0 else self.params.si("takeoff_alt_m")
+        self._start_takeoff(alt)
+        return MAV_RESULT_ACCEPTED, ""
+
+    def land_command(self) -> tuple[int, str]:
+        if not self.armed:
+            return MAV_RESULT_DENIED, "Land denied: disarmed"
+        self._enter("LAND")
+        self.hold_point = np.array(self.quad.position_ned, dtype=float)
+        self.say(MAV_SEVERITY_INFO, "Landing at current position")
+        return MAV_RESULT_ACCEPTED, ""
+
+    home_alt_amsl_m: float = 488.0  # set by the app from --home
+
+    # ---------------------------------------------------------------- setpoints
+    def setpoint_local_ned(self, msg_time_boot_ms: int, target_system: int, target_component: int, frame: int,
+                           type_mask: int, pos, vel, acc, yaw: float, yaw_rate: float) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED. Returns True if accepted; a rejection is said in STATUSTEXT (rate-limited)."""
+        reason = ""
+        if target_system not in (0, self.system_id) or target_component not in (0, self.component_id):
+            reason = f"Setpoint rejected: target {target_system}/{target_component}"
+        elif type_mask & FORCE_SET:
+            reason = "Setpoint rejected: force setpoint unsupported"
+        elif frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
+            reason = f"Setpoint rejected: frame {frame} unsupported"
+        if not reason:
+            P = np.array([np.nan if type_mask & b else float(x) for b, x in zip(POS_IGNORE, pos)])
+            V = np.array([np.nan if type_mask & b else float(x) for b, x in zip(VEL_IGNORE, vel)])
+            A = np.array([np.nan if type_mask & b else float(x) for b, x in zip(ACC_IGNORE, acc)])
+            Y = None if type_mask & YAW_IGNORE else float(yaw)
+            YR = None if type_mask & YAW_RATE_IGNORE else float(yaw_rate)
+            used = [x for b, x in zip(POS_IGNORE + VEL_IGNORE + ACC_IGNORE, list(pos) + list(vel) + list(acc))
+                    if not type_mask & b]
+            used += [v for v in (Y, YR) if v is not None]
+            if not all(math.isfinite(float(x)) for x in used):
+                reason = "Setpoint rejected: NaN or infinite value"
+            elif np.isnan(P).all() and np.isnan(V).all() and np.isnan(A).all():
+                reason = "Setpoint rejected: no position, velocity or accel"
+            elif np.isfinite(P).any() and frame == MAV_FRAME_BODY_NED:
+                reason = "Setpoint rejected: body-frame position unsupported"
+        if reason:
+            self.counters.setpoints_rejected += 1
+            self._say_limited(reason.split(":")[1].split()[0], MAV_SEVERITY_WARNING, reason)
+            return False
+        if frame == MAV_FRAME_BODY_NED:  # body-aligned (yaw only) velocity/acceleration
+            c, s = math.cos(self.quad.euler[2]), math.sin(self.quad.euler[2])
+            Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            V = np.where(np.isnan(V), np.nan, Rz @ np.nan_to_num(V))
+            A = np.where(np.isnan(A), np.nan, Rz @ np.nan_to_num(A))
+        if self.flavour == "ardupilot" and self.guided_takeoff:
+            self.counters.setpoints_rejected += 1
+            return False  # ArduPilot ignores guided targets until the takeoff completes
+        self.setpoint = Setpoint(self.now_us, int(msg_time_boot_ms), P, V, A, Y, YR)
+        self.counters.setpoints_accepted += 1
+        if self.mode in ("OFFBOARD", "GUIDED"):
+            self.guided_stopped = False
+            if Y is not None:
+                self.yaw_sp = Y
+        return True
+
+    # ---------------------------------------------------------------- control
+    def _limits(self):
+        vxy = self.params.si("xy_vel_max_mps")
+        if self.speed_limit_mps is not None:
+            vxy = min(vxy, self.speed_limit_mps)
+        return vxy, self.params.si("z_vel_max_up_mps"), self.params.si("z_vel_max_dn_mps")
+
+    def _track(self, p_sp, v_ff=None, a_ff=None, vz_up=None, vz_dn=None) -> np.ndarray:
+        """Cascaded P position / P velocity control (PX4 MPC style): NED acceleration setpoint."""
+        q = self.quad
+        p = np.asarray(q.position_ned, dtype=float)
+        v = np.asarray(q.velocity_ned, dtype=float)
+        vxy_max, vup, vdn = self._limits()
+        vup = vup if vz_up is None else vz_up
+        vdn = vdn if vz_dn is None else vz_dn
+        kp = np.array([self.params.si("xy_pos_gain")] * 2 + [self.params.si("z_pos_gain")])
+        kv = np.array([self.params.si("xy_vel_gain")] * 2 + [self.params.si("z_vel_gain")])
+        p_sp = np.asarray(p_sp, dtype=float)
+        v_sp = np.where(np.isfinite(p_sp), kp * (np.nan_to_num(p_sp) - p), 0.0)
+        if v_ff is not None:
+            v_sp = v_sp + np.nan_to_num(v_ff)
+        return self._velocity_to_accel(v_sp, v, kv, vxy_max, vup, vdn, a_ff)
+
+    def _velocity_to_accel(self, v_sp, v, kv, vxy_max, vup, vdn, a_ff=None) -> np.ndarray:
+        hxy = math.hypot(v_sp[0], v_sp[1])
+        if hxy > vxy_max > 0:
+            v_sp[:2] *= vxy_max / hxy
+        v_sp[2] = min(max(v_sp[2], -vup), vdn)
+        a = kv * (v_sp - v)
+        if a_ff is not None:
+            a = a + np.nan_to_num(a_ff)
+        a_hor = self.params.si("acc_hor_max_mps2")
+        h = math.hypot(a[0], a[1])
+        if h > a_hor:
+            a[:2] *= a_hor / h
+        a[2] = min(max(a[2], -4.0), 3.0)
+        return a
+
+    def _idle(self) -> np.ndarray:
+        return np.array([0.0, 0.0, GRAVITY])  # rotors at idle on the ground: no net thrust
+
+    def _offboard_accel(self) -> np.ndarray:
+        sp = self.setpoint
+        q = self.quad
+        if sp is None:
+            return self._track(self.hold_point)
+        if sp.yaw is None and sp.yaw_rate is not None:
+            self.yaw_sp = _wrap(self.yaw_sp + sp.yaw_rate * 0.01)
+        P, V, A = sp.position, sp.velocity, sp.acceleration
+        p = np.asarray(q.position_ned, dtype=float)
+        v = np.asarray(q.velocity_ned, dtype=float)
+        kp = np.array([self.params.si("xy_pos_gain")] * 2 + [self.params.si("z_pos_gain")])
+        kv = np.array([self.params.si("xy_vel_gain")] * 2 + [self.params.si("z_vel_gain")])
+        a = np.zeros(3)
+        for i in range(3):
+            if math.isfinite(P[i]):
+                v_sp = kp[i] * (P[i] - p[i]) + (V[i] if math.isfinite(V[i]) else 0.0)
+                a[i] = kv[i] * (v_sp - v[i]) + (A[i] if math.isfinite(A[i]) else 0.0)
+            elif math.isfinite(V[i]):
+                a[i] = kv[i] * (V[i] - v[i]) + (A[i] if math.isfinite(A[i]) else 0.0)
+            elif math.isfinite(A[i]):
+                a[i] = A[i]
+            else:
+                a[i] = kv[i] * (0.0 - v[i])  # uncontrolled axis: damp
+        if sp.kind != "acceleration":  # position/velocity control keeps the autopilot's limits
+            a_hor = self.params.si("acc_hor_max_mps2")
+            h = math.hypot(a[0], a[1])
+            if h > a_hor:
+                a[:2] *= a_hor / h
+            a[2] = min(max(a[2], -4.0), 3.0)
+        return a
+
+    def update(self, now_us: int, dt_s: float) -> tuple[np.ndarray, float]:
+        """Advance the flight logic to now_us; returns (accel_sp_ned, yaw_sp) for the next dt_s of physics."""
+        self.now_us = int(now_us)
+        q = self.quad
+        self._battery(dt_s)
+        self._failsafes()
+        self._landing_logic()
+        if not self.armed:
+            return self._idle(), self.yaw_sp
+        m = self.mode
+        if m in _HOLDING:
+            a = self._idle() if (q.landed and not self.has_flown) else self._track(self.hold_point)
+            if q.landed and self.has_flown:
+                a = self._idle()
+        elif m == "TAKEOFF" or (m == "GUIDED" and self.guided_takeoff):
+            tgt = self.takeoff_target_ned
+            a = self._track(tgt, vz_up=self.params.si("takeoff_speed_mps"))
+            if abs(q.position_ned[2] - tgt[2]) < 0.1 and abs(q.velocity_ned[2]) < 0.3:
+                if m == "TAKEOFF":
+                    self._enter("HOLD")
+                    self.hold_point = np.array(tgt, dtype=float)
+                else:
+                    self.guided_takeoff = False
+                    self.hold_point = np.array(tgt, dtype=float)
+                self.say(MAV_SEVERITY_INFO, "Takeoff complete")
+        elif m == "LAND":
+            a = self._idle() if q.landed else self._track(
+                np.array([self.hold_point[0], self.hold_point[1], np.nan]),
+                v_ff=np.array([0.0, 0.0, self.params.si("land_speed_mps")]), vz_dn=self.params.si("land_speed_mps"))
+        elif m == "RTL":
+            a = self._rtl()
+        elif m == "OFFBOARD":
+            a = self._offboard_accel()
+        elif m == "GUIDED":
+            if self.setpoint is None or self.guided_stopped:
+                a = self._idle() if q.landed else self._track(self.hold_point)
+            else:
+                a = self._offboard_accel()
+        elif m == "ALT_HOLD":
+            a = self._track(np.array([np.nan, np.nan, self.hold_point[2]]))
+            a[:2] = 0.0
+        else:  # STABILIZE with no pilot throttle: motors at idle
+            a = self._idle()
+        if not q.landed:
+            self.has_flown = True
+        return a, self.yaw_sp
+
+    def _rtl(self) -> np.ndarray:
+        q = self.quad
+        p = np.asarray(q.position_ned, dtype=float)
+        rtl_z = min(self.home_ned[2] - self.params.si("rtl_alt_m"), p[2]) if self.rtl_phase == "climb" else None
+        if self.rtl_phase == "climb":
+            self.rtl_z = rtl_z
+            self.rtl_phase = "return"
+        if self.rtl_phase == "return":
+            tgt = np.array([self.home_ned[0], self.home_ned[1], self.rtl_z])
+            if np.linalg.norm(p - tgt) < 0.5 and np.linalg.norm(q.velocity_ned) < 0.5:
+                self.rtl_phase = "land"
+            return self._track(tgt)
+        if q.landed:
+            return self._idle()
+        return self._track(np.array([self.home_ned[0], self.home_ned[1], np.nan]),
+                           v_ff=np.array([0.0, 0.0, self.params.si("land_speed_mps")]),
+                           vz_dn=self.params.si("land_speed_mps"))
+
+    def _failsafes(self) -> None:
+        if self.mode == "OFFBOARD" and not self._offboard_fresh():
+            self.counters.failsafes += 1
+            self._enter("HOLD")
+            self.say(MAV_SEVERITY_CRITICAL, "Failsafe: offboard control lost, switching to Hold")
+        if self.mode == "GUIDED" and self.setpoint is not None and not self.guided_stopped:
+            sp = self.setpoint
+            if sp.kind != "position" and self.now_us - sp.received_us > self.params.si("guided_timeout_s") * 1e6:
+                self.guided_stopped = True
+                gain = max(self.params.si("xy_pos_gain"), 0.1)
+                self.hold_point = np.asarray(self.quad.position_ned) + np.clip(
+                    np.asarray(self.quad.velocity_ned) / gain, -5.0, 5.0)
+                self.say(MAV_SEVERITY_INFO, "Guided: setpoint timeout, stopping")
+
+    def _landing_logic(self) -> None:
+        q = self.quad
+        if q.landed:
+            if self.landed_since_us is None:
+                self.landed_since_us = self.now_us
+                if self.armed and self.has_flown:
+                    self.say(MAV_SEVERITY_INFO, "Landing detected")
+        else:
+            self.landed_since_us = None
+        if not self.armed:
+            return
+        landed_for = (self.now_us - self.landed_since_us) * 1e-6 if self.landed_since_us is not None else -1.0
+        if q.landed and self.has_flown and not (self.mode == "TAKEOFF" or self.guided_takeoff):
+            delay = self.params.si("disarm_land_s")
+            if self.flavour == "ardupilot" and self.mode in ("LAND", "RTL"):
+                delay = min(delay, 1.0) if delay > 0 else 1.0
+            if delay > 0 and landed_for >= delay:
+                self._disarm("Disarmed by landing")
+                return
+        if not self.has_flown and self.armed_since_us is not None:
+            prflt = self.params.si("disarm_preflight_s")
+            if prflt > 0 and (self.now_us - self.armed_since_us) * 1e-6 >= prflt:
+                self._disarm("Disarmed: no takeoff after arming")
+
+    def _battery(self, dt_s: float) -> None:
+        if self.armed:
+            self.battery_remaining = max(0.0, self.battery_remaining - dt_s / 1800.0)  # ~30 min endurance
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi

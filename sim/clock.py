@@ -1,0 +1,127 @@
+"""The simulator's clock: simulated time in integer microseconds, paced against the wall clock.
+
+Three ways to run (CONTRACTS.md D):
+  real time       sim time follows the wall clock (speedup 1)
+  speedup S       sim time runs S times faster than the wall clock
+  lockstep        between lockstep boundaries sim time runs as fast as the CPU allows; at each boundary
+                  the vehicle holds its clock until the offboard link answers the boundary state (or a
+                  wall-clock timeout passes, after which it free-runs at the pace above until the
+                  setpoints come back). The lockstep bookkeeping lives in `Lockstep`.
+
+Sim time is an integer count of microseconds so that stream schedules (multiples of their interval in
+time_boot_ms) never drift. Nothing here reads sockets.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+
+def wall_now() -> float:
+    """Monotonic wall-clock seconds."""
+    return time.monotonic()
+
+
+class Clock:
+    """Simulated time (us) paced at `speedup` x wall clock; `rebase` restarts pacing from the current sim time."""
+
+    def __init__(self, speedup: float = 1.0, now=wall_now):
+        if not speedup > 0.0:
+            raise ValueError("speedup must be > 0; use e.g. --speedup 10 for ten times real time")
+        self.speedup = float(speedup)
+        self._now = now
+        self.t_us = 0
+        self._wall0 = now()
+        self._sim0_us = 0
+
+    @property
+    def t_s(self) -> float:
+        return self.t_us * 1e-6
+
+    @property
+    def time_boot_ms(self) -> int:
+        return self.t_us // 1000
+
+    def rebase(self) -> None:
+        """Pace from here: the current sim time corresponds to the current wall time."""
+        self._wall0 = self._now()
+        self._sim0_us = self.t_us
+
+    def paced_target_us(self) -> int:
+        """The sim time (us) the wall clock allows right now (real time x speedup since the last rebase)."""
+        return self._sim0_us + int((self._now() - self._wall0) * self.speedup * 1e6)
+
+    def wall_delay_until(self, t_us: int) -> float:
+        """Wall seconds until paced sim time reaches t_us (<= 0: already due)."""
+        return (t_us - self._sim0_us) * 1e-6 / self.speedup - (self._now() - self._wall0)
+
+    def advance_to(self, t_us: int) -> None:
+        if t_us < self.t_us:
+            raise ValueError("sim time cannot go backwards")
+        self.t_us = int(t_us)
+
+
+@dataclass
+class Lockstep:
+    """Lockstep gate (CONTRACTS.md D).
+
+    Every `period_us` of sim time is a boundary. At a boundary the vehicle sends LOCAL_POSITION_NED stamped
+    with the boundary's time_boot_ms and, while `engaged`, holds its clock until a setpoint with
+    time_boot_ms >= that stamp arrives on the offboard link (`answer`) or `timeout_s` of wall time passes
+    (`timed_out`: a miss; the gate disengages and the clock free-runs paced until a setpoint answering the
+    latest boundary arrives, which re-engages it). Before any setpoint ever arrives the gate is disengaged.
+    """
+
+    period_us: int = 100_000
+    timeout_s: float = 0.5
+    engaged: bool = False
+    waiting_ms: int | None = None  # boundary stamp the clock is held at, or None
+    last_boundary_ms: int = -1
+    answered_ms: int = -1  # newest setpoint time_boot_ms seen on the offboard link
+    misses: int = 0
+    holds: int = 0
+    wait_started: float = 0.0
+    wait_wall_total_s: float = field(default=0.0)
+
+    def next_boundary_us(self, t_us: int) -> int:
+        """The first boundary strictly after t_us."""
+        return (t_us // self.period_us + 1) * self.period_us
+
+    def is_boundary(self, t_us: int) -> bool:
+        return t_us % self.period_us == 0
+
+    def at_boundary(self, time_boot_ms: int, wall: float) -> bool:
+        """Called once the boundary state was sent; returns True if the clock must now hold."""
+        self.last_boundary_ms = time_boot_ms
+        if self.engaged and self.answered_ms < time_boot_ms:
+            self.waiting_ms = time_boot_ms
+            self.wait_started = wall
+            self.holds += 1
+            return True
+        self.waiting_ms = None
+        return False
+
+    def answer(self, setpoint_time_boot_ms: int, wall: float) -> None:
+        """A setpoint arrived on the offboard link stamped with the state time it answers."""
+        if setpoint_time_boot_ms > self.answered_ms:
+            self.answered_ms = int(setpoint_time_boot_ms)
+        if not self.engaged and self.answered_ms >= max(self.last_boundary_ms, 0):
+            self.engaged = True
+        if self.waiting_ms is not None and self.answered_ms >= self.waiting_ms:
+            self.wait_wall_total_s += wall - self.wait_started
+            self.waiting_ms = None
+
+    @property
+    def holding(self) -> bool:
+        return self.waiting_ms is not None
+
+    def wall_deadline(self) -> float:
+        return self.wait_started + self.timeout_s
+
+    def timed_out(self, wall: float) -> None:
+        """The wall-clock timeout passed without an answer: count a miss and free-run."""
+        self.misses += 1
+        self.wait_wall_total_s += wall - self.wait_started
+        self.waiting_ms = None
+        self.engaged = False

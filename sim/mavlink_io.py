@@ -1,0 +1,255 @@
+"""MAVLink 2 I/O for the vehicle: UDP and TCP endpoints with pymavlink's codec, and the telemetry encoders.
+
+Links (each with its own codec, so its own sequence numbers, and its own stream rates in sim/app.py):
+  UdpLink   binds `listen` and sends every packet to the configured `remote` (as PX4 SITL does: it does
+            NOT reply to whatever address a packet came from; the peers seen are recorded in `peers`).
+  TcpServer listens (ArduPilot SITL's 5760 style) and makes a TcpLink per accepted client.
+All sockets are non-blocking; `fileno()` lets the app select() on them. Loopback by default.
+
+Ids: system id (1 + instance), component id 1 (MAV_COMP_ID_AUTOPILOT1).
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import os
+import socket
+
+os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing; before pymavlink is imported
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402  (superset of common.xml)
+
+MAVLink = mavlink2.MAVLink
+mavlink = mavlink2  # enums and message classes
+
+_SOFT_ERRNOS = {errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED, errno.ENETUNREACH, errno.EHOSTUNREACH,
+                errno.EINTR, errno.ENOBUFS, errno.EPERM}
+
+
+def parse_hostport(text: str, what: str) -> tuple[str, int]:
+    """'HOST:PORT' (or ':PORT' / 'PORT', host 127.0.0.1) -> (host, port); ValueError names the option."""
+    text = str(text).strip()
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = "", text
+    host = host or "127.0.0.1"
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"{what}: {text!r} is not HOST:PORT; give e.g. 127.0.0.1:14580") from None
+    if not 0 < p < 65536:
+        raise ValueError(f"{what}: port {p} out of range 1..65535")
+    return host, p
+
+
+class Link:
+    """One MAVLink channel: a codec plus counters. Subclasses do the socket work."""
+
+    def __init__(self, name: str, system_id: int, component_id: int = 1):
+        self.name = name
+        self.mav = MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.sent = 0
+        self.received = 0
+        self.bad = 0
+        self.send_errors = 0
+        self.closed = False
+
+    def _parse(self, data: bytes) -> list:
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:  # a malformed packet must never take the vehicle down
+            self.bad += 1
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            return []
+        out = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.bad += 1
+            else:
+                out.append(m)
+        self.received += len(out)
+        return out
+
+    def send(self, msg) -> None:
+        try:
+            buf = msg.pack(self.mav)
+        except Exception:
+            self.send_errors += 1
+            return
+        self.send_bytes(buf)
+
+    def send_bytes(self, buf: bytes) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def receive(self) -> list:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def fileno(self) -> int:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class UdpLink(Link):
+    """A UDP MAVLink link bound to `listen`, sending to `remote` (PX4 SITL style)."""
+
+    def __init__(self, name: str, listen: tuple[str, int], remote: tuple[str, int], system_id: int,
+                 component_id: int = 1):
+        super().__init__(name, system_id, component_id)
+        self.listen = listen
+        self.remote = remote
+        self.peers: set[tuple[str, int]] = set()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        except OSError:
+            pass
+        self.sock.bind(listen)
+        self.sock.setblocking(False)
+        self.listen = self.sock.getsockname()[:2]
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def send_bytes(self, buf: bytes) -> None:
+        try:
+            self.sock.sendto(buf, self.remote)
+            self.sent += 1
+        except OSError as exc:
+            self.send_errors += 1
+            if exc.errno not in _SOFT_ERRNOS:
+                raise
+
+    def receive(self) -> list:
+        out = []
+        for _ in range(256):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except BlockingIOError:
+                break
+            except OSError as exc:  # e.g. ICMP port unreachable reported on a later recv
+                if exc.errno in _SOFT_ERRNOS:
+                    continue
+                raise
+            self.peers.add(addr[:2])
+            out.extend(self._parse(data))
+        return out
+
+    def close(self) -> None:
+        self.closed = True
+        self.sock.close()
+
+
+class TcpLink(Link):
+    """One accepted TCP client."""
+
+    def __init__(self, name: str, sock: socket.socket, system_id: int, component_id: int = 1):
+        super().__init__(name, system_id, component_id)
+        self.sock = sock
+        self.sock.setblocking(False)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._out = bytearray()
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def send_bytes(self, buf: bytes) -> None:
+        if self.closed:
+            return
+        self._out += buf
+        if len(self._out) > (1 << 20):  # a client that does not read: drop its backlog
+            self._out = bytearray(buf)
+            self.send_errors += 1
+        self.flush()
+
+    def flush(self) -> None:
+        while self._out and not self.closed:
+            try:
+                n = self.sock.send(self._out)
+            except BlockingIOError:
+                return
+            except OSError:
+                self.close()
+                return
+            del self._out[:n]
+            self.sent += 1
+
+    def receive(self) -> list:
+        out = []
+        while not self.closed:
+            try:
+                data = self.sock.recv(65536)
+            except BlockingIOError:
+                break
+            except OSError:
+                self.close()
+                break
+            if not data:
+                self.close()
+                break
+            out.extend(self._parse(data))
+        return out
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            try:
+                self.sock.close()
+            except OSError:
+                pass
+
+
+class TcpServer:
+    """A listening TCP socket; `accept()` returns new TcpLinks."""
+
+    def __init__(self, listen: tuple[str, int], system_id: int, component_id: int = 1):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(listen)
+        self.sock.listen(4)
+        self.sock.setblocking(False)
+        self.listen = self.sock.getsockname()[:2]
+        self.system_id = system_id
+        self.component_id = component_id
+        self._n = 0
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def accept(self) -> list[TcpLink]:
+        links = []
+        while True:
+            try:
+                s, addr = self.sock.accept()
+            except (BlockingIOError, OSError):
+                break
+            self._n += 1
+            links.append(TcpLink(f"tcp{self._n}", s, self.system_id, self.component_id))
+        return links
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+# ------------------------------------------------------------------ telemetry encoders
+# Each takes the link codec `mav`, the vehicle state and returns a message object (packed by Link.send).
+
+def _i32(x: float) -> int:
+    return int(max(-(2**31), min(2**31 - 1, round(x))))
+
+
+def _i16(x: float) -> int:
+    return int(max(-32768, min(32767, round(x))))
+
+
+EARTH_RADIUS_M = 6378137.0
+
+
+def ned_to_geodetic(home_lat_deg: float, home_lon_deg: float, home_alt_m: float, ned) -> tuple[float, float, float]:
+    """Flat-earth NED (about home) -> (lat deg, lon deg, alt m AMSL); fine within a few km."""
+    n, e, d = float(ned[0]), float(ned[1]), float(ned[2])
+    lat = home_lat_deg + math.degrees(n / EARTH_RADIUS_M)
+    lon = home_lon_deg + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(home_lat_deg))))
+    return lat, lon, home_alt_m - d
