@@ -91,6 +91,7 @@ class State:
     pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     wall_s: float = 0.0
+    rx_ns: int = 0
 
 
 @dataclass
@@ -114,6 +115,7 @@ class FlightReport:
     counters: dict = field(default_factory=dict)
     reference_ned: tuple | None = None
     references_ned: list = field(default_factory=list)
+    latency_ns: list = field(default_factory=list)   # (phase, ns) boundary-state arrival -> its setpoint sent
     wall_s: float = 0.0
     tube_wall_s: float | None = None  # wall seconds from the first to the last MPC step of the window
     first_boot_ms: int | None = None
@@ -259,6 +261,7 @@ class Agent:
             st.pos = np.array((m.x, m.y, m.z))
             st.vel = np.array((m.vx, m.vy, m.vz))
             st.wall_s = time.monotonic()
+            st.rx_ns = m._rx_ns
             self.report.lpn.append((tb, m.x, m.y, m.z, m.vx, m.vy, m.vz))
             if tb >= self._next_boundary_ms:
                 self._boundary.set()
@@ -334,6 +337,7 @@ class Agent:
                 accel, log = (0.0, 0.0, 0.0), None
             self.streamer.publish(tb, accel)
             # --- after the setpoint left: bookkeeping off the latency path
+            self.report.latency_ns.append((phase, time.perf_counter_ns() - st.rx_ns))
             self.report.sent.append((tb, accel[0], accel[1], accel[2]))
             if self._first_answer_ms is None:
                 self._first_answer_ms = tb
@@ -507,6 +511,9 @@ class Agent:
         total_s = cfg.hold_s * len(self.references)
         await self.wait_state(lambda s: self._tube_done.done(), total_s + 5.0, "tube phase")
         self._event(f"tube phase done at t_boot = {self.report.tube_end_ms / 1000:.2f} s")
+        if not cfg.land:
+            self._event("holding the last reference with the MPC (no landing asked): Ctrl-C to stop")
+            await asyncio.Event().wait()
         if cfg.land:
             self._releasing = True
             if ardu:

@@ -277,6 +277,7 @@ class Link:
 
     # ------------------------------------------------------------------ receive
     def _on_bytes(self, data: bytes) -> None:
+        rx_ns = time.perf_counter_ns()
         try:
             msgs = self.mav.parse_buffer(data)
         except Exception:  # the codec's own errors on garbage: drop, count
@@ -292,6 +293,7 @@ class Link:
                 continue
             if tlog is not None:
                 tlog.write(m.get_msgbuf(), now)
+            m._rx_ns = rx_ns  # arrival (perf_counter_ns) of the datagram/bytes that carried it
             src = m._header.srcSystem
             v = self.vehicle
             if v.system and src != v.system:

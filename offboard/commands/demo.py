@@ -53,7 +53,7 @@ def _free_udp_port() -> int:
 
 
 def _vec(v) -> str:
-    return ",".join(f"{float(x):.6g}" for x in v)
+    return ",".join(f"{float(x) + 0.0:.6g}" for x in v)  # + 0.0: no "-0"
 
 
 def sim_disturbance_args(scenario, frame) -> list[str]:
@@ -64,7 +64,7 @@ def sim_disturbance_args(scenario, frame) -> list[str]:
     args = []
     if d.wall_normal is not None and d.wall_accel_max_mps2 > 0:
         point, normal = paper_plane_to_ned(frame, d.wall_point_m, d.wall_normal)
-        args += ["--wall-point", _vec(point), "--wall-normal", _vec(normal),
+        args += [f"--wall-point={_vec(point)}", f"--wall-normal={_vec(normal)}",
                  "--wall-accel", f"{d.wall_accel_max_mps2:g}", "--wall-decay", f"{d.wall_decay_m:g}"]
     if d.random_accel_max_mps2 > 0:
         args += ["--random-accel", f"{d.random_accel_max_mps2:g}", "--random-hold", f"{d.random_hold_s:g}"]
@@ -75,16 +75,23 @@ class SimProcess:
     """`python -m sim` as a child process on free 127.0.0.1 ports; ``url`` is the agent's side."""
 
     def __init__(self, autopilot="px4", lockstep=True, speedup=None, seed=0, period_s=0.1, extra=(),
-                 start_ned=(0.0, 0.0, 0.0), gcs_remote_port=None, agent_port=None):
+                 start_ned=(0.0, 0.0, 0.0), gcs_remote_port=None, agent_port=None, transport="udp"):
         self.agent_port = agent_port or _free_udp_port()
         self.sim_port = _free_udp_port()
         self.gcs_listen = _free_udp_port()
         self.gcs_remote = gcs_remote_port or _free_udp_port()
         self.url = f"udpin:127.0.0.1:{self.agent_port}"
+        tcp = ["--tcp", "off"] if autopilot == "ardupilot" else []
+        if transport == "tcp":
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                s.bind(("127.0.0.1", 0))
+                self.tcp_port = s.getsockname()[1]
+            tcp = ["--tcp", f"127.0.0.1:{self.tcp_port}"]
+            self.url = f"tcp:127.0.0.1:{self.tcp_port}"
         self.argv = [sys.executable, "-m", "sim", "--autopilot", autopilot,
                      "--udp-listen", f"127.0.0.1:{self.sim_port}", "--udp-remote", f"127.0.0.1:{self.agent_port}",
                      "--gcs-listen", f"127.0.0.1:{self.gcs_listen}", "--gcs-remote", f"127.0.0.1:{self.gcs_remote}",
-                     "--seed", str(seed), "--start-ned", _vec(start_ned), "--quiet"]
+                     "--seed", str(seed), f"--start-ned={_vec(start_ned)}", "--quiet", *tcp]
         if speedup is not None:
             self.argv += ["--speedup", f"{speedup:g}"]
         else:
@@ -227,7 +234,8 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
 
 async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup=None, seed=0, out=DEFAULT_OUT,
                    scenario_path=None, duration_s=10.0, altitude_m=2.0, plots=True, log=None, status=None,
-                   agent_overrides=None) -> dict:
+                   agent_overrides=None, design=None, sim_extra=(), start_ned=(0.0, 0.0, 0.0), on_sim=None,
+                   transport="udp") -> dict:
     """Start the simulator, fly, land, write the logs; returns the summary dict."""
     from offboard import TubeDesign, load_scenario
     from offboard.agent import Agent, AgentConfig, default_reference_ned
@@ -242,10 +250,12 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
     cfg = AgentConfig(controller=controller, hold_s=duration_s, altitude_m=altitude_m, log=log, status=status,
                       **(agent_overrides or {}))
     frame = ReferenceFrame(cfg.reference_ned or default_reference_ned(scenario.x0, altitude_m))
-    design = TubeDesign.from_scenario(scenario_path)
+    if design is None:
+        design = TubeDesign.from_scenario(scenario_path)
     _preflight(design, cfg, scenario)
     sim = SimProcess(autopilot=autopilot, lockstep=speedup is None, speedup=speedup, seed=seed,
-                     period_s=scenario.dt, extra=sim_disturbance_args(scenario, frame))
+                     period_s=scenario.dt, extra=[*sim_disturbance_args(scenario, frame), *sim_extra],
+                     start_ned=start_ned, transport=transport)
     tlog_path = out_dir / "flight.tlog"
     if tlog_path.exists():
         tlog_path.unlink()
@@ -257,6 +267,8 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
         await link.open()
         try:
             agent = Agent(link, design, cfg, steplog=steplog)
+            if on_sim is not None:
+                on_sim(sim, agent)
             loop = asyncio.get_running_loop()
             loop.add_signal_handler(signal.SIGINT, agent.interrupt)
             try:
