@@ -1,0 +1,200 @@
+"""`offboard netem`: a UDP fault-injection proxy between two endpoints (see offboard/netem.py).
+
+Example, between the simulator (sends to 127.0.0.1:14541) and the agent (listens on 14540):
+
+    offboard netem --listen 127.0.0.1:14541 --target 127.0.0.1:14540 \\
+        --loss 10% --delay 20ms --jitter 10ms --partition 30:2 --seed 1 --duration 120
+    python -m sim --udp-remote 127.0.0.1:14541 ...      offboard fly --connect udpin:127.0.0.1:14540 ...
+
+The common flags apply to both directions; --forward/--reverse SPEC override them for one direction,
+SPEC being comma-separated key=value with the same names as the flags
+(loss, delay, jitter, duplicate, reorder, reorder-delay, corrupt, corrupt-bits, partition, partition-every),
+or "clean" for no impairment; e.g. --reverse "loss=0,delay=5ms" or --forward "partition=1:0.5,partition=4:1".
+Probabilities as 0.1 or 10%; times in seconds, or with a unit: 20ms, 1.5s, 500us.
+Prints "netem ready: ..." when listening and the counters of both directions at exit
+(--duration passed, SIGINT or SIGTERM).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import signal
+import sys
+
+from offboard.errors import ConfigError
+from offboard.netem import DIRECTIONS, Impairment, UdpProxy, parse_hostport
+
+
+def parse_probability(text: str, what: str = "probability") -> float:
+    t = str(text).strip()
+    try:
+        v = float(t[:-1]) / 100.0 if t.endswith("%") else float(t)
+    except ValueError:
+        raise ConfigError(f"{what}: {text!r} is not a probability; write 0.1 or 10%") from None
+    if not 0.0 <= v <= 1.0:
+        raise ConfigError(f"{what}: {text!r} must be in [0, 1] (or 0%..100%)")
+    return v
+
+
+def parse_seconds(text: str, what: str = "time") -> float:
+    t = str(text).strip().lower()
+    scale = 1.0
+    for suffix, s in (("ms", 1e-3), ("us", 1e-6), ("s", 1.0)):
+        if t.endswith(suffix):
+            t, scale = t[: -len(suffix)], s
+            break
+    try:
+        v = float(t) * scale
+    except ValueError:
+        raise ConfigError(f"{what}: {text!r} is not a time; write 0.02, 20ms or 1.5s") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise ConfigError(f"{what}: {text!r} must be a non-negative time")
+    return v
+
+
+def parse_partition(text: str, what: str = "--partition") -> tuple[float, float]:
+    """'START:LENGTH' (seconds from start) -> (start_s, end_s)."""
+    start, sep, length = str(text).partition(":")
+    if not sep:
+        raise ConfigError(f"{what}: {text!r} must be START:LENGTH in seconds, e.g. 30:2 or 1.5s:500ms")
+    a, n = parse_seconds(start, what), parse_seconds(length, what)
+    if n <= 0:
+        raise ConfigError(f"{what}: {text!r} has no length; LENGTH must be > 0")
+    return a, a + n
+
+
+_KEYS = {
+    "loss": ("loss", parse_probability),
+    "delay": ("delay_s", parse_seconds),
+    "jitter": ("jitter_s", parse_seconds),
+    "duplicate": ("duplicate", parse_probability),
+    "reorder": ("reorder", parse_probability),
+    "reorder-delay": ("reorder_delay_s", parse_seconds),
+    "corrupt": ("corrupt", parse_probability),
+    "corrupt-bits": ("corrupt_bits", None),
+    "partition-every": ("partition_every_s", parse_seconds),
+}
+
+
+def parse_spec(spec: str, base: dict, what: str) -> dict:
+    """Apply a 'key=value,...' direction spec on top of base (a dict of Impairment fields)."""
+    fields = dict(base)
+    if spec.strip().lower() in ("clean", "none"):
+        return {}
+    partitions = None
+    for item in filter(None, (s.strip() for s in spec.split(","))):
+        key, sep, value = item.partition("=")
+        key = key.strip().lower().replace("_", "-")
+        if not sep:
+            raise ConfigError(f"{what}: {item!r} must be key=value (keys: {', '.join([*_KEYS, 'partition'])})")
+        if key == "partition":
+            partitions = (partitions or []) + [parse_partition(value, f"{what} partition")]
+        elif key == "corrupt-bits":
+            try:
+                fields["corrupt_bits"] = int(value)
+            except ValueError:
+                raise ConfigError(f"{what}: corrupt-bits={value!r} must be an integer 1..64") from None
+        elif key in _KEYS:
+            name, conv = _KEYS[key]
+            fields[name] = conv(value, f"{what} {key}")
+        else:
+            raise ConfigError(f"{what}: unknown key {key!r}; use {', '.join([*_KEYS, 'partition'])}")
+    if partitions is not None:
+        fields["partitions"] = tuple(partitions)
+    return fields
+
+
+def impairments_from_args(args: argparse.Namespace) -> dict[str, Impairment]:
+    base: dict = {}
+    if args.loss is not None:
+        base["loss"] = parse_probability(args.loss, "--loss")
+    if args.delay is not None:
+        base["delay_s"] = parse_seconds(args.delay, "--delay")
+    if args.jitter is not None:
+        base["jitter_s"] = parse_seconds(args.jitter, "--jitter")
+    if args.duplicate is not None:
+        base["duplicate"] = parse_probability(args.duplicate, "--duplicate")
+    if args.reorder is not None:
+        base["reorder"] = parse_probability(args.reorder, "--reorder")
+    if args.reorder_delay is not None:
+        base["reorder_delay_s"] = parse_seconds(args.reorder_delay, "--reorder-delay")
+    if args.corrupt is not None:
+        base["corrupt"] = parse_probability(args.corrupt, "--corrupt")
+    if args.corrupt_bits is not None:
+        base["corrupt_bits"] = args.corrupt_bits
+    if args.partition:
+        base["partitions"] = tuple(parse_partition(p) for p in args.partition)
+    if args.partition_every is not None:
+        base["partition_every_s"] = parse_seconds(args.partition_every, "--partition-every")
+    out = {}
+    for d in DIRECTIONS:
+        spec = getattr(args, d)
+        fields = parse_spec(spec, base, f"--{d}") if spec else base
+        out[d] = Impairment(**fields)
+    return out
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "netem", help="UDP fault-injection proxy (loss, delay, duplication, reordering, corruption, partitions)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--listen", required=True, metavar="HOST:PORT", help="where clients send (loopback)")
+    p.add_argument("--target", required=True, metavar="HOST:PORT", help="where datagrams are forwarded (loopback)")
+    g = p.add_argument_group("impairments (both directions; override one with --forward/--reverse)")
+    g.add_argument("--loss", metavar="P", help="drop probability, e.g. 0.1 or 10%%")
+    g.add_argument("--delay", metavar="T", help="added one-way delay, e.g. 20ms")
+    g.add_argument("--jitter", metavar="T", help="delay uniform in [delay - jitter, delay + jitter], e.g. 10ms")
+    g.add_argument("--duplicate", metavar="P", help="probability of sending a datagram twice")
+    g.add_argument("--reorder", metavar="P", help="probability of holding a datagram back by --reorder-delay")
+    g.add_argument("--reorder-delay", metavar="T", help="extra delay of a reordered datagram (default 20ms)")
+    g.add_argument("--corrupt", metavar="P", help="probability of flipping --corrupt-bits random bits")
+    g.add_argument("--corrupt-bits", metavar="N", type=int, help="bits flipped per corrupted datagram (default 1)")
+    g.add_argument("--partition", metavar="START:LENGTH", action="append", default=[],
+                   help="drop everything from START for LENGTH seconds after start (repeatable)")
+    g.add_argument("--partition-every", metavar="T", help="repeat the --partition windows with this period")
+    g.add_argument("--forward", metavar="SPEC", help="client->target overrides: key=value,... or 'clean'")
+    g.add_argument("--reverse", metavar="SPEC", help="target->client overrides: key=value,... or 'clean'")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--duration", metavar="S", type=float, default=None,
+                   help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow non-loopback --listen/--target addresses (off by default)")
+    p.add_argument("--max-clients", type=int, default=16, help="distinct client addresses kept (default 16)")
+    p.add_argument("--json", action="store_true", help="print the final counters as one JSON line")
+    p.set_defaults(func=run)
+
+
+async def _serve(proxy: UdpProxy, duration_s: float | None, as_json: bool) -> None:
+    await proxy.start()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, proxy.request_stop)
+        except (NotImplementedError, RuntimeError):
+            pass
+    host, port = proxy.listen_address
+    imp = proxy.impairments
+    print(f"netem ready: listening on {host}:{port}, forwarding to {proxy.target[0]}:{proxy.target[1]}; "
+          f"forward [{imp['forward'].describe()}]; reverse [{imp['reverse'].describe()}]; seed {proxy.seed}"
+          + (f"; duration {duration_s:g} s" if duration_s is not None else ""), flush=True)
+    await proxy.run(duration_s)
+    if as_json:
+        print(json.dumps({"elapsed_s": round(proxy.elapsed_s(), 3),
+                          **{d: proxy.counters[d].as_dict() for d in DIRECTIONS}}), flush=True)
+    else:
+        print(proxy.report(), flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError("--duration: must be a positive number of seconds")
+    imps = impairments_from_args(args)
+    proxy = UdpProxy(parse_hostport(args.listen, "--listen"), parse_hostport(args.target, "--target"),
+                     forward=imps["forward"], reverse=imps["reverse"], seed=args.seed,
+                     allow_remote=args.allow_remote, max_clients=args.max_clients)
+    asyncio.run(_serve(proxy, args.duration, args.json))
+    sys.stdout.flush()
+    return 0

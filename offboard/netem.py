@@ -1,0 +1,461 @@
+"""A UDP fault-injection proxy ("netem" in user space): loss, delay and jitter, duplication, reordering,
+corruption and timed partitions between two UDP endpoints, seeded and bounded in time.
+
+    client  --(forward)-->  [listen]  UdpProxy  [per-client socket]  --(forward)-->  target
+    client  <--(reverse)--  [listen]  UdpProxy  [per-client socket]  <--(reverse)--  target
+
+Each client address that sends to the listen port gets its own upstream socket, connected to the target
+(like a NAT), so the target's replies go back to the client they answer, from the listen port. Each
+direction has its own `Impairment` and its own random stream (seeded from ``seed`` and the direction),
+so a run is reproducible for the same arrival order.
+
+Per datagram, in order: partition (all dropped while a window is open) -> loss -> corruption (flip
+``corrupt_bits`` random bits) -> duplication (one extra copy) -> for each copy a delay drawn uniformly
+in [delay - jitter, delay + jitter] (clipped at 0), plus ``reorder_delay_s`` with probability
+``reorder`` (later datagrams overtake it). Note that jitter alone also reorders, as with Linux netem.
+
+Loopback only by default: the listen and target addresses must be loopback (127.0.0.0/8, IPv4) unless
+``allow_remote=True`` (``--allow-remote``).
+
+Use (the CLI is ``offboard netem``; see offboard/commands/netem.py)::
+
+    proxy = UdpProxy(("127.0.0.1", 14541), ("127.0.0.1", 14540),
+                     forward=Impairment(loss=0.1, delay_s=0.02, jitter_s=0.01),
+                     reverse=Impairment(loss=0.1, delay_s=0.02, jitter_s=0.01), seed=1)
+    await proxy.run(duration_s=60)          # or: await proxy.start(); ...; await proxy.stop()
+    print(proxy.report())
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import dataclasses
+import ipaddress
+import math
+import random
+import socket
+from dataclasses import dataclass, field
+from typing import Iterable
+
+from offboard.errors import ConfigError
+
+DIRECTIONS = ("forward", "reverse")
+
+
+@dataclass(frozen=True)
+class Impairment:
+    """What happens to the datagrams of one direction. Probabilities in [0, 1], times in seconds."""
+
+    loss: float = 0.0  # probability that a datagram is dropped
+    delay_s: float = 0.0  # mean added one-way delay
+    jitter_s: float = 0.0  # the delay is uniform in [delay_s - jitter_s, delay_s + jitter_s], >= 0
+    duplicate: float = 0.0  # probability that a datagram is sent twice (each copy delayed on its own)
+    reorder: float = 0.0  # probability that a datagram is held back by reorder_delay_s more
+    reorder_delay_s: float = 0.02
+    corrupt: float = 0.0  # probability that corrupt_bits random bits of a datagram are flipped
+    corrupt_bits: int = 1
+    partitions: tuple[tuple[float, float], ...] = ()  # (start_s, end_s) from proxy start: drop all
+    partition_every_s: float | None = None  # repeat the partition windows with this period
+
+    def __post_init__(self) -> None:
+        for name in ("loss", "duplicate", "reorder", "corrupt"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise ConfigError(f"{name}: {v!r} must be a probability in [0, 1] (e.g. 0.1 or 10%)")
+        for name in ("delay_s", "jitter_s", "reorder_delay_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0.0 <= v <= 3600.0):
+                raise ConfigError(f"{name}: {v!r} must be a time in seconds in [0, 3600] (e.g. 0.02 or 20ms)")
+        if not (isinstance(self.corrupt_bits, int) and 1 <= self.corrupt_bits <= 64):
+            raise ConfigError(f"corrupt_bits: {self.corrupt_bits!r} must be an integer in 1..64")
+        windows = tuple((float(a), float(b)) for a, b in self.partitions)
+        for a, b in windows:
+            if not (math.isfinite(a) and math.isfinite(b) and 0.0 <= a < b):
+                raise ConfigError(f"partition: ({a}, {b}) must satisfy 0 <= start < end (seconds from start)")
+        object.__setattr__(self, "partitions", windows)
+        if self.partition_every_s is not None:
+            p = self.partition_every_s
+            if not (isinstance(p, (int, float)) and math.isfinite(p) and p > 0):
+                raise ConfigError("partition_every_s: must be a positive period in seconds")
+            if not windows:
+                raise ConfigError("partition_every_s: give the window(s) to repeat with --partition START:LENGTH")
+            if max(b for _, b in windows) > p:
+                raise ConfigError("partition_every_s: the partition windows must end within one period")
+
+    @property
+    def is_clean(self) -> bool:
+        return self == Impairment()
+
+    def in_partition(self, t_s: float) -> bool:
+        """True when time t_s (seconds since the proxy started) falls in a partition window."""
+        if self.partition_every_s:
+            t_s = math.fmod(t_s, self.partition_every_s)
+        return any(a <= t_s < b for a, b in self.partitions)
+
+    def describe(self) -> str:
+        parts = []
+        if self.loss:
+            parts.append(f"loss {self.loss:.3g}")
+        if self.delay_s or self.jitter_s:
+            parts.append(f"delay {self.delay_s * 1e3:.4g}±{self.jitter_s * 1e3:.4g} ms")
+        if self.duplicate:
+            parts.append(f"duplicate {self.duplicate:.3g}")
+        if self.reorder:
+            parts.append(f"reorder {self.reorder:.3g} (+{self.reorder_delay_s * 1e3:.4g} ms)")
+        if self.corrupt:
+            parts.append(f"corrupt {self.corrupt:.3g} ({self.corrupt_bits} bit)")
+        if self.partitions:
+            w = ", ".join(f"{a:g}-{b:g} s" for a, b in self.partitions)
+            parts.append(f"partition {w}" + (f" every {self.partition_every_s:g} s" if self.partition_every_s else ""))
+        return ", ".join(parts) or "clean"
+
+
+@dataclass
+class Counters:
+    """Per-direction counters. received + duplicated == dropped_* + sent + send_errors + cancelled."""
+
+    received: int = 0
+    sent: int = 0  # datagrams emitted, duplicates included
+    dropped_loss: int = 0
+    dropped_partition: int = 0
+    dropped_overflow: int = 0  # too many datagrams in flight (max_in_flight)
+    duplicated: int = 0
+    reordered: int = 0
+    corrupted: int = 0
+    send_errors: int = 0
+    cancelled: int = 0  # still delayed when the proxy stopped
+    bytes_received: int = 0
+    bytes_sent: int = 0
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def resolve_ipv4(host: str, port: int, what: str) -> tuple[str, int]:
+    """(ip, port) for an IPv4 host name or address; ConfigError when it does not resolve."""
+    if not (isinstance(port, int) and 0 <= port <= 65535):
+        raise ConfigError(f"{what}: port {port!r} must be in 0..65535")
+    try:
+        infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise ConfigError(f"{what}: cannot resolve {host!r} ({exc}); give an IPv4 address like 127.0.0.1") from None
+    return infos[0][4][0], port
+
+
+def parse_hostport(text: str, what: str) -> tuple[str, int]:
+    """'HOST:PORT' -> (host, port); ConfigError when malformed."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ConfigError(f"{what}: {text!r} must be HOST:PORT, e.g. 127.0.0.1:14540")
+    return host, int(port)
+
+
+class _Session:
+    """One client: its address, its upstream socket (connected to the target) and a small backlog."""
+
+    def __init__(self, client: tuple[str, int]):
+        self.client = client
+        self.transport: asyncio.DatagramTransport | None = None
+        self.backlog: list[bytes] = []
+        self.closed = False
+
+
+class _ListenProtocol(asyncio.DatagramProtocol):
+    def __init__(self, proxy: "UdpProxy"):
+        self.proxy = proxy
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.proxy._from_client(data, addr[:2])
+
+    def error_received(self, exc: Exception) -> None:  # ICMP errors from a client: ignore
+        pass
+
+
+class _UpstreamProtocol(asyncio.DatagramProtocol):
+    def __init__(self, proxy: "UdpProxy", session: _Session):
+        self.proxy, self.session = proxy, session
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.proxy._from_target(data, self.session)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable: target not up yet
+        pass
+
+
+def _tune(sock: socket.socket) -> None:
+    for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, 1 << 20)
+        except OSError:
+            pass
+
+
+class UdpProxy:
+    """UdpProxy(listen, target, *, forward=Impairment(), reverse=Impairment(), seed=0,
+    allow_remote=False, max_clients=16, max_in_flight=100_000)
+
+    listen, target: (host, port); listen port 0 picks a free one (see `listen_address` after `start`).
+    forward: client -> target impairment; reverse: target -> client (replies).
+    """
+
+    def __init__(self, listen: tuple[str, int], target: tuple[str, int], *,
+                 forward: Impairment | None = None, reverse: Impairment | None = None, seed: int = 0,
+                 allow_remote: bool = False, max_clients: int = 16, max_in_flight: int = 100_000) -> None:
+        self.listen = resolve_ipv4(listen[0], int(listen[1]), "--listen")
+        self.target = resolve_ipv4(target[0], int(target[1]), "--target")
+        if self.target[1] == 0:
+            raise ConfigError("--target: port 0 is not a destination; give the port the target listens on")
+        if not allow_remote:
+            for what, (ip, _) in (("--listen", self.listen), ("--target", self.target)):
+                if not ipaddress.ip_address(ip).is_loopback:
+                    raise ConfigError(f"{what}: {ip} is not a loopback address; netem works on 127.0.0.0/8 "
+                                      "only, unless you pass --allow-remote (allow_remote=True)")
+        if max_clients < 1 or max_in_flight < 1:
+            raise ConfigError("max_clients/max_in_flight: must be at least 1")
+        self.impairments = {"forward": forward or Impairment(), "reverse": reverse or Impairment()}
+        self.seed = int(seed)
+        self.allow_remote = allow_remote
+        self.max_clients = max_clients
+        self.max_in_flight = max_in_flight
+        self.counters = {d: Counters() for d in DIRECTIONS}
+        self._rng = {d: random.Random(f"tubeflight-netem:{self.seed}:{d}") for d in DIRECTIONS}
+        self._sessions: collections.OrderedDict[tuple[str, int], _Session] = collections.OrderedDict()
+        self._pending: dict[asyncio.TimerHandle, str] = {}
+        self._listen_transport: asyncio.DatagramTransport | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._started_at: float | None = None
+        self._stopped: asyncio.Event | None = None
+        self._tasks: set[asyncio.Task] = set()
+
+    # ---- lifecycle
+    async def start(self) -> None:
+        if self._listen_transport is not None:
+            return
+        self._loop = asyncio.get_running_loop()
+        self._stopped = asyncio.Event()
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind(self.listen)
+        except OSError as exc:
+            sock.close()
+            raise ConfigError(f"--listen: cannot bind {self.listen[0]}:{self.listen[1]} ({exc.strerror}); "
+                              "pick a free port") from None
+        _tune(sock)
+        sock.setblocking(False)
+        self._listen_transport, _ = await self._loop.create_datagram_endpoint(
+            lambda: _ListenProtocol(self), sock=sock)
+        self._started_at = self._loop.time()
+
+    @property
+    def listen_address(self) -> tuple[str, int]:
+        """The bound (host, port) of the listen socket (after `start`)."""
+        if self._listen_transport is None:
+            return self.listen
+        return self._listen_transport.get_extra_info("sockname")[:2]
+
+    @property
+    def started_at(self) -> float | None:
+        """The event loop time (loop.time()) at which the partition clock started."""
+        return self._started_at
+
+    def elapsed_s(self) -> float:
+        return 0.0 if self._started_at is None else self._loop.time() - self._started_at
+
+    async def stop(self) -> None:
+        """Close the sockets; datagrams still delayed are dropped (counted as cancelled)."""
+        if self._listen_transport is None:
+            return
+        for handle, direction in list(self._pending.items()):
+            handle.cancel()
+            self.counters[direction].cancelled += 1
+        self._pending.clear()
+        for task in list(self._tasks):
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        for s in self._sessions.values():
+            s.closed = True
+            if s.transport is not None:
+                s.transport.close()
+        self._sessions.clear()
+        self._listen_transport.close()
+        self._listen_transport = None
+        self._stopped.set()
+        await asyncio.sleep(0)  # let the transports finish closing
+
+    def request_stop(self) -> None:
+        """Make `run` return soon (for signal handlers)."""
+        if self._stopped is not None:
+            self._stopped.set()
+
+    async def run(self, duration_s: float | None = None) -> None:
+        """Start, forward until duration_s passes (None: until `request_stop` or cancel), then stop."""
+        await self.start()
+        try:
+            if duration_s is None:
+                await self._stopped.wait()
+            else:
+                try:
+                    await asyncio.wait_for(self._stopped.wait(), duration_s)
+                except (TimeoutError, asyncio.TimeoutError):
+                    pass
+        finally:
+            await self.stop()
+
+    async def __aenter__(self) -> "UdpProxy":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.stop()
+
+    # ---- the data path
+    def _from_client(self, data: bytes, client: tuple[str, int]) -> None:
+        session = self._sessions.get(client)
+        if session is None:
+            session = self._open_session(client)
+        else:
+            self._sessions.move_to_end(client)
+        self._impair("forward", data, lambda d, s=session: self._send_upstream(s, d))
+
+    def _from_target(self, data: bytes, session: _Session) -> None:
+        if session.closed or self._listen_transport is None:
+            return
+        self._impair("reverse", data, lambda d, c=session.client: self._send_to_client(c, d))
+
+    def _open_session(self, client: tuple[str, int]) -> _Session:
+        while len(self._sessions) >= self.max_clients:  # evict the least recently heard client
+            _, old = self._sessions.popitem(last=False)
+            old.closed = True
+            if old.transport is not None:
+                old.transport.close()
+        session = _Session(client)
+        self._sessions[client] = session
+        task = self._loop.create_task(self._connect_upstream(session))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return session
+
+    async def _connect_upstream(self, session: _Session) -> None:
+        local = "127.0.0.1" if ipaddress.ip_address(self.target[0]).is_loopback else "0.0.0.0"
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind((local, 0))
+            _tune(sock)
+            sock.connect(self.target)
+            sock.setblocking(False)
+            transport, _ = await self._loop.create_datagram_endpoint(
+                lambda: _UpstreamProtocol(self, session), sock=sock)
+        except OSError:
+            sock.close()
+            self.counters["forward"].send_errors += len(session.backlog)
+            session.backlog.clear()
+            session.closed = True
+            self._sessions.pop(session.client, None)
+            return
+        if session.closed:
+            transport.close()
+            return
+        session.transport = transport
+        backlog, session.backlog = session.backlog, []
+        for d in backlog:
+            self._emit_upstream(session, d)
+
+    def _send_upstream(self, session: _Session, data: bytes) -> None:
+        if session.closed:
+            self.counters["forward"].send_errors += 1
+        elif session.transport is None:
+            if len(session.backlog) < 1024:
+                session.backlog.append(data)
+            else:
+                self.counters["forward"].dropped_overflow += 1
+        else:
+            self._emit_upstream(session, data)
+
+    def _emit_upstream(self, session: _Session, data: bytes) -> None:
+        c = self.counters["forward"]
+        try:
+            session.transport.sendto(data)
+        except OSError:
+            c.send_errors += 1
+            return
+        c.sent += 1
+        c.bytes_sent += len(data)
+
+    def _send_to_client(self, client: tuple[str, int], data: bytes) -> None:
+        c = self.counters["reverse"]
+        if self._listen_transport is None:
+            c.send_errors += 1
+            return
+        try:
+            self._listen_transport.sendto(data, client)
+        except OSError:
+            c.send_errors += 1
+            return
+        c.sent += 1
+        c.bytes_sent += len(data)
+
+    def _impair(self, direction: str, data: bytes, send) -> None:
+        imp, rng, c = self.impairments[direction], self._rng[direction], self.counters[direction]
+        c.received += 1
+        c.bytes_received += len(data)
+        if imp.partitions and imp.in_partition(self.elapsed_s()):
+            c.dropped_partition += 1
+            return
+        if imp.loss and rng.random() < imp.loss:
+            c.dropped_loss += 1
+            return
+        if imp.corrupt and data and rng.random() < imp.corrupt:
+            buf = bytearray(data)
+            nbits = len(buf) * 8
+            for bit in rng.sample(range(nbits), min(imp.corrupt_bits, nbits)):
+                buf[bit >> 3] ^= 1 << (bit & 7)
+            data = bytes(buf)
+            c.corrupted += 1
+        copies = 1
+        if imp.duplicate and rng.random() < imp.duplicate:
+            copies = 2
+            c.duplicated += 1
+        for _ in range(copies):
+            delay = imp.delay_s
+            if imp.jitter_s:
+                delay += rng.uniform(-imp.jitter_s, imp.jitter_s)
+            if imp.reorder and rng.random() < imp.reorder:
+                delay += imp.reorder_delay_s
+                c.reordered += 1
+            delay = max(0.0, delay)
+            if delay <= 0.0:
+                send(data)
+            elif len(self._pending) >= self.max_in_flight:
+                c.dropped_overflow += 1
+            else:
+                self._schedule(delay, direction, send, data)
+
+    def _schedule(self, delay: float, direction: str, send, data: bytes) -> None:
+        box: list[asyncio.TimerHandle] = []
+
+        def fire() -> None:
+            self._pending.pop(box[0], None)
+            send(data)
+        box.append(self._loop.call_later(delay, fire))
+        self._pending[box[0]] = direction
+
+    # ---- reporting
+    def report(self) -> str:
+        """Counters of both directions, one line each."""
+        lines = []
+        for d in DIRECTIONS:
+            c = self.counters[d]
+            src, dst = ("client", f"{self.target[0]}:{self.target[1]}") if d == "forward" else \
+                (f"{self.target[0]}:{self.target[1]}", "client")
+            lines.append(
+                f"netem {d:7s} {src} -> {dst} [{self.impairments[d].describe()}]: received {c.received}, "
+                f"sent {c.sent}, lost {c.dropped_loss}, partitioned {c.dropped_partition}, "
+                f"duplicated {c.duplicated}, reordered {c.reordered}, corrupted {c.corrupted}, "
+                f"overflow {c.dropped_overflow}, send errors {c.send_errors}, cancelled {c.cancelled}")
+        return "\n".join(lines)
+
+
+def partitions_from(specs: Iterable[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
+    """[(start_s, length_s), ...] -> ((start_s, end_s), ...)."""
+    return tuple((float(a), float(a) + float(n)) for a, n in specs)
