@@ -160,6 +160,7 @@ class Agent:
     def __init__(self, link: Link, design, config: AgentConfig | None = None, steplog=None):
         self.link = link
         self.design = design
+        self.design0 = design  # the design for the first reference (set by preflight_check)
         self.cfg = config or AgentConfig()
         self.steplog = steplog
         sc = design.scenario
@@ -201,20 +202,26 @@ class Agent:
 
     # ------------------------------------------------------------------ checks
     def preflight_check(self) -> None:
-        """Refuse (FlightRefused) before anything is armed when the flight cannot start safely."""
+        """Refuse (FlightRefused) before anything is armed when the flight cannot start safely: every
+        reference admissible (inside X shrunk by the tube), x0 inside X_N for the first reference."""
         d = self.design
         for r in self.references:
-            if hasattr(d, "check_reference"):
-                try:
-                    d.check_reference(r)
-                except ValueError as exc:
-                    raise FlightRefused(f"reference {tuple(r)} refused: {exc}") from None
-        x0_rel = paper_state_relative(self.x0, self.references[0])
-        if not d.contains_initial_state(x0_rel):
+            try:
+                d.check_reference(r)
+            except ValueError as exc:
+                raise FlightRefused(str(exc)) from None
+        r0 = self.references[0]
+        if not np.allclose(r0, getattr(d, "reference", r0)) and hasattr(d, "with_reference"):
+            self.design0 = d.with_reference(r0)
+        else:
+            self.design0 = d
+        x0_rel = paper_state_relative(self.x0, r0)
+        if not self.design0.contains_initial_state(x0_rel):
             raise FlightRefused(
-                f"x0 = {tuple(round(float(v), 3) for v in self.x0)} (paper axes, relative to the reference "
-                f"{tuple(float(v) for v in self.references[0])}) is outside X_N, the set the tube MPC can start "
-                "from: refusing before arming; choose an x0 inside X_N (see `offboard design`)")
+                f"x0 = {tuple(round(float(v), 3) for v in self.x0)} (paper axes; relative to the reference "
+                f"{tuple(float(v) for v in r0)}: {tuple(round(float(v), 3) for v in x0_rel)}) is outside X_N, "
+                "the set the tube MPC can start from: refusing before arming; choose an x0 inside X_N "
+                "(see `offboard design`)")
 
     # ------------------------------------------------------------------ events
     def _event(self, text: str) -> None:
@@ -368,7 +375,7 @@ class Agent:
                 np.linalg.norm(st.vel) > self.cfg.transit_tol_mps:
             return False
         x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), self.references[0])
-        if not self.design.contains_initial_state(x_rel):
+        if not self.design0.contains_initial_state(x_rel):
             return False
         self._start_tube(x_rel, tb)
         return True
@@ -377,14 +384,12 @@ class Agent:
         from offboard import ModifiedTubeMPC, TubeMPC
 
         if self.cfg.controller == "modified":
-            return ModifiedTubeMPC(self.design)
-        return TubeMPC(self.design, x_rel)
+            return ModifiedTubeMPC(self.design0)
+        return TubeMPC(self.design0, x_rel)
 
     def _start_tube(self, x_rel, tb: int) -> None:
         self.ctrl = self._make_controller(x_rel)
         self._ref_index = 0
-        if hasattr(self.ctrl, "set_reference"):
-            self.ctrl.set_reference(self.references[0])
         self.phase = "tube"
         self.report.tube_start_ms = tb
         self._tube_wall0 = time.monotonic()
@@ -396,8 +401,10 @@ class Agent:
             if self._ref_index + 1 < len(self.references):
                 self._ref_index += 1
                 r = self.references[self._ref_index]
-                if hasattr(self.ctrl, "set_reference"):
-                    self.ctrl.set_reference(r)
+                t_ref = time.perf_counter()
+                self.ctrl.set_reference(r)  # rebuilds the QPs for the shifted constraints
+                self.report.counters["set_reference_ms_max"] = max(
+                    self.report.counters.get("set_reference_ms_max", 0.0), (time.perf_counter() - t_ref) * 1e3)
                 self._ref_end_ms += self._hold_ms
                 self._event(f"reference {self._ref_index + 1}/{len(self.references)}: {tuple(r)}")
             else:

@@ -17,36 +17,33 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 
 def tube_extent(design) -> np.ndarray | None:
-    """Per-state half-widths of Z (support of Z along +e_i and -e_i), shape (2, 6) [upper, lower], or None."""
-    Z = getattr(design, "Z", None)
-    if Z is None:
+    """Extent of Z on each state (support along +e_i, and minus the support along -e_i), shape (2, 6)
+    [upper, lower], from design.axes (per-axis 2-D Z or the coupled 6-D Z); None when unavailable."""
+    axes = getattr(design, "axes", None)
+    if not axes:
         return None
+    ext = np.zeros((2, 6))
     try:
-        if getattr(Z, "dim", None) == 6:
-            E = np.eye(6)
-            return np.vstack([Z.support(E), -Z.support(-E)])
-        if isinstance(Z, (list, tuple)) and len(Z) == 3:  # per axis (p, v) 2-D sets
-            up, lo = [], []
-            for Zi in Z:
-                E = np.eye(2)
-                up += list(Zi.support(E))
-                lo += list(-Zi.support(-E))
-            return np.vstack([up, lo])
+        for a in axes:
+            idx = list(a.state_index)
+            E = np.eye(len(idx))
+            ext[0, idx] = a.Z_support(E)
+            ext[1, idx] = -a.Z_support(-E)
     except Exception:
         return None
-    return None
+    return ext
 
 
 def _z_projection(design, dims=(2, 3)):
-    """Vertices of Z projected on two state dimensions (for the phase plot), or None."""
-    Z = getattr(design, "Z", None)
-    try:
-        if getattr(Z, "dim", None) == 6:
-            return Z.project(list(dims)).vertices
-        if isinstance(Z, (list, tuple)) and len(Z) == 3 and dims[0] // 2 == dims[1] // 2:
-            return Z[dims[0] // 2].vertices
-    except Exception:
-        return None
+    """Vertices of Z projected on the state dimensions ``dims`` (for the phase plot), or None."""
+    for a in getattr(design, "axes", None) or []:
+        idx = list(a.state_index)
+        if all(d in idx for d in dims):
+            try:
+                Z = a.Z if len(idx) == 2 else a.Z.project([idx.index(d) for d in dims])
+                return np.asarray(Z.vertices)
+            except Exception:
+                return None
     return None
 
 
