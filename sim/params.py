@@ -43,8 +43,10 @@ class VehicleParams:
                 raise ValueError(f"{name} must be a positive finite number (got {value!r}); fix the parameter file")
 
         for name in ("mass_kg", "arm_length_m", "thrust_max_n", "moment_ratio_m", "time_constant_up_s",
-                     "time_constant_down_s", "max_angular_accel_radps2", "step_s", "gravity_mps2"):
+                     "time_constant_down_s", "max_angular_accel_radps2", "step_s"):
             positive(name, getattr(self, name))
+        if not (math.isfinite(self.gravity_mps2) and self.gravity_mps2 >= 0.0):
+            raise ValueError(f"gravity_mps2 must be >= 0 (got {self.gravity_mps2!r})")
         for name in ("inertia_kgm2", "k_R_per_s2", "k_omega_per_s"):
             values = getattr(self, name)
             if len(values) != 3:

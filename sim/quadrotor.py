@@ -39,13 +39,15 @@ class Quadrotor:
 
     params: None (x500), a bundled vehicle name ('x500', 'crazyflie'), a .toml path, or VehicleParams.
     disturbances: None or DisturbanceConfig (NED). seed: the random disturbance sequence.
-    ground_z_ned: ground plane (NED z, m); None = no ground. hover=True starts armed and in flight with
+    ground_z_ned: ground plane (NED z, m); None = no ground. velocity_ned, angular_velocity_body: initial
+    rates (ignored when starting on the ground). hover=True starts armed and in flight with
     the rotors at hover thrust. physics_step_s overrides the parameter file's step (<= 2 ms).
     """
 
     def __init__(self, position_ned=(0.0, 0.0, 0.0), yaw: float = 0.0, seed: int = 0,
                  ground_z_ned: float | None = 0.0, params: VehicleParams | str | None = None,
                  disturbances: DisturbanceConfig | None = None, *, velocity_ned=(0.0, 0.0, 0.0),
+                 angular_velocity_body=(0.0, 0.0, 0.0),
                  hover: bool = False, physics_step_s: float | None = None):
         p = self.params = load_params(params)
         d = self.disturbances = disturbances if disturbances is not None else DisturbanceConfig()
@@ -56,6 +58,7 @@ class Quadrotor:
             raise ValueError(f"physics_step_s must be in (0, 0.002] s (got {self._h})")
         pos = _vec3(position_ned, "position_ned")
         vel = _vec3(velocity_ned, "velocity_ned")
+        omega = _vec3(angular_velocity_body, "angular_velocity_body")
         if not math.isfinite(yaw):
             raise ValueError("yaw must be finite (rad)")
         self.ground_z_ned = math.inf if ground_z_ned is None else float(ground_z_ned)
@@ -92,6 +95,7 @@ class Quadrotor:
         x = np.zeros(K.N_STATE)
         x[K.S_POS:K.S_POS + 3] = pos
         x[K.S_VEL:K.S_VEL + 3] = vel
+        x[K.S_OMEGA:K.S_OMEGA + 3] = omega
         c, s = math.cos(yaw), math.sin(yaw)
         x[K.S_R:K.S_R + 9] = (c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
         x[K.S_ACC + 2] = 0.0
@@ -110,6 +114,7 @@ class Quadrotor:
         if x[K.S_LANDED]:
             x[K.S_POS + 2] = min(pos[2], self.ground_z_ned)
             x[K.S_VEL:K.S_VEL + 3] = 0.0
+            x[K.S_OMEGA:K.S_OMEGA + 3] = 0.0
 
     # --- stepping ---------------------------------------------------------------------------------
     def step(self, dt: float, accel_sp_ned, yaw_sp: float = 0.0) -> None:
