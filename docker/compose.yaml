@@ -1,0 +1,53 @@
+# mosquitto + the simulator + the agent, together:
+#   docker compose -f docker/compose.yaml up --build
+#   mosquitto_sub -h 127.0.0.1 -t 'tubeflight/#' -v        # telemetry, status, events, acks
+#   mosquitto_pub -h 127.0.0.1 -t tubeflight/uav1/cmd/hold -m '{"id": "h1"}'
+#
+# The agent shares the simulator's network namespace (network_mode "service:sim"), so the two meet on
+# 127.0.0.1 exactly as on a developer machine: the sim sends MAVLink to 127.0.0.1:14540 (its default)
+# and the agent listens there (udpin:0.0.0.0:14540). Both reach the broker by its service name.
+name: tubeflight
+
+x-tubeflight: &tubeflight
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+  image: tubeflight:local
+  init: true            # forwards SIGINT/SIGTERM; both programs exit cleanly on them
+  stop_signal: SIGINT
+
+services:
+  mosquitto:
+    image: eclipse-mosquitto:2
+    ports:
+      - "127.0.0.1:1883:1883"     # dashboards on the host; drop "127.0.0.1:" to expose it on the LAN
+    volumes:
+      - ./mosquitto.conf:/mosquitto/config/mosquitto.conf:ro
+    healthcheck:
+      test: ["CMD", "mosquitto_sub", "-h", "127.0.0.1", "-t", "$$SYS/broker/uptime", "-C", "1", "-W", "3"]
+      interval: 5s
+      timeout: 5s
+      retries: 10
+
+  sim:
+    <<: *tubeflight
+    command: ["python", "-m", "sim", "--autopilot", "px4", "--seed", "1",
+              "--wall-point", "0,-0.8,0", "--wall-normal", "0,1,0", "--wall-accel", "0.25",
+              "--wall-decay", "0.3", "--random-accel", "0.1", "--random-hold", "0.02"]
+
+  agent:
+    <<: *tubeflight
+    network_mode: "service:sim"
+    depends_on:
+      sim:
+        condition: service_started
+      mosquitto:
+        condition: service_healthy
+    command: ["offboard", "fly", "--connect", "udpin:0.0.0.0:14540",
+              "--mqtt", "mqtt://mosquitto:1883", "--mqtt-vehicle", "uav1",
+              "--tlog", "/runs/flight.tlog", "--steps", "/runs/steps.csv", "--quiet"]
+    volumes:
+      - runs:/runs                # the flight's tlog and step CSV: docker compose cp agent:/runs .
+
+volumes:
+  runs:
