@@ -122,7 +122,8 @@ def build_qp(A, B, Q, P, Q_f, X_bar, U_bar, X_f, N, Z=None) -> ParametricQP:
                         modified=Z is not None)
 
 
-SOLVERS = ("proxsuite", "clarabel", "osqp", "highs", "scs", "cvxopt")
+SOLVERS = ("daqp", "proxsuite", "clarabel", "osqp", "highs", "scs", "cvxopt")
+DEFAULT_SOLVER = "daqp"
 
 
 @dataclass
@@ -136,12 +137,15 @@ class Solution:
 class QPSolver:
     """Solves a ParametricQP at a parameter p; warm-started from the previous solution.
 
-    "proxsuite" (default) keeps one proxsuite.proxqp.dense.QP object: per step only g and the upper bounds
-    change (update() + solve(), previous result as the initial guess). Any other name goes through
-    qpsolvers.solve_qp with the previous solution as initvals.
+    "daqp" (default) keeps one daqp.Model workspace (dual active-set; the working set of the previous
+    step is the warm start; per step only f and the upper bounds change). "proxsuite" keeps one
+    proxsuite.proxqp.dense.QP object (update() + solve(), previous result as the initial guess); on these
+    QPs it sometimes needs hundreds of iterations and can report a feasible problem as primal infeasible,
+    hence not the default (see benchmarks/bench_mpc.py). Any other name goes through qpsolvers.solve_problem
+    with the previous solution as initvals.
     """
 
-    def __init__(self, qp: ParametricQP, solver: str = "proxsuite", eps: float = 1e-9, max_iter: int = 2000):
+    def __init__(self, qp: ParametricQP, solver: str = DEFAULT_SOLVER, eps: float = 1e-9, max_iter: int = 2000):
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         self.qp = qp
@@ -150,7 +154,17 @@ class QPSolver:
         self._z = None
         self._feas_tol = 1e-6
         nz, nc = qp.C.shape[1], qp.C.shape[0]
-        if solver == "proxsuite":
+        # arrays handed to the compiled solvers are kept alive here (proxsuite keeps references to some)
+        self._g0 = np.zeros(nz)
+        self._lower = -INF * np.ones(nc)
+        self._u0 = qp.d.copy()
+        if solver == "daqp":
+            import daqp
+
+            self._dq = daqp.Model()
+            self._dq.setup(qp.H, self._g0, qp.C, self._u0, -1e30 * np.ones(nc))
+            self._dq.settings = {"iter_limit": max_iter, "primal_tol": 1e-9}
+        elif solver == "proxsuite":
             import proxsuite
 
             dense = proxsuite.proxqp.dense
@@ -162,9 +176,10 @@ class QPSolver:
             st.max_iter = max_iter
             st.verbose = False
             st.compute_timings = False
+            st.eps_primal_inf = 1e-12  # the default 1e-4 declares feasible tube QPs infeasible
+            st.eps_dual_inf = 1e-12
             st.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            self._lower = -INF * np.ones(nc)
-            self._qp.init(qp.H, np.zeros(nz), None, None, qp.C, self._lower, qp.d.copy())
+            self._qp.init(qp.H, self._g0, None, None, qp.C, self._lower, self._u0)
             self._solved_status = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
             self._infeasible_status = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE
             self._warm = False
@@ -174,10 +189,24 @@ class QPSolver:
         t0 = time.perf_counter()
         g = qp.G @ p
         ub = qp.d + qp.E @ p
+        if self.solver == "daqp":
+            self._ub = ub  # kept alive for the workspace
+            self._g = g
+            if qp.modified:
+                self._dq.update(bupper=ub)
+            else:
+                self._dq.update(f=g, bupper=ub)
+            z, _, flag, info = self._dq.solve()
+            dt = time.perf_counter() - t0
+            iters = int(info["iterations"])
+            if flag in (1, 2) and np.all(np.isfinite(z)):
+                return self._checked(np.array(z, float), ub, iters, dt)
+            return Solution(None, "infeasible" if flag == -1 else "failed", iters, dt)
         if self.solver == "proxsuite":
             q = self._qp
             if not self._warm:
                 q.settings.initial_guess = self._px.proxqp.InitialGuess.NO_INITIAL_GUESS
+            self._ub, self._g = ub, g  # kept alive for the solver
             q.update(g=g, u=ub)
             q.solve()
             res = q.results

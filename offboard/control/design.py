@@ -1,0 +1,407 @@
+"""TubeDesign: everything the two tube MPC controllers need, computed once from a scenario (paper 3 to 6).
+
+Per axis (when X, U and W are boxes, as in the paper) or for the coupled 6-D model (general half-spaces):
+K (pole placement or LQR), W, Z (rpi_sequence Z_i or mrpi_outer), X̄ = X ⊖ Z (10), Ū = U ⊖ KZ (11), K_f,
+Q_f (condition 14), X̄_f = max positively invariant subset of {x̄ ∈ X̄ : K_f x̄ ∈ Ū} under A + BK_f (6.2),
+X̄_N (5.2) and X_N = X̄_N ⊕ Z (4.2). All sets are in paper axes RELATIVE TO THE REFERENCE (x - r).
+
+Coupled 6-D model: K = diag(K_x, K_y, K_z) (the same poles on each axis, or a 6-D LQR gain), and
+Z = Z_x × Z_y × Z_z with Z_i the per-axis set of the per-axis disturbance box of W: A_K is block diagonal, so
+the product is RPI for the product W, which contains the coupled W (conservative when W is truly
+coupled, exact for a box scenario). X̄, X̄_f and the QP are genuinely 6-D; X̄_N is not computed in 6-D
+(contains_initial_state solves the feasibility LP instead).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+from scipy.optimize import linprog
+
+from offboard.control import model
+from offboard.control.disturbance import accel_bounds, zoh_disturbance_hrep
+from offboard.control.model import AXES, AXIS_STATES
+from offboard.control.scenario import Scenario, load_scenario
+from offboard.errors import ConfigError
+from sets import Polytope, feasible_set, max_positive_invariant, mrpi_outer, rpi_sequence
+
+
+@dataclass
+class AxisDesign:
+    """The design of one block: an axis "x" | "y" | "z" (2-D) or "coupled" (6-D)."""
+
+    name: str
+    state_index: tuple  # indices of this block's states in the 6-vector (p_x, v_x, p_y, v_y, p_z, v_z)
+    input_index: tuple  # indices of its inputs in (u_x, u_y, u_z)
+    A: np.ndarray
+    B: np.ndarray
+    K: np.ndarray
+    K_f: np.ndarray
+    Q: np.ndarray
+    P: np.ndarray
+    Q_f: np.ndarray
+    W: Polytope
+    X: Polytope
+    U: Polytope
+    Z: Polytope
+    X_bar: Polytope
+    U_bar: Polytope
+    X_f: Polytope
+    X_N: Polytope | None  # X̄_N (None for the coupled model)
+    X_N_full: Polytope | None  # X_N = X̄_N ⊕ Z
+    kz_lower: np.ndarray  # KZ lies in the box [kz_lower, kz_upper] (per input)
+    kz_upper: np.ndarray
+    u_bar_lower: np.ndarray  # Ū box
+    u_bar_upper: np.ndarray
+    Z_support: object  # callable: directions (k, n) -> support of Z (cheap, also for the 6-D product)
+    mpi_iterations: int = 0
+    mpi_stopped_by: str = ""
+    timings: dict = field(default_factory=dict)
+    Z_parts: list = field(default_factory=list)  # per-axis Z of the coupled model's product
+
+    @property
+    def u_bar_bound(self) -> np.ndarray:
+        """The symmetric bound |ū| <= b of the paper (6.1): min(-Ū lower, Ū upper) per input."""
+        return np.minimum(-self.u_bar_lower, self.u_bar_upper)
+
+    def tube_margin(self, z: np.ndarray) -> float:
+        """max_i (a_i.z - b_i) over Z's unit-normal facets: <= 0 iff z in Z (a distance for one facet)."""
+        return float(np.max(self._ZA @ z - self._Zb))
+
+    def __post_init__(self):
+        A, b = _hrep(self.Z)
+        self._ZA, self._Zb = A, b
+
+
+def _hrep(P: Polytope) -> tuple[np.ndarray, np.ndarray]:
+    """(A, b) with unit-norm rows (minimal when sets can afford it)."""
+    A, b = P.A, P.b
+    nrm = np.linalg.norm(A, axis=1)
+    return A / nrm[:, None], b / nrm
+
+
+def _product(parts: list[Polytope]) -> Polytope:
+    """Cartesian product of polytopes from their H-representations (no vertex enumeration)."""
+    A = scipy.linalg.block_diag(*[p.A for p in parts])
+    b = np.concatenate([p.b for p in parts])
+    return Polytope(A, b)
+
+
+def _lp_redundant(A: np.ndarray, b: np.ndarray, j: int, keep: list[int]) -> bool:
+    others = [k for k in keep if k != j]
+    r = linprog(-A[j], A_ub=A[others], b_ub=b[others], bounds=[(None, None)] * A.shape[1], method="highs")
+    return r.status == 0 and -r.fun <= b[j] + 1e-9
+
+
+def _mpi_lp(A_cl: np.ndarray, F: np.ndarray, g: np.ndarray, max_iter: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Maximal positively invariant set in n-D by LPs only (section 6.2, exact stopping rule).
+
+    Used for the coupled 6-D model, where vertex enumeration of the product sets is too costly.
+    Ω_{i+1} = Ω_i ∩ {x : F_0 A_cl^(i+1) x <= g_0}; stops when every new row is redundant.
+    """
+    keep_A, keep_b = F.copy(), g.copy()
+    M = np.eye(A_cl.shape[0])
+    for it in range(1, max_iter + 1):
+        M = A_cl @ M
+        newA = F @ M
+        added = False
+        for j in range(len(g)):
+            A_all = np.vstack([keep_A, newA[j:j + 1]])
+            b_all = np.concatenate([keep_b, g[j:j + 1]])
+            if not _lp_redundant(A_all, b_all, len(b_all) - 1, list(range(len(b_all)))):
+                keep_A, keep_b = A_all, b_all
+                added = True
+        if not added:
+            return keep_A, keep_b, it
+    return keep_A, keep_b, max_iter
+
+
+def _timed(timings: dict, key: str, fn):
+    t0 = time.perf_counter()
+    out = fn()
+    timings[key] = time.perf_counter() - t0
+    return out
+
+
+@dataclass
+class _Static:
+    """Reference-independent part of a block: model, gains, W, Z, KZ, Ū."""
+
+    name: str
+    sx: tuple
+    su: tuple
+    A: np.ndarray
+    B: np.ndarray
+    K: np.ndarray
+    K_f: np.ndarray
+    Q: np.ndarray
+    P: np.ndarray
+    Q_f: np.ndarray
+    W: Polytope
+    Z: Polytope
+    Z_support: object
+    kz_lo: np.ndarray
+    kz_hi: np.ndarray
+    U: Polytope
+    ul: np.ndarray
+    uu: np.ndarray
+    timings: dict
+    Z_parts: list
+
+
+class TubeDesign:
+    """K, Z, X̄, Ū, K_f, Q_f, X̄_f, X̄_N for a scenario; see the module docstring.
+
+    design.axes: list of AxisDesign ("x", "y", "z"), or one "coupled" AxisDesign for the 6-D model.
+    """
+
+    def __init__(self, scenario: Scenario, reference=None, _static=None):
+        self.scenario = scenario
+        self.dt = scenario.dt
+        self.N = scenario.N
+        self.coupled = scenario.coupled
+        self.reference = np.array(scenario.reference if reference is None else reference, float).reshape(3)
+        self._static = _static if _static is not None else self._build_static()
+        self.check_reference(self.reference)
+        self.axes = [self._build_block(s) for s in self._static]
+
+    # ----------------------------------------------------------------------------------- construction
+    @classmethod
+    def from_scenario(cls, path: str | Path | None = None, *, k_poles=None, kf_poles=None) -> "TubeDesign":
+        """Design from a scenario file (None: the paper's scenario), optionally with other pole sets."""
+        sc = load_scenario(path).with_poles(k_poles, kf_poles)
+        return cls(sc)
+
+    def with_reference(self, r) -> "TubeDesign":
+        """The same design regulating to another reference r (3,) (paper axes about the reference point):
+        K, W, Z and Ū are kept; X, X̄, X̄_f and X̄_N are shifted and recomputed. Raises ConfigError if
+        the shifted constraints exclude r."""
+        return TubeDesign(self.scenario, reference=r, _static=self._static)
+
+    def _build_static(self) -> list[_Static]:
+        sc = self.scenario
+        lo, hi = accel_bounds(sc)
+        A2, B2 = model.double_integrator(sc.dt)
+        per_axis = []
+        for i, ax in enumerate(AXES):
+            tm = {}
+            sx = AXIS_STATES[ax]
+            Q = sc.Q[np.ix_(sx, sx)]
+            P = sc.P[i:i + 1, i:i + 1]
+            K = _timed(tm, "K", lambda: model.place_poles(A2, B2, sc.k_poles) if sc.k_poles else
+                       model.lqr_gain(A2, B2, Q, P))
+            K_f = model.place_poles(A2, B2, sc.kf_poles) if sc.kf_poles else model.lqr_gain(A2, B2, Q, P)
+            W = Polytope(*zoh_disturbance_hrep(lo[i], hi[i], sc.dt, sc.disturbance.arc_facets))
+            AK = A2 + B2 @ K
+            if sc.tube_method == "rpi_sequence":
+                Z = _timed(tm, "Z", lambda: rpi_sequence(AK, W, sc.tube_iterations)[-1])
+            else:
+                Z = _timed(tm, "Z", lambda: mrpi_outer(AK, W, sc.tube_eps).Z)
+            kz_hi = np.array([Z.support(K[0])])
+            kz_lo = np.array([-Z.support(-K[0])])
+            ul, uu = sc.u_lower[i:i + 1], sc.u_upper[i:i + 1]
+            if not (ul[0] - kz_lo[0] < 0 < uu[0] - kz_hi[0]):
+                raise ConfigError(
+                    f"scenario {sc.source}: KZ ⊄ U on axis {ax}: K(x - x̄) spans [{kz_lo[0]:.3f}, {kz_hi[0]:.3f}] "
+                    f"m/s^2 but U is [{ul[0]}, {uu[0]}]; use slower [feedback] k_poles, a larger U or a smaller "
+                    "[disturbance]")
+            Q_f = model.terminal_cost(A2, B2, K_f, Q, P)
+            per_axis.append(_Static(
+                name=ax, sx=sx, su=(i,), A=A2, B=B2, K=K, K_f=K_f, Q=Q, P=P, Q_f=Q_f, W=W, Z=Z,
+                Z_support=Z.support, kz_lo=kz_lo, kz_hi=kz_hi, U=Polytope.box(ul, uu), ul=ul - kz_lo,
+                uu=uu - kz_hi, timings=tm, Z_parts=[Z]))
+        if not self.coupled:
+            return per_axis
+        # coupled 6-D model
+        A6, B6 = model.coupled_model(sc.dt)
+        tm = {k: sum(s.timings.get(k, 0.0) for s in per_axis) for k in ("K", "Z")}
+        if sc.k_poles:
+            K6 = scipy.linalg.block_diag(*[s.K for s in per_axis])
+        else:
+            raise ConfigError(f"scenario {sc.source}: [feedback] k: \"lqr\" is not supported by the coupled model "
+                              "(its Z is the product of per-axis sets); give k_poles")
+        if sc.kf_poles:
+            Kf6 = scipy.linalg.block_diag(*[s.K_f for s in per_axis])
+        else:
+            Kf6 = model.lqr_gain(A6, B6, sc.Q, sc.P)
+        Z6 = _product([s.Z for s in per_axis])
+        W6 = _product([s.W for s in per_axis])
+        supports = [s.Z_support for s in per_axis]
+
+        def z6_support(D):
+            D = np.atleast_2d(D)
+            return sum(supports[k](D[:, 2 * k:2 * k + 2]) for k in range(3))
+
+        Q_f6 = model.terminal_cost(A6, B6, Kf6, sc.Q, sc.P)
+        kz_lo = np.concatenate([s.kz_lo for s in per_axis])
+        kz_hi = np.concatenate([s.kz_hi for s in per_axis])
+        return [_Static(
+            name="coupled", sx=tuple(range(6)), su=(0, 1, 2), A=A6, B=B6, K=K6, K_f=Kf6, Q=sc.Q, P=sc.P,
+            Q_f=Q_f6, W=W6, Z=Z6, Z_support=z6_support, kz_lo=kz_lo, kz_hi=kz_hi,
+            U=Polytope.box(sc.u_lower, sc.u_upper), ul=sc.u_lower - kz_lo, uu=sc.u_upper - kz_hi, timings=tm,
+            Z_parts=[s.Z for s in per_axis])]
+
+    def _state_constraints(self, st: _Static, reference) -> tuple[np.ndarray, np.ndarray]:
+        """H-rep (A, b) of X for this block, relative to the reference (x - r)."""
+        sc = self.scenario
+        r6 = np.zeros(6)
+        r6[[0, 2, 4]] = reference
+        idx = list(st.sx)
+        n = len(idx)
+        A = np.vstack([np.eye(n), -np.eye(n)])
+        b = np.concatenate([sc.x_upper[idx] - r6[idx], -(sc.x_lower[idx] - r6[idx])])
+        if st.name == "coupled" and len(sc.halfspaces_b):
+            A = np.vstack([A, sc.halfspaces_A])
+            b = np.concatenate([b, sc.halfspaces_b - sc.halfspaces_A @ r6])
+        return A, b
+
+    def _build_block(self, st: _Static) -> AxisDesign:
+        sc = self.scenario
+        tm = dict(st.timings)
+        AXh, bXh = self._state_constraints(st, self.reference)
+        X = Polytope(AXh, bXh)
+        nrm = np.linalg.norm(AXh, axis=1)
+        t0 = time.perf_counter()
+        hz = st.Z_support(AXh)
+        X_bar = Polytope(AXh, bXh - hz)  # X ⊖ Z (10): b_i - h_Z(a_i)
+        tm["X_bar"] = time.perf_counter() - t0
+        U_bar = Polytope.box(st.ul, st.uu)
+        AUb = np.vstack([np.eye(len(st.ul)), -np.eye(len(st.ul))])
+        bUb = np.concatenate([st.uu, -st.ul])
+        F0 = np.vstack([AXh, AUb @ st.K_f])
+        g0 = np.concatenate([bXh - hz, bUb])
+        AKf = st.A + st.B @ st.K_f
+        t0 = time.perf_counter()
+        if st.name == "coupled":
+            FA, Fb, iters = _mpi_lp(AKf, F0 / np.linalg.norm(F0, axis=1)[:, None],
+                                    g0 / np.linalg.norm(F0, axis=1), sc.terminal_max_iter)
+            X_f = Polytope(FA, Fb)
+            stopped = "exact" if iters < sc.terminal_max_iter else "max_iter"
+        else:
+            res = max_positive_invariant(AKf, Polytope(F0, g0), rule=sc.terminal_rule, tol=sc.terminal_tol,
+                                         max_iter=sc.terminal_max_iter)
+            X_f, iters, stopped = res.set, res.iterations, res.stopped_by
+        tm["X_f"] = time.perf_counter() - t0
+        if X_f.is_empty:
+            raise ConfigError(f"scenario {sc.source}: X̄_f is empty on axis {st.name}; use faster [feedback] "
+                              "kf_poles or a smaller [disturbance]")
+        X_N = X_N_full = None
+        if st.name != "coupled":
+            t0 = time.perf_counter()
+            X_N = feasible_set(st.A, st.B, X_bar, U_bar, X_f, sc.N).X_N
+            tm["X_N"] = time.perf_counter() - t0
+            X_N_full = X_N + st.Z
+        del nrm
+        return AxisDesign(
+            name=st.name, state_index=st.sx, input_index=st.su, A=st.A, B=st.B, K=st.K, K_f=st.K_f, Q=st.Q,
+            P=st.P, Q_f=st.Q_f, W=st.W, X=X, U=st.U, Z=st.Z, X_bar=X_bar, U_bar=U_bar, X_f=X_f, X_N=X_N,
+            X_N_full=X_N_full, kz_lower=st.kz_lo, kz_upper=st.kz_hi, u_bar_lower=st.ul, u_bar_upper=st.uu,
+            Z_support=st.Z_support, mpi_iterations=int(iters), mpi_stopped_by=str(stopped), timings=tm,
+            Z_parts=st.Z_parts)
+
+    # ----------------------------------------------------------------------------------- queries
+    @property
+    def K(self) -> np.ndarray:
+        """The 3x6 tube gain K of eq. (8) (block diagonal per axis)."""
+        K = np.zeros((3, 6))
+        for a in self.axes:
+            K[np.ix_(a.input_index, a.state_index)] = a.K
+        return K
+
+    @property
+    def u_lower(self) -> np.ndarray:
+        return self.scenario.u_lower.copy()
+
+    @property
+    def u_upper(self) -> np.ndarray:
+        return self.scenario.u_upper.copy()
+
+    def check_reference(self, r) -> None:
+        """Raise ConfigError unless the state r_s = (r_x, 0, r_y, 0, r_z, 0) lies inside X ⊖ Z (the shifted
+        constraints must contain the reference with the whole tube around it)."""
+        r = np.asarray(r, float).reshape(-1)
+        if r.shape != (3,) or not np.all(np.isfinite(r)):
+            raise ConfigError(f"reference: must be 3 finite numbers (paper axes x, y, z up), got {r.tolist()}")
+        r6 = np.zeros(6)
+        r6[[0, 2, 4]] = r
+        for st in self._static:
+            A, b = self._state_constraints(st, np.zeros(3))
+            margin = b - st.Z_support(A) - A @ r6[list(st.sx)]
+            if np.any(margin <= 1e-9):
+                j = int(np.argmin(margin))
+                if st.name == "coupled" or j >= 2 * len(st.sx):
+                    what = f"violates constraint row {j} of X ⊖ Z by {-margin[j]:.3f}"
+                else:
+                    what = self._axis_range_text(st, A, b)
+                raise ConfigError(f"reference: {tuple(round(float(v), 4) for v in r)} is outside the state "
+                                  f"constraints shrunk by the tube (X ⊖ Z) on {st.name}: {what}; choose a "
+                                  "reference inside")
+
+    def _axis_range_text(self, st: _Static, A, b) -> str:
+        hz = st.Z_support(A)
+        parts = []
+        for k, i in enumerate(st.sx):
+            if i % 2 == 0:
+                lo, hi = -(b[len(st.sx) + k] - hz[len(st.sx) + k]), b[k] - hz[k]
+                parts.append(f"p_{AXES[i // 2]} must be in ({lo:.3f}, {hi:.3f}) m")
+        return ", ".join(parts)
+
+    def contains_initial_state(self, x) -> bool:
+        """x (6,) relative to the reference is in X_N = X̄_N ⊕ Z, the feasible set of P̌_N (4.2)."""
+        x = np.asarray(x, float).reshape(6)
+        if not np.all(np.isfinite(x)):
+            return False
+        for a in self.axes:
+            xa = x[list(a.state_index)]
+            if a.X_N_full is not None:
+                if not a.X_N_full.contains(xa, tol=1e-9):
+                    return False
+            elif not self._feasible_lp(a, xa):
+                return False
+        return True
+
+    def _feasible_lp(self, a: AxisDesign, xa: np.ndarray) -> bool:
+        from offboard.control.qp import build_qp
+
+        qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, _hrep(a.X_bar), _hrep(a.U_bar), _hrep(a.X_f), self.N,
+                      Z=(a._ZA, a._Zb))
+        r = linprog(np.zeros(qp.C.shape[1]), A_ub=qp.C, b_ub=qp.d + qp.E @ xa,
+                    bounds=[(None, None)] * qp.C.shape[1], method="highs")
+        return r.status == 0
+
+    def tube_distance(self, x, x_bar) -> float:
+        """Signed distance-like margin of x - x̄ to Z: max over blocks and facets of a_i.(x - x̄) - b_i (unit
+        normals); <= 0 iff x is in the tube x̄ ⊕ Z."""
+        z = np.asarray(x, float).reshape(6) - np.asarray(x_bar, float).reshape(6)
+        return max(a.tube_margin(z[list(a.state_index)]) for a in self.axes)
+
+    # ----------------------------------------------------------------------------------- export
+    def to_dict(self, vertices: bool = True) -> dict:
+        """The --json object of `offboard design` (sets as {"A", "b", "vertices"}, A x <= b)."""
+
+        def pset(P: Polytope, allow_vertices: bool):
+            A, b = P.A, P.b
+            V = P.vertices.tolist() if (vertices and allow_vertices) else None
+            return {"A": A.tolist(), "b": b.tolist(), "vertices": V}
+
+        axes = {}
+        for a in self.axes:
+            big = a.name == "coupled"
+            axes[a.name] = {
+                "A": a.A.tolist(), "B": a.B.tolist(), "K": a.K.tolist(), "K_f": a.K_f.tolist(),
+                "Q": a.Q.tolist(), "P": a.P.tolist(), "Q_f": a.Q_f.tolist(),
+                "u_bar_bound": a.u_bar_bound.tolist(),
+                "W": pset(a.W, not big), "X": pset(a.X, True), "U": pset(a.U, True), "Z": pset(a.Z, not big),
+                "X_bar": pset(a.X_bar, not big), "U_bar": pset(a.U_bar, True), "X_f": pset(a.X_f, not big),
+                "X_N": pset(a.X_N, True) if a.X_N is not None else None,
+            }
+        out = {"scenario": self.scenario.name, "dt": self.dt, "N": self.N}
+        if self.coupled:
+            out["coupled"] = axes["coupled"]
+        else:
+            out["axes"] = axes
+        return out

@@ -1,0 +1,228 @@
+"""The two tube MPC controllers of the paper: TubeMPC (4.1, controller 1) and ModifiedTubeMPC (4.2, controller 2).
+
+Both take the measured state x (6,) = (p_x, v_x, p_y, v_y, p_z, v_z) in paper axes (z up) RELATIVE TO THE
+CURRENT REFERENCE and return a StepResult with u = ū_0 + K(x - x̄_0) (eq. 8) inside U.
+
+Safe fallback (never NaN, never an exception in the loop): when a block's QP is infeasible or the solver fails,
+the controller uses the SHIFTED PREVIOUS PLAN, the standard recursive-feasibility candidate
+    x̄_0 = x̄_1(prev),  ū = (ū_1(prev), ..., ū_{N-1}(prev), K_f x̄_N(prev)),
+and u = ū_0 + K(x - x̄_0) clipped into U. Without a previous plan the candidate is the origin (x̄ = 0, ū = 0),
+i.e. u = K x clipped into U. A non-finite x gives status "fallback" and u = the candidate's ū_0 (no feedback).
+The result's status says which happened ("optimal" | "infeasible" | "failed" | "fallback").
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from offboard.control.design import AxisDesign, TubeDesign, _hrep
+from offboard.control.qp import DEFAULT_SOLVER, SOLVERS, QPSolver, build_qp
+
+IN_TUBE_TOL = 1e-7  # m (or m/s): tube_distance below this counts as inside x̄ ⊕ Z
+
+
+@dataclass
+class StepResult:
+    """One control step. Arrays are in paper axes relative to the reference."""
+
+    u: np.ndarray  # (3,) command (m/s^2), always finite and inside U
+    u_bar: np.ndarray  # (3,) nominal input ū_0
+    x_bar: np.ndarray  # (6,) nominal state x̄_0 of u = ū_0 + K(x - x̄_0)
+    x_bar_traj: np.ndarray  # (N+1, 6) predicted nominal trajectory x̄_0..x̄_N
+    u_bar_traj: np.ndarray  # (N, 3) nominal input sequence ū_0..ū_{N-1}
+    status: str  # "optimal" | "infeasible" | "failed" | "fallback"
+    solve_time_s: float  # time in the QP solver(s), all axes
+    tube_distance: float  # max facet margin of x - x̄_0 to Z (<= 0 inside the tube x̄_0 ⊕ Z)
+    in_tube: bool
+    iterations: int = 0  # solver iterations, summed over axes
+    saturated: bool = False  # u had to be clipped into U (only possible outside the tube or in fallback)
+    fallback: str = ""  # "" or why the fallback command was used, per block
+
+    @property
+    def u_tube(self) -> np.ndarray:
+        """The tube feedback part K(x - x̄_0) = u - ū_0 (before clipping)."""
+        return self.u - self.u_bar
+
+
+class _Block:
+    """One QP block (an axis, or the coupled 6-D model) with its solver and last plan."""
+
+    def __init__(self, a: AxisDesign, N: int, modified: bool, solver: str, eps: float):
+        self.a = a
+        self.sx = np.array(a.state_index)
+        self.su = np.array(a.input_index)
+        self.n, self.m = a.B.shape
+        self.qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, _hrep(a.X_bar), _hrep(a.U_bar), _hrep(a.X_f), N,
+                           Z=_hrep(a.Z) if modified else None)
+        self.solver = QPSolver(self.qp, solver=solver, eps=eps)
+        self.N = N
+        self.Ak = a.A + a.B @ a.K_f
+        self.ul = a.U.A, a.U.b
+        self.u_lo = -np.asarray([a.U.support(-e) for e in np.eye(self.m)])
+        self.u_hi = np.asarray([a.U.support(e) for e in np.eye(self.m)])
+        self.plan_x = None  # (N+1, n)
+        self.plan_u = None  # (N, m)
+
+    def trajectory(self, xb0: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        xs = np.empty((self.N + 1, self.n))
+        xs[0] = xb0
+        A, B = self.a.A, self.a.B
+        for i in range(self.N):
+            xs[i + 1] = A @ xs[i] + B @ ub[i]
+        return xs
+
+    def candidate(self) -> tuple[np.ndarray, np.ndarray]:
+        """Shifted previous plan (x̄ traj, ū) with K_f appended; the origin when there is none."""
+        if self.plan_x is None:
+            return np.zeros((self.N + 1, self.n)), np.zeros((self.N, self.m))
+        xs = np.vstack([self.plan_x[1:], (self.Ak @ self.plan_x[-1])[None]])
+        us = np.vstack([self.plan_u[1:], (self.a.K_f @ self.plan_x[-1])[None]])
+        return xs, us
+
+    def shift(self, dx: np.ndarray) -> None:
+        """Re-express the stored plan after a reference change (x_new = x_old + dx)."""
+        if self.plan_x is not None:
+            self.plan_x = self.plan_x + dx[None]
+
+
+class _TubeController:
+    modified = False
+
+    def __init__(self, design: TubeDesign, solver: str = DEFAULT_SOLVER, eps: float = 1e-9):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+        self.solver_name = solver
+        self.eps = eps
+        self._setup(design)
+
+    def _setup(self, design: TubeDesign) -> None:
+        self.design = design
+        self.N = design.N
+        self.reference = design.reference.copy()
+        self.blocks = [_Block(a, design.N, self.modified, self.solver_name, self.eps) for a in design.axes]
+        self.K = design.K
+        self.u_lower = design.scenario.u_lower.copy()
+        self.u_upper = design.scenario.u_upper.copy()
+
+    def set_reference(self, r) -> None:
+        """Regulate to reference r (3,) (paper axes about the reference point) from now on. The QPs are rebuilt
+        for the shifted constraints; raises ConfigError if they exclude r. States passed to step() must then
+        be relative to r."""
+        r = np.asarray(r, float).reshape(3)
+        new = self.design.with_reference(r)  # raises ConfigError
+        dx = np.zeros(6)
+        dx[[0, 2, 4]] = self.reference - r
+        plans = [(b.plan_x, b.plan_u) for b in self.blocks]
+        self._setup(new)
+        for b, (px, pu) in zip(self.blocks, plans):
+            b.plan_x, b.plan_u = px, pu
+            b.shift(dx[b.sx])
+        self._on_reference_shift(dx)
+
+    def _on_reference_shift(self, dx: np.ndarray) -> None:
+        pass
+
+    def _param(self, b: _Block, x: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _advance(self, b: _Block, xs: np.ndarray, us: np.ndarray) -> None:
+        b.plan_x, b.plan_u = xs, us
+
+    def step(self, x) -> StepResult:
+        """One control step at the measured state x (6,) relative to the reference; see the module docstring."""
+        x = np.asarray(x, dtype=float).reshape(6)
+        finite = bool(np.all(np.isfinite(x)))
+        N = self.N
+        u = np.zeros(3)
+        u_bar = np.zeros(3)
+        x_bar = np.zeros(6)
+        x_traj = np.zeros((N + 1, 6))
+        u_traj = np.zeros((N, 3))
+        statuses = []
+        reasons = []
+        t_solve = 0.0
+        iters = 0
+        margin = -np.inf
+        for b in self.blocks:
+            xb = x[b.sx]
+            if finite:
+                p = self._param(b, xb)
+                sol = b.solver.solve(p)
+                t_solve += sol.solve_time_s
+                iters += sol.iterations
+                status = sol.status
+            else:
+                status = "fallback"
+            if status == "optimal":
+                xb0, ub = b.qp.split(sol.z, p)
+                xs = b.trajectory(xb0, ub)
+            else:
+                xs, ub = b.candidate()
+                xb0 = xs[0]
+                reasons.append(f"{b.a.name}: {status if finite else 'non-finite state'}")
+            statuses.append(status)
+            ub0 = ub[0]
+            if finite:
+                ucmd = ub0 + b.a.K @ (xb - xb0)
+                margin = max(margin, b.a.tube_margin(xb - xb0))
+            else:
+                ucmd = ub0.copy()
+                margin = np.inf
+            u[b.su] = ucmd
+            u_bar[b.su] = ub0
+            x_bar[b.sx] = xb0
+            x_traj[:, b.sx] = xs
+            u_traj[:, b.su] = ub
+            self._advance(b, xs, ub)
+        uc = np.clip(u, self.u_lower, self.u_upper)
+        saturated = bool(np.any(np.abs(uc - u) > 1e-12))
+        if "infeasible" in statuses:
+            status = "infeasible"
+        elif "failed" in statuses:
+            status = "failed"
+        elif "fallback" in statuses:
+            status = "fallback"
+        else:
+            status = "optimal"
+        return StepResult(u=uc, u_bar=u_bar, x_bar=x_bar, x_bar_traj=x_traj, u_bar_traj=u_traj, status=status,
+                          solve_time_s=t_solve, tube_distance=float(margin),
+                          in_tube=bool(margin <= IN_TUBE_TOL), iterations=iters, saturated=saturated,
+                          fallback="; ".join(reasons))
+
+
+class TubeMPC(_TubeController):
+    """Controller 1 (paper 4.1): P_N(x̄[k]) along the nominal trajectory x̄[k+1] = A x̄[k] + B ū_0 (eq. 7),
+    started at x̄[0] = x0; u = ū_0 + K(x - x̄[k]). The nominal problems do not depend on x (they could be
+    precomputed); they are solved online here, warm-started."""
+
+    modified = False
+
+    def __init__(self, design: TubeDesign, x0, solver: str = DEFAULT_SOLVER, eps: float = 1e-9):
+        super().__init__(design, solver=solver, eps=eps)
+        x0 = np.asarray(x0, float).reshape(6)
+        if not np.all(np.isfinite(x0)):
+            raise ValueError("x0 must be 6 finite numbers (p_x, v_x, p_y, v_y, p_z, v_z) relative to the reference")
+        self.x_nominal = x0.copy()  # x̄[k], 6-vector
+
+    def _param(self, b: _Block, xb: np.ndarray) -> np.ndarray:
+        return self.x_nominal[b.sx]
+
+    def _advance(self, b: _Block, xs: np.ndarray, us: np.ndarray) -> None:
+        b.plan_x, b.plan_u = xs, us
+        self.x_nominal[b.sx] = xs[1]
+
+    def _on_reference_shift(self, dx: np.ndarray) -> None:
+        self.x_nominal = self.x_nominal + dx
+
+
+class ModifiedTubeMPC(_TubeController):
+    """Controller 2 (paper 4.2): P̌_N(x[k]) with x̄_0 a decision variable and x[k] ∈ x̄_0 ⊕ Z;
+    u = ū_0^0 + K(x - x̄_0^0). Feasible exactly on X_N = X̄_N ⊕ Z (design.contains_initial_state)."""
+
+    modified = True
+
+    def _param(self, b: _Block, xb: np.ndarray) -> np.ndarray:
+        return xb
