@@ -36,10 +36,10 @@ def body_wrench(f1, f2, f3, f4, s, kappa):
 def allocate(thrust, tx, ty, tz, s, kappa, f_min, f_max):
     """Rotor thrust commands for (T, tau) inside [f_min, f_max] (the mixer, with desaturation).
 
-    Priority: roll/pitch torque first (scaled down only if its spread alone exceeds the range), then the
-    collective thrust gives way (shifted so the roll/pitch differential fits), then yaw torque is scaled
-    into what is left; finally every rotor is clipped to its limits. At the limits the wrench produced
-    differs from the commanded one: saturation is real.
+    Priority: collective thrust first (clipped to 4 [f_min, f_max]), then the roll/pitch torque, scaled
+    down as a whole (direction kept) until every rotor fits, then yaw torque scaled into what is left;
+    finally every rotor is clipped to its limits. At the limits the wrench produced differs from the
+    commanded one: saturation is real.
     """
     a = -tx / s
     b = ty / s
@@ -48,22 +48,20 @@ def allocate(thrust, tx, ty, tz, s, kappa, f_min, f_max):
     r2 = (-a - b) * 0.25
     r3 = (-a + b) * 0.25
     r4 = (a - b) * 0.25
-    rmax = max(max(r1, r2), max(r3, r4))
-    rmin = min(min(r1, r2), min(r3, r4))
-    span = f_max - f_min
-    if rmax - rmin > span:
-        k = span / (rmax - rmin)
-        r1 *= k
-        r2 *= k
-        r3 *= k
-        r4 *= k
-        rmax *= k
-        rmin *= k
-    t = thrust * 0.25
-    if t + rmax > f_max:
-        t = f_max - rmax
-    if t + rmin < f_min:
-        t = f_min - rmin
+    t = min(max(thrust * 0.25, f_min), f_max)
+    # largest k in [0, 1] with f_min <= t + k r_i <= f_max for every rotor: thrust is kept, torque scaled
+    k = 1.0
+    up = f_max - t
+    down = t - f_min
+    for r in (r1, r2, r3, r4):
+        if r > up:
+            k = min(k, up / r)
+        elif -r > down:
+            k = min(k, down / -r)
+    r1 *= k
+    r2 *= k
+    r3 *= k
+    r4 *= k
     y = c * 0.25  # rotors 1, 2 get +y, rotors 3, 4 get -y
     g1 = t + r1
     g2 = t + r2
