@@ -444,7 +444,8 @@ class Agent:
             await asyncio.sleep(0.05)
             now = time.monotonic()
             st = self.state
-            if st.time_boot_ms >= 0 and now - st.wall_s > self.cfg.stale_timeout_s and self.phase not in ("landed",):
+            if st.time_boot_ms >= 0 and now - st.wall_s > self.cfg.stale_timeout_s and \
+                    self.phase not in ("connect", "stream", "landed"):
                 self.abort("stale_state", f"stale state: no LOCAL_POSITION_NED for {now - st.wall_s:.2f} s "
                            f"(> {self.cfg.stale_timeout_s:g} s): MPC stopped, zero acceleration, then Hold")
             if now - last_flush >= 0.25 and self.link.tlog is not None:

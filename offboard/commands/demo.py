@@ -224,6 +224,9 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
                           "p99": float(np.percentile(st, 99)) if len(st) else None},
         "steps": report.steps,
         "statuses": dict(report.statuses),
+        "link": {k: report.counters.get(k, 0) for k in
+                 ("sent", "received", "resent", "stale_drops", "bad_data", "other_system")},
+        "events": [text for _, text in report.events],
         "flight_s": ((report.last_boot_ms - report.first_boot_ms) / 1000.0) if report.lpn else 0.0,
         "wall_s": wall_s,
         "tlog": str(tlog_path),

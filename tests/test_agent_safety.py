@@ -1,0 +1,189 @@
+"""The agent's safety paths against the real simulator process (loopback): infeasible start refused before
+arming, stale state -> zero acceleration then Hold, offboard loss (agent killed) -> Hold and a restarted
+agent picks the vehicle up, and a real-time (not lockstep) flight."""
+
+import asyncio
+import os
+import re
+import signal
+import socket
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.commands.demo import SimProcess, fly_demo
+from test_demo import check_summary_against_tlog, tlog_facts
+
+ROOT = Path(__file__).resolve().parents[1]
+PX4_HOLD = (4 << 16) | (3 << 24)
+PX4_OFFBOARD_MAIN = 6
+
+
+@pytest.fixture(scope="module")
+def design():
+    from offboard import TubeDesign
+
+    return TubeDesign.from_scenario(None)
+
+
+def bad_scenario(tmp_path) -> Path:
+    """The paper's scenario with x0 next to the wall and flying into it: inside X, outside X_N."""
+    text = (ROOT / "offboard" / "scenarios" / "paper.toml").read_text()
+    text, n = re.subn(r"^x0 = \[.*?\]", "x0 = [0.5, 0.0, -0.45, -0.9, 0.5, 0.0]", text, flags=re.M)
+    assert n == 1
+    p = tmp_path / "near_wall.toml"
+    p.write_text(text)
+    return p
+
+
+class GcsListener:
+    """The simulator's GCS link, received on a plain UDP socket and decoded by pymavlink (a real peer)."""
+
+    def __init__(self, port):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.setblocking(False)
+        self.mav = mavlink.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.heartbeats = []
+
+    async def wait_heartbeat(self, pred, timeout_s):
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while loop.time() < deadline:
+            try:
+                data = await asyncio.wait_for(loop.sock_recv(self.sock, 4096), deadline - loop.time())
+            except asyncio.TimeoutError:
+                break
+            for m in self.mav.parse_buffer(data) or []:
+                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    self.heartbeats.append((m.custom_mode, m.base_mode))
+                    if pred(m):
+                        return m
+        return None
+
+    def close(self):
+        self.sock.close()
+
+
+def agent_cmd(url, tmp_path, name, *extra):
+    return [sys.executable, "-m", "offboard", "fly", "--connect", url, "--quiet", "--tlog", str(tmp_path / f"{name}.tlog"),
+            "--steps", str(tmp_path / f"{name}.csv"), *extra]
+
+
+@pytest.mark.timeout(60)
+def test_infeasible_start_is_refused_before_arming(tmp_path):
+    bad = bad_scenario(tmp_path)
+
+    async def main():
+        sim = SimProcess()
+        gcs = GcsListener(sim.gcs_remote)
+        await sim.start()
+        try:
+            p = await asyncio.create_subprocess_exec(*agent_cmd(sim.url, tmp_path, "bad", "--scenario", str(bad)),
+                                                     stderr=asyncio.subprocess.PIPE, cwd=ROOT)
+            _, err = await asyncio.wait_for(p.communicate(), 40)
+            hb = await gcs.wait_heartbeat(lambda m: True, 5.0)
+            return p.returncode, err.decode(), hb
+        finally:
+            gcs.close()
+            await sim.stop()
+
+    rc, err, hb = asyncio.run(main())
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1, err
+    assert "outside X_N" in lines[0] and "refusing before arming" in lines[0] and "Traceback" not in err
+    assert hb is not None and not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # the vehicle never armed
+    # the demo refuses the same way, before it starts a simulator
+    import subprocess
+
+    q = subprocess.run([sys.executable, "-m", "offboard", "demo", "--scenario", str(bad), "--out", str(tmp_path / "d")],
+                       capture_output=True, text=True, timeout=40, cwd=ROOT)
+    assert q.returncode == 2 and "outside X_N" in q.stderr and not (tmp_path / "d" / "flight.tlog").exists()
+
+
+@pytest.mark.timeout(60)
+def test_stale_state_stops_mpc_commands_zero_then_hold(tmp_path, design):
+    held = {}
+
+    def on_sim(sim, agent):
+        held["sim"] = sim
+
+    def log(text):
+        if text.startswith("tube phase:") and "pid" not in held:
+            pid = held["pid"] = held["sim"].proc.pid
+            os.kill(pid, signal.SIGSTOP)  # the vehicle goes silent mid-flight
+            asyncio.get_running_loop().call_later(1.5, os.kill, pid, signal.SIGCONT)
+
+    s = asyncio.run(fly_demo(out=tmp_path, design=design, plots=False, duration_s=5.0, on_sim=on_sim, log=log,
+                             agent_overrides={"stale_timeout_s": 0.4}))
+    assert s["outcome"] == "stale_state", s["message"]
+    assert "stale state" in s["message"] and "Hold" in s["message"]
+    w = s["tube_phase"]
+    f = tlog_facts(s["tlog"], w["start_boot_ms"], w["end_boot_ms"], s["X_ned"], s["U_ned"], s["reference_ned"])
+    # after the stale event: the last setpoint is zero acceleration, and Hold was commanded and accepted
+    assert f["sent"][-1][1:4] == (0.0, 0.0, 0.0)
+    hold = [c for c in f["commands"] if c[0] == mavlink.MAV_CMD_DO_SET_MODE and c[2:] == (4.0, 3.0)]
+    assert hold, f["commands"]
+    from offboard.logs import read_tlog
+
+    acks = [m for m in read_tlog(s["tlog"], ["COMMAND_ACK"]) if m.command == mavlink.MAV_CMD_DO_SET_MODE]
+    assert acks and acks[-1].result == mavlink.MAV_RESULT_ACCEPTED
+    assert f["state"] == 0 and f["input"] == 0
+
+
+@pytest.mark.timeout(90)
+def test_offboard_loss_hold_then_restarted_agent_picks_up(tmp_path):
+    async def main():
+        sim = SimProcess()
+        gcs = GcsListener(sim.gcs_remote)
+        await sim.start()
+        try:
+            a1 = await asyncio.create_subprocess_exec(*agent_cmd(sim.url, tmp_path, "a1", "--hold", "20"),
+                                                      stderr=asyncio.subprocess.PIPE, cwd=ROOT)
+            seen = []
+            while True:
+                line = (await asyncio.wait_for(a1.stderr.readline(), 40)).decode()
+                assert line, "agent 1 ended before the tube phase: " + "".join(seen)
+                seen.append(line)
+                if "tube phase:" in line:
+                    break
+            a1.kill()  # SIGKILL mid-flight: no goodbye, no Hold from the agent
+            await a1.wait()
+            armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            offb = await gcs.wait_heartbeat(lambda m: (m.custom_mode >> 16) & 0xFF == PX4_OFFBOARD_MAIN, 10.0)
+            assert offb is not None, "the killed agent had the vehicle in OFFBOARD"
+            hb = await gcs.wait_heartbeat(lambda m: m.custom_mode == PX4_HOLD and m.base_mode & armed, 15.0)
+            assert hb is not None, f"vehicle never went to Hold, armed: {gcs.heartbeats[-5:]}"
+            a2 = await asyncio.create_subprocess_exec(*agent_cmd(sim.url, tmp_path, "a2", "--hold", "2"),
+                                                      stderr=asyncio.subprocess.PIPE, cwd=ROOT)
+            _, err = await asyncio.wait_for(a2.communicate(), 60)
+            return a2.returncode, err.decode()
+        finally:
+            gcs.close()
+            await sim.stop()
+
+    rc, err = asyncio.run(main())
+    assert rc == 0, err
+    assert "picking it up" in err and "flight completed" in err
+    f = tlog_facts(tmp_path / "a2.tlog", 0, 10**9, {"lower": [-1e9] * 6, "upper": [1e9] * 6},
+                   {"lower": [-1] * 3, "upper": [1] * 3}, [0, 0, 0])
+    modes = [hb[0] for hb in f["heartbeats"]]
+    assert modes[0] == PX4_HOLD and any((m >> 16) & 0xFF == PX4_OFFBOARD_MAIN for m in modes)
+    assert not any(c[0] == mavlink.MAV_CMD_NAV_TAKEOFF for c in f["commands"])  # picked up in the air
+    assert any(c[0] == mavlink.MAV_CMD_NAV_LAND for c in f["commands"])
+
+
+@pytest.mark.timeout(60)
+def test_real_time_flight(tmp_path, design):
+    """Not lockstep: the simulator runs on the wall clock; start hovering at x0, regulate 2 s, land."""
+    s = asyncio.run(fly_demo(out=tmp_path, design=design, plots=False, speedup=1.0, duration_s=2.0,
+                             start_ned=(0.0, 0.0, -2.5)))
+    assert s["mode"] == "speedup 1"
+    check_summary_against_tlog(s, design)
+    assert 1.5 <= s["tube_wall_s"]  # it took real time
+    assert s["link"]["resent"] > 0  # the streamer re-sent between boundaries
+    assert any("picking it up" in e for e in s["events"])
