@@ -136,8 +136,15 @@ class _Udp(asyncio.DatagramProtocol):
         self.link = link
 
     def datagram_received(self, data, addr):
-        self.link._peer = self.link._peer if self.link._fixed_peer else addr
-        self.link._on_bytes(data)
+        link = self.link
+        if not link._fixed_peer and link._peer != addr:
+            first = link._peer is None
+            link._peer = addr
+            link._on_bytes(data)
+            if first:
+                link.send_heartbeat()  # be known to the vehicle at once
+            return
+        link._on_bytes(data)
 
     def error_received(self, exc):
         self.link.counters["io_errors"] += 1
@@ -258,21 +265,25 @@ class Link:
         await self.close()
 
     def _write(self, buf: bytes) -> None:
-        if self.tlog is not None:
-            self.tlog.write(buf)
+        """Send one packed frame; the tlog gets exactly the frames that went out."""
         if self.kind in ("udpin", "udpout"):
             if self._peer is None or self._transport is None:
                 self.counters["unsent_no_peer"] += 1
                 return
             self._transport.sendto(buf, self._peer)
         elif self.kind == "tcp":
-            if self._transport is not None:
-                self._transport.write(buf)
-        elif self._serial_fd is not None:
+            if self._transport is None or self._transport.is_closing():
+                self.counters["unsent_closed"] += 1
+                return
+            self._transport.write(buf)
+        else:
             try:
                 os.write(self._serial_fd, buf)
-            except OSError:
+            except (OSError, TypeError):
                 self.counters["io_errors"] += 1
+                return
+        if self.tlog is not None:
+            self.tlog.write(buf)
         self.counters["sent"] += 1
 
     # ------------------------------------------------------------------ receive
