@@ -1,1 +1,15 @@
-"""sets: polytopes and invariant sets (pure math: no control, no I/O)."""
+"""sets: polytopes and invariant sets (pure math: no control, no I/O).
+
+Public API (CONTRACTS.md section A):
+    Polytope, hausdorff_distance, rpi_sequence, mrpi_outer, max_positive_invariant, feasible_set,
+    is_rpi, is_invariant  (+ result types ChebyshevBall, MRPIResult, MPIResult, FeasibleSetResult).
+"""
+from .invariance import (FeasibleSetResult, MPIResult, MRPIResult, feasible_set, is_invariant, is_rpi,
+                         max_positive_invariant, mrpi_outer, rpi_sequence)
+from .polytope import CONTAINS_TOL, REL_TOL, ChebyshevBall, Polytope, distance_to_polytope, hausdorff_distance
+
+__all__ = [
+    "Polytope", "hausdorff_distance", "distance_to_polytope", "rpi_sequence", "mrpi_outer",
+    "max_positive_invariant", "feasible_set", "is_rpi", "is_invariant", "ChebyshevBall", "MRPIResult",
+    "MPIResult", "FeasibleSetResult", "REL_TOL", "CONTAINS_TOL",
+]

@@ -1,0 +1,171 @@
+"""n-D representation conversions: cdd (double description) and qhull, plus small LP helpers.
+
+Tolerance: facets whose (unit normal, offset) agree within ``REL_TOL * scale`` and vertices closer than
+``REL_TOL * scale`` are merged (scale = largest absolute coordinate), the same rule as the 2-D path.
+"""
+from __future__ import annotations
+
+import cdd
+import numpy as np
+from scipy.optimize import linprog
+from scipy.spatial import ConvexHull, QhullError
+
+REL_TOL = 1e-12
+
+
+def scale_of(V: np.ndarray) -> float:
+    if V.size == 0:
+        return 1.0
+    s = float(np.max(np.abs(V)))
+    return s if s > 1e-300 else 1e-300
+
+
+def unique_rows(M: np.ndarray, tol: float) -> np.ndarray:
+    """Indices of rows of M kept after merging rows within tol (max-norm) of an earlier kept row."""
+    keep = []
+    rem = np.arange(len(M))
+    while rem.size:
+        i = rem[0]
+        keep.append(i)
+        same = np.max(np.abs(M[rem] - M[i]), axis=1) <= tol
+        rem = rem[~same]
+    return np.array(keep, dtype=int)
+
+
+def normalize_rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Scale rows of A x <= b to unit norm; drop 0 <= b rows; the flag says a 0 <= b<0 row made it empty."""
+    nrm = np.linalg.norm(A, axis=1)
+    zero = nrm <= 1e-14 * max(1.0, float(nrm.max(initial=0.0)))
+    infeasible = bool(np.any(b[zero] < -1e-12))
+    A = A[~zero] / nrm[~zero, None]
+    b = b[~zero] / nrm[~zero]
+    return A, b, infeasible
+
+
+def cdd_h_to_v(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Vertices of {x : A x <= b} by cdd; returns (vertices, bounded). Empty -> (0, n) and True."""
+    n = A.shape[1]
+    mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]), rep_type=cdd.RepType.INEQUALITY)
+    poly = cdd.polyhedron_from_matrix(mat)
+    g = cdd.copy_generators(poly)
+    arr = np.array(g.array, dtype=float).reshape(-1, n + 1)
+    if len(arr) == 0:
+        return np.zeros((0, n)), True
+    is_vertex = arr[:, 0] > 0.5
+    bounded = bool(np.all(is_vertex)) and len(g.lin_set) == 0
+    V = arr[is_vertex, 1:] / arr[is_vertex, :1]
+    return V, bounded
+
+
+def cdd_v_to_h(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Minimal H-representation of conv(V) by cdd (equalities become inequality pairs)."""
+    n = V.shape[1]
+    mat = cdd.matrix_from_array(np.hstack([np.ones((len(V), 1)), V]), rep_type=cdd.RepType.GENERATOR)
+    poly = cdd.polyhedron_from_matrix(mat)
+    h = cdd.copy_inequalities(poly)
+    cdd.matrix_canonicalize(h)
+    arr = np.array(h.array, dtype=float).reshape(-1, n + 1)
+    lin = sorted(h.lin_set)
+    b = arr[:, 0]
+    A = -arr[:, 1:]
+    if lin:
+        A = np.vstack([A, -A[lin]])
+        b = np.concatenate([b, -b[lin]])
+    A, b, _ = normalize_rows(A, b)
+    return A, b
+
+
+def cdd_minimal_h(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Redundancy-free H-representation of {x : A x <= b} (any polyhedron) by cdd canonicalize."""
+    mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]), rep_type=cdd.RepType.INEQUALITY)
+    cdd.matrix_canonicalize(mat)
+    arr = np.array(mat.array, dtype=float).reshape(-1, A.shape[1] + 1)
+    lin = sorted(mat.lin_set)
+    bb, AA = arr[:, 0], -arr[:, 1:]
+    if lin:
+        AA = np.vstack([AA, -AA[lin]])
+        bb = np.concatenate([bb, -bb[lin]])
+    AA, bb, _ = normalize_rows(AA, bb)
+    return AA, bb
+
+
+def hull(V: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Extreme points of V and, when full-dimensional, its facets (A, b) by qhull; else (V, None, None)."""
+    n = V.shape[1]
+    V = np.unique(V, axis=0)
+    tol = REL_TOL * scale_of(V)
+    if len(V) <= n:
+        V = V[unique_rows(V, tol)]
+        return V, None, None
+    if n == 1:
+        lo, hi = V.min(), V.max()
+        if hi - lo <= tol:
+            return V[:1], None, None
+        return np.array([[lo], [hi]]), np.array([[1.0], [-1.0]]), np.array([hi, -lo])
+    try:
+        h = ConvexHull(V)
+    except (QhullError, ValueError):
+        return V, None, None
+    A = h.equations[:, :-1]
+    b = -h.equations[:, -1]
+    # qhull triangulates facets: merge coplanar ones (round to a 1e-9 grid, then a tolerance pass)
+    M = np.hstack([A, b[:, None] / scale_of(V)])
+    _, first = np.unique(np.round(M * 1e9), axis=0, return_index=True)
+    first = np.sort(first)
+    keep = first[unique_rows(M[first], 1e-9)]
+    A, b = A[keep], b[keep]
+    return extreme_points(V[h.vertices], A, b), A, b
+
+
+def extreme_points(V: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Keep points of V that are vertices of {A x <= b}: tight facets of rank n; one per tight set."""
+    n = V.shape[1]
+    ftol = 1e-9 * scale_of(V)
+    T = np.abs(V @ A.T - b) <= ftol
+    keep, seen = [], set()
+    for i in range(len(V)):
+        key = np.packbits(T[i]).tobytes()
+        if key in seen:
+            continue
+        rows = A[T[i]]
+        if len(rows) >= n and np.linalg.matrix_rank(rows, tol=1e-9) == n:
+            seen.add(key)
+            keep.append(i)
+    return V[keep]
+
+
+def volume(V: np.ndarray) -> float:
+    """Volume of conv(V) by qhull (0 if not full-dimensional)."""
+    n = V.shape[1]
+    if len(V) <= n:
+        return 0.0
+    if n == 1:
+        return float(V.max() - V.min())
+    try:
+        return float(ConvexHull(V).volume)
+    except (QhullError, ValueError):
+        return 0.0
+
+
+def lp_max(c: np.ndarray, A: np.ndarray, b: np.ndarray) -> tuple[str, float, np.ndarray | None]:
+    """max c^T x s.t. A x <= b; returns (status 'optimal'|'infeasible'|'unbounded', value, x)."""
+    res = linprog(-c, A_ub=A, b_ub=b, bounds=[(None, None)] * len(c), method="highs")
+    if res.status == 0:
+        return "optimal", float(-res.fun), res.x
+    if res.status == 2:
+        return "infeasible", -np.inf, None
+    if res.status == 3:
+        return "unbounded", np.inf, None
+    raise RuntimeError(f"linear program failed: {res.message}")
+
+
+def is_feasible(A: np.ndarray, b: np.ndarray) -> bool:
+    """True when {x : A x <= b} is nonempty (LP)."""
+    n = A.shape[1]
+    res = linprog(np.zeros(n), A_ub=A, b_ub=b + 1e-10 * max(1.0, float(np.abs(b).max(initial=0))),
+                  bounds=[(None, None)] * n, method="highs")
+    if res.status == 0:
+        return True
+    if res.status == 2:
+        return False
+    raise RuntimeError(f"linear program failed: {res.message}")

@@ -1,0 +1,345 @@
+"""Invariant sets of the paper: RPI sequence Z_i (section 6.1), mRPI outer bound (5.1),
+maximal positively invariant set Ω (6.2) and the N-step feasible set X̄_N (5.2)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .polytope import CONTAINS_TOL, Polytope, hausdorff_distance
+
+
+# ---------------------------------------------------------------------------- checks
+def _square(M, name: str) -> np.ndarray:
+    M = np.asarray(M, dtype=float)
+    if M.ndim != 2 or M.shape[0] != M.shape[1]:
+        raise ValueError(f"{name} must be a square matrix, got shape {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return M
+
+
+def _bounded_nonempty(P, name: str, n: int) -> Polytope:
+    if not isinstance(P, Polytope):
+        raise TypeError(f"{name} must be a Polytope, got {type(P).__name__}")
+    if P.dim != n:
+        raise ValueError(f"{name} is {P.dim}-D but the system is {n}-D")
+    if not P.is_bounded:
+        raise ValueError(f"{name} must be bounded")
+    if P.is_empty:
+        raise ValueError(f"{name} is empty")
+    return P
+
+
+def _spectral_radius_check(A_K: np.ndarray) -> np.ndarray:
+    lam = np.linalg.eigvals(A_K)
+    rho = float(np.max(np.abs(lam)))
+    if rho >= 1.0 - 1e-12:
+        raise ValueError(f"A_K is not Schur (spectral radius {rho:.6g} >= 1): choose K so that every "
+                         "eigenvalue of A + B K lies strictly inside the unit circle")
+    return lam
+
+
+def is_rpi(Z: Polytope, A_K, W: Polytope, tol: float = CONTAINS_TOL) -> bool:
+    """Definition 1: A_K Z ⊕ W ⊆ Z, checked facet-wise h_Z(A_K^T a) + h_W(a) <= b by support functions."""
+    A_K = _square(A_K, "A_K")
+    n = A_K.shape[0]
+    _bounded_nonempty(Z, "Z", n)
+    _bounded_nonempty(W, "W", n)
+    F, g = Z._hrep()
+    return bool(np.all(Z.support(F @ A_K) + W.support(F) <= g + tol))
+
+
+def is_invariant(S: Polytope, A_cl, tol: float = CONTAINS_TOL) -> bool:
+    """Positive invariance A_cl S ⊆ S (Proposition 2 condition (13)), by support functions."""
+    A_cl = _square(A_cl, "A_cl")
+    n = A_cl.shape[0]
+    if not isinstance(S, Polytope) or S.dim != n:
+        raise ValueError(f"S must be a {n}-D Polytope")
+    if S.is_empty:
+        return True
+    F, g = S._hrep()
+    return bool(np.all(S.support(F @ A_cl) <= g + tol))
+
+
+# ---------------------------------------------------------------------------- Z_0 (Olaru et al. 2010)
+def _modal_z0(A_K: np.ndarray, W: Polytope) -> Polytope:
+    """Z_0 = {x : |V^-1 x| <= (I - |Λ|)^-1 max_w |V^-1 w|} with real Jordan blocks for complex λ."""
+    n = A_K.shape[0]
+    lam, Vc = np.linalg.eig(A_K)
+    WV = W._need_vertices("W")
+    if np.linalg.cond(Vc) > 1e10:
+        return _schur_z0(A_K, W, lam)
+    cols, blocks = [], []  # blocks: ("real", |λ|) or ("complex", |λ|)
+    used = np.zeros(n, dtype=bool)
+    for i in range(n):
+        if used[i]:
+            continue
+        used[i] = True
+        if abs(lam[i].imag) <= 1e-12 * max(1.0, abs(lam[i])):
+            v = Vc[:, i].real if np.linalg.norm(Vc[:, i].real) > 1e-8 else Vc[:, i].imag
+            cols.append(v / np.linalg.norm(v))
+            blocks.append(("real", abs(lam[i])))
+        else:
+            j = next(k for k in range(n) if not used[k] and abs(lam[k] - np.conj(lam[i])) <= 1e-9 * max(1, abs(lam[i])))
+            used[j] = True
+            v = Vc[:, i] if lam[i].imag > 0 else Vc[:, j]
+            cols += [v.real, v.imag]
+            blocks.append(("complex", abs(lam[i])))
+    T = np.column_stack(cols)
+    Tinv = np.linalg.inv(T)
+    Zw = WV @ Tinv.T  # disturbance vertices in modal coordinates
+    rows, rhs = [], []
+    k = 0
+    for kind, mod in blocks:
+        if kind == "real":
+            beta = float(np.max(np.abs(Zw[:, k])))
+            c = beta / (1.0 - mod)
+            e = np.zeros(n)
+            e[k] = 1.0
+            rows += [e, -e]
+            rhs += [c, c]
+            k += 1
+        else:
+            beta = float(np.max(np.linalg.norm(Zw[:, k:k + 2], axis=1)))
+            m = 8
+            while math.cos(math.pi / m) < 0.5 * (1.0 + mod) and m < 4096:
+                m *= 2
+            r = beta / (1.0 - mod / math.cos(math.pi / m))
+            for t in np.arange(m) * 2 * math.pi / m:
+                e = np.zeros(n)
+                e[k], e[k + 1] = math.cos(t), math.sin(t)
+                rows.append(e)
+                rhs.append(r)
+            k += 2
+    G = np.array(rows)
+    h = np.array(rhs)
+    if np.all(h <= 0):
+        return Polytope.from_vertices(np.zeros((1, n)))
+    if n == 2 and all(kind == "real" for kind, _ in blocks):
+        c1, c2 = h[0], h[2]
+        V = np.array([[c1, -c2], [c1, c2], [-c1, c2], [-c1, -c2]]) @ T.T
+        return Polytope.from_vertices(V)
+    return Polytope(G @ Tinv, h)
+
+
+def _schur_z0(A_K: np.ndarray, W: Polytope, lam: np.ndarray) -> Polytope:
+    """Defective A_K: box in scaled real-Schur coordinates, ||D^-1 T D||_inf < 1 (same RPI argument)."""
+    from scipy.linalg import schur
+
+    if np.any(np.abs(lam.imag) > 1e-9):
+        raise ValueError("A_K has defective (repeated, non-diagonalizable) complex eigenvalues; "
+                         "perturb the poles slightly so they are distinct")
+    n = A_K.shape[0]
+    T, Q = schur(A_K, output="real")
+    rho = float(np.max(np.abs(lam)))
+    target = 0.5 * (1.0 + rho)
+    delta = 1.0
+    for _ in range(200):
+        D = delta ** np.arange(n)
+        J = T * (D[None, :] / D[:, None])
+        gamma = float(np.max(np.sum(np.abs(J), axis=1)))
+        if gamma <= target:
+            break
+        delta *= 0.5
+    else:
+        raise ValueError("could not build an initial RPI set for this A_K; check that it is Schur")
+    M = Q * D[None, :]
+    Minv = np.linalg.inv(M)
+    beta = float(np.max(np.abs(W._need_vertices("W") @ Minv.T)))
+    c = beta / (1.0 - gamma)
+    G = np.vstack([Minv, -Minv])
+    return Polytope(G, np.full(2 * n, c))
+
+
+def rpi_sequence(A_K, W: Polytope, k: int) -> list[Polytope]:
+    """Nested RPI sets Z_0 ⊇ ... ⊇ Z_k with Z_{i+1} = A_K Z_i ⊕ W (Olaru et al. 2010; Figure 2)."""
+    A_K = _square(A_K, "A_K")
+    n = A_K.shape[0]
+    _bounded_nonempty(W, "W", n)
+    if int(k) != k or k < 0:
+        raise ValueError(f"k must be a nonnegative integer, got {k}")
+    _spectral_radius_check(A_K)
+    Z = [_modal_z0(A_K, W)]
+    for _ in range(int(k)):
+        Z.append(A_K @ Z[-1] + W)
+    return Z
+
+
+# ---------------------------------------------------------------------------- mRPI outer bound
+@dataclass
+class MRPIResult:
+    """F(α, s) = (1 - α)^-1 ⊕_{i<s} A_K^i W of Raković et al. 2005; Z is RPI, F_∞ ⊆ Z ⊆ F_∞ ⊕ ε B."""
+
+    Z: Polytope
+    s: int
+    alpha: float
+    eps: float
+    norm: str
+
+
+def mrpi_outer(A_K, W: Polytope, eps: float = 1e-3, norm: str = "inf", s_max: int = 10000) -> MRPIResult:
+    """ε-outer RPI approximation of Z* = ⊕ A_K^i W (section 5.1), Raković et al. 2005 α/s/M(s) test.
+
+    norm="inf": Raković's M(s) = max_j max(Σ h_W(±A_K^i^T e_j)), so Z ⊆ F_∞ ⊕ ε B_∞ (as in the paper).
+    norm="2": M(s) = Σ_i max_{w∈vert W} ||A_K^i w||_2, so the Euclidean Hausdorff distance to F_∞ is <= ε.
+    """
+    A_K = _square(A_K, "A_K")
+    n = A_K.shape[0]
+    _bounded_nonempty(W, "W", n)
+    if not (eps > 0 and np.isfinite(eps)):
+        raise ValueError(f"eps must be a positive number, got {eps}")
+    norm = str(norm)
+    if norm not in ("inf", "2"):
+        raise ValueError("norm must be 'inf' or '2'")
+    _spectral_radius_check(A_K)
+    F, g = W._hrep()
+    if np.any(g <= 1e-12 * max(1.0, float(np.abs(g).max()))):
+        raise ValueError("W must contain the origin in its interior (needed by the α/s criterion)")
+    WV = W._need_vertices("W")
+    I = np.eye(n)
+    Ai = np.eye(n)  # A_K^i
+    sum_pos = np.zeros(n)
+    sum_neg = np.zeros(n)
+    sum2 = 0.0
+    for s in range(1, s_max + 1):
+        # add term i = s-1 to M(s)
+        P = WV @ Ai.T  # vertices of A^i W
+        sum_pos += P.max(axis=0)
+        sum_neg += (-P).max(axis=0)
+        sum2 += float(np.max(np.linalg.norm(P, axis=1)))
+        Ai = A_K @ Ai  # A_K^s
+        alpha = float(np.max((WV @ Ai.T @ F.T).max(axis=0) / g))
+        alpha = max(alpha, 0.0)
+        M = float(max(sum_pos.max(), sum_neg.max())) if norm == "inf" else sum2
+        if alpha < 1.0 and alpha <= eps / (eps + M):
+            break
+    else:
+        raise ValueError(f"mrpi_outer: no s <= {s_max} met the α/s criterion; increase s_max or eps")
+    # F_s = ⊕_{i<s} A_K^i W
+    Fs = W
+    Ai = np.eye(n)
+    for _ in range(1, s):
+        Ai = A_K @ Ai
+        Fs = Fs + Ai @ W
+    Z = (1.0 / (1.0 - alpha)) * Fs
+    del I
+    return MRPIResult(Z=Z, s=s, alpha=alpha, eps=float(eps), norm=norm)
+
+
+# ---------------------------------------------------------------------------- MPI set Ω
+@dataclass
+class MPIResult:
+    """Ω iteration of section 6.2: the set, iterations done, which rule stopped it, and diagnostics."""
+
+    set: Polytope
+    iterations: int
+    stopped_by: str  # "exact" | "hausdorff" | "max_iter" | "empty"
+    invariant: bool
+    distances: list = field(default_factory=list)  # relative Hausdorff distance per iteration
+
+
+def _size(P: Polytope) -> float:
+    V = P._need_vertices("size")
+    return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) if len(V) else 0.0
+
+
+def max_positive_invariant(A_cl, X: Polytope, rule: str = "exact", tol: float = 1e-4,
+                           max_iter: int = 500) -> MPIResult:
+    """Maximal positively invariant Ω ⊆ X of x+ = A_cl x: Ω_{i+1} = Ω_i ∩ A_cl^-1 Ω_i (section 6.2).
+
+    rule="exact" stops when Ω_{l+1} = Ω_l (i.e. A_cl Ω_l ⊆ Ω_l up to CONTAINS_TOL);
+    rule="hausdorff" also stops when d_H(Ω_{i+1}, Ω_i) <= tol * diam(bounding box of Ω_i)
+    (then the set need not be invariant: see .invariant). Both stop after max_iter iterations.
+    """
+    A_cl = _square(A_cl, "A_cl")
+    n = A_cl.shape[0]
+    if not isinstance(X, Polytope) or X.dim != n:
+        raise ValueError(f"X must be a {n}-D Polytope")
+    if rule not in ("exact", "hausdorff"):
+        raise ValueError("rule must be 'exact' or 'hausdorff'")
+    if rule == "hausdorff" and not X.is_bounded:
+        raise ValueError("rule='hausdorff' needs a bounded X")
+    omega = X
+    dists: list[float] = []
+    for it in range(max_iter + 1):
+        if omega.is_empty:
+            return MPIResult(omega, it, "empty", True, dists)
+        if is_invariant(omega, A_cl):
+            return MPIResult(omega, it, "exact", True, dists)
+        if it == max_iter:
+            break
+        F, g = omega._hrep()
+        new = Polytope(np.vstack([F, F @ A_cl]), np.concatenate([g, g]))
+        if rule == "hausdorff":
+            if new.is_empty:
+                return MPIResult(new, it + 1, "empty", True, dists)
+            size = _size(omega)
+            d = hausdorff_distance(new, omega) / size if size > 0 else 0.0
+            dists.append(d)
+            if d <= tol:
+                return MPIResult(new, it + 1, "hausdorff", is_invariant(new, A_cl), dists)
+        omega = new
+    return MPIResult(omega, max_iter, "max_iter", is_invariant(omega, A_cl), dists)
+
+
+# ---------------------------------------------------------------------------- N-step set X̄_N
+@dataclass
+class FeasibleSetResult:
+    """X̄_N of section 5.2 and the whole sequence [X̄_1, ..., X̄_N]."""
+
+    X_N: Polytope
+    sequence: list
+
+
+def _pre(A: np.ndarray, B: np.ndarray, X: Polytope, U: Polytope, S: Polytope, Ainv) -> Polytope:
+    """One-step set {x ∈ X : ∃u ∈ U, A x + B u ∈ S}."""
+    n, m = B.shape
+    if S.is_empty:
+        return Polytope.empty(n)
+    if Ainv is not None:
+        return (Ainv @ (S + (-B) @ U)) & X
+    FX, gX = X._any_hrep()
+    FU, gU = U._any_hrep()
+    FS, gS = S._hrep()
+    H = np.vstack([np.hstack([FX, np.zeros((len(FX), m))]),
+                   np.hstack([np.zeros((len(FU), n)), FU]),
+                   np.hstack([FS @ A, FS @ B])])
+    lifted = Polytope(H, np.concatenate([gX, gU, gS]))
+    return lifted.project(list(range(n)))
+
+
+def feasible_set(A, B, X: Polytope, U: Polytope, X_f: Polytope, N: int,
+                 method: str = "auto") -> FeasibleSetResult:
+    """X̄_1 = {x̄ ∈ X̄ | ∃ū ∈ Ū: A x̄ + B ū ∈ X̄_f}, X̄_{i+1} likewise from X̄_i (section 5.2).
+
+    method="auto" uses X̄_{i+1} = X̄ ∩ A^-1 (X̄_i ⊕ (-B Ū)) when A is invertible (fast, 2-D path), else
+    "projection": vertex enumeration of the lifted (x, u) polytope and projection onto x.
+    """
+    A = _square(A, "A")
+    n = A.shape[0]
+    B = np.asarray(B, dtype=float)
+    if B.ndim == 1:
+        B = B.reshape(n, -1)
+    if B.ndim != 2 or B.shape[0] != n or not np.all(np.isfinite(B)):
+        raise ValueError(f"B must be a finite ({n}, m) matrix, got shape {B.shape}")
+    m = B.shape[1]
+    _bounded_nonempty(X, "X", n)
+    _bounded_nonempty(U, "U", m)
+    if not isinstance(X_f, Polytope) or X_f.dim != n:
+        raise ValueError(f"X_f must be a {n}-D Polytope")
+    if int(N) != N or N < 1:
+        raise ValueError(f"N must be a positive integer, got {N}")
+    if method not in ("auto", "projection"):
+        raise ValueError("method must be 'auto' or 'projection'")
+    Ainv = None
+    if method == "auto" and np.linalg.cond(A) < 1e10:
+        Ainv = np.linalg.inv(A)
+    seq = []
+    S = X_f
+    for _ in range(int(N)):
+        S = _pre(A, B, X, U, S, Ainv)
+        S._need_vertices("X_i")
+        seq.append(S)
+    return FeasibleSetResult(X_N=seq[-1], sequence=seq)

@@ -1,0 +1,572 @@
+"""Convex polytopes {x : A x <= b} with lazy H- and V-representations (2-D fast path, n-D via cdd/qhull).
+
+Tolerances: rows of A are scaled to unit norm, so b and every ``tol`` below are Euclidean distances.
+Vertices closer than ``REL_TOL * scale`` and facets within that of each other are merged
+(``scale`` = largest absolute vertex coordinate); see sets/_planar.py.  Membership tests default to
+an absolute slack of ``CONTAINS_TOL``.
+"""
+from __future__ import annotations
+
+import itertools
+from typing import NamedTuple
+
+import numpy as np
+
+from . import _nd, _planar
+
+REL_TOL = _planar.REL_TOL
+CONTAINS_TOL = 1e-9
+"""Default absolute slack (distance units) of contains / is_rpi / is_invariant."""
+
+
+class ChebyshevBall(NamedTuple):
+    """Largest ball inside a polytope: center (n,) and radius."""
+
+    center: np.ndarray
+    radius: float
+
+
+def _as_matrix(M, name: str) -> np.ndarray:
+    M = np.asarray(M, dtype=float)
+    if M.ndim == 0:
+        M = M.reshape(1, 1)
+    if M.ndim == 1:
+        M = M.reshape(1, -1) if name == "A" else M.reshape(-1, 1)
+    if M.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D array, got shape {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ValueError(f"{name} contains NaN or inf entries; pass finite numbers")
+    return M
+
+
+class Polytope:
+    """Convex polyhedron P = {x : A x <= b} in R^n (bounded: a polytope); immutable."""
+
+    __array_ufunc__ = None  # so that numpy_matrix @ P calls P.__rmatmul__
+
+    # ------------------------------------------------------------------ construction
+    def __init__(self, A, b):
+        """P = {x : A x <= b}; A (m, n), b (m,), finite."""
+        A = _as_matrix(A, "A")
+        b = np.asarray(b, dtype=float).reshape(-1)
+        if b.shape[0] != A.shape[0]:
+            raise ValueError(f"A has {A.shape[0]} rows but b has {b.shape[0]} entries; they must match")
+        if not np.all(np.isfinite(b)):
+            raise ValueError("b contains NaN or inf entries; drop rows that do not constrain instead")
+        if A.shape[1] == 0:
+            raise ValueError("A must have at least one column (the dimension of the space)")
+        self._n = A.shape[1]
+        A, b, infeasible = _nd.normalize_rows(A, b)
+        self._Araw, self._braw = A, b
+        self._V: np.ndarray | None = None  # extreme points; CCW loop in 2-D
+        self._Amin: np.ndarray | None = None
+        self._bmin: np.ndarray | None = None
+        self._bounded: bool | None = None
+        if infeasible:
+            self._set_empty()
+        elif len(A) == 0:
+            self._bounded = False
+
+    @classmethod
+    def _from_points(cls, V: np.ndarray, n: int | None = None) -> "Polytope":
+        """conv(V), with V already validated; hull computed now."""
+        self = object.__new__(cls)
+        self._n = V.shape[1] if n is None else n
+        self._Araw = self._braw = None
+        self._Amin = self._bmin = None
+        self._bounded = True
+        if len(V) == 0:
+            self._set_empty()
+            return self
+        if self._n == 2:
+            self._V = _planar.hull(V)
+        else:
+            Vh, A, b = _nd.hull(V)
+            self._V = Vh
+            if A is not None:
+                self._Amin, self._bmin = A, b
+        return self
+
+    @classmethod
+    def _from_loop(cls, V: np.ndarray) -> "Polytope":
+        """2-D polygon from a CCW vertex loop already cleaned by _planar."""
+        self = object.__new__(cls)
+        self._n = 2
+        self._Araw = self._braw = None
+        self._Amin = self._bmin = None
+        self._bounded = True
+        self._V = V
+        if len(V) == 0:
+            self._set_empty()
+        return self
+
+    def _set_empty(self):
+        n = self._n
+        self._V = np.zeros((0, n))
+        A = np.zeros((2, n))
+        A[0, 0], A[1, 0] = 1.0, -1.0
+        self._Amin, self._bmin = A, np.array([-1.0, -1.0])
+        if self._Araw is None:
+            self._Araw, self._braw = self._Amin, self._bmin
+        self._bounded = True
+
+    @classmethod
+    def from_vertices(cls, V) -> "Polytope":
+        """Convex hull conv{v_1..v_k} of the rows of V (k, n)."""
+        V = np.asarray(V, dtype=float)
+        if V.ndim == 1:
+            V = V.reshape(1, -1)
+        if V.ndim != 2 or V.shape[1] == 0:
+            raise ValueError(f"V must have shape (number of vertices, n), got {V.shape}")
+        if not np.all(np.isfinite(V)):
+            raise ValueError("V contains NaN or inf entries; vertices must be finite")
+        return cls._from_points(V)
+
+    @classmethod
+    def box(cls, lower, upper) -> "Polytope":
+        """Axis-aligned box {x : lower <= x <= upper}."""
+        lo = np.asarray(lower, dtype=float).reshape(-1)
+        hi = np.asarray(upper, dtype=float).reshape(-1)
+        if lo.shape != hi.shape:
+            raise ValueError(f"lower has {lo.size} entries but upper has {hi.size}; they must match")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError("box bounds must be finite (no NaN or inf)")
+        if np.any(lo > hi):
+            raise ValueError(f"box needs lower <= upper, got lower={lo} upper={hi}")
+        n = lo.size
+        if n <= 12:
+            V = np.array(list(itertools.product(*zip(lo, hi))), dtype=float)
+            return cls._from_points(V)
+        return cls(np.vstack([np.eye(n), -np.eye(n)]), np.concatenate([hi, -lo]))
+
+    @classmethod
+    def empty(cls, n: int) -> "Polytope":
+        """The empty set in R^n."""
+        return cls._from_points(np.zeros((0, n)), n)
+
+    # ------------------------------------------------------------------ representations
+    @property
+    def dim(self) -> int:
+        """Dimension n of the ambient space R^n."""
+        return self._n
+
+    def _compute_vertices(self):
+        A, b = self._Araw, self._braw
+        n = self._n
+        if n == 2 and _planar.normals_bounded(A) and len(A) <= 400:
+            self._V = _planar.hrep_to_loop(A, b)
+            self._bounded = True
+            if len(self._V) == 0:
+                self._set_empty()
+            return
+        if n == 1:
+            pos, neg = A[:, 0] > 0, A[:, 0] < 0
+            hi = np.min(b[pos] / A[pos, 0]) if pos.any() else np.inf
+            lo = np.max(b[neg] / A[neg, 0]) if neg.any() else -np.inf
+            if lo > hi + 1e-9 * max(1.0, abs(lo), abs(hi)):
+                self._set_empty()
+                return
+            if not (np.isfinite(lo) and np.isfinite(hi)):
+                self._bounded = False
+                return
+            hi = max(hi, lo)
+            self._V = np.array([[lo], [hi]]) if hi > lo else np.array([[lo]])
+            self._bounded = True
+            return
+        V, bounded = _nd.cdd_h_to_v(A, b)
+        if not bounded:
+            self._bounded = False
+            return
+        self._bounded = True
+        if len(V) == 0:
+            self._set_empty()
+            return
+        if n == 2:
+            self._V = _planar.hull(V)
+        else:
+            Vh, Am, bm = _nd.hull(V)
+            self._V = Vh
+            if Am is not None:
+                self._Amin, self._bmin = Am, bm
+
+    def _need_vertices(self, what: str) -> np.ndarray:
+        if self._V is None and self._bounded is not False:
+            self._compute_vertices()
+        if self._V is None:
+            raise ValueError(f"{what} needs a bounded polytope, but this one is unbounded; "
+                             "add constraints that bound every direction")
+        return self._V
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """Extreme points, shape (nv, n); counter-clockwise in 2-D; (0, n) if empty."""
+        return self._need_vertices("vertices").copy()
+
+    @property
+    def is_bounded(self) -> bool:
+        """True if P is bounded (the empty set counts as bounded)."""
+        if self._bounded is None:
+            if self._n == 2 and _planar.normals_bounded(self._Araw):
+                self._bounded = True
+            else:
+                self._compute_vertices()
+        return bool(self._bounded)
+
+    @property
+    def is_empty(self) -> bool:
+        """True if P has no point."""
+        if self._V is not None:
+            return len(self._V) == 0
+        if self.is_bounded:
+            self._need_vertices("is_empty")
+            return len(self._V) == 0
+        return not _nd.is_feasible(self._Araw, self._braw)
+
+    def _compute_minimal_h(self):
+        if self._V is not None:
+            V = self._V
+            if len(V) == 0:
+                return
+            if self._n == 2:
+                self._Amin, self._bmin = _planar.loop_to_hrep(V)
+                return
+            Vh, A, b = _nd.hull(V)
+            if A is None:
+                A, b = _nd.cdd_v_to_h(V)
+            self._Amin, self._bmin = A, b
+            return
+        if self.is_bounded:
+            self._need_vertices("A")
+            self._compute_minimal_h()
+            return
+        if self.is_empty:
+            self._set_empty()
+            return
+        self._Amin, self._bmin = _nd.cdd_minimal_h(self._Araw, self._braw)
+
+    def _hrep(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._Amin is None:
+            self._compute_minimal_h()
+        return self._Amin, self._bmin
+
+    def _any_hrep(self) -> tuple[np.ndarray, np.ndarray]:
+        """An H-representation, minimal if already known (cheapest available)."""
+        if self._Amin is not None:
+            return self._Amin, self._bmin
+        if self._Araw is not None:
+            return self._Araw, self._braw
+        return self._hrep()
+
+    @property
+    def A(self) -> np.ndarray:
+        """Unit-norm rows of a minimal (redundancy-free) H-representation."""
+        return self._hrep()[0].copy()
+
+    @property
+    def b(self) -> np.ndarray:
+        """Offsets of the minimal H-representation: P = {x : A x <= b}."""
+        return self._hrep()[1].copy()
+
+    @property
+    def volume(self) -> float:
+        """Exact n-D volume (length in 1-D, shoelace area in 2-D, qhull in n-D); 0 if empty or flat."""
+        V = self._need_vertices("volume")
+        if len(V) == 0:
+            return 0.0
+        if self._n == 2:
+            return _planar.area(V)
+        return _nd.volume(V)
+
+    def __repr__(self) -> str:
+        if self._V is not None:
+            return f"Polytope(dim={self._n}, vertices={len(self._V)})"
+        return f"Polytope(dim={self._n}, inequalities={len(self._any_hrep()[0])})"
+
+    # ------------------------------------------------------------------ helpers
+    def _check_same_dim(self, other: "Polytope", op: str):
+        if not isinstance(other, Polytope):
+            raise TypeError(f"{op} needs a Polytope, got {type(other).__name__}")
+        if other._n != self._n:
+            raise ValueError(f"{op}: dimension mismatch ({self._n}-D and {other._n}-D polytopes)")
+
+    def _vector(self, x, what: str) -> np.ndarray:
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape[0] != self._n:
+            raise ValueError(f"{what}: vector has {x.shape[0]} entries, the polytope is {self._n}-D")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{what}: vector contains NaN or inf")
+        return x
+
+    # ------------------------------------------------------------------ algebra
+    def translate(self, t) -> "Polytope":
+        """{x + t : x in P}."""
+        t = self._vector(t, "translate")
+        if self._V is not None:
+            V = self._V + t
+            if self._n == 2:
+                out = Polytope._from_loop(V)
+            else:
+                out = Polytope._from_points(V, self._n) if len(V) else Polytope.empty(self._n)
+            return out
+        A, b = self._any_hrep()
+        return Polytope(A, b + A @ t)
+
+    def __add__(self, other) -> "Polytope":
+        """Minkowski sum P ⊕ Q (paper eq. (9) tube {x̄} ⊕ Z); a vector is a translation."""
+        if not isinstance(other, Polytope):
+            return self.translate(other)
+        self._check_same_dim(other, "Minkowski sum")
+        V1 = self._need_vertices("Minkowski sum")
+        V2 = other._need_vertices("Minkowski sum")
+        if len(V1) == 0 or len(V2) == 0:
+            return Polytope.empty(self._n)
+        if self._n == 2:
+            return Polytope._from_loop(_planar.minkowski_sum(V1, V2))
+        S = (V1[:, None, :] + V2[None, :, :]).reshape(-1, self._n)
+        return Polytope._from_points(S, self._n)
+
+    def __radd__(self, other) -> "Polytope":
+        return self.__add__(other)
+
+    def __sub__(self, other) -> "Polytope":
+        """Pontryagin difference P ⊖ Q = {x : x + Q ⊆ P} (paper eqs. (10), (11)); a vector translates."""
+        if not isinstance(other, Polytope):
+            return self.translate(-self._vector(other, "translate"))
+        self._check_same_dim(other, "Pontryagin difference")
+        if not other.is_bounded:
+            raise ValueError("Pontryagin difference P - Q needs a bounded Q")
+        if other.is_empty:
+            raise ValueError("Pontryagin difference P - Q with an empty Q is all of R^n; pass a nonempty Q")
+        if self._V is not None and len(self._V) == 0:
+            return Polytope.empty(self._n)
+        A, b = self._hrep() if self.is_bounded else self._any_hrep()
+        return Polytope(A, b - other.support(A))
+
+    def __neg__(self) -> "Polytope":
+        return (-np.eye(self._n)) @ self
+
+    def __mul__(self, s) -> "Polytope":
+        """Scaling s P for a real scalar s."""
+        if not np.isscalar(s):
+            return NotImplemented
+        s = float(s)
+        if not np.isfinite(s):
+            raise ValueError("scale factor must be finite")
+        return (s * np.eye(self._n)) @ self
+
+    __rmul__ = __mul__
+
+    def __rmatmul__(self, M) -> "Polytope":
+        """Linear image M P = {M x : x in P} (e.g. A_K Z, K Z of eq. (11))."""
+        M = _as_matrix(M, "M")
+        if M.shape[1] != self._n:
+            raise ValueError(f"M @ P: M has {M.shape[1]} columns but P is {self._n}-D")
+        m = M.shape[0]
+        if self._V is not None or self.is_bounded:
+            V = self._need_vertices("M @ P")
+            if len(V) == 0:
+                return Polytope.empty(m)
+            if m == 2 and self._n == 2:
+                return Polytope._from_loop(_planar.linear_map(M, V))
+            return Polytope._from_points(V @ M.T, m)
+        if m == self._n and np.linalg.cond(M) < 1e12:
+            A, b = self._any_hrep()
+            return Polytope(A @ np.linalg.inv(M), b)
+        raise ValueError("M @ P for an unbounded P needs an invertible square M")
+
+    def __matmul__(self, other):
+        return NotImplemented
+
+    def inverse_image(self, M) -> "Polytope":
+        """Preimage {x : M x in P} (the Ω iteration's A(Ω) A_cl x <= b(Ω), section 6.2)."""
+        M = _as_matrix(M, "M")
+        if M.shape[0] != self._n:
+            raise ValueError(f"inverse_image: M has {M.shape[0]} rows but P is {self._n}-D")
+        A, b = self._any_hrep()
+        return Polytope(A @ M, b)
+
+    def __and__(self, other: "Polytope") -> "Polytope":
+        """Intersection P ∩ Q."""
+        self._check_same_dim(other, "intersection")
+        A1, b1 = self._any_hrep()
+        A2, b2 = other._any_hrep()
+        return Polytope(np.vstack([A1, A2]), np.concatenate([b1, b2]))
+
+    def cartesian_product(self, other: "Polytope") -> "Polytope":
+        """P × Q = {(x, y) : x in P, y in Q} (e.g. the 6-D Z from three 2-D axis sets), no hull needed."""
+        if not isinstance(other, Polytope):
+            raise TypeError("cartesian_product needs a Polytope")
+        n1, n2 = self._n, other._n
+        if self.is_empty or other.is_empty:
+            return Polytope.empty(n1 + n2)
+        A1, b1 = self._hrep() if self.is_bounded else self._any_hrep()
+        A2, b2 = other._hrep() if other.is_bounded else other._any_hrep()
+        A = np.block([[A1, np.zeros((len(A1), n2))], [np.zeros((len(A2), n1)), A2]])
+        out = Polytope(A, np.concatenate([b1, b2]))
+        if self.is_bounded and other.is_bounded:
+            V1, V2 = self._V, other._V
+            out._V = np.hstack([np.repeat(V1, len(V2), axis=0), np.tile(V2, (len(V1), 1))])
+            out._Amin, out._bmin = out._Araw, out._braw
+            out._bounded = True
+        return out
+
+    # ------------------------------------------------------------------ queries
+    def support(self, d) -> np.ndarray | float:
+        """Support function h_P(d) = max_{x in P} d^T x for d (n,) or a batch (m, n); -inf if empty."""
+        D = np.asarray(d, dtype=float)
+        single = D.ndim == 1
+        D = D.reshape(1, -1) if single else D
+        if D.ndim != 2 or D.shape[1] != self._n:
+            raise ValueError(f"support: directions must have shape (n,) or (m, n) with n={self._n}")
+        if not np.all(np.isfinite(D)):
+            raise ValueError("support: directions contain NaN or inf")
+        if self._V is not None or self.is_bounded:
+            V = self._need_vertices("support")
+            if len(V) == 0:
+                h = np.full(len(D), -np.inf)
+            else:
+                h = (D @ V.T).max(axis=1)
+        else:
+            A, b = self._any_hrep()
+            h = np.array([_nd.lp_max(di, A, b)[1] for di in D])
+        return float(h[0]) if single else h
+
+    def contains(self, x, tol: float = CONTAINS_TOL):
+        """x ∈ P for a point (n,) -> bool, a batch (m, n) -> bool array, or Q ⊆ P for a Polytope Q."""
+        A, b = self._any_hrep() if self._V is None else self._hrep()
+        if isinstance(x, Polytope):
+            self._check_same_dim(x, "contains")
+            if x.is_empty:
+                return True
+            if self.is_empty:
+                return False
+            return bool(np.all(x.support(A) <= b + tol))
+        X = np.asarray(x, dtype=float)
+        single = X.ndim == 1
+        X = X.reshape(1, -1) if single else X
+        if X.ndim != 2 or X.shape[1] != self._n:
+            raise ValueError(f"contains: points must have shape (n,) or (m, n) with n={self._n}")
+        if not np.all(np.isfinite(X)):
+            raise ValueError("contains: points contain NaN or inf")
+        if self._V is not None and len(self._V) == 0:
+            inside = np.zeros(len(X), dtype=bool)
+        else:
+            inside = np.all(X @ A.T <= b + tol, axis=1)
+        return bool(inside[0]) if single else inside
+
+    def chebyshev_center(self) -> ChebyshevBall:
+        """Center and radius of the largest Euclidean ball inside P (LP)."""
+        A, b = self._any_hrep() if self._Amin is None else self._hrep()
+        n = self._n
+        c = np.zeros(n + 1)
+        c[-1] = 1.0
+        Aext = np.hstack([A, np.ones((len(A), 1))])  # rows are unit norm
+        Aext = np.vstack([Aext, np.r_[np.zeros(n), -1.0]])
+        bext = np.r_[b, 0.0]
+        status, val, sol = _nd.lp_max(c, Aext, bext)
+        if status == "infeasible":
+            raise ValueError("chebyshev_center of an empty polytope; check the constraints")
+        if status == "unbounded":
+            raise ValueError("chebyshev_center: P contains arbitrarily large balls (unbounded)")
+        return ChebyshevBall(sol[:n], float(max(sol[n], 0.0)))
+
+    def project(self, dims) -> "Polytope":
+        """Projection onto the coordinates dims (e.g. (2, 3) for (p_y, v_y) of the 6-D state)."""
+        dims = [int(i) for i in np.atleast_1d(dims)]
+        if not dims or any(i < 0 or i >= self._n for i in dims):
+            raise ValueError(f"project: dims must be indices in 0..{self._n - 1}, got {dims}")
+        if self.is_bounded:
+            V = self._need_vertices("project")
+            if len(V) == 0:
+                return Polytope.empty(len(dims))
+            return Polytope._from_points(V[:, dims], len(dims))
+        import cdd
+
+        A, b = self._any_hrep()
+        elim = [i + 1 for i in range(self._n) if i not in dims]
+        mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]), rep_type=cdd.RepType.INEQUALITY)
+        out = cdd.block_elimination(mat, set(elim))
+        arr = np.array(out.array, dtype=float).reshape(-1, self._n + 1)
+        keep = [0] + [i + 1 for i in dims]
+        arr = arr[:, keep]
+        return Polytope(-arr[:, 1:], arr[:, 0])
+
+    def equals(self, other: "Polytope", tol: float = 1e-7) -> bool:
+        """P = Q up to Hausdorff distance tol."""
+        self._check_same_dim(other, "equals")
+        if self.is_empty or other.is_empty:
+            return self.is_empty and other.is_empty
+        return hausdorff_distance(self, other) <= tol
+
+    def plot(self, ax=None, **kwargs):
+        """Draw a 2-D polytope (filled) or a 1-D interval on a matplotlib axis; returns the artist."""
+        if self._n not in (1, 2):
+            raise ValueError(f"plot draws 1-D or 2-D polytopes; project this {self._n}-D one first")
+        import matplotlib.pyplot as plt
+
+        if ax is None:
+            ax = plt.gca()
+        V = self._need_vertices("plot")
+        if len(V) == 0:
+            return None
+        if self._n == 1:
+            (line,) = ax.plot([V.min(), V.max()], [0.0, 0.0], **kwargs)
+            return line
+        kwargs.setdefault("alpha", 0.4)
+        if len(V) < 3:
+            (line,) = ax.plot(V[:, 0], V[:, 1], **kwargs)
+            return line
+        (patch,) = ax.fill(V[:, 0], V[:, 1], **kwargs)
+        return patch
+
+
+def distance_to_polytope(points, P: Polytope) -> np.ndarray:
+    """Euclidean distance of each point (m, n) to the bounded polytope P (0 inside); QP in n-D."""
+    X = np.atleast_2d(np.asarray(points, dtype=float))
+    V = P._need_vertices("distance")
+    if len(V) == 0:
+        raise ValueError("distance to an empty polytope is undefined")
+    if P.dim == 2:
+        return _planar.distance_to(X, V)
+    if P.dim == 1:
+        lo, hi = V.min(), V.max()
+        x = X[:, 0]
+        return np.maximum(0.0, np.maximum(lo - x, x - hi))
+    A, b = P._hrep()
+    inside = np.all(X @ A.T <= b + 1e-12 * _nd.scale_of(V), axis=1)
+    out = np.zeros(len(X))
+    for k in np.nonzero(~inside)[0]:
+        out[k] = _qp_distance(X[k], V)
+    return out
+
+
+def _qp_distance(x: np.ndarray, V: np.ndarray) -> float:
+    """min ||V^T λ - x|| over the simplex λ (distance to conv V): QP by clarabel, NNLS fallback."""
+    import qpsolvers
+    from scipy.optimize import nnls
+
+    import scipy.sparse as sp
+
+    nv, n = V.shape
+    G = V @ V.T
+    q = -V @ x
+    lam = qpsolvers.solve_qp(sp.csc_matrix(G + 1e-14 * np.eye(nv)), q, G=sp.csc_matrix(-np.eye(nv)),
+                             h=np.zeros(nv), A=sp.csc_matrix(np.ones((1, nv))), b=np.ones(1),
+                             solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    if lam is None:
+        w, _ = nnls(np.vstack([V.T, 1e6 * np.ones((1, nv))]), np.r_[x, 1e6])
+        lam = w
+    y = V.T @ lam
+    return float(np.linalg.norm(y - x))
+
+
+def hausdorff_distance(P: Polytope, Q: Polytope) -> float:
+    """Exact Hausdorff distance max(max_{v∈vert P} d(v, Q), max_{v∈vert Q} d(v, P)) (section 6.2 test)."""
+    if not isinstance(P, Polytope) or not isinstance(Q, Polytope):
+        raise TypeError("hausdorff_distance needs two Polytopes")
+    P._check_same_dim(Q, "hausdorff_distance")
+    VP = P._need_vertices("hausdorff_distance")
+    VQ = Q._need_vertices("hausdorff_distance")
+    if len(VP) == 0 or len(VQ) == 0:
+        raise ValueError("hausdorff_distance needs nonempty polytopes")
+    return float(max(distance_to_polytope(VP, Q).max(), distance_to_polytope(VQ, P).max()))
