@@ -34,6 +34,7 @@ from sim.quadrotor import Quadrotor
 
 TICK_US = 10_000  # autopilot (position controller / mode logic) at 100 Hz
 STEP_US = 1_000  # event grid: the physics step
+MAX_LAG_S = 0.05  # paced clock: behind the wall clock by more than this, the sim drops the lag (counted)
 UINT16_MAX = 65535
 
 M = mavlink
@@ -141,7 +142,7 @@ class Stream:
         if self.interval_us <= 0:
             self.next_us = math.inf
             return
-        self.k = -(-now_us // self.interval_us)  # ceil: the first multiple at or after now
+        self.k = now_us // self.interval_us + 1  # the first multiple strictly after now (now's sends are done)
         self.next_us = _on_grid(self.k * self.interval_us)
 
     def advance(self) -> None:
@@ -162,7 +163,7 @@ class LinkState:
         self.defaults = {n: int(round(1e6 / hz)) for n, hz in rates.items() if hz > 0}
         self.streams: dict[str, Stream] = {}
         for n, iv in self.defaults.items():
-            self.streams[n] = Stream(n, iv, now_us)
+            self.streams[n] = Stream(n, iv, now_us - 1)
 
     def set_rate(self, name: str, interval_us: int, now_us: int) -> None:
         """interval_us: > 0 the interval, 0 this link's default, < 0 off."""
@@ -189,6 +190,7 @@ class SimStats:
     chunks: int = 0
     lockstep_holds: int = 0
     lockstep_misses: int = 0
+    overruns: int = 0
 
 
 def _make_quadrotor(cfg: SimConfig) -> Quadrotor:
@@ -215,6 +217,7 @@ class Vehicle:
         if self.flavour not in ("px4", "ardupilot"):
             raise ValueError(f"autopilot must be px4 or ardupilot, not {self.flavour!r}")
         self.system_id = cfg.system_id
+        _make_quadrotor(cfg).step(0.001, (0.0, 0.0, 0.0), 0.0)  # warm up (compiles / loads the physics kernel)
         self.quad = _make_quadrotor(cfg)
         self.params = ParamTable(self.flavour, self.system_id)
         self.autopilot = Autopilot(self.quad, self.params, self.flavour, self.system_id, 1)
@@ -424,6 +427,17 @@ class Vehicle:
         self.send(ls, ls.link.mav.command_ack_encode(command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
 
     def _command(self, command: int, p: list[float], m, ls: LinkState, is_int: bool = False, frame: int = 0) -> None:
+        """Every command for us gets exactly one COMMAND_ACK, also when its handler fails (MAV_RESULT_FAILED)."""
+        try:
+            res, follow = self._command_result(command, p, ls, is_int, frame)
+        except Exception as exc:
+            self._error(f"command {command}: {type(exc).__name__}: {exc}")
+            res, follow = MAV_RESULT_FAILED, None
+        self._ack(ls, command, res, m)
+        if follow is not None:
+            self.send(ls, follow(ls.link.mav))
+
+    def _command_result(self, command: int, p: list[float], ls: LinkState, is_int: bool, frame: int):
         now = self.clock.t_us
         follow = None
         if command == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
@@ -458,9 +472,7 @@ class Vehicle:
         else:
             res, text = self.autopilot.command(command, p)
             self._say_result(res, text)
-        self._ack(ls, command, res, m)
-        if follow is not None:
-            self.send(ls, follow(ls.link.mav))
+        return res, follow
 
     def _reposition(self, p: list[float], frame: int) -> tuple[int, str]:
         ap = self.autopilot
@@ -629,9 +641,14 @@ class Vehicle:
         if not (self.cfg.lockstep and self.lockstep.engaged):
             while not self._stop:
                 delay = self.clock.wall_delay_until(t_next)
+                if delay < -MAX_LAG_S:  # starved of CPU: slow down rather than race to catch up
+                    self.clock.rebase()
+                    self.stats.overruns += 1
+                    break
                 if delay <= 0:
                     break
-                self.poll(min(delay, 0.05))
+                if self.poll(min(delay, 0.05)):
+                    t_next = min(t_next, self.next_event_us())  # a handler may have scheduled something sooner
         self.quad.step((t_next - t) * 1e-6, self.accel_sp, self.yaw_sp)
         self.clock.advance_to(t_next)
         self.stats.chunks += 1
@@ -651,7 +668,8 @@ class Vehicle:
             if not self.cfg.quiet:
                 s = self.stats
                 print(f"sim: stopped at t={self.clock.t_s:.3f} s; messages in {s.messages_in} out {s.messages_out}; "
-                      f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; handler errors {s.handler_errors}",
+                      f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; overruns {s.overruns}; "
+                      f"handler errors {s.handler_errors}",
                       file=sys.stderr, flush=True)
             self.close()
         return 0

@@ -243,7 +243,9 @@ class Autopilot:
         self._enter(target)
         return MAV_RESULT_ACCEPTED, ""
 
-    def set_mode(self, base_mode: int, custom_main_or_number: float, custom_sub: float = 0.0) -> tuple[int, str]:
+    def set_mode(self, base_mode: float, custom_main_or_number: float, custom_sub: float = 0.0) -> tuple[int, str]:
+        if not all(math.isfinite(float(v)) for v in (base_mode, custom_main_or_number, custom_sub)):
+            return MAV_RESULT_DENIED, "Mode change denied: NaN parameter"
         if not int(base_mode) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return MAV_RESULT_UNSUPPORTED, "only custom modes are supported"
         if self.flavour == "px4":

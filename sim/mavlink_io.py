@@ -61,8 +61,7 @@ class Link:
             msgs = self.mav.parse_buffer(data) or []
         except Exception:  # a malformed packet must never take the vehicle down
             self.bad += 1
-            self.mav.buf = bytearray()
-            self.mav.buf_index = 0
+            self._reset_parser()
             return []
         out = []
         for m in msgs:
@@ -72,6 +71,11 @@ class Link:
                 out.append(m)
         self.received += len(out)
         return out
+
+    def _reset_parser(self) -> None:
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
     def send(self, msg) -> None:
         try:
@@ -134,6 +138,9 @@ class UdpLink(Link):
                     continue
                 raise
             self.peers.add(addr[:2])
+            # a MAVLink frame never spans datagrams: start each datagram with an empty parser buffer, so a
+            # truncated frame cannot swallow the next good one
+            self._reset_parser()
             out.extend(self._parse(data))
         return out
 
