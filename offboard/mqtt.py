@@ -19,6 +19,8 @@ Topics, with base ``<prefix>/<vehicle>`` (e.g. ``tubeflight/uav1``):
                                               mode, armed, solve_time_s
   <base>/status                1     yes      ``online`` on connect; ``offline`` on clean stop, and as
                                               the MQTT last will when the connection dies uncleanly
+                                              (read back as ``offline`` while connected, e.g. an old
+                                              connection's late will: ``online`` is published again)
   <base>/events                1     no       JSON ``{"time": unix_s, "kind": str, ...}``
   <base>/cmd/reference         in           ``{"id": "r1", "reference": [x, y, z]}`` or ``[x, y, z]``:
                                               paper axes (x, y, z up), metres, like the scenario's
@@ -388,8 +390,12 @@ class BridgeStats:
     last_error: str | None = None
 
 
-class _SessionEnded(Exception):
-    pass
+def _retrieve_disconnect_error(client) -> None:
+    """Mark aiomqtt's disconnect future as seen, so asyncio does not log "Future exception was never
+    retrieved" after every broker outage (aiomqtt 2.x leaves it unretrieved; we recorded the error)."""
+    fut = getattr(client, "_disconnected", None)
+    if isinstance(fut, asyncio.Future) and fut.done() and not fut.cancelled():
+        fut.exception()
 
 
 class MqttBridge:
@@ -431,6 +437,11 @@ class MqttBridge:
         self._seen_ids: collections.OrderedDict[tuple[str, str], tuple[bool, str | None]] = \
             collections.OrderedDict()
         self._rng = random.Random()
+        # One identifier for every connection of this bridge: a reconnect then takes over the old
+        # session at once (its will, if due, fires before our "online", never after it).
+        self._client_id = config.client_id or \
+            f"tubeflight-{vehicle}-{os.getpid()}-{self._rng.getrandbits(24):06x}"
+        self._last_reassert = -math.inf
 
     # ---- control side: synchronous, never blocks
     def publish_state(self, state: Mapping[str, Any]) -> None:
@@ -511,7 +522,7 @@ class MqttBridge:
         return aiomqtt.Client(
             self.config.host, self.config.port, username=self.config.username,
             password=self.config.password,
-            identifier=self.config.client_id or f"tubeflight-{self.vehicle}-{os.getpid()}-{self._rng.getrandbits(24):06x}",
+            identifier=self._client_id,
             will=aiomqtt.Will(self.topics.status, STATUS_OFFLINE, qos=1, retain=True),
             clean_session=True, keepalive=self.config.keepalive_s, timeout=self._timeout,
             tls_context=self._ssl, tls_insecure=True if self.config.tls_insecure else None,
@@ -524,13 +535,15 @@ class MqttBridge:
         delay = self._reconnect[0]
         while not self._stopping:
             session_started = False
+            client = self._client()
             try:
-                async with self._client() as client:
+                async with client:
                     session_started = True
                     self.stats.connects += 1
                     delay = self._reconnect[0]
                     await client.publish(self.topics.status, STATUS_ONLINE, qos=1, retain=True)
-                    await client.subscribe([(self.topics.cmd(k), 1) for k in COMMAND_KINDS])
+                    await client.subscribe([(self.topics.cmd(k), 1) for k in COMMAND_KINDS]
+                                           + [(self.topics.status, 1)])
                     self._connected.set()
                     log.info("mqtt: connected to %s as %s", self.config.url, self.topics.base)
                     await self._session(client)
@@ -541,6 +554,7 @@ class MqttBridge:
                 log.exception("mqtt: unexpected error in the bridge; reconnecting")
             finally:
                 self._connected.clear()
+                _retrieve_disconnect_error(client)
             if session_started:
                 self.stats.disconnects += 1
             else:
@@ -637,6 +651,9 @@ class MqttBridge:
 
     async def _handle(self, client, message) -> None:
         topic = str(message.topic)
+        if topic == self.topics.status:
+            await self._reassert_online(client, message.payload)
+            return
         kind = topic.rsplit("/", 1)[-1]
         accepted, reason, cid, command = False, None, None, None
         try:
@@ -672,6 +689,18 @@ class MqttBridge:
         else:
             self.stats.commands_refused += 1
         await self._ack(client, kind, cid, accepted, reason)
+
+    async def _reassert_online(self, client, payload) -> None:
+        """Our own status read back as "offline" while connected (an old connection's will that the
+        broker fired late, after our "online"): publish "online" again, at most once a second."""
+        if payload not in (STATUS_OFFLINE, STATUS_OFFLINE.encode()) or self._stopping:
+            return
+        now = time.monotonic()
+        if now - self._last_reassert < 1.0:
+            return
+        self._last_reassert = now
+        log.info("mqtt: status read back as offline while connected; publishing online again")
+        await self._send(client, self.topics.status, STATUS_ONLINE, qos=1, retain=True)
 
     async def _validate(self, command: Command) -> str | None:
         if self.validator is None:

@@ -7,6 +7,7 @@ TUBEFLIGHT_TEST_BROKER=mosquitto|amqtt to force one.
     broker = Broker.start()            # or: with Broker.start() as broker: ...
     broker.host, broker.port, broker.url   # "mqtt://127.0.0.1:PORT"
     broker.kill()                       # SIGKILL: the broker dies as a crashed one would
+    broker.suspend(); broker.resume()   # SIGSTOP/SIGCONT: a hung broker (connections open, no answers)
     broker.restart()                    # same port, fresh process (no persistence)
     broker.stop()
 
@@ -158,12 +159,22 @@ class Broker:
             self.proc.send_signal(signal.SIGKILL)
             self.proc.wait(timeout=10)
 
+    def suspend(self) -> None:
+        """SIGSTOP: the broker hangs (its TCP connections stay open but nothing is answered)."""
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGSTOP)
+
+    def resume(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+
     def restart(self) -> None:
         self.kill()
         self._spawn()
 
     def stop(self) -> None:
         if self.proc and self.proc.poll() is None:
+            self.resume()
             self.proc.terminate()
             try:
                 self.proc.wait(timeout=5)

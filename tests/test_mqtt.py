@@ -292,48 +292,59 @@ def test_commands_are_validated_acknowledged_and_queued(kind):
     run(main())
 
 
+PHASES = (  # (name, start_s): what the broker does from that time on, in the loop below
+    ("connected", 0.0), ("killed", 1.0), ("restarted", 2.5), ("hung", 3.5), ("resumed", 5.0))
+
+
+async def control_loop_through_broker_trouble(bridge: MqttBridge, broker: Broker) -> dict[str, float]:
+    """Call publish_state (and now and then publish_event) at 100 Hz while the broker is killed,
+    restarted, hung (SIGSTOP) and resumed; return loop iterations per second in each phase."""
+    actions = {"killed": broker.kill, "restarted": broker.restart, "hung": broker.suspend,
+               "resumed": broker.resume}
+    loop = asyncio.get_running_loop()
+    counts = {name: 0 for name, _ in PHASES}
+    t0 = loop.time()
+    phase, k = 0, 0
+    end = PHASES[-1][1] + 1.0
+    while (now := loop.time() - t0) < end:
+        if phase + 1 < len(PHASES) and now >= PHASES[phase + 1][1]:
+            phase += 1
+            await asyncio.to_thread(actions[PHASES[phase][0]])  # the broker's pid, nothing else
+        bridge.publish_state(sample_state(k))
+        if k % 50 == 0:
+            bridge.publish_event("tick", k=k)
+        counts[PHASES[phase][0]] += 1
+        k += 1
+        await asyncio.sleep(0.01)  # relative sleep: any blocking lowers the count
+    bounds = [start for _, start in PHASES] + [end]
+    return {name: counts[name] / (bounds[i + 1] - bounds[i]) for i, (name, _) in enumerate(PHASES)}
+
+
 @needs_broker
 @pytest.mark.timeout(60)
-def test_dead_broker_never_blocks_publish_state_and_bridge_reconnects():
-    """A 100 Hz loop keeps its pace while the broker is killed, absent and restarted."""
-
+def test_dead_or_hung_broker_never_slows_the_control_loop_and_bridge_reconnects():
     async def main():
         broker = Broker.start()
         try:
-            bridge = MqttBridge(MqttConfig.from_url(broker.url, keepalive_s=2), "uav1", rate_hz=50.0,
-                                reconnect_min_s=0.1, reconnect_max_s=0.4)
+            bridge = MqttBridge(MqttConfig.from_url(broker.url, keepalive_s=1), "uav1", rate_hz=50.0,
+                                reconnect_min_s=0.1, reconnect_max_s=0.4, publish_timeout_s=1.0)
             await bridge.start()
             assert await bridge.wait_connected(10)
-            period, window_s = 0.01, 4.0
-            iterations, worst_call = 0, 0.0
-            loop = asyncio.get_running_loop()
-            t0 = loop.time()
-            killed = restarted = False
-            while (now := loop.time()) - t0 < window_s:
-                c0 = time.perf_counter()
-                bridge.publish_state(sample_state(iterations))
-                bridge.publish_event("tick") if iterations % 50 == 0 else None
-                worst_call = max(worst_call, time.perf_counter() - c0)
-                iterations += 1
-                if not killed and now - t0 > 1.0:
-                    await asyncio.to_thread(broker.kill)
-                    killed = True
-                if killed and not restarted and now - t0 > 2.5:
-                    await asyncio.to_thread(broker.restart)  # same port
-                    restarted = True
-                await asyncio.sleep(period)  # relative sleep: any blocking would lower the count
-            ideal = window_s / period
-            assert iterations >= 0.5 * ideal, f"loop ran {iterations} of ~{ideal:.0f} periods"
-            assert worst_call < 0.05, worst_call  # a dict copy; generous bound
+            rates = await control_loop_through_broker_trouble(bridge, broker)
+            base = rates["connected"]
+            assert base > 30, rates  # ~90/s on an idle machine; the ratios below are what matter
+            for name, rate in rates.items():
+                assert rate >= 0.6 * base, f"loop slowed to {rate:.0f}/s while the broker was {name}: {rates}"
             assert bridge.stats.disconnects >= 1 and bridge.stats.connect_failures >= 1
             assert await bridge.wait_connected(10)
             async with Listener(broker.port, "tubeflight/uav1/#") as ear:
+                def fresh():
+                    return [m for m in ear.on("/state") if json.loads(m[1])["time"] == -0.01]
                 deadline = time.monotonic() + 10
-                while not ear.on("/state") and time.monotonic() < deadline:
+                while not fresh() and time.monotonic() < deadline:
                     bridge.publish_state(sample_state(-1))
                     await asyncio.sleep(0.02)
-                assert ear.on("/state"), "no telemetry after the broker came back"
-                assert json.loads(ear.on("/state")[-1][1])["time"] == -0.01
+                assert fresh(), f"no fresh telemetry after the broker came back: {ear.messages[-5:]}"
                 status = await ear.wait_for(lambda m: m[0].endswith("/status"))
                 assert status[1:] == (b"online", True)  # republished on reconnect
             assert bridge.stats.connects >= 2
@@ -391,4 +402,27 @@ def test_tls_with_password(tmp_path):
                     assert not b.connected and b.stats.connect_failures >= 1 and b.stats.last_error, why
                     if why == "certificate":
                         assert "certificate" in b.stats.last_error.lower()
+    run(main())
+
+
+@needs_broker
+@pytest.mark.timeout(30)
+def test_a_late_offline_on_our_status_is_corrected_while_connected():
+    async def main():
+        with Broker.start() as broker:
+            async with MqttBridge(MqttConfig.from_url(broker.url), "uav1") as bridge:
+                assert await bridge.wait_connected(10)
+                async with Listener(broker.port, "tubeflight/uav1/status") as ear:
+                    await ear.wait_for(lambda m: m[1] == b"online")
+                    async with aiomqtt.Client("127.0.0.1", broker.port) as other:  # e.g. a stale will
+                        await other.publish("tubeflight/uav1/status", "offline", qos=1, retain=True)
+                    await ear.wait_for(lambda m: m[1] == b"offline")
+                    n = len(ear.messages)
+                    for _ in range(200):
+                        if any(m[1] == b"online" for m in ear.messages[n:]):
+                            break
+                        await asyncio.sleep(0.02)
+                    assert any(m[1] == b"online" for m in ear.messages[n:]), ear.messages
+            async with Listener(broker.port, "tubeflight/uav1/status") as late:
+                assert (await late.wait_for(lambda m: True))[1:] == (b"offline", True)  # clean stop
     run(main())
