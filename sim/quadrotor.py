@@ -56,6 +56,7 @@ class Quadrotor:
         self._h = float(physics_step_s if physics_step_s is not None else p.step_s)
         if not 0.0 < self._h <= 0.002:
             raise ValueError(f"physics_step_s must be in (0, 0.002] s (got {self._h})")
+        self._h_ns = max(1, round(self._h * 1e9))
         pos = _vec3(position_ned, "position_ned")
         vel = _vec3(velocity_ned, "velocity_ned")
         omega = _vec3(angular_velocity_body, "angular_velocity_body")
@@ -110,6 +111,8 @@ class Quadrotor:
             x[K.S_ROTOR:K.S_ROTOR + 4] = p.hover_thrust_n / 4
             x[K.S_THRUST_ACC + 2] = 0.0
             x[K.S_SETPOINT + 2] = 0.0
+        # load (or compile) the compiled loop now, not in the first step of a running clock
+        _step(x.copy(), q, self._rng.copy(), 0, self._h, 0.0, 0.0, 0.0, 0.0, 0)
         x[K.S_LANDED] = 1.0 if pos[2] >= self.ground_z_ned - 1e-6 else 0.0
         if x[K.S_LANDED]:
             x[K.S_POS + 2] = min(pos[2], self.ground_z_ned)
@@ -130,10 +133,16 @@ class Quadrotor:
         yaw_sp = float(yaw_sp)
         if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az) and math.isfinite(yaw_sp)):
             raise ValueError("accel_sp_ned and yaw_sp must be finite numbers (reject NaN setpoints upstream)")
-        n = math.ceil(dt / self._h - 1e-9)
-        self._x[K.S_TIME] = self._time_ns * 1e-9  # exact clock (integer ns); substeps advance it by dt / n
-        self._time_ns += round(dt * 1e9)
-        _step(self._x, self._q, self._rng, n, dt / n, ax, ay, az, yaw_sp, 1 if self._armed else 0)
+        dt_ns = round(dt * 1e9)
+        n, rem = divmod(dt_ns, self._h_ns)
+        if rem:  # not a multiple of the physics step: n + 1 equal substeps
+            n += 1
+            h = dt / n
+        else:  # the usual case: exactly the physics step (bit-identical however dt is chunked)
+            h = self._h
+        self._x[K.S_TIME] = self._time_ns * 1e-9  # exact clock (integer ns); substeps advance it by h
+        self._time_ns += dt_ns
+        _step(self._x, self._q, self._rng, n, h, ax, ay, az, yaw_sp, 1 if self._armed else 0)
 
     # --- state read-outs --------------------------------------------------------------------------
     @property
