@@ -42,35 +42,40 @@ Never blocking: `MqttBridge.publish_state` is a plain, synchronous assignment in
 reconnects (exponential backoff with jitter) happen in the bridge's own tasks, so a slow or dead
 broker costs telemetry, never a control period.
 
-Use from the agent (a complete, runnable example against a broker on 127.0.0.1:1883)::
+Use from the agent (complete and runnable against a broker on 127.0.0.1:1883; tests/test_mqtt.py
+runs this very text)::
 
     import asyncio
     from offboard.mqtt import MqttBridge, MqttConfig, Command, state_message
 
+    URL = "mqtt://127.0.0.1:1883"
+    STEPS = 100
+
     def validate(cmd: Command) -> str | None:
-        # Return None to accept, or a reason to refuse; raising ValueError also refuses, with its text.
-        # Runs in the event loop: keep it quick, or make it `async def` and offload heavy work with
-        # `await asyncio.to_thread(...)`.
-        if cmd.kind == "reference":
-            design.check_reference(cmd.reference)   # raises ValueError/ConfigError when infeasible
+        # None accepts; a string refuses with that reason; raising ValueError refuses with its text.
+        # In the agent: `design.check_reference(cmd.reference)` (it raises when X_N excludes it).
+        # Runs in the event loop: keep it quick, or make it `async def` and offload heavy work
+        # with `await asyncio.to_thread(...)`.
+        if cmd.kind == "reference" and max(abs(v) for v in cmd.reference) > 2.0:
+            return f"reference {cmd.reference} is outside the feasible set"
         return None
 
     async def main():
-        config = MqttConfig.from_url("mqtt://127.0.0.1:1883")   # or config_from_args(args)
+        config = MqttConfig.from_url(URL)     # in a command: config_from_args(args)
         bridge = MqttBridge(config, vehicle="uav1", validator=validate, rate_hz=10.0)
-        await bridge.start()            # returns at once; connects (and reconnects) in the background
+        await bridge.start()        # returns at once; connects (and reconnects) in the background
         try:
-            for k in range(1000):       # the control loop
+            for k in range(STEPS):  # the control loop (here 10 Hz)
                 # ... res = controller.step(x) ...
-                bridge.publish_state(state_message(time_s=k * 0.1, x=[0.0] * 6, x_bar=[0.0] * 6,
-                                                   u=[0.0] * 3, u_bar=[0.0] * 3, tube_distance=-0.1,
-                                                   mode="offboard", armed=True, solve_time_s=0.002))
-                while not bridge.commands.empty():          # never await the queue in the loop
+                bridge.publish_state(state_message(
+                    time_s=k * 0.1, x=[0.0] * 6, x_bar=[0.0] * 6, u=[0.0] * 3, u_bar=[0.0] * 3,
+                    tube_distance=-0.1, mode="offboard", armed=True, solve_time_s=0.002))
+                while not bridge.commands.empty():      # never await the queue in the loop
                     cmd = bridge.commands.get_nowait()
                     bridge.publish_event("command_applied", id=cmd.id, command=cmd.kind)
                 await asyncio.sleep(0.1)
         finally:
-            await bridge.stop()         # publishes "offline" (retained) and disconnects cleanly
+            await bridge.stop()     # flushes events, publishes "offline" (retained), disconnects
 
     asyncio.run(main())
 

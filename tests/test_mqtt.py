@@ -426,3 +426,41 @@ def test_a_late_offline_on_our_status_is_corrected_while_connected():
             async with Listener(broker.port, "tubeflight/uav1/status") as late:
                 assert (await late.wait_for(lambda m: True))[1:] == (b"offline", True)  # clean stop
     run(main())
+
+
+def docstring_example() -> str:
+    import textwrap
+
+    import offboard.mqtt as module
+
+    doc = module.__doc__
+    start = doc.index("    import asyncio\n")
+    end = doc.index("    asyncio.run(main())\n") + len("    asyncio.run(main())\n")
+    return textwrap.dedent(doc[start:end])
+
+
+@needs_broker
+@pytest.mark.timeout(60)
+def test_the_docstring_example_runs_and_takes_commands():
+    code = docstring_example()
+    assert 'URL = "mqtt://127.0.0.1:1883"' in code and "STEPS = 100" in code
+
+    async def main():
+        with Broker.start() as broker:
+            script = code.replace('URL = "mqtt://127.0.0.1:1883"', f'URL = "{broker.url}"') \
+                         .replace("STEPS = 100", "STEPS = 30")
+            async with Listener(broker.port) as ear:
+                proc = await asyncio.create_subprocess_exec(sys.executable, "-c", script, cwd=REPO)
+                await ear.wait_for(lambda m: m[0].endswith("/status") and m[1] == b"online")
+                async with aiomqtt.Client("127.0.0.1", broker.port) as gcs:
+                    await gcs.publish("tubeflight/uav1/cmd/hold", '{"id": "h"}', qos=1)
+                    await gcs.publish("tubeflight/uav1/cmd/reference", '{"id": "far", "reference": [9, 0, 1]}', qos=1)
+                assert await asyncio.wait_for(proc.wait(), 30) == 0
+                await ear.wait_for(lambda m: m[0].endswith("/status") and m[1] == b"offline")
+            acks = {json.loads(p)["id"]: json.loads(p) for t, p, r in ear.on("/cmd/ack")}
+            assert acks["h"]["accepted"] and not acks["far"]["accepted"]
+            assert "outside the feasible set" in acks["far"]["reason"]
+            applied = [json.loads(p) for t, p, r in ear.on("/events")]
+            assert [(e["kind"], e["id"]) for e in applied] == [("command_applied", "h")]
+            assert len(ear.on("/state")) >= 10
+    run(main())
