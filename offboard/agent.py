@@ -118,6 +118,8 @@ class FlightReport:
     latency_ns: list = field(default_factory=list)   # (phase, ns) boundary-state arrival -> its setpoint sent
     wall_s: float = 0.0
     tube_wall_s: float | None = None  # wall seconds from the first to the last MPC step of the window
+    first_answer: tuple | None = None  # (time_boot_ms, monotonic s) of the first state answered
+    last_state: tuple | None = None    # (time_boot_ms, monotonic s) of the last state received
     first_boot_ms: int | None = None
     last_boot_ms: int | None = None
 
@@ -177,6 +179,7 @@ class Agent:
         self.phase = "connect"
         self.state = State()
         self.ctrl = None
+        self._prebuilt = None
         self.streamer = SetpointStreamer(link, self.cfg.setpoint_rate_hz)
         self._boundary = asyncio.Event()
         self._next_boundary_ms = 0
@@ -344,10 +347,11 @@ class Agent:
                 accel, log = (0.0, 0.0, 0.0), None
             self.streamer.publish(tb, accel)
             # --- after the setpoint left: bookkeeping off the latency path
-            self.report.latency_ns.append((phase, time.perf_counter_ns() - st.rx_ns))
+            self.report.latency_ns.append((phase, self.link.last_tx_ns - st.rx_ns))
             self.report.sent.append((tb, accel[0], accel[1], accel[2]))
             if self._first_answer_ms is None:
                 self._first_answer_ms = tb
+                self.report.first_answer = (tb, time.monotonic())
             if tb - self._last_hb_vehicle_ms >= 1000:  # also 1 Hz in vehicle time (lockstep runs fast)
                 self._last_hb_vehicle_ms = tb
                 self.link.send_heartbeat()
@@ -388,7 +392,13 @@ class Agent:
         return TubeMPC(self.design0, x_rel)
 
     def _start_tube(self, x_rel, tb: int) -> None:
-        self.ctrl = self._make_controller(x_rel)
+        ctrl = self._prebuilt
+        self._prebuilt = None
+        if ctrl is not None and self.cfg.controller == "tube":
+            ctrl.x_nominal = np.array(x_rel, dtype=float)  # TubeMPC: the nominal starts at the measured x
+        elif ctrl is None:
+            ctrl = self._make_controller(x_rel)
+        self.ctrl = ctrl
         self._ref_index = 0
         self.phase = "tube"
         self.report.tube_start_ms = tb
@@ -512,6 +522,8 @@ class Agent:
         self._offboard_seen = True
         self._event(f"{v.mode}: transit to x0 at NED {tuple(round(float(c), 3) for c in self._x0_ned)}")
         self._tube_done = asyncio.get_running_loop().create_future()
+        # build the QPs now, off the control path (x̄_0 is reset to the measured state at tube start)
+        self._prebuilt = self._make_controller(paper_state_relative(self.x0, self.references[0]))
         self.phase = "transit"
         ok = await self.wait_state(lambda s: self.phase != "transit", cfg.transit_timeout_s, "transit to x0")
         if not ok:
@@ -620,6 +632,7 @@ class Agent:
         rep.counters.update(dict(self.link.counters), stale_drops=self.stale_drops, resent=self.streamer.resent)
         if rep.lpn:
             rep.first_boot_ms, rep.last_boot_ms = rep.lpn[0][0], rep.lpn[-1][0]
+            rep.last_state = (self.state.time_boot_ms, self.state.wall_s)
         if rep.tube_start_ms is not None and rep.tube_end_ms is None:
             rep.tube_end_ms = self._last_step[0] if self._last_step else rep.tube_start_ms
         return rep

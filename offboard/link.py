@@ -176,6 +176,7 @@ class Link:
         self.counters = collections.Counter()
         self.heartbeat_hz = heartbeat_hz
         self.closed_by_peer = False
+        self.last_tx_ns = 0  # perf_counter_ns when the last frame was handed to the transport
         self._queue: asyncio.Queue = asyncio.Queue()
         self._transport = None
         self._peer = None
@@ -270,14 +271,17 @@ class Link:
             if self._peer is None or self._transport is None:
                 self.counters["unsent_no_peer"] += 1
                 return
+            self.last_tx_ns = time.perf_counter_ns()  # the frame is handed to the kernel now
             self._transport.sendto(buf, self._peer)
         elif self.kind == "tcp":
             if self._transport is None or self._transport.is_closing():
                 self.counters["unsent_closed"] += 1
                 return
+            self.last_tx_ns = time.perf_counter_ns()
             self._transport.write(buf)
         else:
             try:
+                self.last_tx_ns = time.perf_counter_ns()
                 os.write(self._serial_fd, buf)
             except (OSError, TypeError):
                 self.counters["io_errors"] += 1
