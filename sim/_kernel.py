@@ -29,8 +29,8 @@ N_STATE = 37
 P_MASS, P_G, P_J, P_S, P_KAPPA, P_FMIN, P_FMAX, P_TAU_UP, P_TAU_DOWN = 0, 1, 2, 5, 6, 7, 8, 9, 10
 P_KR, P_KW, P_TAN_TILT, P_UP_MIN, P_TOTAL_MAX, P_GROUND = 11, 14, 17, 18, 19, 20
 P_WALL_POINT, P_WALL_NORMAL, P_WALL_ACCEL, P_WALL_DECAY = 21, 24, 27, 28
-P_RANDOM, P_HOLD, P_WIND, P_DRAG, P_ALPHA_MAX = 29, 30, 31, 34, 35
-N_PARAM = 36
+P_RANDOM, P_HOLD, P_WIND, P_DRAG, P_ALPHA_MAX, P_YAW_RATE_MAX = 29, 30, 31, 34, 35, 36
+N_PARAM = 37
 
 
 @jit
@@ -108,6 +108,7 @@ def step_kernel(x, q, rng, n, h, ax_sp, ay_sp, az_sp, yaw_sp, armed):
     hold = q[30]
     drag = q[34]
     alpha_max = q[35]
+    yaw_rate_max = q[36]
 
     # the setpoint is constant over the call: limits and R_ref once
     fx = 0.0
@@ -138,7 +139,8 @@ def step_kernel(x, q, rng, n, h, ax_sp, ay_sp, az_sp, yaw_sp, armed):
             thrust_cmd = collective_thrust(mass, fx, fy, fz, r02, r12, r22, thrust_min)
             tx, ty, tz = attitude_torque(r00, r01, r02, r10, r11, r12, r20, r21, r22,
                                          d00, d01, d02, d10, d11, d12, d20, d21, d22,
-                                         wx, wy, wz, jx, jy, jz, krx, kry, krz, kwx, kwy, kwz, alpha_max)
+                                         wx, wy, wz, jx, jy, jz, krx, kry, krz, kwx, kwy, kwz, alpha_max,
+                                         yaw_rate_max)
             c1, c2, c3, c4 = allocate(thrust_cmd, tx, ty, tz, s, kappa, fmin, fmax)
         else:
             c1 = 0.0

@@ -10,7 +10,8 @@ b1_ref in the plane of the yaw setpoint. The collective thrust is Lee's projecti
 Torque (regulation form, omega_ref = 0):
   e_R = 1/2 vee(R_ref^T R - R^T R_ref),  e_omega = omega,
   tau = J sat(-k_R e_R - k_omega e_omega) + omega x J omega,
-sat clipping the roll/pitch angular acceleration to +-max_angular_accel (keeps the rotors off their limits).
+sat clipping the roll/pitch angular acceleration to +-max_angular_accel (keeps the rotors off their limits);
+yaw, whose authority is weak, as an angle error with a yaw-rate limit (see attitude_torque).
 What this loop does not track, (R F - R_ref F_ref) / m, is the error the tube lumps into W.
 """
 
@@ -82,32 +83,49 @@ def collective_thrust(mass, fx, fy, fz, r02, r12, r22, thrust_min):
 @jit
 def attitude_torque(r00, r01, r02, r10, r11, r12, r20, r21, r22,
                     d00, d01, d02, d10, d11, d12, d20, d21, d22,
-                    wx, wy, wz, jx, jy, jz, krx, kry, krz, kwx, kwy, kwz, alpha_max):
+                    wx, wy, wz, jx, jy, jz, krx, kry, krz, kwx, kwy, kwz, alpha_max, yaw_rate_max):
     """Lee et al. (2010) torque (N m, FRD) for R, R_ref (row-major) and body rate omega; omega_ref = 0.
 
-    The roll and pitch parts of -k_R e_R - k_omega e_omega (an angular acceleration) are clipped to
-    +-alpha_max so that large steps do not drive the rotors into saturation (which would cost thrust).
+    Roll and pitch: u = sat(-k_R e_R - k_omega omega), clipped to +-alpha_max (rad/s^2) so that large steps
+    do not drive the rotors into saturation. Yaw (weak authority): the heading error is taken as an angle,
+    e_psi = atan2(M10 - M01, M00 + M11) (equal to the e_R component for small errors, but nonzero at
+    180 deg), and flown as a rate loop u_z = k_omega (sat(-k_R / k_omega e_psi, yaw_rate_max) - omega_z),
+    the same PD law while the rate stays under yaw_rate_max.
     """
     # M = R_ref^T R; e_R = 1/2 vee(M - M^T)
+    m00 = d00 * r00 + d10 * r10 + d20 * r20
     m01 = d00 * r01 + d10 * r11 + d20 * r21
     m02 = d00 * r02 + d10 * r12 + d20 * r22
     m10 = d01 * r00 + d11 * r10 + d21 * r20
+    m11 = d01 * r01 + d11 * r11 + d21 * r21
     m12 = d01 * r02 + d11 * r12 + d21 * r22
     m20 = d02 * r00 + d12 * r10 + d22 * r20
     m21 = d02 * r01 + d12 * r11 + d22 * r21
     ex = 0.5 * (m21 - m12)
     ey = 0.5 * (m02 - m20)
-    ez = 0.5 * (m10 - m01)
+    ez = math.atan2(m10 - m01, m00 + m11)
     lx = jx * wx
     ly = jy * wy
     lz = jz * wz
     ux = min(max(-krx * ex - kwx * wx, -alpha_max), alpha_max)
     uy = min(max(-kry * ey - kwy * wy, -alpha_max), alpha_max)
-    uz = -krz * ez - kwz * wz
+    rate_sp = min(max(-krz / kwz * ez, -yaw_rate_max), yaw_rate_max)
+    uz = kwz * (rate_sp - wz)
     tx = jx * ux + (wy * lz - wz * ly)
     ty = jy * uy + (wz * lx - wx * lz)
     tz = jz * uz + (wx * ly - wy * lx)
     return tx, ty, tz
+
+
+def tracking_lag_s(params: VehicleParams | str | None = None) -> tuple[float, float, float]:
+    """Lag (s) of the thrust acceleration behind an acceleration step, per NED axis, small steps.
+
+    Horizontal: the attitude loop's time constant k_omega / k_R (integral of the error over the step
+    size); vertical: the motor time constant. A setpoint change du at a period start thus leaves a
+    period-mean tracking error of about (lag / dt) * du in that period (eq. 5's (R F - R_ref F_ref)/m).
+    """
+    p = load_params(params)
+    return (p.k_omega_per_s[1] / p.k_R_per_s2[1], p.k_omega_per_s[0] / p.k_R_per_s2[0], p.time_constant_up_s)
 
 
 class AttitudeController:
@@ -146,4 +164,4 @@ class AttitudeController:
         d = [float(v) for v in np.asarray(R_ref, dtype=float).ravel()]
         w = [float(v) for v in omega_body]
         return np.array(attitude_torque(*r, *d, *w, *p.inertia_kgm2, *p.k_R_per_s2, *p.k_omega_per_s,
-                                       p.max_angular_accel_radps2))
+                                       p.max_angular_accel_radps2, p.max_yaw_rate_radps))

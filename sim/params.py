@@ -31,6 +31,7 @@ class VehicleParams:
     k_R_per_s2: tuple[float, float, float]
     k_omega_per_s: tuple[float, float, float]
     max_angular_accel_radps2: float  # roll/pitch clip of the attitude controller's angular acceleration
+    max_yaw_rate_radps: float  # yaw-rate limit of the heading loop
     max_tilt_deg: float
     thrust_min_fraction: float
     thrust_max_fraction: float
@@ -43,7 +44,7 @@ class VehicleParams:
                 raise ValueError(f"{name} must be a positive finite number (got {value!r}); fix the parameter file")
 
         for name in ("mass_kg", "arm_length_m", "thrust_max_n", "moment_ratio_m", "time_constant_up_s",
-                     "time_constant_down_s", "max_angular_accel_radps2", "step_s"):
+                     "time_constant_down_s", "max_angular_accel_radps2", "max_yaw_rate_radps", "step_s"):
             positive(name, getattr(self, name))
         if not (math.isfinite(self.gravity_mps2) and self.gravity_mps2 >= 0.0):
             raise ValueError(f"gravity_mps2 must be >= 0 (got {self.gravity_mps2!r})")

@@ -91,6 +91,7 @@ class Quadrotor:
             q[K.P_WIND:K.P_WIND + 3] = d.wind_ned_mps
         q[K.P_DRAG] = d.drag_coeff
         q[K.P_ALPHA_MAX] = p.max_angular_accel_radps2
+        q[K.P_YAW_RATE_MAX] = p.max_yaw_rate_radps
         self._q = q
 
         x = np.zeros(K.N_STATE)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.attitude import AttitudeController
+from sim.attitude import AttitudeController, tracking_lag_s
 from sim.disturbances import DisturbanceConfig
 from sim.params import VehicleParams, available_vehicles, load_params
 from sim.quadrotor import GRAVITY, Quadrotor
@@ -78,8 +78,7 @@ def test_acceleration_step_reached_within_attitude_time_constant(vehicle, axis):
     a_sp[axis] = 0.5
     acc = fly(q, 1.0, a_sp)
     err = np.linalg.norm(acc - a_sp, axis=1)
-    p = q.params
-    tau = p.time_constant_up_s if axis == 2 else p.k_omega_per_s[axis] / p.k_R_per_s2[axis]
+    tau = tracking_lag_s(vehicle)[axis]
     lag = np.sum(a_sp[axis] - acc[:, axis]) * 0.001 / 0.5
     assert lag == pytest.approx(tau, rel=0.05)
     assert err[0] > 0.3  # a lagged response, not an instantaneous one
@@ -118,6 +117,19 @@ def test_yaw_setpoint_and_quaternion_agree_with_R():
                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
                     [-sp, cp * sr, cp * cr]])
     assert np.allclose(R_e, q.R, atol=1e-12)
+
+
+@pytest.mark.parametrize("turn", [1.0, -2.5, math.pi])
+def test_heading_turns_including_half_a_turn(vehicle, turn):
+    """Yaw has little authority: the turn is rate limited, converges, and 180 deg is not stuck."""
+    q = Quadrotor((0, 0, -10), hover=True, ground_z_ned=None, params=vehicle)
+    rate = q.params.max_yaw_rate_radps
+    for _ in range(int(abs(turn) / rate / 0.1) + 30):
+        q.step(0.1, (0.2, 0.0, 0.0), turn)
+        assert abs(q.angular_velocity_body[2]) < 1.1 * rate
+    err = (q.euler[2] - turn + math.pi) % (2 * math.pi) - math.pi
+    assert abs(err) < 2e-3
+    assert abs(q.position_ned[2] + 10) < 0.02  # height kept while turning
 
 
 def test_tilt_and_thrust_limits_of_the_attitude_layer():
