@@ -32,6 +32,32 @@ def unique_rows(M: np.ndarray, tol: float) -> np.ndarray:
     return np.array(keep, dtype=int)
 
 
+def merge_close_points(V: np.ndarray) -> np.ndarray:
+    """One representative per cluster of points closer than REL_TOL * scale (KD-tree, union-find)."""
+    if len(V) < 2:
+        return V
+    tol = REL_TOL * scale_of(V)
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(V).query_pairs(tol, output_type="ndarray")
+    if len(pairs) == 0:
+        return V
+    parent = np.arange(len(V))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in pairs:
+        ri, rj = find(i), find(j)
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)
+    roots = np.array([find(i) for i in range(len(V))])
+    return V[np.unique(roots)]
+
+
 def normalize_rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
     """Scale rows of A x <= b to unit norm; drop 0 <= b rows; the flag says a 0 <= b<0 row made it empty."""
     nrm = np.linalg.norm(A, axis=1)
@@ -92,10 +118,9 @@ def cdd_minimal_h(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def hull(V: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Extreme points of V and, when full-dimensional, its facets (A, b) by qhull; else (V, None, None)."""
     n = V.shape[1]
-    V = np.unique(V, axis=0)
+    V = merge_close_points(np.unique(V, axis=0))
     tol = REL_TOL * scale_of(V)
     if len(V) <= n:
-        V = V[unique_rows(V, tol)]
         return V, None, None
     if n == 1:
         lo, hi = V.min(), V.max()

@@ -541,22 +541,31 @@ def distance_to_polytope(points, P: Polytope) -> np.ndarray:
 
 
 def _qp_distance(x: np.ndarray, V: np.ndarray) -> float:
-    """min ||V^T λ - x|| over the simplex λ (distance to conv V): QP by clarabel, NNLS fallback."""
+    """min ||V^T λ - x|| over the simplex λ (distance to conv V): QP (proxqp) polished by KKT on its support."""
     import qpsolvers
     from scipy.optimize import nnls
-
-    import scipy.sparse as sp
 
     nv, n = V.shape
     G = V @ V.T
     q = -V @ x
-    lam = qpsolvers.solve_qp(sp.csc_matrix(G + 1e-14 * np.eye(nv)), q, G=sp.csc_matrix(-np.eye(nv)),
-                             h=np.zeros(nv), A=sp.csc_matrix(np.ones((1, nv))), b=np.ones(1),
-                             solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    lam = qpsolvers.solve_qp(G + 1e-14 * np.eye(nv), q, G=-np.eye(nv), h=np.zeros(nv),
+                             A=np.ones((1, nv)), b=np.ones(1), solver="proxqp", eps_abs=1e-12, eps_rel=0.0)
     if lam is None:
         w, _ = nnls(np.vstack([V.T, 1e6 * np.ones((1, nv))]), np.r_[x, 1e6])
         lam = w
     y = V.T @ lam
+    # polish: solve the KKT system exactly on the support of λ, keep it if it is optimal
+    S = np.nonzero(lam > 1e-7 * max(1.0, float(lam.max())))[0]
+    Vs = V[S]
+    K = np.block([[Vs @ Vs.T, np.ones((len(S), 1))], [np.ones((1, len(S))), np.zeros((1, 1))]])
+    sol = np.linalg.lstsq(K, np.r_[Vs @ x, 1.0], rcond=None)[0]
+    ls = sol[:-1]
+    if np.all(ls >= -1e-12):
+        y2 = Vs.T @ ls
+        r2 = x - y2
+        scale = max(1.0, float(np.abs(V).max()))
+        if np.max((V - y2) @ r2) <= 1e-9 * scale * max(float(np.linalg.norm(r2)), 1e-300):
+            y = y2
     return float(np.linalg.norm(y - x))
 
 

@@ -238,3 +238,40 @@ def test_qhull_vs_cdd_facets_nd():
             assert np.min(np.abs(Ac - a).max(axis=1) + np.abs(bc - bb)) < 1e-8
         Vc, _ = _nd.cdd_h_to_v(Ac, bc)
         assert len(Vc) == len(Vq)
+
+
+# ---------------------------------------------------------------- numerics: documented merge tolerance
+def test_near_duplicate_vertices_are_merged():
+    rng = np.random.default_rng(0)
+    V = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
+    jitter = np.vstack([V + 1e-14 * rng.normal(size=V.shape) for _ in range(5)])
+    assert len(Polytope.from_vertices(jitter).vertices) == 4
+    V3 = Polytope.box(np.zeros(3), np.ones(3)).vertices
+    jitter3 = np.vstack([V3 + 1e-14 * rng.normal(size=V3.shape) for _ in range(4)])
+    P3 = Polytope.from_vertices(jitter3)
+    assert len(P3.vertices) == 8 and len(P3.A) == 6
+
+
+def test_near_parallel_facets_are_merged():
+    A = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1e-14], [1e-14, 1]], float)
+    b = np.array([1, 1, 1, 1, 1, 1 + 1e-14])
+    P = Polytope(A, b)
+    assert len(P.vertices) == 4 and len(P.A) == 4
+    A3 = np.vstack([np.eye(3), -np.eye(3), np.eye(3) + 1e-14])
+    P3 = Polytope(A3, np.ones(9))
+    assert len(P3.vertices) == 8 and len(P3.A) == 6
+
+
+def test_nearly_collinear_points_on_an_edge():
+    t = np.linspace(0, 1, 50)
+    edge = np.column_stack([t, 1e-15 * np.sin(7 * t)])  # on the bottom edge up to 1e-15
+    P = Polytope.from_vertices(np.vstack([edge, [[0, 1], [1, 1]]]))
+    assert len(P.vertices) == 4
+    assert P.volume == pytest.approx(1.0)
+
+
+def test_tiny_and_huge_scales():
+    for s in (1e-9, 1e6):
+        P = Polytope.box([-s, -s], [s, s]) + Polytope.from_vertices([[0, 0], [s, 0], [0, s]])
+        assert len(P.vertices) == 5
+        assert P.volume == pytest.approx(4 * s * s + 4 * s * s + 0.5 * s * s)
