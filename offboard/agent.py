@@ -236,6 +236,8 @@ class Agent:
         """End the flight for ``reason`` (stale_state, left_offboard, interrupted, error); idempotent."""
         if self._abort_reason is None:
             self._abort_reason = reason
+            if reason == "left_offboard":
+                self.streamer.stop()  # not one more setpoint: the pilot/failsafe has the vehicle
             self.report.message = message
             self._event(message)
             self._abort_event.set()

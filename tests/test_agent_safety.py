@@ -187,3 +187,68 @@ def test_real_time_flight(tmp_path, design):
     assert 1.5 <= s["tube_wall_s"]  # it took real time
     assert s["link"]["resent"] > 0  # the streamer re-sent between boundaries
     assert any("picking it up" in e for e in s["events"])
+
+
+@pytest.mark.timeout(60)
+def test_vehicle_leaving_offboard_is_not_fought(tmp_path, design):
+    """A GCS (a real pymavlink socket on the simulator's GCS link) switches the vehicle to Hold mid-flight:
+    the agent notices, stops commanding at once and reports; it never switches back."""
+    held = {}
+
+    def on_sim(sim, agent):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", sim.gcs_remote))
+        held["sock"], held["sim"] = s, sim
+
+    def log(text):
+        if text.startswith("tube phase:"):
+            gcs = mavlink.MAVLink(None, srcSystem=250, srcComponent=190)
+            msg = gcs.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0)
+            held["sock"].sendto(msg.pack(gcs), ("127.0.0.1", held["sim"].gcs_listen))  # pilot takes over
+
+    try:
+        s = asyncio.run(fly_demo(out=tmp_path, design=design, plots=False, duration_s=5.0, on_sim=on_sim, log=log))
+    finally:
+        held["sock"].close()
+    assert s["outcome"] == "left_offboard", s["message"]
+    assert "not fighting" in s["message"] and "HOLD" in s["message"]
+    from offboard.logs import read_tlog
+
+    after_hold = False
+    sent_after = []
+    for m in read_tlog(s["tlog"]):
+        if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1 and m.custom_mode == PX4_HOLD \
+                and m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED:
+            after_hold = True
+        elif after_hold and m.get_srcSystem() == 255 and m.get_type() != "HEARTBEAT":
+            sent_after.append(m.get_type())
+    assert after_hold and sent_after == []  # no setpoint, no mode switch after the vehicle left offboard
+
+
+@pytest.mark.timeout(60)
+def test_ctrl_c_commands_hold_and_exits_clearly(tmp_path):
+    async def main():
+        sim = SimProcess()
+        gcs = GcsListener(sim.gcs_remote)
+        await sim.start()
+        try:
+            a = await asyncio.create_subprocess_exec(*agent_cmd(sim.url, tmp_path, "c", "--hold", "20"),
+                                                     stderr=asyncio.subprocess.PIPE, cwd=ROOT)
+            while True:
+                line = (await asyncio.wait_for(a.stderr.readline(), 40)).decode()
+                assert line, "agent ended before the tube phase"
+                if "tube phase:" in line:
+                    break
+            a.send_signal(signal.SIGINT)
+            _, rest = await asyncio.wait_for(a.communicate(), 20)
+            hb = await gcs.wait_heartbeat(
+                lambda m: m.custom_mode == PX4_HOLD and m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 10.0)
+            return a.returncode, rest.decode(), hb
+        finally:
+            gcs.close()
+            await sim.stop()
+
+    rc, err, hb = asyncio.run(main())
+    assert rc == 130, err
+    assert "interrupted" in err and "HOLD" in err and "Traceback" not in err
+    assert hb is not None  # the vehicle holds, armed, in the air

@@ -316,12 +316,14 @@ def _preflight(design, cfg, scenario) -> None:
 def format_summary(s: dict) -> str:
     v = s["violations"]
     lines = [
-        f"demo: {s['controller']} tube MPC on the {s['autopilot']} simulator ({s['mode']}, seed {s['seed']}): "
-        f"{s['outcome']}",
+        f"demo: {'TubeMPC' if s['controller'] == 'tube' else 'ModifiedTubeMPC'} on the {s['autopilot']} simulator "
+        f"({s['mode']}, seed {s['seed']}): {s['outcome']}",
         f"  tube phase: {s['duration_s']:.1f} s of vehicle time "
         f"(boot {s['tube_phase']['start_boot_ms']} .. {s['tube_phase']['end_boot_ms']} ms), {s['steps']} MPC steps",
         f"  violations in the vehicle's telemetry: state {v['state']}, input {v['input']} "
-        f"({s['telemetry_samples']['state']} state samples, {s['telemetry_samples']['input']} input samples)",
+        f"({s['telemetry_samples']['state']} LOCAL_POSITION_NED samples; {s['telemetry_samples']['input']} input "
+        + ("samples from the vehicle's POSITION_TARGET_LOCAL_NED)" if s['telemetry_samples']['input_source'] == "vehicle"
+           else "samples from the setpoints sent: the vehicle does not stream POSITION_TARGET_LOCAL_NED)"),
     ]
     if s["final_error_m"] is not None:
         lines.append(f"  final error {s['final_error_m']:.3f} m; in tube {100 * (s['in_tube_fraction'] or 0):.0f}% "
