@@ -32,7 +32,7 @@ class DisturbanceConfig:
     wall_accel_max_mps2: float = 0.0  # peak pull at the wall
     wall_decay_m: float = 0.0  # e-folding distance of the pull
     random_accel_max_mps2: float = 0.0  # r: per-axis bound of the random part
-    random_hold_s: float = 0.02  # hold time of each random draw
+    random_hold_s: float | None = 0.02  # hold time of each random draw (None: 0.02 s)
     wind_ned_mps: tuple[float, float, float] | None = None  # constant wind velocity
     drag_coeff: float = 0.0  # 1/s, linear drag on air-relative velocity
 
@@ -43,8 +43,10 @@ class DisturbanceConfig:
                 setattr(self, name, 0.0)
             elif not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0 (got {v!r})")
-        if self.random_hold_s is None or not (math.isfinite(self.random_hold_s) and self.random_hold_s > 0):
-            raise ValueError(f"random_hold_s must be > 0 seconds (got {self.random_hold_s!r})")
+        if self.random_hold_s is None:
+            self.random_hold_s = 0.02
+        if self.random_accel_max_mps2 > 0 and not (math.isfinite(self.random_hold_s) and self.random_hold_s >= 1e-6):
+            raise ValueError(f"random_hold_s must be >= 1e-6 seconds (got {self.random_hold_s!r})")
         if self.wall_active:
             if self.wall_point_ned is None or self.wall_normal_ned is None:
                 raise ValueError("wall_accel_max_mps2 > 0 needs wall_point_ned and wall_normal_ned")
