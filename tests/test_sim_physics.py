@@ -88,6 +88,36 @@ def test_acceleration_step_reached_within_attitude_time_constant(vehicle, axis):
     assert np.allclose(q.acceleration_ned, a_sp, atol=2e-3)
 
 
+def per_period_tracking_error(q: Quadrotor, accel_of_t, periods: int, dt: float = 0.1) -> np.ndarray:
+    """Per control period, the mean of (g e3 + R F / m) - a_sp (eq. 5's (R F - R_ref F_ref) / m), (k, 3)."""
+    n = int(round(dt / 0.001))
+    out = np.zeros((periods, 3))
+    for k in range(periods):
+        for i in range(n):
+            a = accel_of_t(k * dt + i * 0.001)
+            q.step(0.001, a)
+            out[k] += (q.thrust_accel_ned - a) / n
+    return out
+
+
+def test_tracking_error_within_the_tube_allowance_for_moderate_inputs():
+    """CONTRACTS B: W allows 0.2 m/s^2 of attitude-loop tracking error per period (x500 defaults).
+
+    Holds for a 0.5 m/s^2 step in a period and for a smooth (0.5 Hz) input held per period; a full
+    1 m/s^2 step exceeds it (about 0.45 m/s^2: the loop's lag k_omega / k_R over dt = 0.1 s).
+    """
+    q = Quadrotor((0, 0, -10), hover=True, ground_z_ned=None)
+    step = per_period_tracking_error(q, lambda t: (0.5, 0.0, -0.5), 10)
+    assert np.abs(step).max() < 0.2
+    q = Quadrotor((0, 0, -10), hover=True, ground_z_ned=None)
+    held = lambda t: math.floor(t / 0.1 + 1e-9) * 0.1  # noqa: E731  zero-order hold at the period
+    sine = per_period_tracking_error(q, lambda t: (0.5 * math.sin(math.pi * held(t)), 0.0, 0.0), 40)
+    assert np.abs(sine).max() < 0.1
+    q = Quadrotor((0, 0, -10), hover=True, ground_z_ned=None)
+    big = per_period_tracking_error(q, lambda t: (1.0, 0.0, 0.0), 3)
+    assert 0.3 < np.abs(big[0, 0]) < 0.5  # honest: large steps are not absorbed by 0.2
+
+
 def test_acceleration_goes_the_commanded_way_in_ned_and_frd():
     q = Quadrotor((0, 0, -10), hover=True, ground_z_ned=None)
     fly(q, 0.5, (1.0, 0.0, 0.0))
