@@ -1,0 +1,59 @@
+"""`offboard montecarlo`: many seeded closed loops of the tube MPC and their worst cases, as a table.
+
+--loop linear: the sampled model in-process (fast: 1000 runs in about a minute); --loop udp: the real
+simulator process over UDP in lockstep (the demo's flight, a few seconds each). See offboard/montecarlo.py
+for what each column measures. Exit 0 when no run violated X or U and every run completed, else 1.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from offboard.errors import ConfigError
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("montecarlo", help="many seeded closed loops: violations, tube and margins table",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenario", default=None, metavar="FILE", help="scenario TOML (default: the paper's)")
+    p.add_argument("--controller", choices=("tube", "modified", "both"), default="both",
+                   help="TubeMPC, ModifiedTubeMPC or both (default both)")
+    p.add_argument("--runs", type=int, default=100, metavar="N", help="runs per controller (default 100)")
+    p.add_argument("--loop", choices=("linear", "udp"), default="linear",
+                   help="linear: the sampled model in-process (default); udp: the simulator over UDP, lockstep")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="first seed; run k uses S + k (default 0)")
+    p.add_argument("--disturbance", choices=("model", "extreme"), default="model",
+                   help="linear loop: the scenario's disturbance model (default) or vertices of W each step")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S",
+                   help="vehicle seconds of tube MPC per run (default 10, the paper's)")
+    p.add_argument("--x0", choices=("scenario", "random"), default="scenario",
+                   help="linear loop: the scenario's x0 (default) or a random start in the controller's "
+                        "feasible set (X̄_N for tube, X_N for modified)")
+    p.add_argument("--out", default=None, metavar="DIR", help="udp loop: keep each flight's logs in DIR/<ctrl>-<seed>")
+    p.add_argument("--json", action="store_true", help="print one JSON object (with per-run details)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from offboard import TubeDesign
+    from offboard.montecarlo import format_table, run_montecarlo
+
+    if args.runs < 1 or args.runs > 1_000_000:
+        raise ConfigError(f"--runs: must be in 1..1000000, got {args.runs}; e.g. --runs 1000")
+    if not 0 <= args.seed < 2**31:
+        raise ConfigError(f"--seed: must be in 0..2147483647, got {args.seed}")
+    controllers = ("tube", "modified") if args.controller == "both" else (args.controller,)
+    design = TubeDesign.from_scenario(args.scenario)
+    summaries = run_montecarlo(design, controllers, runs=args.runs, loop=args.loop, seed=args.seed,
+                               disturbance=args.disturbance, duration_s=args.duration, x0=args.x0,
+                               scenario_path=args.scenario, out_dir=args.out)
+    if args.json:
+        print(json.dumps({"scenario": args.scenario, "loop": args.loop, "seed": args.seed, "runs": args.runs,
+                          "duration_s": args.duration, "x0": args.x0, "disturbance": args.disturbance,
+                          "controllers": {s.controller: s.as_dict() for s in summaries}}))
+    else:
+        cmd = "offboard montecarlo " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "offboard montecarlo"
+        print(f"# {cmd}")
+        print(format_table(summaries))
+    return 0 if all(s.clean for s in summaries) else 1

@@ -1,0 +1,320 @@
+"""Monte Carlo proof that the tube holds: many seeded closed loops of a tube MPC, with their worst cases.
+
+Two loops:
+  linear  the sampled model (eq. 6) x+ = A x + B u + w in-process (offboard.control.closed_loop), w drawn
+          from the scenario's disturbance model ("model") or among the vertices of W ("extreme")
+  udp     the full simulator process over UDP in lockstep (offboard.commands.demo.fly_demo), measured from
+          the vehicle's own telemetry (tlog) and the agent's per-step CSV
+
+Per run (`RunStats`) and per controller (`Summary`):
+  state_violations   samples of the state outside X (linear: x[0..n]; udp: the vehicle's LOCAL_POSITION_NED
+                     in the tube window)
+  input_violations   inputs outside U (linear: the u applied; udp: the setpoints sent in the tube window)
+  outside_tube       steps with x - x̄_0 outside Z (the controller's own in_tube flag)
+  worst_state_margin smallest distance (m or m/s, unit-normal facets) of a state sample to the boundary of X:
+                     > 0 inside, < 0 outside
+  worst_input_margin the same for the inputs and U (m/s^2)
+  infeasible         controller steps whose status was not "optimal" (infeasible, failed or fallback)
+  max_z_gauge        max over steps of the Minkowski gauge of x - x̄_0 in Z, max_i (a_i . z) / b_i per axis
+                     block: <= 1 exactly when x - x̄_0 is in Z
+All in paper axes (x, y, z up) relative to the reference; the udp loop converts the NED telemetry.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from offboard.errors import ConfigError
+from offboard.progress import Progress
+
+CONTROLLERS = ("tube", "modified")
+
+
+@dataclass
+class RunStats:
+    """One closed loop's worst cases (see the module docstring)."""
+
+    controller: str
+    loop: str
+    seed: int
+    steps: int = 0
+    state_violations: int = 0
+    input_violations: int = 0
+    outside_tube: int = 0
+    worst_state_margin: float = math.inf
+    worst_input_margin: float = math.inf
+    infeasible: int = 0
+    max_z_gauge: float = 0.0
+    completed: bool = True
+    message: str = ""
+    final_error_m: float | None = None
+
+
+@dataclass
+class Summary:
+    """All runs of one controller: sums of counts, worst of margins and gauges."""
+
+    controller: str
+    loop: str
+    disturbance: str
+    runs: int = 0
+    failed_runs: int = 0
+    steps: int = 0
+    state_violations: int = 0
+    input_violations: int = 0
+    outside_tube: int = 0
+    worst_state_margin: float = math.inf
+    worst_input_margin: float = math.inf
+    infeasible: int = 0
+    max_z_gauge: float = 0.0
+    worst_gauge_seed: int | None = None
+    runs_detail: list = field(default_factory=list)
+
+    def add(self, r: RunStats) -> None:
+        self.runs += 1
+        self.failed_runs += int(not r.completed)
+        self.steps += r.steps
+        self.state_violations += r.state_violations
+        self.input_violations += r.input_violations
+        self.outside_tube += r.outside_tube
+        self.worst_state_margin = min(self.worst_state_margin, r.worst_state_margin)
+        self.worst_input_margin = min(self.worst_input_margin, r.worst_input_margin)
+        self.infeasible += r.infeasible
+        if r.max_z_gauge > self.max_z_gauge or self.worst_gauge_seed is None:
+            self.max_z_gauge = max(self.max_z_gauge, r.max_z_gauge)
+            self.worst_gauge_seed = r.seed
+        self.runs_detail.append(r)
+
+    @property
+    def clean(self) -> bool:
+        """No state or input violation and every run completed."""
+        return self.failed_runs == 0 and self.state_violations == 0 and self.input_violations == 0
+
+    def as_dict(self, detail: bool = True) -> dict:
+        d = {k: v for k, v in asdict(self).items() if k != "runs_detail"}
+        for k in ("worst_state_margin", "worst_input_margin"):
+            if not math.isfinite(d[k]):
+                d[k] = None
+        if detail:
+            d["runs_detail"] = [_finite(asdict(r)) for r in self.runs_detail]
+        return d
+
+
+def _finite(d: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
+
+# ------------------------------------------------------------------------------------------ geometry
+def _unit_rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = np.linalg.norm(A, axis=1)
+    return A / n[:, None], b / n
+
+
+def state_margins(design, X: np.ndarray) -> np.ndarray:
+    """Per sample (m, 6) relative to the reference: min over X's unit-normal facets of b_i - a_i . x
+    (> 0 inside X)."""
+    X = np.atleast_2d(np.asarray(X, float))
+    out = np.full(len(X), np.inf)
+    for a in design.axes:
+        A, b = _unit_rows(a.X.A, a.X.b)
+        out = np.minimum(out, np.min(b[None, :] - X[:, list(a.state_index)] @ A.T, axis=1))
+    return out
+
+
+def input_margins(design, U: np.ndarray) -> np.ndarray:
+    """Per input sample (m, 3), paper axes: min over U's faces of the distance to the boundary (> 0 inside)."""
+    U = np.atleast_2d(np.asarray(U, float))
+    lo, hi = np.asarray(design.scenario.u_lower), np.asarray(design.scenario.u_upper)
+    return np.min(np.minimum(U - lo[None, :], hi[None, :] - U), axis=1)
+
+
+def z_gauge(design, D: np.ndarray) -> np.ndarray:
+    """Minkowski gauge of each deviation x - x̄ (m, 6) in Z (per block, max over blocks): <= 1 iff in Z."""
+    D = np.atleast_2d(np.asarray(D, float))
+    out = np.zeros(len(D))
+    for a in design.axes:
+        A, b = _unit_rows(a.Z.A, a.Z.b)
+        if np.any(b <= 0):
+            raise ValueError("Z must contain the origin in its interior for its gauge to be defined")
+        out = np.maximum(out, np.max((D[:, list(a.state_index)] @ A.T) / b[None, :], axis=1))
+    return out
+
+
+def sample_initial_state(design, controller: str, rng: np.random.Generator, tries: int = 10_000) -> np.ndarray:
+    """A random x0 (relative to the reference) the controller can start from: X̄_N for TubeMPC (x̄_0 = x0),
+    X_N = X̄_N ⊕ Z for ModifiedTubeMPC; per axis by rejection in the set's bounding box."""
+    x = np.zeros(6)
+    for a in design.axes:
+        S = a.X_N if controller == "tube" else a.X_N_full
+        if S is None:
+            raise ConfigError("--x0 random: not available for the coupled 6-D model (X_N is not computed); "
+                              "use --x0 scenario")
+        V = S.vertices
+        lo, hi = V.min(axis=0), V.max(axis=0)
+        for _ in range(tries):
+            p = rng.uniform(lo, hi)
+            if S.contains(p, tol=-1e-9):
+                break
+        else:  # pragma: no cover - a non-empty polytope is hit long before
+            p = V.mean(axis=0)
+        x[list(a.state_index)] = p
+    return x
+
+
+# ------------------------------------------------------------------------------------------ linear loop
+def linear_run(design, controller: str, seed: int, steps: int, disturbance: str = "model",
+               x0: np.ndarray | None = None) -> RunStats:
+    """One closed loop of the sampled model (offboard.control.closed_loop.simulate)."""
+    from offboard.control.closed_loop import simulate
+
+    out = simulate(design, controller, x0=x0, steps=steps, seed=seed, disturbance=disturbance)
+    sm = state_margins(design, out["x"])
+    um = input_margins(design, out["u"])
+    g = z_gauge(design, out["x"][:-1] - out["x_bar"])
+    status = out["status"]
+    return RunStats(
+        controller=controller, loop="linear", seed=seed, steps=steps,
+        state_violations=int(np.sum(sm < -1e-9)), input_violations=int(np.sum(um < -1e-9)),
+        outside_tube=int(np.sum(~out["in_tube"])), worst_state_margin=float(sm.min()),
+        worst_input_margin=float(um.min()), infeasible=int(sum(s != "optimal" for s in status)),
+        max_z_gauge=float(g.max()), final_error_m=float(np.linalg.norm(out["x"][-1][[0, 2, 4]])))
+
+
+# ------------------------------------------------------------------------------------------ udp loop
+def udp_stats(summary: dict, design, controller: str, seed: int) -> RunStats:
+    """A demo flight's RunStats from its summary, its tlog (the vehicle's telemetry) and its steps.csv."""
+    from offboard.logs import read_steps, read_tlog
+
+    r = RunStats(controller=controller, loop="udp", seed=seed, completed=summary["outcome"] == "completed",
+                 message=summary.get("message", ""), final_error_m=summary.get("final_error_m"))
+    t0, t1 = summary["tube_phase"]["start_boot_ms"], summary["tube_phase"]["end_boot_ms"]
+    if t0 is None:
+        r.completed = False
+        return r
+    origin = np.asarray(summary["reference_ned"], float)  # the last reference: margins about it
+    lpn, sent = [], []
+    for m in read_tlog(summary["tlog"], ["LOCAL_POSITION_NED", "SET_POSITION_TARGET_LOCAL_NED"]):
+        if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcComponent() == 1:
+            if t0 <= m.time_boot_ms <= t1:
+                lpn.append((m.x, m.y, m.z, m.vx, m.vy, m.vz))
+        elif m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and t0 <= m.time_boot_ms <= t1:
+            sent.append((m.afx, m.afy, m.afz))
+    sign = np.array([1.0, 1.0, -1.0])
+    if lpn:
+        S = np.asarray(lpn)
+        x = np.empty((len(S), 6))
+        x[:, [0, 2, 4]] = (S[:, :3] - origin[None, :]) * sign
+        x[:, [1, 3, 5]] = S[:, 3:] * sign
+        sm = state_margins(design.with_reference(_paper_reference(summary)) if _moved(summary) else design, x)
+        r.state_violations = int(np.sum(sm < -1e-4))
+        r.worst_state_margin = float(sm.min())
+    if sent:
+        um = input_margins(design, np.asarray(sent) * sign)
+        r.input_violations = int(np.sum(um < -1e-5))
+        r.worst_input_margin = float(um.min())
+    st = read_steps(Path(summary["out_dir"]) / "steps.csv")
+    win = (st["time_boot_ms"] >= t0) & (st["time_boot_ms"] <= t1)
+    r.steps = int(np.sum(win))
+    if r.steps:
+        r.outside_tube = int(np.sum(~st["in_tube"][win]))
+        r.infeasible = int(sum(s != "optimal" for s, w in zip(st["status"], win) if w))
+        r.max_z_gauge = float(z_gauge(design, st["x"][win] - st["x_bar"][win]).max())
+    return r
+
+
+def _moved(summary: dict) -> bool:
+    return not np.allclose(summary["reference_ned"], summary["origin_ned"])
+
+
+def _paper_reference(summary: dict) -> np.ndarray:
+    d = np.asarray(summary["reference_ned"], float) - np.asarray(summary["origin_ned"], float)
+    return d * np.array([1.0, 1.0, -1.0])
+
+
+async def udp_run(design, controller: str, seed: int, duration_s: float, out_dir: Path,
+                  scenario_path=None) -> RunStats:
+    """One demo flight (simulator process over UDP, lockstep) and its RunStats."""
+    from offboard.commands.demo import fly_demo
+
+    try:
+        s = await fly_demo(controller=controller, seed=seed, out=out_dir, scenario_path=scenario_path,
+                           duration_s=duration_s, design=design, plots=False)
+    except (RuntimeError, OSError) as exc:
+        return RunStats(controller=controller, loop="udp", seed=seed, completed=False, message=str(exc))
+    return udp_stats(s, design, controller, seed)
+
+
+# ------------------------------------------------------------------------------------------ driver
+def run_montecarlo(design, controllers=CONTROLLERS, runs: int = 100, loop: str = "linear", seed: int = 0,
+                   disturbance: str = "model", duration_s: float | None = None, x0: str = "scenario",
+                   scenario_path=None, out_dir=None, progress: bool | None = None) -> list[Summary]:
+    """runs seeded closed loops per controller (seeds seed .. seed + runs - 1); one Summary per controller."""
+    if loop not in ("linear", "udp"):
+        raise ConfigError(f"--loop: must be 'linear' or 'udp', got {loop!r}")
+    if disturbance not in ("model", "extreme"):
+        raise ConfigError(f"--disturbance: must be 'model' or 'extreme', got {disturbance!r}")
+    if loop == "udp" and disturbance != "model":
+        raise ConfigError("--disturbance: 'extreme' applies to --loop linear only (over UDP the disturbance is "
+                          "the simulator's physics); drop it or use --loop linear")
+    if loop == "udp" and x0 != "scenario":
+        raise ConfigError("--x0: 'random' applies to --loop linear only (the demo flies to the scenario's x0)")
+    if not isinstance(runs, int) or runs < 1:
+        raise ConfigError(f"--runs: must be a positive integer, got {runs!r}")
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise ConfigError(f"--controller: must be tube, modified or both, got {c!r}")
+    duration_s = 10.0 if duration_s is None else float(duration_s)
+    if not (duration_s > 0 and math.isfinite(duration_s)):
+        raise ConfigError("--duration: must be > 0 seconds of vehicle time; e.g. --duration 10")
+    steps = max(1, int(round(duration_s / design.dt)))
+    summaries = [Summary(controller=c, loop=loop, disturbance=disturbance) for c in controllers]
+    with Progress(runs * len(controllers), f"montecarlo {loop}", enabled=progress) as bar:
+        if loop == "linear":
+            for s in summaries:
+                for k in range(runs):
+                    x_init = None
+                    if x0 == "random":
+                        x_init = sample_initial_state(design, s.controller, np.random.default_rng((seed + k, 1)))
+                    s.add(linear_run(design, s.controller, seed + k, steps, disturbance, x_init))
+                    bar.update()
+        else:
+            asyncio.run(_udp_all(design, summaries, runs, seed, duration_s, scenario_path, out_dir, bar))
+    return summaries
+
+
+async def _udp_all(design, summaries, runs, seed, duration_s, scenario_path, out_dir, bar) -> None:
+    with tempfile.TemporaryDirectory(prefix="montecarlo-") as tmp:
+        base = Path(out_dir) if out_dir is not None else Path(tmp)
+        for s in summaries:
+            for k in range(runs):
+                d = base / f"{s.controller}-{seed + k}"
+                s.add(await udp_run(design, s.controller, seed + k, duration_s, d, scenario_path))
+                bar.update()
+
+
+def format_table(summaries: list[Summary]) -> str:
+    """The printed table: one row per controller."""
+    head = ("controller", "loop", "disturb", "runs", "failed", "steps", "state viol", "input viol",
+            "outside tube", "worst X margin", "worst U margin", "infeasible", "max Z gauge")
+    rows = []
+    for s in summaries:
+        rows.append((s.controller, s.loop, s.disturbance, str(s.runs), str(s.failed_runs), str(s.steps),
+                     str(s.state_violations), str(s.input_violations), str(s.outside_tube),
+                     _fmt(s.worst_state_margin), _fmt(s.worst_input_margin), str(s.infeasible),
+                     f"{s.max_z_gauge:.4f}"))
+    w = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    line = lambda cells: "  ".join(c.rjust(w[i]) if i >= 3 else c.ljust(w[i]) for i, c in enumerate(cells))
+    out = [line(head), line(["-" * n for n in w])] + [line(r) for r in rows]
+    out.append("X/U margins: distance to the constraint boundary (> 0 inside; m, m/s, m/s^2); "
+               "Z gauge of x - x̄: <= 1 inside the tube")
+    return "\n".join(out)
+
+
+def _fmt(v: float) -> str:
+    return "n/a" if not math.isfinite(v) else f"{v:+.4f}"
