@@ -66,6 +66,7 @@ class AgentConfig:
     heartbeat_timeout_s: float = 10.0
     status: object = None                    # callable(str) for the live one-line status, or None
     log: object = None                       # callable(str) for events, or None (print to stderr)
+    telemetry: object = None                 # callable(dict) after each MPC step (e.g. MQTT), never blocking
 
     def __post_init__(self):
         if self.controller not in ("tube", "modified"):
@@ -192,6 +193,8 @@ class Agent:
         self._hold_ms = int(round(self.cfg.hold_s * 1000))
         self._offboard_seen = False
         self._releasing = False  # True once we hand the vehicle to its own LAND mode
+        self._pending_reference = None
+        self._land_requested = False
         self._first_answer_ms = None
         self._last_hb_vehicle_ms = 0
         self._last_status = ""
@@ -245,6 +248,33 @@ class Agent:
     def interrupt(self) -> None:
         """Ctrl-C: stop the MPC, zero acceleration, Hold/Brake, exit with a clear message."""
         self.abort("interrupted", "interrupted by the operator: stopping the MPC and commanding "
+                   + ("BRAKE" if self.link.vehicle.autopilot == "ardupilot" else "HOLD"))
+
+    # ---------------------------------------------------- runtime commands (e.g. from MQTT)
+    def refuse_reason(self, kind: str, reference=None) -> str | None:
+        """Why a runtime command cannot be applied now (None: it can)."""
+        if kind in ("reference", "land") and self.phase != "tube":
+            return f"only in the tube phase (now {self.phase})"
+        if kind == "reference":
+            try:
+                self.design.check_reference(np.asarray(reference, dtype=float))
+            except ValueError as exc:
+                return str(exc)
+        if kind == "hold" and self.phase in ("connect", "stream", "landed", "stopped"):
+            return f"nothing to hold (phase {self.phase})"
+        return None
+
+    def request_reference(self, r) -> None:
+        """Regulate to r (paper axes about the scenario origin) from the next boundary on, for hold_s."""
+        self._pending_reference = np.asarray(r, dtype=float).reshape(3)
+
+    def request_land(self) -> None:
+        """End the tube phase at the next boundary, then land."""
+        self._land_requested = True
+
+    def request_hold(self) -> None:
+        """Stop the MPC, zero acceleration, Hold/Brake (like Ctrl-C, but the agent reports "hold")."""
+        self.abort("hold", "Hold requested: stopping the MPC and commanding "
                    + ("BRAKE" if self.link.vehicle.autopilot == "ardupilot" else "HOLD"))
 
     # ------------------------------------------------------------------ reader
@@ -359,6 +389,24 @@ class Agent:
                 self.link.send_heartbeat()
             if log is not None:
                 self._log_step(tb, *log, accel)
+                if self.cfg.telemetry is not None:
+                    self._telemetry(tb, st, log, accel)
+
+    def _telemetry(self, tb, st, log, accel) -> None:
+        """Hand one step to the telemetry callback (MQTT); its failure never stops the control loop."""
+        v = self.link.vehicle
+        x_rel, res, ref = log
+        try:
+            self.cfg.telemetry({"time_s": tb / 1000.0, "x": x_rel, "x_bar": res.x_bar, "u": res.u,
+                                "u_bar": res.u_bar, "tube_distance": res.tube_distance, "mode": v.mode,
+                                "armed": v.armed, "solve_time_s": res.solve_time_s,
+                                "status": res.status, "phase": self.phase, "reference": ref,
+                                "position_ned": st.pos, "accel_ned": accel})
+        except Exception as exc:  # noqa: BLE001 - telemetry is best effort
+            n = self.report.counters.get("telemetry_errors", 0)
+            self.report.counters["telemetry_errors"] = n + 1
+            if n == 0:
+                self._event(f"telemetry callback failed (ignored from now on): {exc!r}")
 
     def _safe_accel(self, u) -> tuple:
         """u (paper axes) -> NED acceleration, finite and inside U (a non-finite u becomes zero)."""
@@ -409,8 +457,13 @@ class Agent:
         self._event(f"tube phase: {self.cfg.controller} MPC in command at t_boot = {tb / 1000:.2f} s")
 
     def _mpc_step(self, st: State, tb: int):
-        if self.phase == "tube" and tb >= self._ref_end_ms:
-            if self._ref_index + 1 < len(self.references):
+        if self.phase == "tube" and self._pending_reference is not None:
+            r, self._pending_reference = self._pending_reference, None
+            self.references = self.references[:self._ref_index + 1] + [r]
+            self.report.references_ned.append(tuple(self.frame.paper_position_to_ned(r)))
+            self._ref_end_ms = tb  # switch now (below), then hold it for hold_s
+        if self.phase == "tube" and (tb >= self._ref_end_ms or self._land_requested):
+            if self._ref_index + 1 < len(self.references) and not self._land_requested:
                 self._ref_index += 1
                 r = self.references[self._ref_index]
                 t_ref = time.perf_counter()
@@ -445,9 +498,16 @@ class Agent:
             rep.solve_times_s.append(res.solve_time_s)
             rep.in_tube.append(bool(res.in_tube))
         self._last_step = (tb, x_rel, res)
-        if self.steplog is not None:
-            self.steplog.write(tb, self.phase if in_window else "tube_done", res.status, res.in_tube,
-                               res.tube_distance, res.solve_time_s, x_rel, res.x_bar, res.u, res.u_bar, ref, accel)
+        if self.steplog is not None and not self.report.counters.get("steplog_failed"):
+            try:
+                self._write_step(tb, in_window, res, x_rel, ref, accel)
+            except OSError as exc:  # a full disk must not stop the control loop
+                self.report.counters["steplog_failed"] = 1
+                self._event(f"steps.csv: write failed ({exc}); no more step rows")
+
+    def _write_step(self, tb, in_window, res, x_rel, ref, accel) -> None:
+        self.steplog.write(tb, self.phase if in_window else "tube_done", res.status, res.in_tube,
+                           res.tube_distance, res.solve_time_s, x_rel, res.x_bar, res.u, res.u_bar, ref, accel)
 
     # -------------------------------------------------------------- supervisor
     async def _supervisor(self) -> None:
@@ -530,8 +590,9 @@ class Agent:
         ok = await self.wait_state(lambda s: self.phase != "transit", cfg.transit_timeout_s, "transit to x0")
         if not ok:
             raise LinkError(f"did not settle at x0 inside X_N within {cfg.transit_timeout_s:g} s")
-        total_s = cfg.hold_s * len(self.references)
-        await self.wait_state(lambda s: self._tube_done.done(), total_s + 5.0, "tube phase")
+        while not self._tube_done.done():  # references may be added at run time (request_reference)
+            await self.wait_state(lambda s: self._tube_done.done(), cfg.hold_s * len(self.references) + 5.0,
+                                  "tube phase")
         self._event(f"tube phase done at t_boot = {self.report.tube_end_ms / 1000:.2f} s")
         if not cfg.land:
             self._event("holding the last reference with the MPC (no landing asked): Ctrl-C to stop")
@@ -586,7 +647,8 @@ class Agent:
         tb = max(self.state.time_boot_ms, 0)
         self.streamer.publish(tb, (0.0, 0.0, 0.0))
         airborne = v.armed and v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
-        if phase in COMMANDING_PHASES or (reason == "interrupted" and airborne and phase not in ("landed", "land")):
+        if phase in COMMANDING_PHASES or (reason in ("interrupted", "hold") and airborne
+                                          and phase not in ("landed", "land")):
             try:
                 await self.link.hold()
                 self._event("vehicle commanded to " + ("BRAKE" if v.autopilot == "ardupilot" else "HOLD"))

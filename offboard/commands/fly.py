@@ -45,6 +45,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--tlog", default="flight.tlog", metavar="FILE", help="telemetry log (default flight.tlog)")
     p.add_argument("--steps", default="steps.csv", metavar="FILE", help="per-step CSV (default steps.csv)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    from offboard.mqtt import add_mqtt_arguments
+
+    add_mqtt_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -69,9 +72,34 @@ async def fly(args) -> int:
     def log(text):
         print(("\n" if tty else "") + text, file=sys.stderr, flush=True)
 
+    from offboard.mqtt import config_from_args
+
+    mqtt_cfg = config_from_args(args)
+    bridge = None
+    if mqtt_cfg is not None:
+        from offboard.mqtt import MqttBridge
+
+        agent_ref = {}
+
+        def validate(cmd):  # runs in the event loop: cheap checks only
+            return agent_ref["agent"].refuse_reason(cmd.kind, cmd.reference)
+
+        bridge = MqttBridge(mqtt_cfg, vehicle=args.mqtt_vehicle, validator=validate, rate_hz=args.mqtt_rate)
+
+    def log_all(text):
+        log(text)
+        if bridge is not None:
+            bridge.publish_event("agent", text=text)
+
+    def telemetry(state):
+        from offboard.mqtt import state_message
+
+        bridge.publish_state(state_message(**state))
+
     cfg = AgentConfig(controller=args.controller, references=refs, hold_s=args.hold, reference_ned=origin,
                       altitude_m=args.altitude, setpoint_rate_hz=args.rate, stale_timeout_s=args.stale_timeout,
-                      land=not args.no_land, status=None if args.quiet else status, log=log)
+                      land=not args.no_land, status=None if args.quiet else status, log=log_all,
+                      telemetry=telemetry if bridge is not None else None)
     design = TubeDesign.from_scenario(args.scenario)
     link = Link(args.connect, tlog=TlogWriter(args.tlog))
     agent = Agent(link, design, cfg, steplog=StepLog(args.steps))
@@ -83,11 +111,23 @@ async def fly(args) -> int:
     loop = asyncio.get_running_loop()
     loop.add_signal_handler(signal.SIGINT, agent.interrupt)
     loop.add_signal_handler(signal.SIGTERM, agent.interrupt)
+    commands = None
+    if bridge is not None:
+        agent_ref["agent"] = agent
+        await bridge.start()
+        commands = asyncio.create_task(_apply_commands(bridge, agent), name="mqtt-commands")
+    report = None
     try:
         report = await agent.run()
     finally:
         loop.remove_signal_handler(signal.SIGINT)
         loop.remove_signal_handler(signal.SIGTERM)
+        if commands is not None:
+            commands.cancel()
+            await asyncio.gather(commands, return_exceptions=True)
+        if bridge is not None:
+            bridge.publish_event("flight_end", outcome=report.outcome if report else "error")
+            await bridge.stop()
         await link.close()
         link.tlog.close()
     if tty:
@@ -97,7 +137,20 @@ async def fly(args) -> int:
         print(f"offboard fly: tube phase boot {report.tube_start_ms} .. {report.tube_end_ms} ms, "
               f"{report.steps} MPC steps, {sum(v for k, v in report.statuses.items() if k != 'optimal')} not optimal",
               file=sys.stderr)
-    return {"completed": 0, "interrupted": 130}.get(report.outcome, 3)
+    return {"completed": 0, "interrupted": 130, "hold": 0}.get(report.outcome, 3)
+
+
+async def _apply_commands(bridge, agent) -> None:
+    """MQTT commands (already validated by agent.refuse_reason) -> the agent's run-time requests."""
+    while True:
+        cmd = await bridge.commands.get()
+        if cmd.kind == "reference":
+            agent.request_reference(cmd.reference)
+        elif cmd.kind == "land":
+            agent.request_land()
+        elif cmd.kind == "hold":
+            agent.request_hold()
+        bridge.publish_event("command_applied", id=cmd.id, command=cmd.kind)
 
 
 def run(args) -> int:
