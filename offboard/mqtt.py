@@ -91,11 +91,13 @@ import asyncio
 import collections
 import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import math
 import os
 import random
+import socket
 import ssl
 import time
 import urllib.parse
@@ -110,6 +112,7 @@ DEFAULT_PREFIX = "tubeflight"
 DEFAULT_VEHICLE = "uav1"
 COMMAND_KINDS = ("reference", "hold", "land")
 MAX_COMMAND_BYTES = 4096
+MAX_INFLIGHT = 32  # QoS 1 publishes (acks, events) awaiting their PUBACK at once
 STATUS_ONLINE = "online"
 STATUS_OFFLINE = "offline"
 
@@ -447,6 +450,7 @@ class MqttBridge:
         self._client_id = config.client_id or \
             f"tubeflight-{vehicle}-{os.getpid()}-{self._rng.getrandbits(24):06x}"
         self._last_reassert = -math.inf
+        self._inflight: set[asyncio.Task] = set()
 
     # ---- control side: synchronous, never blocks
     def publish_state(self, state: Mapping[str, Any]) -> None:
@@ -532,6 +536,7 @@ class MqttBridge:
             clean_session=True, keepalive=self.config.keepalive_s, timeout=self._timeout,
             tls_context=self._ssl, tls_insecure=True if self.config.tls_insecure else None,
             max_queued_incoming_messages=64, max_queued_outgoing_messages=256,
+            socket_options=[(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)],  # telemetry is latency-bound
         )
 
     async def _run(self) -> None:
@@ -588,9 +593,31 @@ class MqttBridge:
             for t in (receiver, publisher):
                 t.cancel()
             await asyncio.gather(receiver, publisher, return_exceptions=True)
+            for t in list(self._inflight):
+                t.cancel()
+            await asyncio.gather(*self._inflight, return_exceptions=True)
         for t in done:
             if not t.cancelled() and t.exception() is not None:
                 raise t.exception()
+
+    async def _send_later(self, client, topic: str, payload: bytes | str, qos: int = 1,
+                          retain: bool = False, counter: str | None = None) -> None:
+        """Start a publish without waiting for its PUBACK (at most MAX_INFLIGHT at once), so that a
+        burst of acks or events costs one round trip, not one each."""
+        while len(self._inflight) >= MAX_INFLIGHT:
+            await asyncio.wait(set(self._inflight), return_when=asyncio.FIRST_COMPLETED)
+        task = asyncio.create_task(self._send(client, topic, payload, qos, retain))
+        self._inflight.add(task)
+        task.add_done_callback(functools.partial(self._sent, counter))
+
+    def _sent(self, counter: str | None, task: asyncio.Task) -> None:
+        self._inflight.discard(task)
+        ok = not task.cancelled() and task.exception() is None and task.result()
+        if counter == "events":
+            if ok:
+                self.stats.events_published += 1
+            else:
+                self.stats.events_dropped += 1
 
     async def _send(self, client, topic: str, payload: bytes | str, qos: int, retain: bool = False) -> bool:
         """Publish once; False when it timed out or the outgoing queue is full (session stays up)."""
@@ -615,19 +642,13 @@ class MqttBridge:
         while True:
             self._wake.clear()
             while self._events:
-                payload = self._events[0]
-                ok = await self._send(client, self.topics.events, payload, qos=1)
-                if self._events and self._events[0] is payload:
-                    self._events.popleft()
-                if ok:
-                    self.stats.events_published += 1
-                else:
-                    self.stats.events_dropped += 1
+                await self._send_later(client, self.topics.events, self._events.popleft(), counter="events")
             now = loop.time()
             if self._stopping or now >= next_state:
                 await self._publish_latest_state(client)
                 next_state = max(next_state + period, now)
             if self._stopping:
+                await asyncio.gather(*self._inflight, return_exceptions=True)  # events and acks first
                 await self._send(client, self.topics.status, STATUS_OFFLINE, qos=1, retain=True)
                 return  # ends the session; `async with` then sends DISCONNECT
             with contextlib.suppress(TimeoutError, asyncio.TimeoutError):
@@ -705,7 +726,7 @@ class MqttBridge:
             return
         self._last_reassert = now
         log.info("mqtt: status read back as offline while connected; publishing online again")
-        await self._send(client, self.topics.status, STATUS_ONLINE, qos=1, retain=True)
+        await self._send_later(client, self.topics.status, STATUS_ONLINE, qos=1, retain=True)
 
     async def _validate(self, command: Command) -> str | None:
         if self.validator is None:
@@ -728,4 +749,4 @@ class MqttBridge:
         msg = {"id": cid, "command": kind, "accepted": accepted, "reason": reason, "time": time.time()}
         if duplicate:
             msg["duplicate"] = True
-        await self._send(client, self.topics.ack, encode(msg), qos=1)
+        await self._send_later(client, self.topics.ack, encode(msg), qos=1)

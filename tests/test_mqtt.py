@@ -305,17 +305,23 @@ async def control_loop_through_broker_trouble(bridge: MqttBridge, broker: Broker
     counts = {name: 0 for name, _ in PHASES}
     t0 = loop.time()
     phase, k = 0, 0
+    pending: list[asyncio.Future] = []
     end = PHASES[-1][1] + 1.0
     while (now := loop.time() - t0) < end:
         if phase + 1 < len(PHASES) and now >= PHASES[phase + 1][1]:
             phase += 1
-            await asyncio.to_thread(actions[PHASES[phase][0]])  # the broker's pid, nothing else
+            # in a thread, not awaited: the loop under test must not wait for the broker's restart
+            done = pending[-1] if pending else None
+            if done is not None:
+                await done  # the previous action finished long ago (phases are >= 1 s apart)
+            pending.append(asyncio.ensure_future(asyncio.to_thread(actions[PHASES[phase][0]])))
         bridge.publish_state(sample_state(k))
         if k % 50 == 0:
             bridge.publish_event("tick", k=k)
         counts[PHASES[phase][0]] += 1
         k += 1
         await asyncio.sleep(0.01)  # relative sleep: any blocking lowers the count
+    await asyncio.gather(*pending)
     bounds = [start for _, start in PHASES] + [end]
     return {name: counts[name] / (bounds[i + 1] - bounds[i]) for i, (name, _) in enumerate(PHASES)}
 
@@ -417,7 +423,7 @@ def test_a_late_offline_on_our_status_is_corrected_while_connected():
                     async with aiomqtt.Client("127.0.0.1", broker.port) as other:  # e.g. a stale will
                         await other.publish("tubeflight/uav1/status", "offline", qos=1, retain=True)
                     await ear.wait_for(lambda m: m[1] == b"offline")
-                    n = len(ear.messages)
+                    n = next(i for i, m in enumerate(ear.messages) if m[1] == b"offline") + 1
                     for _ in range(200):
                         if any(m[1] == b"online" for m in ear.messages[n:]):
                             break
@@ -463,4 +469,24 @@ def test_the_docstring_example_runs_and_takes_commands():
             applied = [json.loads(p) for t, p, r in ear.on("/events")]
             assert [(e["kind"], e["id"]) for e in applied] == [("command_applied", "h")]
             assert len(ear.on("/state")) >= 10
+    run(main())
+
+
+@needs_broker
+@pytest.mark.timeout(60)
+def test_a_flood_of_bad_commands_is_refused_and_a_good_one_still_gets_through():
+    async def main():
+        with Broker.start() as broker:
+            async with MqttBridge(MqttConfig.from_url(broker.url), "uav1") as bridge:
+                assert await bridge.wait_connected(10)
+                async with Listener(broker.port, "tubeflight/uav1/cmd/ack") as ear:
+                    async with aiomqtt.Client("127.0.0.1", broker.port) as attacker:
+                        junk = [b"\xff" * 10, b"{", b"[1,2]", b'{"reference": "x"}', b"A" * 9000, b"null"]
+                        for k in range(600):
+                            await attacker.publish("tubeflight/uav1/cmd/reference", junk[k % len(junk)])
+                        await attacker.publish("tubeflight/uav1/cmd/hold", '{"id": "after-flood"}', qos=1)
+                    m = await ear.wait_for(lambda m: b"after-flood" in m[1], timeout_s=30)
+                    assert json.loads(m[1])["accepted"] is True
+                assert bridge.connected and bridge.stats.commands_refused >= 100
+                assert bridge.commands.qsize() == 1 and bridge.commands.get_nowait().id == "after-flood"
     run(main())

@@ -147,15 +147,20 @@ def test_same_seed_same_losses_other_seed_other_losses():
 
 @pytest.mark.timeout(30)
 def test_delay_20_plus_minus_10_ms():
+    def delays(sink):
+        return sorted(t_rx - HDR.unpack_from(d)[1] for d, t_rx, _ in sink.got)
+
     async def main():
-        sink, c = await one_way(Impairment(delay_s=0.02, jitter_s=0.01), 300, spacing_s=0.002)
-        assert len(sink.got) == 300
-        delays = [t_rx - HDR.unpack_from(d)[1] for d, t_rx, _ in sink.got]
-        mean = sum(delays) / len(delays)
-        assert min(delays) >= 0.0095, min(delays)  # never earlier than delay - jitter
+        sink, _ = await one_way(Impairment(delay_s=0.02, jitter_s=0.01), 300, spacing_s=0.002)
+        d = delays(sink)
+        assert len(d) == 300
+        mean = sum(d) / len(d)
+        assert d[0] >= 0.0095, d[0]  # never earlier than delay - jitter
         assert 0.015 <= mean <= 0.06, mean  # upper bound generous: a loaded 2-core machine adds latency
-        assert sum(d < 0.018 for d in delays) >= 0.15 * 300  # uniform on [10, 30] ms: 40% below 18 ms
-        assert sum(d > 0.022 for d in delays) >= 0.15 * 300
+        spread = d[int(0.9 * 300)] - d[int(0.1 * 300)]  # uniform on [10, 30] ms: p90 - p10 = 16 ms
+        assert spread >= 0.008, spread
+        fixed, _ = await one_way(Impairment(delay_s=0.02), 100, spacing_s=0.002)
+        assert delays(fixed)[0] >= 0.0195  # no jitter: never earlier than the delay
     run(main())
 
 
@@ -353,3 +358,38 @@ def test_cli_refuses_remote_target_with_one_line():
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "--allow-remote" in lines[0] and "Traceback" not in r.stderr
+
+
+@pytest.mark.timeout(30)
+def test_cli_without_duration_stops_cleanly_on_sigint():
+    import signal
+
+    async def main():
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "offboard", "netem", "--listen", "127.0.0.1:0", "--target", "127.0.0.1:9",
+            "--delay", "20ms", cwd=REPO, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+        line = (await proc.stdout.readline()).decode()
+        assert line.startswith("netem ready") and "duration" not in line
+        proc.send_signal(signal.SIGINT)
+        out, err = await asyncio.wait_for(proc.communicate(), 10)
+        assert proc.returncode == 0, err.decode()
+        assert "netem forward" in out.decode() and "netem reverse" in out.decode()
+    run(main())
+
+
+@pytest.mark.timeout(30)
+def test_least_recently_heard_client_is_evicted_beyond_max_clients():
+    async def main():
+        target = await endpoint(echo=True)
+        clients = [await endpoint() for _ in range(3)]
+        async with UdpProxy(("127.0.0.1", 0), target.address, max_clients=2) as proxy:
+            for k, c in enumerate(clients):
+                c.transport.sendto(packet(k, 0.0), proxy.listen_address)
+                await settle(c, target)
+            assert [len(c.got) for c in clients] == [1, 1, 1]
+            assert len(proxy._sessions) == 2 and clients[0].address not in proxy._sessions
+            clients[0].transport.sendto(packet(9, 0.0), proxy.listen_address)  # comes back: new session
+            await settle(clients[0], target)
+            assert clients[0].seqs() == [0, 9]
+            assert len({addr for _, _, addr in target.got}) == 4  # four upstream sockets in all
+    run(main())
