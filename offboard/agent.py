@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from offboard.errors import ConfigError
-from offboard.frames import ReferenceFrame, paper_accel_to_ned, paper_state_relative
+from offboard.frames import ReferenceFrame, body_frd_to_ned, paper_accel_to_ned, paper_state_relative
 from offboard.link import Link, LinkError
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -55,7 +55,8 @@ class AgentConfig:
     altitude_m: float = 2.0                  # default origin: this high above the local NED origin
     setpoint_rate_hz: float = 20.0           # re-send rate of the last setpoint (>= 10 Hz)
     stale_timeout_s: float = 1.0             # wall seconds without a fresh state -> zero accel, then Hold
-    state_rate_hz: float = 50.0              # LOCAL_POSITION_NED rate requested
+    state_rate_hz: float = 50.0              # state stream rate requested
+    state_source: str = "local_position_ned"  # or "odometry" (ODOMETRY, pose in LOCAL_NED, time_usec clock)
     pre_offboard_stream_s: float = 1.0       # vehicle seconds of streaming before switching to OFFBOARD
     transit_tol_m: float = 0.05              # arrival at x0: position error norm
     transit_tol_mps: float = 0.05            # arrival at x0: speed
@@ -73,6 +74,8 @@ class AgentConfig:
             raise ValueError(f"controller must be 'tube' or 'modified' (got {self.controller!r})")
         if not self.setpoint_rate_hz >= 10.0:
             raise ValueError("setpoint_rate_hz must be >= 10 (PX4 needs a steady setpoint stream)")
+        if self.state_source not in ("local_position_ned", "odometry"):
+            raise ValueError("state_source must be 'local_position_ned' or 'odometry'")
         if not self.hold_s > 0:
             raise ValueError("hold_s must be > 0 vehicle seconds")
 
@@ -195,6 +198,7 @@ class Agent:
         self._releasing = False  # True once we hand the vehicle to its own LAND mode
         self._pending_reference = None
         self._land_requested = False
+        self._odometry = self.cfg.state_source == "odometry"
         self._first_answer_ms = None
         self._last_hb_vehicle_ms = 0
         self._last_status = ""
@@ -283,7 +287,13 @@ class Agent:
         while True:
             m = await link.recv()
             while m is not None:
-                self._dispatch(m)
+                try:
+                    self._dispatch(m)
+                except Exception as exc:  # noqa: BLE001 - bad traffic is dropped and counted, never a crash
+                    n = self.report.counters.get("dispatch_errors", 0)
+                    self.report.counters["dispatch_errors"] = n + 1
+                    if n == 0:
+                        self._event(f"dropped a {m._type} the agent could not use: {exc!r}")
                 m = link.recv_nowait()
             if link.closed_by_peer:
                 self.abort("stale_state", "the vehicle closed the connection")
@@ -292,23 +302,24 @@ class Agent:
     def _dispatch(self, m) -> None:
         t = m._type
         if t == "LOCAL_POSITION_NED":
-            st = self.state
             tb = m.time_boot_ms
-            if tb <= st.time_boot_ms and st.time_boot_ms - tb < 10_000:
-                self.stale_drops += 1  # duplicate or older: keep only the newest
+            if self._odometry:  # telemetry only (for the violation count); the state comes from ODOMETRY
+                if not self.report.lpn or tb > self.report.lpn[-1][0]:
+                    self.report.lpn.append((tb, m.x, m.y, m.z, m.vx, m.vy, m.vz))
                 return
-            if tb < st.time_boot_ms:  # the vehicle rebooted: its clock restarted
-                self._next_boundary_ms = 0
-            st.time_boot_ms = tb
-            st.pos = np.array((m.x, m.y, m.z))
-            st.vel = np.array((m.vx, m.vy, m.vz))
-            st.wall_s = time.monotonic()
-            st.rx_ns = m._rx_ns
-            self.report.lpn.append((tb, m.x, m.y, m.z, m.vx, m.vy, m.vz))
-            if tb >= self._next_boundary_ms:
-                self._boundary.set()
-            if self._waiters:
-                self._check_waiters()
+            if self._on_state(tb, np.array((m.x, m.y, m.z)), np.array((m.vx, m.vy, m.vz)), m._rx_ns):
+                self.report.lpn.append((tb, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+        elif t == "ODOMETRY" and self._odometry:
+            if m.frame_id != mavlink.MAV_FRAME_LOCAL_NED:
+                self.report.counters["odometry_frame_unsupported"] = \
+                    self.report.counters.get("odometry_frame_unsupported", 0) + 1
+                return
+            vel = np.array((m.vx, m.vy, m.vz))
+            if m.child_frame_id in (mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_BODY_NED):
+                vel = body_frd_to_ned(m.q, vel)
+            elif m.child_frame_id != mavlink.MAV_FRAME_LOCAL_NED:
+                return
+            self._on_state(int(m.time_usec // 1000), np.array((m.x, m.y, m.z)), vel, m._rx_ns)
         elif t == "HEARTBEAT":
             v = self.link.vehicle
             if m._header.srcComponent == 1 and self.phase in COMMANDING_PHASES and not self._releasing:
@@ -323,6 +334,25 @@ class Agent:
             self._home_amsl_m = (m.alt - m.relative_alt) / 1000.0
         elif t == "STATUSTEXT":
             self._event(f"vehicle: {m.text}")
+
+    def _on_state(self, tb: int, pos, vel, rx_ns: int) -> bool:
+        """A state estimate stamped with vehicle time tb (ms): keep it only if it is the newest."""
+        st = self.state
+        if tb <= st.time_boot_ms and st.time_boot_ms - tb < 10_000:
+            self.stale_drops += 1  # duplicate or older: keep only the newest
+            return False
+        if tb < st.time_boot_ms:  # the vehicle rebooted: its clock restarted
+            self._next_boundary_ms = 0
+        st.time_boot_ms = tb
+        st.pos = pos
+        st.vel = vel
+        st.wall_s = time.monotonic()
+        st.rx_ns = rx_ns
+        if tb >= self._next_boundary_ms:
+            self._boundary.set()
+        if self._waiters:
+            self._check_waiters()
+        return True
 
     def _check_waiters(self) -> None:
         st = self.state
@@ -628,6 +658,7 @@ class Agent:
         L = self.link
         want = [(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.state_rate_hz),
                 (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, self.cfg.state_rate_hz),
+                *([(mavlink.MAVLINK_MSG_ID_ODOMETRY, self.cfg.state_rate_hz)] if self._odometry else []),
                 (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
                 (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0)]
         for msg_id, hz in want:

@@ -104,6 +104,16 @@ class ReferenceFrame:
         return point, normal
 
 
+def body_frd_to_ned(q, v_body) -> np.ndarray:
+    """A vector in the body frame (FRD) -> NED, with the attitude quaternion q = (w, x, y, z) body -> NED
+    (MAVLink ATTITUDE_QUATERNION / ODOMETRY convention)."""
+    w, x, y, z = (float(c) for c in q)
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return R @ np.asarray(v_body, dtype=float)
+
+
 def paper_plane_to_ned(frame: "ReferenceFrame", point, normal) -> tuple[np.ndarray, np.ndarray]:
     """A plane given in paper axes about the reference (a point, a normal) -> (point in absolute NED,
     unit normal in NED)."""

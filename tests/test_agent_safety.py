@@ -116,10 +116,10 @@ def test_stale_state_stops_mpc_commands_zero_then_hold(tmp_path, design):
         if text.startswith("tube phase:") and "pid" not in held:
             pid = held["pid"] = held["sim"].proc.pid
             os.kill(pid, signal.SIGSTOP)  # the vehicle goes silent mid-flight
-            asyncio.get_running_loop().call_later(1.5, os.kill, pid, signal.SIGCONT)
+            asyncio.get_running_loop().call_later(2.0, os.kill, pid, signal.SIGCONT)
 
     s = asyncio.run(fly_demo(out=tmp_path, design=design, plots=False, duration_s=5.0, on_sim=on_sim, log=log,
-                             agent_overrides={"stale_timeout_s": 0.4}))
+                             agent_overrides={"stale_timeout_s": 0.8}))
     assert s["outcome"] == "stale_state", s["message"]
     assert "stale state" in s["message"] and "Hold" in s["message"]
     w = s["tube_phase"]

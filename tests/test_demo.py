@@ -112,19 +112,20 @@ def test_demo_cli_json_tube_seed0(tmp_path, design):
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("controller,seed,references", [
-    ("tube", 1, None),
-    ("modified", 0, None),
-    ("modified", 3, [(0.0, 0.0, 0.0), (0.0, 0.3, 0.2)]),
+@pytest.mark.parametrize("controller,seed,references,state", [
+    ("tube", 1, None, "local_position_ned"),
+    ("modified", 0, None, "local_position_ned"),
+    ("modified", 3, [(0.0, 0.0, 0.0), (0.0, 0.3, 0.2)], "local_position_ned"),
+    ("tube", 4, None, "odometry"),  # the state from ODOMETRY (body-frame velocity rotated to NED)
 ])
-def test_lockstep_flights(tmp_path, design, controller, seed, references):
+def test_lockstep_flights(tmp_path, design, controller, seed, references, state):
     import asyncio
 
     from offboard.commands.demo import fly_demo
 
     hold = 10.0 if references is None else 4.0
     s = asyncio.run(fly_demo(controller=controller, seed=seed, out=tmp_path, design=design, plots=False,
-                             duration_s=hold, agent_overrides={"references": references}))
+                             duration_s=hold, agent_overrides={"references": references, "state_source": state}))
     assert s["controller"] == controller and s["seed"] == seed and s["mode"] == "lockstep"
     f = check_summary_against_tlog(s, design)
     if references:

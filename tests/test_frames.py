@@ -74,3 +74,14 @@ def test_wall_on_y_axis_maps_to_east_plane_with_normal_into_free_space():
 def test_relative_state_shifts_positions_only():
     x = paper_state_relative([1, 2, 3, 4, 5, 6], [0.5, 1.0, -1.0])
     assert np.allclose(x, [0.5, 2, 2, 4, 6, 6])
+
+
+def test_body_frd_to_ned_rotation():
+    from offboard.frames import body_frd_to_ned
+
+    assert np.allclose(body_frd_to_ned((1, 0, 0, 0), [1, 2, 3]), [1, 2, 3])
+    c = np.cos(np.pi / 4)
+    # yaw 90 deg (nose east): body forward is east
+    assert np.allclose(body_frd_to_ned((c, 0, 0, c), [1, 0, 0]), [0, 1, 0], atol=1e-12)
+    # roll 90 deg: body right points down
+    assert np.allclose(body_frd_to_ned((c, c, 0, 0), [0, 1, 0]), [0, 0, 1], atol=1e-12)

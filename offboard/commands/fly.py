@@ -41,6 +41,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="setpoint re-send rate (>= 10 Hz)")
     p.add_argument("--stale-timeout", type=float, default=1.0, metavar="S",
                    help="no fresh state for this long (wall s): zero acceleration, then Hold (default 1)")
+    p.add_argument("--state", choices=("local_position_ned", "odometry"), default="local_position_ned",
+                   help="state estimate: LOCAL_POSITION_NED (default) or ODOMETRY (pose in LOCAL_NED)")
     p.add_argument("--no-land", action="store_true", help="stay in offboard at the last reference (then Ctrl-C)")
     p.add_argument("--tlog", default="flight.tlog", metavar="FILE", help="telemetry log (default flight.tlog)")
     p.add_argument("--steps", default="steps.csv", metavar="FILE", help="per-step CSV (default steps.csv)")
@@ -98,7 +100,7 @@ async def fly(args) -> int:
 
     cfg = AgentConfig(controller=args.controller, references=refs, hold_s=args.hold, reference_ned=origin,
                       altitude_m=args.altitude, setpoint_rate_hz=args.rate, stale_timeout_s=args.stale_timeout,
-                      land=not args.no_land, status=None if args.quiet else status, log=log_all,
+                      land=not args.no_land, state_source=args.state, status=None if args.quiet else status, log=log_all,
                       telemetry=telemetry if bridge is not None else None)
     design = TubeDesign.from_scenario(args.scenario)
     link = Link(args.connect, tlog=TlogWriter(args.tlog))
