@@ -12,6 +12,7 @@ variables for P_N and 17 for P̌_N (x̄_0 joins ū). benchmarks/bench_mpc.py com
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -223,14 +224,21 @@ class QPSolver:
             return Solution(None, "infeasible" if st == self._infeasible_status else "failed", iters, dt)
         import qpsolvers
 
-        prob = qpsolvers.Problem(qp.H, g, qp.C, ub)
+        if not hasattr(self, "_sparse"):
+            import scipy.sparse as sp
+
+            sparse = self.solver in ("clarabel", "osqp", "scs", "highs")
+            self._sparse = (sp.csc_matrix(qp.H), sp.csc_matrix(qp.C)) if sparse else (qp.H, qp.C)
+        prob = qpsolvers.Problem(self._sparse[0], g, self._sparse[1], ub)
         kw = {}
         if self.solver in ("clarabel",):
             kw = dict(tol_feas=self.eps, tol_gap_abs=self.eps, tol_gap_rel=self.eps)
         elif self.solver == "osqp":
-            kw = dict(eps_abs=self.eps, eps_rel=0.0, polish=True, max_iter=20000)
+            kw = dict(eps_abs=max(self.eps, 1e-8), eps_rel=1e-8, polishing=True, max_iter=50000)
         try:
-            sol = qpsolvers.solve_problem(prob, solver=self.solver, initvals=self._z, **kw)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sol = qpsolvers.solve_problem(prob, solver=self.solver, initvals=self._z, **kw)
         except Exception:  # a solver crash is a failed solve, never an exception in the loop
             return Solution(None, "failed", 0, time.perf_counter() - t0)
         dt = time.perf_counter() - t0
