@@ -116,7 +116,7 @@ class Counters:
     """Per-direction counters. received + duplicated == dropped_* + sent + send_errors + cancelled."""
 
     received: int = 0
-    sent: int = 0  # datagrams emitted, duplicates included
+    sent: int = 0  # datagrams handed to the kernel, duplicates included
     dropped_loss: int = 0
     dropped_partition: int = 0
     dropped_overflow: int = 0  # too many datagrams in flight (max_in_flight)
@@ -274,6 +274,8 @@ class UdpProxy:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         for s in self._sessions.values():
+            self.counters["forward"].cancelled += len(s.backlog)  # upstream socket never came up
+            s.backlog.clear()
             s.closed = True
             if s.transport is not None:
                 s.transport.close()

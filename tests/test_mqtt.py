@@ -384,6 +384,9 @@ def test_stop_is_bounded_when_the_broker_never_answers():
 @pytest.mark.skipif(mosquitto_path() is None, reason="TLS and password tests need mosquitto")
 @pytest.mark.timeout(60)
 def test_tls_with_password(tmp_path):
+    pytest.importorskip("cryptography", reason="the test CA is made with the cryptography package")
+    if not __import__("shutil").which("mosquitto_passwd"):
+        pytest.skip("mosquitto_passwd not found (Debian's mosquitto package has it)")
     tls = make_test_tls(tmp_path / "pki")
 
     async def main():
