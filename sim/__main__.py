@@ -44,6 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--lockstep", action="store_true", help="hold at each lockstep boundary until the setpoint answering it arrives")
     c.add_argument("--lockstep-period", type=float, default=0.1, help="sim seconds between lockstep boundaries (default 0.1)")
     c.add_argument("--lockstep-timeout", type=float, default=0.5, help="wall seconds to wait for an answer (default 0.5)")
+    c.add_argument("--lockstep-wait-start", action="store_true",
+                   help="lockstep: hold at t=0 until the first setpoint arrives (runs reproducible from t=0)")
     c.add_argument("--seed", type=int, default=0, help="random disturbance seed (default 0)")
     c.add_argument("--duration", type=float, default=None, help="exit after S sim seconds")
     v = p.add_argument_group("vehicle and disturbances (NED, per unit mass)")
@@ -79,6 +81,8 @@ def config_from_args(args):
         raise ValueError("--speedup: must be > 0 (e.g. 10 for ten times real time)")
     if args.lockstep_period <= 0 or abs(args.lockstep_period * 1000 - round(args.lockstep_period * 1000)) > 1e-6:
         raise ValueError("--lockstep-period: must be a positive multiple of 0.001 s (e.g. 0.1)")
+    if args.lockstep_wait_start and not args.lockstep:
+        raise ValueError("--lockstep-wait-start: only with --lockstep")
     if not args.lockstep_timeout > 0:
         raise ValueError("--lockstep-timeout: must be > 0 s")
     if args.duration is not None and not args.duration > 0:
@@ -98,7 +102,7 @@ def config_from_args(args):
         tcp=None if off(args.tcp) else addr(args.tcp, "--tcp"),
         tcp_enabled=False if off(args.tcp) else (True if args.tcp else None),
         speedup=speedup, lockstep=args.lockstep, lockstep_period_s=args.lockstep_period,
-        lockstep_timeout_s=args.lockstep_timeout, seed=args.seed, vehicle=args.vehicle, start_ned=start,
+        lockstep_timeout_s=args.lockstep_timeout, lockstep_wait_start=args.lockstep_wait_start, seed=args.seed, vehicle=args.vehicle, start_ned=start,
         start_yaw_rad=math.radians(args.start_yaw), home=home, disturbances=disturbances,
         duration_s=args.duration, quiet=args.quiet,
     )

@@ -19,6 +19,7 @@ import math
 import select
 import signal
 import sys
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -99,6 +100,7 @@ class SimConfig:
     lockstep: bool = False
     lockstep_period_s: float = 0.1
     lockstep_timeout_s: float = 0.5
+    lockstep_wait_start: bool = False  # hold at t = 0 until the first setpoint (runs reproducible from t = 0)
     seed: int = 0
     vehicle: str = "x500"
     start_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -254,7 +256,8 @@ class Vehicle:
         self._lpn_sent_at: dict[int, int] = {}
         self._stop = False
         self._boundary_done_us = -1
-        self._rng = np.random.default_rng(cfg.seed)
+        self._snap_t = -1
+        self._snap = None
 
     # ---------------------------------------------------------------- lifecycle
     def ready_line(self) -> str:
@@ -267,6 +270,8 @@ class Vehicle:
             parts.append(f"tcp listen {c.tcp[0]}:{self.tcp_server.listen[1]}")
         if c.lockstep:
             clock = f"lockstep period {c.lockstep_period_s:g} s timeout {c.lockstep_timeout_s:g} s"
+            if c.lockstep_wait_start:
+                clock += " waiting at t=0 for the first setpoint"
         else:
             clock = f"speedup {c.speedup:g}"
         parts.append(f"clock {clock}")
@@ -501,39 +506,43 @@ class Vehicle:
                                                      len(self.params), index))
 
     # ---------------------------------------------------------------- telemetry
+    def _state(self):
+        """The vehicle state at the current sim time as Python floats (read once per event time)."""
+        t = self.clock.t_us
+        if self._snap_t != t:
+            q = self.quad
+            self._snap = (np.asarray(q.position_ned).tolist(), np.asarray(q.velocity_ned).tolist(),
+                          np.asarray(q.quaternion).tolist(), np.asarray(q.euler).tolist(),
+                          np.asarray(q.angular_velocity_body).tolist())
+            self._snap_t = t
+        return self._snap
+
     def encode(self, name: str, mav):
         q = self.quad
         ap = self.autopilot
         t_ms = self.clock.t_us // 1000
+        p, v, w, e, r = self._state()
         if name == "HEARTBEAT":
             return mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR,
                                         MAV_AUTOPILOT_PX4 if self.flavour == "px4" else MAV_AUTOPILOT_ARDUPILOTMEGA,
                                         ap.base_mode, ap.custom_mode, ap.system_status, 3)
         if name == "LOCAL_POSITION_NED":
-            p, v = q.position_ned, q.velocity_ned
             return mav.local_position_ned_encode(t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
         if name == "ATTITUDE_QUATERNION":
-            w = q.quaternion
-            r = q.angular_velocity_body
             return mav.attitude_quaternion_encode(t_ms, w[0], w[1], w[2], w[3], r[0], r[1], r[2], (0.0, 0.0, 0.0, 0.0))
         if name == "ATTITUDE":
-            e = q.euler
-            r = q.angular_velocity_body
             return mav.attitude_encode(t_ms, e[0], e[1], e[2], r[0], r[1], r[2])
         if name == "EXTENDED_SYS_STATE":
             return mav.extended_sys_state_encode(0, ap.landed_state)
         if name == "ODOMETRY":
-            p, v, w = q.position_ned, q.velocity_ned, q.quaternion
-            vb = np.asarray(q.R).T @ np.asarray(v)  # child frame BODY_FRD: velocity in the body
-            r = q.angular_velocity_body
+            vb = (np.asarray(q.R).T @ np.asarray(v)).tolist()  # child frame BODY_FRD: velocity in the body
             nan21 = [math.nan] + [0.0] * 20
             return mav.odometry_encode(self.clock.t_us, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, p[0], p[1], p[2],
                                        [w[0], w[1], w[2], w[3]], vb[0], vb[1], vb[2], r[0], r[1], r[2], nan21, nan21,
                                        0, M.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
         if name == "GLOBAL_POSITION_INT":
-            p, v = q.position_ned, q.velocity_ned
             lat, lon, alt = ned_to_geodetic(*self.cfg.home, p)
-            hdg = int(round(math.degrees(q.euler[2]) * 100)) % 36000
+            hdg = int(round(math.degrees(e[2]) * 100)) % 36000
             rel = (ap.home_ned[2] - p[2]) * 1000.0
             return mav.global_position_int_encode(t_ms, _i32(lat * 1e7), _i32(lon * 1e7), _i32(alt * 1000), _i32(rel),
                                                   _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), hdg)
@@ -555,10 +564,9 @@ class Vehicle:
             return mav.battery_status_encode(0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, cells,
                                              int(cur * 100), used_mah, -1, rem)
         if name == "VFR_HUD":
-            v = q.velocity_ned
-            alt = self.cfg.home[2] - q.position_ned[2]
+            alt = self.cfg.home[2] - p[2]
             return mav.vfr_hud_encode(math.hypot(v[0], v[1]), math.hypot(v[0], v[1]),
-                                      int(round(math.degrees(q.euler[2]))) % 360, 50 if ap.armed else 0, alt, -v[2])
+                                      int(round(math.degrees(e[2]))) % 360, 50 if ap.armed else 0, alt, -v[2])
         if name == "SYSTEM_TIME":
             return mav.system_time_encode(0, t_ms)
         if name == "TIMESYNC":
@@ -615,6 +623,8 @@ class Vehicle:
         if self._lpn_sent_at.get(id(self.offboard)) != t:
             self.send(self.offboard, self.encode("LOCAL_POSITION_NED", self.offboard.link.mav))
             self._lpn_sent_at = {id(self.offboard): t}
+        if t == 0 and self.cfg.lockstep_wait_start:
+            self._wait_for_first_setpoint()
         if not self.lockstep.at_boundary(t // 1000, wall_now()):
             return
         self.stats.lockstep_holds += 1
@@ -626,6 +636,19 @@ class Vehicle:
                 self.clock.rebase()
                 break
             self.poll(min(remaining, 0.05))
+
+    def _wait_for_first_setpoint(self) -> None:
+        """--lockstep-wait-start: hold at t = 0 (no wall timeout) until the first setpoint arrives, re-sending the
+        t = 0 state and a HEARTBEAT every 0.1 s of wall time for a client that is still starting up."""
+        next_send = wall_now() + 0.1
+        while self.lockstep.answered_ms < 0 and not self._stop:
+            now = wall_now()
+            if now >= next_send:
+                self.send(self.offboard, self.encode("HEARTBEAT", self.offboard.link.mav))
+                self.send(self.offboard, self.encode("LOCAL_POSITION_NED", self.offboard.link.mav))
+                next_send = now + 0.1
+            self.poll(max(0.0, min(next_send - now, 0.05)))
+        self.clock.rebase()
 
     def step_once(self) -> None:
         """Handle the event at the current sim time, then advance physics to the next event."""
@@ -657,6 +680,7 @@ class Vehicle:
         """Print the ready line and fly until stopped (SIGINT/SIGTERM or --duration). Returns the exit code."""
         print(self.ready_line(), file=self.out, flush=True)
         self.clock.rebase()
+        wall0, cpu0 = wall_now(), time.process_time()
         end_us = None if self.cfg.duration_s is None else int(round(self.cfg.duration_s * 1e6))
         try:
             while not self._stop:
@@ -665,12 +689,11 @@ class Vehicle:
                 self.step_once()
         finally:
             self.stats.lockstep_misses = self.lockstep.misses
-            if not self.cfg.quiet:
-                s = self.stats
-                print(f"sim: stopped at t={self.clock.t_s:.3f} s; messages in {s.messages_in} out {s.messages_out}; "
-                      f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; overruns {s.overruns}; "
-                      f"handler errors {s.handler_errors}",
-                      file=sys.stderr, flush=True)
+            s = self.stats
+            print(f"sim: stopped at t={self.clock.t_s:.3f} s; loop wall {wall_now() - wall0:.3f} s "
+                  f"cpu {time.process_time() - cpu0:.3f} s; messages in {s.messages_in} out {s.messages_out}; "
+                  f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; overruns {s.overruns}; "
+                  f"handler errors {s.handler_errors}", file=sys.stderr, flush=True)
             self.close()
         return 0
 

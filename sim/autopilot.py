@@ -24,6 +24,7 @@ import numpy as np
 from sim.params_mavlink import ParamTable
 
 GRAVITY = 9.80665
+TICK_S = 0.01  # the autopilot's control period (sim/app.py calls update() at 100 Hz)
 
 # MAVLink numbers (common.xml)
 MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_DENIED = 0, 1, 2
@@ -76,6 +77,7 @@ class Setpoint:
     acceleration: np.ndarray
     yaw: float | None
     yaw_rate: float | None
+    accel_only: tuple[float, float, float] | None = None  # set when only accelerations are given, all 3 axes
 
     @property
     def kind(self) -> str:
@@ -428,7 +430,10 @@ class Autopilot:
         if self.flavour == "ardupilot" and self.guided_takeoff:
             self.counters.setpoints_rejected += 1
             return False  # ArduPilot ignores guided targets until the takeoff completes
-        self.setpoint = Setpoint(self.now_us, int(msg_time_boot_ms), P, V, A, Y, YR)
+        accel_only = None
+        if np.isnan(P).all() and np.isnan(V).all() and np.isfinite(A).all():
+            accel_only = (float(A[0]), float(A[1]), float(A[2]))
+        self.setpoint = Setpoint(self.now_us, int(msg_time_boot_ms), P, V, A, Y, YR, accel_only)
         self.counters.setpoints_accepted += 1
         if self.mode in ("OFFBOARD", "GUIDED"):
             self.guided_stopped = False
@@ -443,72 +448,79 @@ class Autopilot:
             vxy = min(vxy, self.speed_limit_mps)
         return vxy, self.params.si("z_vel_max_up_mps"), self.params.si("z_vel_max_dn_mps")
 
-    def _track(self, p_sp, v_ff=None, a_ff=None, vz_up=None, vz_dn=None) -> np.ndarray:
-        """Cascaded P position / P velocity control (PX4 MPC style): NED acceleration setpoint."""
-        q = self.quad
-        p = np.asarray(q.position_ned, dtype=float)
-        v = np.asarray(q.velocity_ned, dtype=float)
-        vxy_max, vup, vdn = self._limits()
-        vup = vup if vz_up is None else vz_up
-        vdn = vdn if vz_dn is None else vz_dn
-        kp = np.array([self.params.si("xy_pos_gain")] * 2 + [self.params.si("z_pos_gain")])
-        kv = np.array([self.params.si("xy_vel_gain")] * 2 + [self.params.si("z_vel_gain")])
-        p_sp = np.asarray(p_sp, dtype=float)
-        v_sp = np.where(np.isfinite(p_sp), kp * (np.nan_to_num(p_sp) - p), 0.0)
-        if v_ff is not None:
-            v_sp = v_sp + np.nan_to_num(v_ff)
-        return self._velocity_to_accel(v_sp, v, kv, vxy_max, vup, vdn, a_ff)
+    def _gains(self):
+        si = self.params.si
+        kxy, kz = si("xy_pos_gain"), si("z_pos_gain")
+        vxy, vz = si("xy_vel_gain"), si("z_vel_gain")
+        return (kxy, kxy, kz), (vxy, vxy, vz)
 
-    def _velocity_to_accel(self, v_sp, v, kv, vxy_max, vup, vdn, a_ff=None) -> np.ndarray:
-        hxy = math.hypot(v_sp[0], v_sp[1])
-        if hxy > vxy_max > 0:
-            v_sp[:2] *= vxy_max / hxy
-        v_sp[2] = min(max(v_sp[2], -vup), vdn)
-        a = kv * (v_sp - v)
-        if a_ff is not None:
-            a = a + np.nan_to_num(a_ff)
+    def _limit(self, a: list[float]) -> list[float]:
+        """Position/velocity-control acceleration limits (MPC_ACC_HOR horizontally; -4..+3 m/s^2 vertically)."""
         a_hor = self.params.si("acc_hor_max_mps2")
         h = math.hypot(a[0], a[1])
         if h > a_hor:
-            a[:2] *= a_hor / h
+            a[0] *= a_hor / h
+            a[1] *= a_hor / h
         a[2] = min(max(a[2], -4.0), 3.0)
         return a
 
-    def _idle(self) -> np.ndarray:
-        return np.array([0.0, 0.0, GRAVITY])  # rotors at idle on the ground: no net thrust
-
-    def _offboard_accel(self) -> np.ndarray:
-        sp = self.setpoint
+    def _track(self, p_sp, v_ff=None, a_ff=None, vz_up=None, vz_dn=None) -> list[float]:
+        """Cascaded P position / P velocity control (PX4 MPC style): NED acceleration setpoint.
+        p_sp entries may be NaN (that axis: velocity v_ff only)."""
         q = self.quad
+        p = np.asarray(q.position_ned).tolist()
+        v = np.asarray(q.velocity_ned).tolist()
+        vxy_max, vup, vdn = self._limits()
+        vup = vup if vz_up is None else vz_up
+        vdn = vdn if vz_dn is None else vz_dn
+        kp, kv = self._gains()
+        p_sp = p_sp.tolist() if hasattr(p_sp, "tolist") else p_sp
+        v_sp = [kp[i] * (p_sp[i] - p[i]) if math.isfinite(p_sp[i]) else 0.0 for i in range(3)]
+        if v_ff is not None:
+            v_sp = [v_sp[i] + v_ff[i] for i in range(3)]
+        hxy = math.hypot(v_sp[0], v_sp[1])
+        if hxy > vxy_max > 0:
+            v_sp[0] *= vxy_max / hxy
+            v_sp[1] *= vxy_max / hxy
+        v_sp[2] = min(max(v_sp[2], -vup), vdn)
+        a = [kv[i] * (v_sp[i] - v[i]) for i in range(3)]
+        if a_ff is not None:
+            a = [a[i] + a_ff[i] for i in range(3)]
+        return self._limit(a)
+
+    def _idle(self) -> list[float]:
+        return [0.0, 0.0, GRAVITY]  # rotors at idle on the ground: no net thrust
+
+    def _offboard_accel(self) -> list[float]:
+        sp = self.setpoint
         if sp is None:
             return self._track(self.hold_point)
         if sp.yaw is None and sp.yaw_rate is not None:
-            self.yaw_sp = _wrap(self.yaw_sp + sp.yaw_rate * 0.01)
-        P, V, A = sp.position, sp.velocity, sp.acceleration
-        p = np.asarray(q.position_ned, dtype=float)
-        v = np.asarray(q.velocity_ned, dtype=float)
-        kp = np.array([self.params.si("xy_pos_gain")] * 2 + [self.params.si("z_pos_gain")])
-        kv = np.array([self.params.si("xy_vel_gain")] * 2 + [self.params.si("z_vel_gain")])
-        a = np.zeros(3)
+            self.yaw_sp = _wrap(self.yaw_sp + sp.yaw_rate * TICK_S)
+        if sp.accel_only is not None:  # the usual offboard case (type_mask 0x0C3F): passed through as given
+            return list(sp.accel_only)
+        P, V, A = sp.position.tolist(), sp.velocity.tolist(), sp.acceleration.tolist()
+        q = self.quad
+        p = np.asarray(q.position_ned).tolist()
+        v = np.asarray(q.velocity_ned).tolist()
+        kp, kv = self._gains()
+        a = [0.0, 0.0, 0.0]
         for i in range(3):
+            aff = A[i] if math.isfinite(A[i]) else 0.0
             if math.isfinite(P[i]):
                 v_sp = kp[i] * (P[i] - p[i]) + (V[i] if math.isfinite(V[i]) else 0.0)
-                a[i] = kv[i] * (v_sp - v[i]) + (A[i] if math.isfinite(A[i]) else 0.0)
+                a[i] = kv[i] * (v_sp - v[i]) + aff
             elif math.isfinite(V[i]):
-                a[i] = kv[i] * (V[i] - v[i]) + (A[i] if math.isfinite(A[i]) else 0.0)
+                a[i] = kv[i] * (V[i] - v[i]) + aff
             elif math.isfinite(A[i]):
                 a[i] = A[i]
             else:
-                a[i] = kv[i] * (0.0 - v[i])  # uncontrolled axis: damp
+                a[i] = -kv[i] * v[i]  # uncontrolled axis: damp
         if sp.kind != "acceleration":  # position/velocity control keeps the autopilot's limits
-            a_hor = self.params.si("acc_hor_max_mps2")
-            h = math.hypot(a[0], a[1])
-            if h > a_hor:
-                a[:2] *= a_hor / h
-            a[2] = min(max(a[2], -4.0), 3.0)
+            a = self._limit(a)
         return a
 
-    def update(self, now_us: int, dt_s: float) -> tuple[np.ndarray, float]:
+    def update(self, now_us: int, dt_s: float) -> tuple[list[float], float]:
         """Advance the flight logic to now_us; returns (accel_sp_ned, yaw_sp) for the next dt_s of physics."""
         self.now_us = int(now_us)
         q = self.quad
@@ -535,8 +547,8 @@ class Autopilot:
                 self.say(MAV_SEVERITY_INFO, "Takeoff complete")
         elif m == "LAND":
             a = self._idle() if q.landed else self._track(
-                np.array([self.hold_point[0], self.hold_point[1], np.nan]),
-                v_ff=np.array([0.0, 0.0, self.params.si("land_speed_mps")]), vz_dn=self.params.si("land_speed_mps"))
+                (self.hold_point[0], self.hold_point[1], math.nan),
+                v_ff=(0.0, 0.0, self.params.si("land_speed_mps")), vz_dn=self.params.si("land_speed_mps"))
         elif m == "RTL":
             a = self._rtl()
         elif m == "OFFBOARD":
@@ -547,15 +559,15 @@ class Autopilot:
             else:
                 a = self._offboard_accel()
         elif m == "ALT_HOLD":
-            a = self._track(np.array([np.nan, np.nan, self.hold_point[2]]))
-            a[:2] = 0.0
+            a = self._track((math.nan, math.nan, self.hold_point[2]))
+            a[0] = a[1] = 0.0
         else:  # STABILIZE with no pilot throttle: motors at idle
             a = self._idle()
         if not q.landed:
             self.has_flown = True
         return a, self.yaw_sp
 
-    def _rtl(self) -> np.ndarray:
+    def _rtl(self) -> list[float]:
         q = self.quad
         p = np.asarray(q.position_ned, dtype=float)
         rtl_z = min(self.home_ned[2] - self.params.si("rtl_alt_m"), p[2]) if self.rtl_phase == "climb" else None
@@ -569,8 +581,8 @@ class Autopilot:
             return self._track(tgt)
         if q.landed:
             return self._idle()
-        return self._track(np.array([self.home_ned[0], self.home_ned[1], np.nan]),
-                           v_ff=np.array([0.0, 0.0, self.params.si("land_speed_mps")]),
+        return self._track((self.home_ned[0], self.home_ned[1], math.nan),
+                           v_ff=(0.0, 0.0, self.params.si("land_speed_mps")),
                            vz_dn=self.params.si("land_speed_mps"))
 
     def _failsafes(self) -> None:

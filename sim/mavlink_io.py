@@ -15,12 +15,19 @@ import errno
 import math
 import os
 import socket
+import struct
 
 os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing; before pymavlink is imported
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402  (superset of common.xml)
 
 MAVLink = mavlink2.MAVLink
+try:
+    import fastcrc
+
+    _mcrf4xx = fastcrc.crc16.mcrf4xx
+except ImportError:  # pragma: no cover - fastcrc is a dependency
+    _mcrf4xx = None
 mavlink = mavlink2  # enums and message classes
 
 _SOFT_ERRNOS = {errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED, errno.ENETUNREACH, errno.EHOSTUNREACH,
@@ -41,6 +48,35 @@ def parse_hostport(text: str, what: str) -> tuple[str, int]:
     if not 0 < p < 65536:
         raise ValueError(f"{what}: port {p} out of range 1..65535")
     return host, p
+
+
+def _capture_payload(mav, crc_extra, payload, force_mavlink1=False):
+    return crc_extra, payload
+
+
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+def pack_v2(msg, mav) -> bytes:
+    """The MAVLink 2 frame of msg (unsigned), as pymavlink's msg.pack(mav) makes it, without its per-call
+    header object: the message's own pack() serialises the payload (field order, arrays, extensions) and
+    this frames it (trailing-zero truncation, header with mav.seq and the source ids, CRC-16/MCRF4XX with
+    the message's crc_extra). Falls back to pymavlink when signing is on."""
+    if _mcrf4xx is None or mav.signing.sign_outgoing:
+        return msg.pack(mav)
+    msg._pack = _capture_payload  # instance attribute: msg.pack() hands us (crc_extra, payload)
+    try:
+        crc_extra, payload = msg.pack(mav)
+    finally:
+        del msg._pack
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    msg_id = msg._header.msgId  # (not msg.id: STATUSTEXT has a field named id)
+    frame = _HEADER.pack(253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16) + payload[:plen]
+    crc = _mcrf4xx(bytes((crc_extra,)), _mcrf4xx(frame[1:], 0xFFFF))
+    return frame + _CRC.pack(crc)
 
 
 class Link:
@@ -78,11 +114,14 @@ class Link:
         self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
     def send(self, msg) -> None:
+        mav = self.mav
         try:
-            buf = msg.pack(self.mav)
+            buf = pack_v2(msg, mav)
         except Exception:
             self.send_errors += 1
             return
+        mav.seq = (mav.seq + 1) % 256  # per-link sequence number (lets peers count lost packets)
+        mav.total_packets_sent += 1
         self.send_bytes(buf)
 
     def send_bytes(self, buf: bytes) -> None:  # pragma: no cover - abstract

@@ -265,19 +265,23 @@ def test_velocity_and_position_setpoints_in_offboard():
 
 
 def _lockstep_run(seed: int, n_answers: int) -> list[tuple]:
-    """Fly a lockstep run answering every boundary state; return the boundary states seen."""
-    args = ("--lockstep", "--start-ned", "0,0,-2", "--seed", str(seed), "--random-accel", "0.3", "--quiet")
+    """Fly a lockstep run from t = 0 answering every boundary state; return the boundary states seen."""
+    args = ("--lockstep", "--lockstep-wait-start", "--lockstep-timeout", "5", "--start-ned", "0,0,-2", "--seed", str(seed),
+            "--random-accel", "0.3", "--quiet")
     with SimProcess(*args) as sim:
         c = Client(sim.remote_port)
         states = []
         while len(states) < n_answers:
-            m = c.recv("LOCAL_POSITION_NED", 10, cond=lambda p: p.time_boot_ms % 100 == 0)
+            m = c.recv("LOCAL_POSITION_NED", 10, cond=lambda p: p.time_boot_ms % 100 == 0
+                       and (not states or p.time_boot_ms > states[-1][0]))
             assert m is not None
             states.append((m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz))
             a = 0.5 * math.sin(m.time_boot_ms / 700.0)
             c.accel(a, -a, 0.0, time_boot_ms=m.time_boot_ms)
             if len(states) == 3:
                 c.mav.command_long_send(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)
+        assert sim.stop() == 0
+        assert "misses 0" in sim.stderr()
         c.close()
     return states
 
@@ -286,16 +290,12 @@ def _lockstep_run(seed: int, n_answers: int) -> list[tuple]:
 def test_lockstep_is_reproducible_from_a_seed():
     a = _lockstep_run(7, 40)
     b = _lockstep_run(7, 40)
-    # boundaries are consecutive (nothing skipped) once the loop is closed
-    assert [s[0] for s in a[3:]] == list(range(a[3][0], a[3][0] + 100 * (len(a) - 3), 100))
-    # from the first answered boundary on, both runs see the same states bit for bit
-    ta = {s[0]: s for s in a}
-    tb = {s[0]: s for s in b}
-    common = sorted(set(ta) & set(tb))
-    assert len(common) >= 30
-    late = [t for t in common if t >= 1000]
-    assert late and all(ta[t] == tb[t] for t in late)
-    assert max(abs(ta[t][1]) for t in late) > 0.05  # the vehicle really moved
+    c = _lockstep_run(8, 40)
+    # every boundary from t = 0 on, none skipped, and both runs see the same states bit for bit
+    assert [s[0] for s in a] == list(range(0, 4000, 100))
+    assert a == b
+    assert max(abs(s[1]) for s in a) > 0.05  # the vehicle really moved
+    assert a != c  # another seed, another random disturbance sequence
 
 
 @pytest.mark.timeout(60)
@@ -335,3 +335,34 @@ def test_gcs_link_and_instance_offsets_system_id():
 
 def test_px4_mode_encoding_helper():
     assert px4_mode(4, 3) == 0x03040000 and px4_mode(6) == 0x00060000
+
+
+@pytest.mark.timeout(60)
+def test_frames_carry_consecutive_sequence_numbers(idle_sim):
+    sim, c = idle_sim
+    c.drain()
+    seqs = []
+    while len(seqs) < 40:
+        m = c.recv(None, 5)
+        assert m is not None
+        seqs.append(m.get_seq())
+    steps = [(b - a) % 256 for a, b in zip(seqs, seqs[1:])]
+    assert steps.count(1) >= len(steps) - 2, seqs  # (a UDP drop may skip one)
+
+
+def test_fast_framing_is_byte_identical_to_pymavlink():
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from sim.mavlink_io import MAVLink, pack_v2
+
+    a, b = MAVLink(None, 1, 1), MAVLink(None, 1, 1)
+    msgs = [a.local_position_ned_encode(100, 1.5, 2, 3, 4, 5, 6), a.heartbeat_encode(2, 12, 157, 50593792, 4, 3),
+            a.odometry_encode(123456, 1, 12, 1, 2, 3, [1, 0, 0, 0], 0.1, 0.2, 0.3, 0, 0, 0, [math.nan] + [0] * 20,
+                              [math.nan] + [0] * 20, 0, 8, 100),
+            a.statustext_encode(6, b"hello"), a.command_ack_encode(400, 0, 0, 0, 255, 190),
+            a.param_value_encode(b"COM_OF_LOSS_T", 1.0, 9, 22, 0), a.timesync_encode(0, 0),
+            a.attitude_quaternion_encode(20, 1, 0, 0, 0, 0, 0, 0, (0, 0, 0, 0))]
+    for seq, m in enumerate(msgs, start=250):
+        a.seq = b.seq = seq % 256
+        assert pack_v2(m, a) == m.pack(b), m.get_type()
