@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from offboard.control.design import AxisDesign, TubeDesign, _hrep
-from offboard.control.qp import DEFAULT_SOLVER, SOLVERS, QPSolver, build_qp
+from offboard.control.qp import DEFAULT_SOLVER, SOLVERS, QPSolver, build_qp, prediction_matrices
 
 IN_TUBE_TOL = 1e-7  # m (or m/s): tube_distance below this counts as inside x̄ ⊕ Z
 
@@ -52,8 +52,10 @@ class _Block:
 
     def __init__(self, a: AxisDesign, N: int, modified: bool, solver: str, eps: float):
         self.a = a
-        self.sx = np.array(a.state_index)
-        self.su = np.array(a.input_index)
+        # the blocks are contiguous in the 6-vector and in u: slices index fastest
+        self.sx = slice(a.state_index[0], a.state_index[-1] + 1)
+        self.su = slice(a.input_index[0], a.input_index[-1] + 1)
+        assert list(range(6))[self.sx] == list(a.state_index) and list(range(3))[self.su] == list(a.input_index)
         self.n, self.m = a.B.shape
         self.qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, _hrep(a.X_bar), _hrep(a.U_bar), _hrep(a.X_f), N,
                            Z=_hrep(a.Z) if modified else None)
@@ -65,14 +67,14 @@ class _Block:
         self.u_hi = np.asarray([a.U.support(e) for e in np.eye(self.m)])
         self.plan_x = None  # (N+1, n)
         self.plan_u = None  # (N, m)
+        Phi, Gam = prediction_matrices(a.A, a.B, N)
+        self._M = np.hstack([Phi, Gam])  # (x̄_0..x̄_N) = M (x̄_0, ū) (eq. 7 stacked)
+        self.K_axis = a.K
+        self.ZA, self.Zb = a._ZA, a._Zb
 
     def trajectory(self, xb0: np.ndarray, ub: np.ndarray) -> np.ndarray:
-        xs = np.empty((self.N + 1, self.n))
-        xs[0] = xb0
-        A, B = self.a.A, self.a.B
-        for i in range(self.N):
-            xs[i + 1] = A @ xs[i] + B @ ub[i]
-        return xs
+        """x̄_0..x̄_N (N+1, n) of eq. (7) from x̄_0 and ū (N, m)."""
+        return (self._M @ np.concatenate([xb0, ub.ravel()])).reshape(self.N + 1, self.n)
 
     def candidate(self) -> tuple[np.ndarray, np.ndarray]:
         """Shifted previous plan (x̄ traj, ū) with K_f appended; the origin when there is none."""
@@ -134,7 +136,7 @@ class _TubeController:
     def step(self, x) -> StepResult:
         """One control step at the measured state x (6,) relative to the reference; see the module docstring."""
         x = np.asarray(x, dtype=float).reshape(6)
-        finite = bool(np.all(np.isfinite(x)))
+        finite = bool(np.isfinite(x).all())
         N = self.N
         u = np.zeros(3)
         u_bar = np.zeros(3)
@@ -166,8 +168,9 @@ class _TubeController:
             statuses.append(status)
             ub0 = ub[0]
             if finite:
-                ucmd = ub0 + b.a.K @ (xb - xb0)
-                margin = max(margin, b.a.tube_margin(xb - xb0))
+                z = xb - xb0
+                ucmd = ub0 + b.K_axis @ z
+                margin = max(margin, float((b.ZA @ z - b.Zb).max()))
             else:
                 ucmd = ub0.copy()
                 margin = np.inf
@@ -177,8 +180,8 @@ class _TubeController:
             x_traj[:, b.sx] = xs
             u_traj[:, b.su] = ub
             self._advance(b, xs, ub)
-        uc = np.clip(u, self.u_lower, self.u_upper)
-        saturated = bool(np.any(np.abs(uc - u) > 1e-12))
+        uc = np.minimum(np.maximum(u, self.u_lower), self.u_upper)
+        saturated = bool((np.abs(uc - u) > 1e-12).any())
         if "infeasible" in statuses:
             status = "infeasible"
         elif "failed" in statuses:

@@ -200,8 +200,10 @@ class QPSolver:
             z, _, flag, info = self._dq.solve()
             dt = time.perf_counter() - t0
             iters = int(info["iterations"])
-            if flag in (1, 2) and np.all(np.isfinite(z)):
-                return self._checked(np.array(z, float), ub, iters, dt)
+            if flag in (1, 2):
+                z = np.asarray(z, float)
+                if np.isfinite(z).all():
+                    return self._checked(z.copy(), ub, iters, dt)
             return Solution(None, "infeasible" if flag == -1 else "failed", iters, dt)
         if self.solver == "proxsuite":
             q = self._qp
@@ -250,7 +252,7 @@ class QPSolver:
 
     def _checked(self, z, ub, iters, dt) -> Solution:
         """Accept a solution only if it satisfies the constraints to 1e-6 (else: failed)."""
-        viol = float(np.max(self.qp.C @ z - ub)) if len(ub) else 0.0
+        viol = float((self.qp.C @ z - ub).max()) if len(ub) else 0.0
         if viol > self._feas_tol:
             self._warm = False
             return Solution(None, "failed", iters, dt)

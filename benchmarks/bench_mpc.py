@@ -1,0 +1,140 @@
+"""Benchmark: one ModifiedTubeMPC step (all three axes) and one TubeMPC step over closed-loop runs of the paper's
+scenario, against the same problems written with cvxpy Parameters (the way most Python users would), same run.
+
+    python benchmarks/bench_mpc.py [--seeds 10] [--steps 60] [--cvxpy-seeds 2]
+
+Prints median and p99 (microseconds) per controller and solver backend, and the ratio to cvxpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+
+from offboard import ModifiedTubeMPC, TubeDesign, TubeMPC
+from offboard.control.closed_loop import DisturbanceModel
+from offboard.control.model import coupled_model
+
+
+def closed_loop_times(design, ctrl, seeds: int, steps: int, step_fn=None) -> tuple[np.ndarray, np.ndarray]:
+    """Wall and thread-CPU time of each controller step (s) over closed-loop runs (scenario disturbance model).
+
+    On a shared machine the wall time includes waits for a core; the thread CPU time is this step's own cost.
+    """
+    A, B = coupled_model(design.dt)
+    times, cpu = [], []
+    for seed in range(seeds):
+        c = ctrl()
+        dm = DisturbanceModel(design, seed=seed)
+        x = design.scenario.x0.copy()
+        for _ in range(steps):
+            c0 = time.thread_time_ns()
+            t0 = time.perf_counter()
+            u = (step_fn or (lambda c, x: c.step(x).u))(c, x)
+            times.append(time.perf_counter() - t0)
+            cpu.append((time.thread_time_ns() - c0) * 1e-9)
+            x = A @ x + B @ u + dm.sample(x)
+    return np.array(times), np.array(cpu)
+
+
+class CvxpyTube:
+    """P̌_N (modified=True) or P_N per axis as cvxpy Problems with a Parameter for x (or x̄), built once."""
+
+    def __init__(self, design, modified: bool, x0=None):
+        import cvxpy as cp
+
+        self.cp = cp
+        self.design = design
+        self.modified = modified
+        self.blocks = []
+        N = design.N
+        for a in design.axes:
+            n, m = a.B.shape
+            p = cp.Parameter(n)
+            xb = cp.Variable((N + 1, n))
+            ub = cp.Variable((N, m))
+            cons = []
+            for i in range(N):
+                cons += [xb[i + 1] == a.A @ xb[i] + a.B @ ub[i], a.U_bar.A @ ub[i] <= a.U_bar.b]
+                if modified or i > 0:
+                    cons += [a.X_bar.A @ xb[i] <= a.X_bar.b]
+            cons += [a.X_f.A @ xb[N] <= a.X_f.b]
+            cons += [a.Z.A @ (p - xb[0]) <= a.Z.b] if modified else [xb[0] == p]
+            cost = sum(cp.quad_form(xb[i], a.Q) + cp.quad_form(ub[i], a.P) for i in range(N))
+            cost += cp.quad_form(xb[N], a.Q_f)
+            self.blocks.append((a, p, xb, ub, cp.Problem(cp.Minimize(cost), cons)))
+        self.x_nominal = None if x0 is None else np.array(x0, float)
+
+    def step(self, x) -> np.ndarray:
+        u = np.zeros(3)
+        for a, p, xb, ub, prob in self.blocks:
+            idx, iu = list(a.state_index), list(a.input_index)
+            p.value = x[idx] if self.modified else self.x_nominal[idx]
+            prob.solve(solver=self.cp.CLARABEL, warm_start=True)
+            xb0, ub0 = xb.value[0], ub.value[0]
+            u[iu] = ub0 + a.K @ (x[idx] - xb0)
+            if not self.modified:
+                self.x_nominal[idx] = a.A @ xb0 + a.B @ ub0
+        return np.clip(u, self.design.u_lower, self.design.u_upper)
+
+
+def stats(t: tuple[np.ndarray, np.ndarray]) -> tuple[float, float, float, float]:
+    """(wall median, wall p99, cpu median, cpu p99) in microseconds."""
+    w, c = t
+    return (float(np.median(w) * 1e6), float(np.percentile(w, 99) * 1e6), float(np.median(c) * 1e6),
+            float(np.percentile(c, 99) * 1e6))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--cvxpy-seeds", type=int, default=2)
+    args = ap.parse_args(argv)
+    design = TubeDesign.from_scenario()
+    x0 = design.scenario.x0
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    print(f"machine: {os.cpu_count()} cores ({cpu}), load average {os.getloadavg()[0]:.2f} (shared with other "
+          f"jobs); python {platform.python_version()}")
+    print(f"paper scenario, N = {design.N}, three 2-D axes; {args.seeds} closed-loop runs x {args.steps} steps "
+          f"(cvxpy: {args.cvxpy_seeds} runs)")
+    rows = []
+    for name, make in (("ModifiedTubeMPC", lambda s: (lambda: ModifiedTubeMPC(design, solver=s))),
+                       ("TubeMPC", lambda s: (lambda: TubeMPC(design, x0, solver=s)))):
+        res = {}
+        for solver in ("daqp", "proxsuite"):
+            closed_loop_times(design, make(solver), 1, 5)  # warm up imports and caches
+            res[solver] = stats(closed_loop_times(design, make(solver), args.seeds, args.steps))
+        modified = name == "ModifiedTubeMPC"
+        res["cvxpy"] = stats(closed_loop_times(
+            design, lambda: CvxpyTube(design, modified, x0), args.cvxpy_seeds, args.steps,
+            step_fn=lambda c, x: c.step(x)))
+        rows.append((name, res))
+    print(f"{'controller step (3 axes)':18s} {'backend':26s} {'wall med':>9s} {'wall p99':>9s} {'cpu med':>9s} "
+          f"{'cpu p99':>9s}   (us)   {'x faster: wall med':>18s} {'wall p99':>9s} {'cpu med':>8s}")
+    for name, res in rows:
+        cw, cw99, cc, cc99 = res["cvxpy"]
+        for backend, label in (("daqp", "daqp (default)"), ("proxsuite", "proxsuite"),
+                               ("cvxpy", "cvxpy Parameters+Clarabel")):
+            w, w99, c, c99 = res[backend]
+            print(f"{name:18s} {label:26s} {w:9.1f} {w99:9.1f} {c:9.1f} {c99:9.1f}          "
+                  f"{cw / w:18.1f} {cw99 / w99:9.1f} {cc / c:8.1f}")
+    w, w99, c, c99 = rows[0][1]["daqp"]
+    print(f"aim (ModifiedTubeMPC, default backend): median < 100 us: wall {'met' if w < 100 else 'NOT met'}, "
+          f"cpu {'met' if c < 100 else 'NOT met'}; p99 < 300 us: wall {'met' if w99 < 300 else 'NOT met'}, cpu "
+          f"{'met' if c99 < 300 else 'NOT met'}; >= 30x cvxpy (median): "
+          f"{'met' if rows[0][1]['cvxpy'][0] / w >= 30 else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
