@@ -500,20 +500,19 @@ class MqttBridge:
         return True
 
     async def stop(self, timeout_s: float = 3.0) -> None:
-        """Flush queued events, publish "offline" (retained), disconnect cleanly; bounded by timeout_s."""
+        """Flush queued events, publish "offline" (retained), disconnect cleanly. Returns within
+        about timeout_s + 1 s even when the broker hangs (the will then reports "offline")."""
         task = self._task
         if task is None:
             return
         self._stopping = True
         self._wake.set()
-        try:
-            await asyncio.wait_for(asyncio.shield(task), timeout_s)
-        except (TimeoutError, asyncio.TimeoutError):
+        done, _ = await asyncio.wait({task}, timeout=timeout_s)
+        if not done:  # broker hung: give up the goodbye; the will marks us offline
             task.cancel()
-        except Exception:  # noqa: BLE001 - the task logged it
-            pass
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await task
+            done, _ = await asyncio.wait({task}, timeout=1.0)
+        if done and not task.cancelled():
+            task.exception()  # retrieved (the task recorded its errors in stats)
         self._task = None
         self._connected.clear()
 
@@ -706,7 +705,7 @@ class MqttBridge:
                     accepted = True
                 except asyncio.QueueFull:
                     reason = f"busy: {self.commands.qsize()} commands waiting; try again"
-            if key is not None:
+            if key is not None and accepted:  # only accepted ids: a refused one may be sent again
                 self._seen_ids[key] = (accepted, reason)
                 while len(self._seen_ids) > 128:
                     self._seen_ids.popitem(last=False)

@@ -262,11 +262,12 @@ def test_commands_are_validated_acknowledged_and_queued(kind):
                             ("land", "", False),
                             ("hold", {"id": "full"}, False),  # queue of 4 already holds ok1, h1, land
                             ("hold", {"id": "full2"}, False),
+                            ("reference", {"id": "far", "reference": [1.0, 0.0, 1.0]}, False),  # reused id
                         ]
                         for kind_, payload, retain in sends:
                             body = payload if isinstance(payload, str) else json.dumps(payload)
                             await gcs.publish(f"tubeflight/uav1/cmd/{kind_}", body, qos=1, retain=retain)
-                        await ear.wait_for(lambda m: b'"full2"' in m[1])
+                        await ear.wait_for(lambda m: b'"busy' in m[1] and b'"far"' in m[1])
                     queued = []
                     while not bridge.commands.empty():
                         queued.append(bridge.commands.get_nowait())
@@ -276,6 +277,8 @@ def test_commands_are_validated_acknowledged_and_queued(kind):
                 by_id.setdefault(a["id"], []).append(a)
             assert by_id["ok1"][0]["accepted"] is True and by_id["ok1"][0]["reason"] is None
             assert by_id["far"][0]["accepted"] is False and "feasible set" in by_id["far"][0]["reason"]
+            # a refused id may be sent again (corrected) and is judged afresh, not deduplicated:
+            assert by_id["far"][1]["accepted"] is False and "busy" in by_id["far"][1]["reason"]
             assert by_id["low"][0]["reason"] == "reference: below ground"
             assert not any(a["accepted"] for a in acks if a["id"] is None and a["command"] == "reference")
             assert "JSON" in next(a for a in acks if a["command"] == "reference" and a["id"] is None)["reason"]
@@ -287,8 +290,9 @@ def test_commands_are_validated_acknowledged_and_queued(kind):
             assert [(c.kind, c.id) for c in queued] == [("reference", "ok1"), ("hold", "h1"), ("land", None),
                                                         ("hold", "full")]
             assert queued[0].reference == (0.5, -0.5, 1.0)
-            assert bridge.stats.commands_accepted == 4 and bridge.stats.commands_refused == 6
+            assert bridge.stats.commands_accepted == 4 and bridge.stats.commands_refused == 7
             assert "reference" in seen and seen.count("hold") == 3  # the duplicate skipped the validator
+            assert seen.count("reference") == 4  # ok1, far, low, far again (the malformed one never got there)
     run(main())
 
 
