@@ -497,3 +497,23 @@ def test_a_flood_of_bad_commands_is_refused_and_a_good_one_still_gets_through():
                 assert bridge.connected and bridge.stats.commands_refused >= 100
                 assert bridge.commands.qsize() == 1 and bridge.commands.get_nowait().id == "after-flood"
     run(main())
+
+
+@needs_broker
+@pytest.mark.timeout(30)
+def test_stop_returns_when_the_broker_hangs():
+    async def main():
+        with Broker.start() as broker:
+            bridge = MqttBridge(MqttConfig.from_url(broker.url), "uav1", publish_timeout_s=5.0)
+            await bridge.start()
+            assert await bridge.wait_connected(10)
+            broker.suspend()
+            try:
+                bridge.publish_event("last_words")
+                t0 = time.monotonic()
+                await bridge.stop(timeout_s=1.0)
+                assert time.monotonic() - t0 < 4.0  # 1 s + 1 s for the cancel, generously
+                assert not bridge.connected
+            finally:
+                broker.resume()
+    run(main())
