@@ -80,7 +80,60 @@ def cdd_h_to_v(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
     is_vertex = arr[:, 0] > 0.5
     bounded = bool(np.all(is_vertex)) and len(g.lin_set) == 0
     V = arr[is_vertex, 1:] / arr[is_vertex, :1]
-    return V, bounded
+    V = refine_vertices(V, A, b)
+    # floating-point cdd can emit spurious generators on degenerate input: keep only feasible points
+    # whose tight constraints have rank n (true vertices), one per tight set
+    s = max(1.0, scale_of(V))
+    V = V[np.all(V @ A.T <= b + 1e-7 * s, axis=1)]
+    return extreme_points(V, A, b, ftol=1e-6 * s), bounded
+
+
+def h_to_v(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Vertices of {x : A x <= b} (unit rows): qhull halfspace intersection about the Chebyshev center
+    when full-dimensional (robust), cdd otherwise; returns (vertices, bounded)."""
+    from scipy.spatial import HalfspaceIntersection
+
+    m, n = A.shape
+    if not lp_bounded(A):
+        if not is_feasible(A, b):
+            return np.zeros((0, n)), True
+        return np.zeros((0, n)), False
+    c = np.zeros(n + 1)
+    c[-1] = 1.0
+    Aext = np.vstack([np.hstack([A, np.ones((m, 1))]), np.r_[np.zeros(n), -1.0]])
+    status, r, sol = lp_max(c, Aext, np.r_[b, 0.0])
+    if status == "infeasible":
+        return np.zeros((0, n)), True
+    s = max(1.0, float(np.abs(b).max()))
+    if status == "optimal" and sol[n] > 1e-7 * s:
+        try:
+            hs = HalfspaceIntersection(np.hstack([A, -b[:, None]]), sol[:n])
+            P = hs.intersections
+            P = P[np.all(np.isfinite(P), axis=1)]
+            P = refine_vertices(merge_close_points(P), A, b)
+            P = P[np.all(P @ A.T <= b + 1e-7 * s, axis=1)]
+            return extreme_points(P, A, b, ftol=1e-7 * s), True
+        except (QhullError, ValueError):
+            pass
+    return cdd_h_to_v(A, b)
+
+
+def refine_vertices(V: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Polish floating-point vertices by least squares on their tight facets (cdd can be off by ~1e-7)."""
+    if len(V) == 0 or len(A) == 0:
+        return V
+    n = V.shape[1]
+    s = max(1.0, scale_of(V))
+    R = np.abs(V @ A.T - b)
+    out = V.copy()
+    for i in range(len(V)):
+        T = R[i] <= 1e-6 * s
+        if T.sum() < n:
+            continue
+        x, _, rank, _ = np.linalg.lstsq(A[T], b[T], rcond=None)
+        if rank == n and np.linalg.norm(x - V[i]) <= 1e-5 * s and np.all(A @ x <= b + 1e-12 * s):
+            out[i] = x
+    return out
 
 
 def cdd_v_to_h(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,10 +195,11 @@ def hull(V: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | Non
     return extreme_points(V[h.vertices], A, b), A, b
 
 
-def extreme_points(V: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+def extreme_points(V: np.ndarray, A: np.ndarray, b: np.ndarray, ftol: float | None = None) -> np.ndarray:
     """Keep points of V that are vertices of {A x <= b}: tight facets of rank n; one per tight set."""
     n = V.shape[1]
-    ftol = 1e-9 * scale_of(V)
+    if ftol is None:
+        ftol = 1e-9 * scale_of(V)
     T = np.abs(V @ A.T - b) <= ftol
     keep, seen = [], set()
     for i in range(len(V)):
@@ -194,3 +248,33 @@ def is_feasible(A: np.ndarray, b: np.ndarray) -> bool:
     if res.status == 2:
         return False
     raise RuntimeError(f"linear program failed: {res.message}")
+
+
+def lp_bounded(A: np.ndarray) -> bool:
+    """{x : A x <= b} (nonempty) is bounded iff rank A = n and A^T y = 0 for some y >= 1 (Stiemke); one LP."""
+    m, n = A.shape
+    if m <= n or np.linalg.matrix_rank(A) < n:
+        return False
+    res = linprog(np.zeros(m), A_eq=A.T, b_eq=np.zeros(n), bounds=[(1.0, None)] * m, method="highs")
+    return res.status == 0
+
+
+def lp_minimal(A: np.ndarray, b: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Indices of non-redundant rows of A x <= b (one LP per row; rows assumed unit norm, P nonempty)."""
+    m, n = A.shape
+    # exact duplicates first (cheap)
+    keep = list(unique_rows(np.hstack([A, b[:, None]]), 1e-12))
+    j = 0
+    while j < len(keep):
+        row = keep[j]
+        others = [k for k in keep if k != row]
+        if not others:
+            j += 1
+            continue
+        res = linprog(-A[row], A_ub=np.vstack([A[others], A[row]]), b_ub=np.r_[b[others], b[row] + 1.0],
+                      bounds=[(None, None)] * n, method="highs")
+        if res.status == 0 and -res.fun <= b[row] + tol:
+            keep.pop(j)
+        else:
+            j += 1
+    return np.array(sorted(keep), dtype=int)

@@ -173,7 +173,7 @@ class Polytope:
             self._V = np.array([[lo], [hi]]) if hi > lo else np.array([[lo]])
             self._bounded = True
             return
-        V, bounded = _nd.cdd_h_to_v(A, b)
+        V, bounded = _nd.h_to_v(A, b)
         if not bounded:
             self._bounded = False
             return
@@ -208,6 +208,13 @@ class Polytope:
         if self._bounded is None:
             if self._n == 2 and _planar.normals_bounded(self._Araw):
                 self._bounded = True
+            elif self._n >= 3:
+                if _nd.lp_bounded(self._Araw):
+                    self._bounded = True
+                elif not _nd.is_feasible(self._Araw, self._braw):
+                    self._set_empty()
+                else:
+                    self._bounded = False
             else:
                 self._compute_vertices()
         return bool(self._bounded)
@@ -217,10 +224,15 @@ class Polytope:
         """True if P has no point."""
         if self._V is not None:
             return len(self._V) == 0
-        if self.is_bounded:
+        if self.is_bounded and self._n <= 2:
             self._need_vertices("is_empty")
             return len(self._V) == 0
-        return not _nd.is_feasible(self._Araw, self._braw)
+        if self._V is not None:
+            return len(self._V) == 0
+        empty = not _nd.is_feasible(self._Araw, self._braw)
+        if empty:
+            self._set_empty()
+        return empty
 
     def _compute_minimal_h(self):
         if self._V is not None:
@@ -235,12 +247,16 @@ class Polytope:
                 A, b = _nd.cdd_v_to_h(V)
             self._Amin, self._bmin = A, b
             return
+        if self.is_empty:
+            self._set_empty()
+            return
+        if self._n >= 3:  # LP redundancy removal: no vertex enumeration (cheap for 6-D products)
+            keep = _nd.lp_minimal(self._Araw, self._braw)
+            self._Amin, self._bmin = self._Araw[keep], self._braw[keep]
+            return
         if self.is_bounded:
             self._need_vertices("A")
             self._compute_minimal_h()
-            return
-        if self.is_empty:
-            self._set_empty()
             return
         self._Amin, self._bmin = _nd.cdd_minimal_h(self._Araw, self._braw)
 
@@ -339,7 +355,7 @@ class Polytope:
             raise ValueError("Pontryagin difference P - Q with an empty Q is all of R^n; pass a nonempty Q")
         if self._V is not None and len(self._V) == 0:
             return Polytope.empty(self._n)
-        A, b = self._hrep() if self.is_bounded else self._any_hrep()
+        A, b = self._any_hrep()  # any H-representation of P gives P ⊖ Q exactly
         return Polytope(A, b - other.support(A))
 
     def __neg__(self) -> "Polytope":
@@ -420,12 +436,15 @@ class Polytope:
             raise ValueError(f"support: directions must have shape (n,) or (m, n) with n={self._n}")
         if not np.all(np.isfinite(D)):
             raise ValueError("support: directions contain NaN or inf")
-        if self._V is not None or self.is_bounded:
+        lp = self._V is None and (not self.is_bounded or (self._n >= 3 and len(D) <= 4 * self._n))
+        if not lp:
             V = self._need_vertices("support")
             if len(V) == 0:
                 h = np.full(len(D), -np.inf)
             else:
                 h = (D @ V.T).max(axis=1)
+        elif self.is_empty:
+            h = np.full(len(D), -np.inf)
         else:
             A, b = self._any_hrep()
             h = np.array([_nd.lp_max(di, A, b)[1] for di in D])

@@ -1,5 +1,7 @@
 """Property-based tests (hypothesis) of the polytope algebra and invariant sets, with independent
 cross-checks: 2-D fast path vs qhull/cdd, support-function Hausdorff vs vertex/QP Hausdorff, Monte Carlo."""
+import os
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -10,7 +12,8 @@ from sets import (Polytope, hausdorff_distance, is_invariant, is_rpi, max_positi
                   rpi_sequence)
 from sets import _nd, _planar
 
-SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# modest by default (suite < 60 s); SETS_HYPOTHESIS_EXAMPLES=500 for a long search
+SETTINGS = settings(max_examples=int(os.environ.get("SETS_HYPOTHESIS_EXAMPLES", "25")), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def points(n, k_min=None, k_max=None):
@@ -270,3 +273,20 @@ def test_mpi_is_finitely_determined_intersection(seed):
     margin = np.array([hausdorff_distance(Polytope.from_vertices(p[None]), res.set) > 1e-6
                        if not i else 1.0 for p, i in zip(pts, inside)]) > 0
     assert np.array_equal(inside[margin], stays[margin])
+
+
+@SETTINGS
+@given(seed=seeds, n=st.sampled_from([3, 4]))
+def test_qhull_halfspace_vs_cdd_vertices(seed, n):
+    # random bounded H-polytope: qhull halfspace intersection (the library's path) against cdd
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(3 * n + 2, n))
+    A /= np.linalg.norm(A, axis=1)[:, None]
+    b = rng.uniform(0.5, 2.0, size=len(A))
+    assume(_nd.lp_bounded(A))
+    Vq, bq = _nd.h_to_v(A, b)
+    Vc, bc = _nd.cdd_h_to_v(A, b)
+    assert bq and bc
+    assert len(Vq) == len(Vc)
+    for v in Vq:
+        assert np.min(np.linalg.norm(Vc - v, axis=1)) < 1e-9
