@@ -24,6 +24,9 @@ Use (the CLI is ``offboard netem``; see offboard/commands/netem.py)::
                      reverse=Impairment(loss=0.1, delay_s=0.02, jitter_s=0.01), seed=1)
     await proxy.run(duration_s=60)          # or: await proxy.start(); ...; await proxy.stop()
     print(proxy.report())
+
+From synchronous code (a test that starts the simulator and the agent as processes), `ProxyThread`
+runs the proxy on its own loop in a thread: ``with ProxyThread(proxy): ...``.
 """
 
 from __future__ import annotations
@@ -461,3 +464,52 @@ class UdpProxy:
 def partitions_from(specs: Iterable[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
     """[(start_s, length_s), ...] -> ((start_s, end_s), ...)."""
     return tuple((float(a), float(a) + float(n)) for a, n in specs)
+
+
+class ProxyThread:
+    """Run a UdpProxy on its own event loop in a daemon thread, for synchronous tests and scripts:
+
+        with ProxyThread(UdpProxy(("127.0.0.1", 0), ("127.0.0.1", 14540), forward=...)) as proxy:
+            port = proxy.listen_address[1]     # bound before __enter__ returns
+            ...                                # run the sim / agent against it
+        print(proxy.report())                  # counters are final after the with block
+    """
+
+    def __init__(self, proxy: UdpProxy, duration_s: float | None = None):
+        import threading
+
+        self.proxy = proxy
+        self.duration_s = duration_s
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread = threading.Thread(target=self._main, name="netem", daemon=True)
+
+    def _main(self) -> None:
+        async def serve():
+            self._loop = asyncio.get_running_loop()
+            try:
+                await self.proxy.start()
+            finally:
+                self._ready.set()
+            await self.proxy.run(self.duration_s)
+
+        try:
+            asyncio.run(serve())
+        except BaseException as exc:  # noqa: BLE001 - re-raised in __enter__/__exit__
+            self._error = exc
+            self._ready.set()
+
+    def __enter__(self) -> UdpProxy:
+        self._thread.start()
+        self._ready.wait(10)
+        if self._error is not None:
+            raise self._error
+        return self.proxy
+
+    def __exit__(self, *exc) -> None:
+        if self._loop is not None and self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self.proxy.request_stop)
+        self._thread.join(10)
+        if self._error is not None and exc[0] is None:
+            raise self._error
