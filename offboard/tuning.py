@@ -417,7 +417,7 @@ def assemble(spec: SweepSpec, results: list) -> SweepResult:
                     row[f"{c}_{k}"] = v
         rows.append(row)
         plot_data.append(first["plot"])
-    pareto = pareto_best(rows, spec.axis)
+    pareto = pareto_best(rows, spec.axis, with_cost=spec.runs > 0)
     for i, row in enumerate(rows):
         row["pareto_best"] = int(i in pareto)
     return SweepResult(rows=rows, pareto=pareto, plot_data=plot_data, spec=spec)
@@ -428,10 +428,11 @@ def _poles_text(p, base) -> str:
     return "lqr" if p is None else ",".join(f"{v:g}" for v in p)
 
 
-def pareto_objectives(axis: str) -> tuple:
-    """(column, sense) of the Pareto choice: small Z, large |ū| room, large X̄_N, small cost (controller 2)."""
-    return ((f"Z_area_{axis}", "min"), (f"u_bar_bound_{axis}", "max"), (f"XN_area_{axis}", "max"),
-            ("modified_cost_mean", "min"))
+def pareto_objectives(axis: str, with_cost: bool = True) -> tuple:
+    """(column, sense) of the Pareto choice: small Z, large |ū| room, large X̄_N, small closed-loop cost of
+    controller 2 (ModifiedTubeMPC; left out when there are no runs)."""
+    obj = ((f"Z_area_{axis}", "min"), (f"u_bar_bound_{axis}", "max"), (f"XN_area_{axis}", "max"))
+    return obj + (("modified_cost_mean", "min"),) if with_cost else obj
 
 
 def non_dominated(points: np.ndarray) -> np.ndarray:
@@ -447,11 +448,13 @@ def non_dominated(points: np.ndarray) -> np.ndarray:
     return keep
 
 
-def pareto_best(rows: list, axis: str) -> list:
-    """Indices of the feasible rows without constraint violations that are non-dominated over the objectives."""
-    obj = pareto_objectives(axis)
+def pareto_best(rows: list, axis: str, with_cost: bool = True) -> list:
+    """Indices of the feasible rows without state-constraint violations (in the runs, when there are runs)
+    that are non-dominated over pareto_objectives(axis, with_cost)."""
+    obj = pareto_objectives(axis, with_cost)
     cand = [i for i, r in enumerate(rows)
-            if r["status"] == "ok" and r["tube_x_violations"] == 0 and r["modified_x_violations"] == 0
+            if r["status"] == "ok" and (not with_cost or (r["tube_x_violations"] == 0
+                                                          and r["modified_x_violations"] == 0))
             and all(r[c] is not None and not math.isnan(r[c]) for c, _ in obj)]
     if not cand:
         return []

@@ -108,6 +108,27 @@ def test_dask_cluster_gives_the_same_csv_as_local(serial):
     assert tuning.without_timing(tuning.csv_text(res.rows)) == tuning.without_timing(text)
 
 
+@pytest.mark.timeout(90)
+def test_dask_worker_processes_give_the_same_csv_as_local(serial):
+    """Two dask worker processes (tasks and results pickled over TCP on 127.0.0.1)."""
+    from distributed import LocalCluster
+
+    _, text = serial
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, protocol="tcp", host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        res = tuning.run_sweep(small_spec(), scheduler=cluster.scheduler_address)
+    assert tuning.without_timing(tuning.csv_text(res.rows)) == tuning.without_timing(text)
+
+
+def test_sets_only_sweep_chooses_without_cost():
+    sc = load_scenario(None)
+    spec = tuning.SweepSpec(sc, tuning.grid([(0.7, 0.6)], [(0.9, 0.8), (0.8, 0.6)], base=sc), runs=0, steps=10)
+    res = tuning.run_sweep(spec, workers=1)
+    assert [r["status"] for r in res.rows] == ["ok", "ok"]
+    assert all(r["modified_cost_mean"] is None and r["XN_area_y"] > 0 for r in res.rows)
+    assert res.pareto == [0]  # same Z and |u_bar|; K_f {0.9, 0.8} has the larger X_N
+
+
 def test_infeasible_combinations_are_rows_with_a_reason():
     sc = load_scenario(None)
     # K {0.05, 0.02}: KZ wider than U on the wall axis (U_bar empty); K {0.9, 0.8}: Z wider than X on z (p_z >= -0.2 m);

@@ -21,6 +21,7 @@ import numpy as np
 
 from offboard.errors import ConfigError
 
+MAX_LISTED = 20  # infeasible rows listed in the printed summary
 PLOTS = ("tune_z.png", "tune_u_bar.png", "tune_terminal.png", "tune_pareto.png")
 
 
@@ -117,8 +118,10 @@ def _z_label(row) -> str:
 
 
 def _f(v, fmt) -> str:
+    """format(v, fmt), or "-" padded to the field width for a missing value."""
     if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "-"
+        width = fmt.split(".")[0].rstrip("dfs")
+        return "-".rjust(int(width) if width.isdigit() else 1)
     return format(v, fmt)
 
 
@@ -128,9 +131,11 @@ def pareto_text(result) -> str:
 
     a = result.spec.axis
     rows = result.rows
-    obj = ", ".join(f"{c} {'min' if s == 'min' else 'max'}" for c, s in pareto_objectives(a))
-    lines = [f"Pareto-best of {len(rows)} (non-dominated over {obj}; feasible rows without state-constraint "
-             f"violations; sets on axis {a}, costs over all axes):"]
+    runs = result.spec.runs > 0
+    obj = ", ".join(f"{c} {'min' if s == 'min' else 'max'}" for c, s in pareto_objectives(a, runs))
+    which = "feasible rows without state-constraint violations" if runs else "feasible rows, no runs"
+    lines = [f"Pareto-best of {len(rows)} (non-dominated over {obj}; {which}; sets on axis {a}"
+             + (", costs over all axes):" if runs else "):")]
     head = (f"  {'#':>3} {'K poles':<10} {'K_f poles':<10} {'Z':<9} {'Z_area':>8} {'Z_vert':>6} {'|u_bar|':>7} "
             f"{'Xf_fac':>6} {'Xf_area':>8} {'XN_area':>8} {'cost_tube':>9} {'cost_mod':>9} {'settle_mod':>10} "
             f"{'tube_exits':>10}")
@@ -149,9 +154,11 @@ def pareto_text(result) -> str:
     bad = [r for r in rows if r["status"] != "ok"]
     if bad:
         lines.append(f"infeasible: {len(bad)} of {len(rows)}")
-        for r in bad:
+        for r in bad[:MAX_LISTED]:
             lines.append(f"  {r['combination']:>3} K {r['k_poles']:<10} K_f {r['kf_poles']:<10} {_z_label(r):<9} "
                          f"{r['reason']}: {r['detail']}")
+        if len(bad) > MAX_LISTED:
+            lines.append(f"  ... and {len(bad) - MAX_LISTED} more (see the reason column of tuning.csv)")
     viol = [r for r in rows if r["status"] == "ok" and (r["tube_x_violations"] or r["modified_x_violations"])]
     if viol:
         lines.append("with state-constraint violations: " + " ".join(f"#{r['combination']}" for r in viol))
