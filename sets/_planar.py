@@ -24,6 +24,15 @@ def scale_of(V: np.ndarray) -> float:
     return s if s > 1e-300 else 1e-300
 
 
+def _next(V: np.ndarray) -> np.ndarray:
+    """V shifted by one row (row i -> V[i+1], cyclic); faster than np.roll for small arrays."""
+    return np.concatenate([V[1:], V[:1]])
+
+
+def _prev(V: np.ndarray) -> np.ndarray:
+    return np.concatenate([V[-1:], V[:-1]])
+
+
 def _tol(V: np.ndarray) -> float:
     return REL_TOL * scale_of(V)
 
@@ -49,7 +58,7 @@ def clean_loop(V: np.ndarray, tol: float | None = None) -> np.ndarray:
         tol = _tol(V)
     if k == 2:
         return V if math.dist(V[0], V[1]) > tol else V[:1]
-    d = _seg_dist(V, np.roll(V, 1, axis=0), np.roll(V, -1, axis=0))
+    d = _seg_dist(V, _prev(V), _next(V))
     if np.all(d > tol):
         return V
     pts = [tuple(p) for p in V]
@@ -129,7 +138,7 @@ def minkowski_sum(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     edges = []
     for L in (P, Q):
         if len(L) >= 2:
-            edges.append(np.roll(L, -1, axis=0) - L)
+            edges.append(_next(L) - L)
     if not edges:
         return start[None, :]
     E = np.vstack(edges)
@@ -137,6 +146,27 @@ def minkowski_sum(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     ang = np.where(ang < 0, ang + 2 * np.pi, ang)
     order = np.argsort(ang, kind="stable")
     E = E[order]
+    V = start + np.vstack([np.zeros((1, 2)), np.cumsum(E[:-1], axis=0)])
+    return clean_loop(V)
+
+
+def minkowski_sum_many(loops: list[np.ndarray]) -> np.ndarray:
+    """Minkowski sum of several convex CCW loops in one edge merge (all edges sorted by angle once)."""
+    if any(len(L) == 0 for L in loops):
+        return np.zeros((0, 2))
+    start = np.zeros(2)
+    edges = []
+    for L in loops:
+        L = _rotate_to_bottom(L)
+        start = start + L[0]
+        if len(L) >= 2:
+            edges.append(_next(L) - L)
+    if not edges:
+        return start[None, :]
+    E = np.vstack(edges)
+    ang = np.arctan2(E[:, 1], E[:, 0])
+    ang = np.where(ang < 0, ang + 2 * np.pi, ang)
+    E = E[np.argsort(ang, kind="stable")]
     V = start + np.vstack([np.zeros((1, 2)), np.cumsum(E[:-1], axis=0)])
     return clean_loop(V)
 
@@ -154,6 +184,10 @@ def linear_map(M: np.ndarray, V: np.ndarray) -> np.ndarray:
         return hull(W)
     if det < 0:
         W = W[::-1]
+    # a well-conditioned bijection keeps a clean convex loop convex and clean (up to the condition
+    # number times the merge tolerance): skip the cleanup then; Minkowski sums clean their result.
+    if float(np.sum(M * M)) / abs(det) < 1e4:
+        return W
     return clean_loop(W)
 
 
@@ -172,7 +206,7 @@ def loop_to_hrep(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         A = np.array([n, -n, u, -u])
         b = np.array([n @ V[0], -n @ V[0], u @ V[1], -u @ V[0]])
         return A, b
-    E = np.roll(V, -1, axis=0) - V
+    E = _next(V) - V
     N = np.column_stack([E[:, 1], -E[:, 0]])
     N /= np.linalg.norm(N, axis=1)[:, None]
     return N, np.einsum("ij,ij->i", N, V)
@@ -220,7 +254,7 @@ def distance_to(points: np.ndarray, V: np.ndarray) -> np.ndarray:
     k = len(points)
     if len(V) == 1:
         return np.linalg.norm(points - V[0], axis=1)
-    Vn = np.roll(V, -1, axis=0)
+    Vn = _next(V)
     # distance to every edge segment, (k, nv)
     e = Vn - V
     L2 = np.einsum("ij,ij->i", e, e)

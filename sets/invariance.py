@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import _planar
 from .polytope import CONTAINS_TOL, Polytope, hausdorff_distance
 
 
@@ -198,7 +199,6 @@ def mrpi_outer(A_K, W: Polytope, eps: float = 1e-3, norm: str = "inf", s_max: in
     if np.any(g <= 1e-12 * max(1.0, float(np.abs(g).max()))):
         raise ValueError("W must contain the origin in its interior (needed by the α/s criterion)")
     WV = W._need_vertices("W")
-    I = np.eye(n)
     Ai = np.eye(n)  # A_K^i
     sum_pos = np.zeros(n)
     sum_neg = np.zeros(n)
@@ -218,13 +218,19 @@ def mrpi_outer(A_K, W: Polytope, eps: float = 1e-3, norm: str = "inf", s_max: in
     else:
         raise ValueError(f"mrpi_outer: no s <= {s_max} met the α/s criterion; increase s_max or eps")
     # F_s = ⊕_{i<s} A_K^i W
-    Fs = W
-    Ai = np.eye(n)
-    for _ in range(1, s):
-        Ai = A_K @ Ai
-        Fs = Fs + Ai @ W
+    if n == 2:  # one edge merge of all s polygons
+        loops, Ai = [], np.eye(n)
+        for _ in range(s):
+            loops.append(_planar.linear_map(Ai, WV))
+            Ai = A_K @ Ai
+        Fs = Polytope._from_loop(_planar.minkowski_sum_many(loops))
+    else:
+        Fs = W
+        Ai = np.eye(n)
+        for _ in range(1, s):
+            Ai = A_K @ Ai
+            Fs = Fs + Ai @ W
     Z = (1.0 / (1.0 - alpha)) * Fs
-    del I
     return MRPIResult(Z=Z, s=s, alpha=alpha, eps=float(eps), norm=norm)
 
 

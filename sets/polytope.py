@@ -153,7 +153,7 @@ class Polytope:
     def _compute_vertices(self):
         A, b = self._Araw, self._braw
         n = self._n
-        if n == 2 and _planar.normals_bounded(A) and len(A) <= 400:
+        if n == 2 and _planar.normals_bounded(A) and len(A) <= 150:  # pairwise O(m^3) path, else qhull
             self._V = _planar.hrep_to_loop(A, b)
             self._bounded = True
             if len(self._V) == 0:

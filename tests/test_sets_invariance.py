@@ -178,3 +178,52 @@ def test_feasible_set_both_methods_agree():
         us = np.linspace(-0.5, 0.5, 2001)
         nxt = (A @ x)[None, :] + us[:, None] * B[:, 0]
         assert Xf.contains(nxt, tol=1e-6).any()
+
+
+@pytest.mark.parametrize("A_K", [
+    np.array([[0.5, 1.0], [0.0, 0.5]]),            # defective (Jordan block): scaled real-Schur Z_0
+    np.array([[0.0, 1.0], [0.0, 0.0]]),            # deadbeat / nilpotent: singular maps
+    np.array([[0.9, 0.0], [0.0, -0.9]]),           # negative real pole
+])
+def test_rpi_sequence_special_spectra(A_K):
+    Z = rpi_sequence(A_K, W, 5)
+    for i, z in enumerate(Z):
+        assert is_rpi(z, A_K, W)
+        if i:
+            assert Z[i - 1].contains(z)
+    assert Z[-1].contains(truncated_sum(A_K, W, 80), tol=1e-10)
+
+
+def test_rpi_sequence_4d_complex_blocks():
+    rot = lambda r, t: r * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    T = np.random.default_rng(0).normal(size=(4, 4)) + 3 * np.eye(4)
+    J = np.zeros((4, 4))
+    J[:2, :2], J[2:, 2:] = rot(0.8, 0.5), rot(0.5, 1.2)
+    AK = T @ J @ np.linalg.inv(T)
+    W4 = Polytope.box(-0.01 * np.ones(4), 0.01 * np.ones(4))
+    Z = rpi_sequence(AK, W4, 1)
+    assert is_rpi(Z[0], AK, W4) and is_rpi(Z[1], AK, W4)
+    assert Z[0].contains(Z[1])
+
+
+def test_bad_inputs_give_clear_errors():
+    with pytest.raises(ValueError, match="square"):
+        rpi_sequence(np.ones((2, 3)), W, 2)
+    with pytest.raises(ValueError, match="empty"):
+        rpi_sequence(A_K, Polytope([[1, 0], [-1, 0]], [-1, -1]), 2)
+    with pytest.raises(ValueError, match="bounded"):
+        rpi_sequence(A_K, Polytope([[1, 0]], [1]), 2)
+    with pytest.raises(ValueError, match="NaN"):
+        rpi_sequence(np.array([[np.nan, 0], [0, 0.5]]), W, 2)
+    with pytest.raises(ValueError, match="nonnegative"):
+        rpi_sequence(A_K, W, -1)
+    with pytest.raises(ValueError, match="not Schur"):
+        mrpi_outer(np.eye(2), W, 1e-3)
+    with pytest.raises(ValueError, match="positive"):
+        mrpi_outer(A_K, W, 0.0)
+    with pytest.raises(ValueError, match="rule"):
+        max_positive_invariant(A_K, W, rule="fast")
+    with pytest.raises(ValueError, match="B must"):
+        feasible_set(A, np.ones((3, 1)), W, Polytope.box([-1], [1]), W, 3)
+    with pytest.raises(ValueError, match="U is 2-D"):
+        feasible_set(A, B, W, W, W, 3)
