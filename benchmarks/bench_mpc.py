@@ -82,6 +82,86 @@ class CvxpyTube:
         return np.clip(u, self.design.u_lower, self.design.u_upper)
 
 
+def sparse_qp(a, N: int):
+    """P̌_N of one axis in SPARSE form (x̄_0..x̄_N and ū all decision variables, dynamics as equalities), for
+    daqp: returns (H, f, A, bupper, blower, sense, param_rows, param_E) with bupper = b + E x on param_rows."""
+    n, m = a.B.shape
+    nv = (N + 1) * n + N * m
+    ix = lambda i: slice(i * n, (i + 1) * n)  # noqa: E731
+    iu = lambda i: slice((N + 1) * n + i * m, (N + 1) * n + (i + 1) * m)  # noqa: E731
+    H = np.zeros((nv, nv))
+    for i in range(N):
+        H[ix(i), ix(i)] = 2 * a.Q
+        H[iu(i), iu(i)] = 2 * a.P
+    H[ix(N), ix(N)] = 2 * a.Q_f
+    rows, up, lo, sense = [], [], [], []
+
+    def add(M, u, lower=None, eq=False):
+        rows.append(M)
+        up.append(u)
+        lo.append(u if eq else (-1e30 * np.ones(len(u)) if lower is None else lower))
+        sense.append(np.full(len(u), 5 if eq else 0))
+
+    for i in range(N):  # x̄_{i+1} - A x̄_i - B ū_i = 0
+        M = np.zeros((n, nv))
+        M[:, ix(i + 1)] = np.eye(n)
+        M[:, ix(i)] = -a.A
+        M[:, iu(i)] = -a.B
+        add(M, np.zeros(n), eq=True)
+    for i in range(N):
+        M = np.zeros((len(a.X_bar.b), nv))
+        M[:, ix(i)] = a.X_bar.A
+        add(M, a.X_bar.b)
+        M = np.zeros((len(a.U_bar.b), nv))
+        M[:, iu(i)] = a.U_bar.A
+        add(M, a.U_bar.b)
+    M = np.zeros((len(a.X_f.b), nv))
+    M[:, ix(N)] = a.X_f.A
+    add(M, a.X_f.b)
+    start = sum(len(r) for r in rows)
+    M = np.zeros((len(a.Z.b), nv))
+    M[:, ix(0)] = -a.Z.A
+    add(M, a.Z.b)
+    A = np.vstack(rows)
+    return (H, np.zeros(nv), A, np.concatenate(up), np.concatenate(lo), np.concatenate(sense).astype(np.int32),
+            slice(start, len(A)), -a.Z.A)
+
+
+def condensed_vs_sparse(design, seeds: int, steps: int) -> dict:
+    """Solver time (daqp, persistent workspace) of each axis QP of P̌_N, condensed vs sparse, along closed loops."""
+    import daqp
+
+    out = {"condensed": [], "sparse": []}
+    for seed in range(seeds):
+        ctrl = ModifiedTubeMPC(design)
+        models = []
+        for b in ctrl.blocks:
+            H, f, A, bu, bl, sense, rows, E = sparse_qp(b.a, design.N)
+            mdl = daqp.Model()
+            mdl.setup(H, f, A, bu.copy(), bl, sense)
+            models.append((mdl, bu, rows, E))
+        Ad, Bd = coupled_model(design.dt)
+        dm = DisturbanceModel(design, seed=seed)
+        x = design.scenario.x0.copy()
+        for _ in range(steps):
+            r = ctrl.step(x)
+            for b, (mdl, bu, rows, E) in zip(ctrl.blocks, models):
+                xb = x[b.sx]
+                t0 = time.perf_counter()
+                b.solver.solve(xb)
+                out["condensed"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                ub = bu.copy()
+                ub[rows] = bu[rows] + E @ xb
+                mdl.update(bupper=ub)
+                z, _, flag, _ = mdl.solve()
+                out["sparse"].append(time.perf_counter() - t0)
+                assert flag == 1
+                assert np.allclose(z[:b.n], r.x_bar[b.sx], atol=1e-6)  # same optimum
+            x = Ad @ x + Bd @ r.u + dm.sample(x)
+    return {k: (float(np.median(v) * 1e6), float(np.percentile(v, 99) * 1e6)) for k, v in out.items()}
+
+
 def stats(t: tuple[np.ndarray, np.ndarray]) -> tuple[float, float, float, float]:
     """(wall median, wall p99, cpu median, cpu p99) in microseconds."""
     w, c = t
@@ -128,6 +208,11 @@ def main(argv=None) -> int:
             w, w99, c, c99 = res[backend]
             print(f"{name:18s} {label:26s} {w:9.1f} {w99:9.1f} {c:9.1f} {c99:9.1f}          "
                   f"{cw / w:18.1f} {cw99 / w99:9.1f} {cc / c:8.1f}")
+    cs = condensed_vs_sparse(design, max(1, args.seeds // 2), args.steps)
+    (cm_, c99_), (sm_, s99_) = cs["condensed"], cs["sparse"]
+    print(f"one axis QP of P̌_N with daqp (the solve alone, same optima): condensed (17 variables) median "
+          f"{cm_:.1f} us, p99 {c99_:.1f} us; sparse (47 variables, 30 equalities) median {sm_:.1f} us, p99 "
+          f"{s99_:.1f} us -> condensed is {sm_ / cm_:.1f}x faster (median)")
     w, w99, c, c99 = rows[0][1]["daqp"]
     print(f"aim (ModifiedTubeMPC, default backend): median < 100 us: wall {'met' if w < 100 else 'NOT met'}, "
           f"cpu {'met' if c < 100 else 'NOT met'}; p99 < 300 us: wall {'met' if w99 < 300 else 'NOT met'}, cpu "
