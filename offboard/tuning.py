@@ -140,6 +140,15 @@ def make_tasks(spec: SweepSpec, parallelism: int = 1) -> list:
     return tasks
 
 
+def submission_order(tasks: list) -> list:
+    """Tasks with the slowest first (longest-processing-time rule for a better balance over workers):
+    K_f poles near 1 give large X̄_f and X̄_N (slow designs), then more runs."""
+    def hint(t: Task):
+        kf = t.combination.kf_poles
+        return (-(max(abs(v) for v in kf) if kf else 0.0), -(t.run_stop - t.run_start), t.combination.index)
+    return sorted(tasks, key=hint)
+
+
 def run_sweep(spec: SweepSpec, workers: int | None = None, scheduler: str | None = None,
               on_task_done: Callable[[int, int], None] | None = None) -> SweepResult:
     """Evaluate every combination of the spec; rows in combination order (see the module docstring).
@@ -186,14 +195,17 @@ def _run_local(tasks: list, workers: int, on_done) -> list:
 
     ctx = multiprocessing.get_context("forkserver")  # no fork of a threaded parent
     ctx.set_forkserver_preload(["offboard.tuning", "offboard.control.closed_loop"])
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        pending = {pool.submit(evaluate_task, t) for t in tasks}
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    try:
+        pending = {pool.submit(evaluate_task, t) for t in submission_order(tasks)}
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for f in finished:
                 out.append(f.result())
                 if on_done:
                     on_done(len(out), total)
+    finally:  # on an error or Ctrl-C: drop the queued tasks instead of waiting for them
+        pool.shutdown(wait=True, cancel_futures=True)
     return out
 
 
@@ -212,12 +224,16 @@ def _run_dask(spec: SweepSpec, address: str, on_done) -> list:
     try:
         threads = sum(client.nthreads().values()) or 1
         tasks = make_tasks(spec, threads)
-        futures = client.map(evaluate_task, tasks, pure=False)
+        futures = client.map(evaluate_task, submission_order(tasks), pure=False)
         out = []
-        for fut in as_completed(futures, loop=client.loop):
-            out.append(fut.result())
-            if on_done:
-                on_done(len(out), len(tasks))
+        try:
+            for fut in as_completed(futures, loop=client.loop):
+                out.append(fut.result())
+                if on_done:
+                    on_done(len(out), len(tasks))
+        except BaseException:
+            client.cancel(futures)
+            raise
         return out
     finally:
         client.close()
