@@ -577,7 +577,7 @@ class Agent:
                     f"{'armed' if v.armed else 'disarmed'}")
         self.phase = "stream"
         await self._request_streams()
-        await self.wait_state(lambda s: True, 5.0, "first LOCAL_POSITION_NED", wall_timeout_s=10.0)
+        await self.wait_state(lambda s: True, 5.0, "first state estimate", wall_timeout_s=10.0)
         airborne = v.armed and (v.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR or
                                 self.state.pos[2] < -0.3)
         if not airborne:
@@ -675,8 +675,10 @@ class Agent:
             self.streamer.stop()
             return
         self.phase = "stopped"
-        tb = max(self.state.time_boot_ms, 0)
-        self.streamer.publish(tb, (0.0, 0.0, 0.0))
+        if not v.system or self.state.time_boot_ms < 0:
+            self.streamer.stop()  # never connected: nothing to command
+            return
+        self.streamer.publish(self.state.time_boot_ms, (0.0, 0.0, 0.0))
         airborne = v.armed and v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
         if phase in COMMANDING_PHASES or (reason in ("interrupted", "hold") and airborne
                                           and phase not in ("landed", "land")):
@@ -714,7 +716,10 @@ class Agent:
                 except (asyncio.CancelledError, Exception):
                     pass
                 self.report.outcome = self._abort_reason or "error"
-                await asyncio.wait_for(self._safe_stop(self.report.outcome), 10.0)
+                try:
+                    await asyncio.wait_for(self._safe_stop(self.report.outcome), 10.0)
+                except asyncio.TimeoutError:
+                    self._event("the safe stop did not finish within 10 s")
         finally:
             for t in (mission, aborted, *tasks):
                 t.cancel()

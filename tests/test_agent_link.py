@@ -136,4 +136,4 @@ def test_agent_keeps_only_newest_state_through_duplicating_reordering_proxy(tmp_
     assert rep.counters["stale_drops"] > 20  # duplicates and overtaken states were dropped ...
     t = np.array([r[0] for r in rep.lpn])
     assert np.all(np.diff(t) > 0)  # ... and the state the agent used only ever moved forward in time
-    assert rep.steps >= 20 and rep.tube_end_ms - rep.tube_start_ms == 2000
+    assert rep.steps >= 20 and 2000 <= rep.tube_end_ms - rep.tube_start_ms < 2100  # a boundary state may be lost

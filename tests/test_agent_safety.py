@@ -243,12 +243,12 @@ def test_ctrl_c_commands_hold_and_exits_clearly(tmp_path):
             _, rest = await asyncio.wait_for(a.communicate(), 20)
             hb = await gcs.wait_heartbeat(
                 lambda m: m.custom_mode == PX4_HOLD and m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 10.0)
-            return a.returncode, rest.decode(), hb
+            return a.returncode, rest.decode(), hb, gcs.heartbeats[-5:]
         finally:
             gcs.close()
             await sim.stop()
 
-    rc, err, hb = asyncio.run(main())
+    rc, err, hb, seen = asyncio.run(main())
     assert rc == 130, err
-    assert "interrupted" in err and "HOLD" in err and "Traceback" not in err
-    assert hb is not None  # the vehicle holds, armed, in the air
+    assert "interrupted" in err and "vehicle commanded to HOLD" in err and "Traceback" not in err
+    assert hb is not None, (seen, err)  # the vehicle holds, armed, in the air
