@@ -317,15 +317,17 @@ class Polytope:
     def translate(self, t) -> "Polytope":
         """{x + t : x in P}."""
         t = self._vector(t, "translate")
-        if self._V is not None:
-            V = self._V + t
-            if self._n == 2:
-                out = Polytope._from_loop(V)
-            else:
-                out = Polytope._from_points(V, self._n) if len(V) else Polytope.empty(self._n)
-            return out
-        A, b = self._any_hrep()
-        return Polytope(A, b + A @ t)
+        if self._V is not None and len(self._V) == 0:
+            return Polytope.empty(self._n)
+        out = object.__new__(Polytope)
+        out._n = self._n
+        out._bounded = self._bounded
+        out._V = None if self._V is None else self._V + t
+        out._Araw = self._Araw
+        out._braw = None if self._Araw is None else self._braw + self._Araw @ t
+        out._Amin = self._Amin
+        out._bmin = None if self._Amin is None else self._bmin + self._Amin @ t
+        return out
 
     def __add__(self, other) -> "Polytope":
         """Minkowski sum P ⊕ Q (paper eq. (9) tube {x̄} ⊕ Z); a vector is a translation."""
@@ -492,7 +494,7 @@ class Polytope:
     def project(self, dims) -> "Polytope":
         """Projection onto the coordinates dims (e.g. (2, 3) for (p_y, v_y) of the 6-D state)."""
         dims = [int(i) for i in np.atleast_1d(dims)]
-        if not dims or any(i < 0 or i >= self._n for i in dims):
+        if not dims or len(set(dims)) != len(dims) or any(i < 0 or i >= self._n for i in dims):
             raise ValueError(f"project: dims must be indices in 0..{self._n - 1}, got {dims}")
         if self.is_bounded:
             V = self._need_vertices("project")
@@ -504,18 +506,28 @@ class Polytope:
         A, b = self._any_hrep()
         elim = [i + 1 for i in range(self._n) if i not in dims]
         mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]), rep_type=cdd.RepType.INEQUALITY)
-        out = cdd.block_elimination(mat, set(elim))
-        arr = np.array(out.array, dtype=float).reshape(-1, self._n + 1)
-        keep = [0] + [i + 1 for i in dims]
-        arr = arr[:, keep]
-        return Polytope(-arr[:, 1:], arr[:, 0])
+        out = cdd.block_elimination(mat, set(elim))  # Fourier-Motzkin; drops the eliminated columns
+        kept = sorted(set(dims))
+        arr = np.array(out.array, dtype=float).reshape(-1, len(kept) + 1)
+        if len(arr) == 0:
+            return Polytope(np.zeros((0, len(dims))), np.zeros(0))
+        cols = [kept.index(i) for i in dims]
+        lin = sorted(out.lin_set)
+        Ap, bp = -arr[:, 1:][:, cols], arr[:, 0]
+        if lin:
+            Ap, bp = np.vstack([Ap, -Ap[lin]]), np.concatenate([bp, -bp[lin]])
+        return Polytope(Ap, bp)
 
     def equals(self, other: "Polytope", tol: float = 1e-7) -> bool:
-        """P = Q up to Hausdorff distance tol."""
+        """P = Q up to Hausdorff distance tol (unbounded sets: mutual inclusion with slack tol)."""
         self._check_same_dim(other, "equals")
         if self.is_empty or other.is_empty:
             return self.is_empty and other.is_empty
-        return hausdorff_distance(self, other) <= tol
+        if self.is_bounded and other.is_bounded:
+            return hausdorff_distance(self, other) <= tol
+        if self.is_bounded != other.is_bounded:
+            return False
+        return self.contains(other, tol=tol) and other.contains(self, tol=tol)  # unbounded: both inclusions
 
     def plot(self, ax=None, **kwargs):
         """Draw a 2-D polytope (filled) or a 1-D interval on a matplotlib axis; returns the artist."""

@@ -101,6 +101,11 @@ def test_minkowski_triangle_square_known():
 
 def test_translation_and_scaling():
     P = square()
+    T = Polytope(P.A, P.b) + np.array([1.0, 0.0])  # H-only translate
+    assert T.equals(Polytope.box([0, -1], [2, 1]))
+    T3 = Polytope.box(np.zeros(3), np.ones(3)) + np.ones(3)
+    assert T3.contains(np.full(3, 1.5)) and not T3.contains(np.full(3, 0.5))
+    assert T3.support(np.ones(3)) == pytest.approx(6.0)
     assert (P + np.array([1.0, 2.0])).equals(Polytope.box([0, 1], [2, 3]))
     assert (P - np.array([1.0, 2.0])).equals(Polytope.box([-2, -3], [0, -1]))
     assert (2.0 * P).volume == pytest.approx(16.0)
@@ -161,8 +166,16 @@ def test_project_6d_to_2d():
     pr = P.project([2, 3])
     assert pr.equals(Polytope.box(lo[2:4], hi[2:4]))
     # unbounded projection via Fourier-Motzkin (cdd block elimination)
-    U = Polytope([[1, 1, 0], [-1, 0, 0], [0, -1, 0]], [1, 0, 0])
-    assert U.project([0]).equals(Polytope.box([0], [1])) if U.project([0]).is_bounded else True
+    U = Polytope([[1, 1, 0], [-1, 0, 0], [0, -1, 0]], [1, 0, 0])  # z is free: unbounded
+    assert not U.is_bounded
+    assert U.project([0]).equals(Polytope.box([0], [1]))
+    assert U.project([0, 1]).equals(Polytope.from_vertices([[0, 0], [1, 0], [0, 1]]))
+    assert not U.project([2]).is_bounded
+    assert U.project([1, 0]).equals(Polytope.from_vertices([[0, 0], [1, 0], [0, 1]]))
+    V = Polytope([[1, 2, 0], [-1, 0, 0], [0, -1, 0]], [2, 0, 0])
+    assert V.project([1, 0]).equals(Polytope.from_vertices([[0, 0], [0, 2], [1, 0]]))
+    S = Polytope([[1, 0], [0, 1], [-1, -1]], [1, 1, 1])  # a triangle given by H only
+    assert S.project([1]).equals(Polytope.box([-2], [1]))
 
 
 def test_hausdorff_known():
