@@ -54,6 +54,7 @@ MSG_IDS = {
     "AUTOPILOT_VERSION": M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
     "VFR_HUD": M.MAVLINK_MSG_ID_VFR_HUD,
     "SYSTEM_TIME": M.MAVLINK_MSG_ID_SYSTEM_TIME,
+    "POSITION_TARGET_LOCAL_NED": M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
 }
 MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
 
@@ -61,7 +62,8 @@ MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
 PX4_RATES = {
     "offboard": {"HEARTBEAT": 1, "SYS_STATUS": 5, "EXTENDED_SYS_STATE": 5, "LOCAL_POSITION_NED": 50,
                  "ATTITUDE_QUATERNION": 50, "ATTITUDE": 25, "ODOMETRY": 30, "GLOBAL_POSITION_INT": 50,
-                 "HOME_POSITION": 0.5, "BATTERY_STATUS": 1, "VFR_HUD": 4, "SYSTEM_TIME": 1},
+                 "HOME_POSITION": 0.5, "BATTERY_STATUS": 1, "VFR_HUD": 4, "SYSTEM_TIME": 1,
+                 "POSITION_TARGET_LOCAL_NED": 10},
     "gcs": {"HEARTBEAT": 1, "SYS_STATUS": 1, "EXTENDED_SYS_STATE": 1, "LOCAL_POSITION_NED": 10,
             "ATTITUDE_QUATERNION": 10, "ATTITUDE": 20, "GLOBAL_POSITION_INT": 5, "HOME_POSITION": 0.5,
             "BATTERY_STATUS": 0.5, "VFR_HUD": 4, "SYSTEM_TIME": 1},
@@ -70,12 +72,13 @@ PX4_RATES = {
 ARDUPILOT_RATES = {"HEARTBEAT": 1}
 # REQUEST_DATA_STREAM groups (MAV_DATA_STREAM_*) -> messages, as ArduPilot groups them
 DATA_STREAM_GROUPS = {
-    2: ("SYS_STATUS",),  # EXTENDED_STATUS
+    2: ("SYS_STATUS", "POSITION_TARGET_LOCAL_NED"),  # EXTENDED_STATUS
     6: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),  # POSITION
     10: ("ATTITUDE",),  # EXTRA1
     11: ("VFR_HUD",),  # EXTRA2
     12: ("BATTERY_STATUS", "EXTENDED_SYS_STATE", "SYSTEM_TIME"),  # EXTRA3
 }
+POS_BITS, VEL_BITS = (1, 2, 4), (8, 16, 32)
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (lat deg, lon deg, alt m AMSL)
 
 # SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR)
@@ -365,7 +368,7 @@ class Vehicle:
         t = m.get_type()
         ap = self.autopilot
         if t == "SET_POSITION_TARGET_LOCAL_NED":
-            if ls is self.offboard and self.cfg.lockstep and math.isfinite(m.time_boot_ms):
+            if ls.kind in ("offboard", "tcp") and self.cfg.lockstep:
                 self.lockstep.answer(int(m.time_boot_ms), wall_now())
             ap.setpoint_local_ned(m.time_boot_ms, m.target_system, m.target_component, m.coordinate_frame, m.type_mask,
                                   (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate)
@@ -567,6 +570,8 @@ class Vehicle:
             alt = self.cfg.home[2] - p[2]
             return mav.vfr_hud_encode(math.hypot(v[0], v[1]), math.hypot(v[0], v[1]),
                                       int(round(math.degrees(e[2]))) % 360, 50 if ap.armed else 0, alt, -v[2])
+        if name == "POSITION_TARGET_LOCAL_NED":
+            return self._position_target(mav, t_ms)
         if name == "SYSTEM_TIME":
             return mav.system_time_encode(0, t_ms)
         if name == "TIMESYNC":
@@ -574,6 +579,34 @@ class Vehicle:
         if name == "AUTOPILOT_VERSION":
             return self._autopilot_version(mav)
         raise KeyError(name)
+
+    def _position_target(self, mav, t_ms: int):
+        """What the autopilot is flying to: the offboard/guided setpoint as received (NED), or the Hold/Takeoff/
+        Land target; afx..afz is the acceleration actually handed to the attitude layer (gravity excluded).
+        Fields the target does not set are 0 with their type_mask bit set (as PX4 does for NaN)."""
+        ap = self.autopilot
+        pos = [math.nan] * 3
+        vel = [math.nan] * 3
+        sp = ap.setpoint
+        if ap.mode in ("OFFBOARD", "GUIDED") and sp is not None and not ap.guided_stopped:
+            pos, vel = sp.position.tolist(), sp.velocity.tolist()
+        elif ap.mode in ("TAKEOFF",) and ap.takeoff_target_ned is not None:
+            pos = list(ap.takeoff_target_ned)
+        elif ap.mode in ("LAND",):
+            pos = [ap.hold_point[0], ap.hold_point[1], math.nan]
+            vel = [math.nan, math.nan, self.params.si("land_speed_mps")]
+        elif ap.armed:
+            pos = list(ap.hold_point)
+        acc = [float(x) for x in self.accel_sp]
+        mask = 0x0800  # yaw rate not given
+        for bits, vals in ((POS_BITS, pos), (VEL_BITS, vel)):
+            for b, x in zip(bits, vals):
+                if not math.isfinite(x):
+                    mask |= b
+        pos = [float(x) if math.isfinite(x) else 0.0 for x in pos]
+        vel = [float(x) if math.isfinite(x) else 0.0 for x in vel]
+        return mav.position_target_local_ned_encode(t_ms, M.MAV_FRAME_LOCAL_NED, mask, pos[0], pos[1], pos[2],
+                                                    vel[0], vel[1], vel[2], acc[0], acc[1], acc[2], ap.yaw_sp, 0.0)
 
     def _battery(self) -> tuple[float, float, int]:
         rem = self.autopilot.battery_remaining
@@ -599,11 +632,15 @@ class Vehicle:
         for ls in self.links:
             for s in ls.streams.values():
                 if s.next_us <= t:
-                    if s.name == "LOCAL_POSITION_NED" and ls is self.offboard:
-                        self._lpn_sent_at = {id(ls): t}
+                    if s.name == "LOCAL_POSITION_NED":
+                        self._lpn_sent_at[id(ls)] = t
                     self.send(ls, self.encode(s.name, ls.link.mav))
                     while s.next_us <= t:
                         s.advance()
+
+    def _control_links(self) -> list[LinkState]:
+        """The links a controller flies through: the offboard UDP link and every TCP client (not the GCS link)."""
+        return [ls for ls in self.links if ls.kind in ("offboard", "tcp")]
 
     # ---------------------------------------------------------------- main loop
     def next_event_us(self) -> int:
@@ -620,9 +657,10 @@ class Vehicle:
         if not (self.cfg.lockstep and self.lockstep.is_boundary(t)) or self._boundary_done_us == t:
             return
         self._boundary_done_us = t
-        if self._lpn_sent_at.get(id(self.offboard)) != t:
-            self.send(self.offboard, self.encode("LOCAL_POSITION_NED", self.offboard.link.mav))
-            self._lpn_sent_at = {id(self.offboard): t}
+        for ls in self._control_links():
+            if self._lpn_sent_at.get(id(ls)) != t:
+                self.send(ls, self.encode("LOCAL_POSITION_NED", ls.link.mav))
+                self._lpn_sent_at[id(ls)] = t
         if t == 0 and self.cfg.lockstep_wait_start:
             self._wait_for_first_setpoint()
         if not self.lockstep.at_boundary(t // 1000, wall_now()):
@@ -644,8 +682,9 @@ class Vehicle:
         while self.lockstep.answered_ms < 0 and not self._stop:
             now = wall_now()
             if now >= next_send:
-                self.send(self.offboard, self.encode("HEARTBEAT", self.offboard.link.mav))
-                self.send(self.offboard, self.encode("LOCAL_POSITION_NED", self.offboard.link.mav))
+                for ls in self._control_links():
+                    self.send(ls, self.encode("HEARTBEAT", ls.link.mav))
+                    self.send(ls, self.encode("LOCAL_POSITION_NED", ls.link.mav))
                 next_send = now + 0.1
             self.poll(max(0.0, min(next_send - now, 0.05)))
         self.clock.rebase()

@@ -554,7 +554,9 @@ class Autopilot:
         elif m == "OFFBOARD":
             a = self._offboard_accel()
         elif m == "GUIDED":
-            if self.setpoint is None or self.guided_stopped:
+            if q.landed:  # ArduPilot: on the ground GUIDED waits for MAV_CMD_NAV_TAKEOFF (setpoints don't lift off)
+                a = self._idle()
+            elif self.setpoint is None or self.guided_stopped:
                 a = self._idle() if q.landed else self._track(self.hold_point)
             else:
                 a = self._offboard_accel()

@@ -227,6 +227,9 @@ def test_offboard_rules_acceleration_and_failsafe():
         assert seen_offboard
         assert p1.vx > 0.3 and p1.x > p0.x + 0.1, (str(p0), str(p1), c.texts)  # moving north as commanded
         assert abs(p1.vy) < 0.2 and abs(p1.z + 3.0) < 0.3
+        c.accel(1.0, 0, 0)
+        tgt = c.recv("POSITION_TARGET_LOCAL_NED", 5)  # the vehicle echoes what it flies
+        assert tgt.afx == pytest.approx(1.0) and tgt.afy == 0.0 and tgt.type_mask & 0x3F == 0x3F
         # stop sending: COM_OF_LOSS_T later the failsafe switches to Hold and says so
         assert c.wait_mode(HOLD, 10) is not None
         assert c.wait_text("Failsafe") is not None

@@ -83,3 +83,28 @@ def test_ardupilot_tcp_endpoint_speaks_mavlink():
             assert av.capabilities & 0x20000  # PARAM_ENCODE_C_CAST
         finally:
             conn.close()
+
+
+@pytest.mark.timeout(60)
+def test_ardupilot_lockstep_over_tcp():
+    """A controller on the TCP endpoint gets the boundary states and its setpoints advance the clock."""
+    tcp = free_port(socket.SOCK_STREAM)
+    args = ("--autopilot", "ardupilot", "--tcp", f"127.0.0.1:{tcp}", "--lockstep", "--lockstep-wait-start",
+            "--lockstep-timeout", "5", "--start-ned", "0,0,-2")
+    with SimProcess(*args) as sim:
+        conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{tcp}", source_system=255, source_component=190)
+        try:
+            seen = []
+            while len(seen) < 30:
+                m = conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=10)
+                assert m is not None
+                if m.time_boot_ms % 100 or (seen and m.time_boot_ms <= seen[-1]):
+                    continue
+                seen.append(m.time_boot_ms)
+                conn.mav.set_position_target_local_ned_send(m.time_boot_ms, 1, 1, 1, 0x0C3F, 0, 0, 0, 0, 0, 0,
+                                                            0, 0, 0, 0, 0)
+            assert seen == list(range(0, 3000, 100))
+        finally:
+            conn.close()
+        assert sim.stop() == 0
+        assert "misses 0" in sim.stderr()
