@@ -68,7 +68,12 @@ def check_summary_against_tlog(s, design):
     assert s["final_error_m"] == pytest.approx(f["final_error_m"], abs=1e-6)
     assert s["final_error_m"] <= tube_size_m(design)
     assert f["window_states"] >= 10 * s["duration_s"]  # the vehicle's telemetry covered the window
-    assert f["unanswered"] == [] and len(f["boundaries"]) >= 10 * s["duration_s"]  # every boundary answered
+    if s["mode"] == "lockstep":
+        assert f["unanswered"] == [] and len(f["boundaries"]) >= 10 * s["duration_s"]  # every boundary answered
+    else:  # free-running: a burst may carry two states; the newer one is answered, within the same period
+        stamps = sorted({r[0] for r in f["sent"]})
+        late = [b for b in f["unanswered"] if not any(b < t < b + 100 for t in stamps)]
+        assert late == []
     assert {(r[4], r[5], r[6]) for r in f["sent"]} == {(0x0C3F, 1, 1)}  # accel-only, LOCAL_NED, to system 1
     assert all(np.isfinite(r[1:4]).all() for r in f["sent"])
     return f
@@ -107,6 +112,13 @@ def test_demo_cli_json_tube_seed0(tmp_path, design):
     assert f["heartbeats"][-1][1] & 128 == 0  # disarmed at the end
     for name in ("flight.tlog", "steps.csv", "summary.json", "positions.png", "inputs.png", "phase_y.png"):
         assert (out / name).stat().st_size > 0, name
+    import shutil
+
+    dump = shutil.which("mavlogdump.py")
+    if dump:  # the standard reader of the standard format
+        d = subprocess.run([dump, "--types", "SET_POSITION_TARGET_LOCAL_NED", str(out / "flight.tlog")],
+                           capture_output=True, text=True, timeout=60, env={**os.environ, "MAVLINK20": "1"})
+        assert d.returncode == 0 and d.stdout.count("SET_POSITION_TARGET_LOCAL_NED") == len(f["sent"])
     steps = (out / "steps.csv").read_text().splitlines()
     assert steps[0].startswith("time_boot_ms,phase,status") and len(steps) - 1 >= s["steps"]
 
