@@ -13,7 +13,8 @@ from run to run; `TIMING_COLUMNS`); every other column is deterministic for a se
 
 Closed-loop metrics are over the whole vehicle (all three axes, the 6-D state relative to the reference);
 set metrics are per axis (suffix _x, _y, _z). An infeasible combination (Z ⊄ X, Ū empty, X̄_f empty,
-x0 ∉ X_N) is a row with status "infeasible" and a reason, never an exception.
+x0 ∉ X_N) is a row with status "infeasible" and a reason, never an exception. COLUMN_HELP says what every
+column of COLUMNS means, with units.
 """
 
 from __future__ import annotations
@@ -39,9 +40,45 @@ RUN_METRICS = ("cost_mean", "cost_max", "settle_s_mean", "settle_s_max", "unsett
                "solve_time_max_s")
 HEAD_COLUMNS = ("combination", "k_poles", "kf_poles", "tube_method", "z_iterations", "z_eps", "runs", "steps",
                 "seed", "status", "reason", "detail", "pareto_best", "design_time_s")
-COLUMNS = (HEAD_COLUMNS + tuple(f"{m}_{a}" for m in SET_METRICS for a in AXES) + ("x0_in_XN",)
+COLUMNS = (HEAD_COLUMNS + tuple(f"{m}_{a}" for m in SET_METRICS for a in AXES) + ("x0_in_XN", "x0_in_XN_bar")
            + tuple(f"{c}_{m}" for c in CONTROLLERS for m in RUN_METRICS))
 TIMING_COLUMNS = tuple(c for c in COLUMNS if "_time_" in c)
+
+_HEAD_HELP = {
+    "combination": "index in the grid (K outermost, then K_f, then the Z rule); part of every run's seed",
+    "k_poles": "eigenvalues of A + BK (\"lqr\": the scenario's LQR gain)",
+    "kf_poles": "eigenvalues of A + BK_f",
+    "tube_method": "rpi_sequence (Z = Z_i of Olaru et al.) or mrpi_outer",
+    "z_iterations": "i of Z_i (rpi_sequence)", "z_eps": "precision of mrpi_outer",
+    "runs": "closed-loop runs per controller", "steps": "control periods per run", "seed": "base seed",
+    "status": "ok | infeasible",
+    "reason": "space-separated codes: U_bar_empty(axis), Z_not_in_X(axis), Xf_empty, x0_not_in_XN, design_failed",
+    "detail": "the numbers behind the reason",
+    "pareto_best": "1 if non-dominated over pareto_objectives(axis) among feasible rows without violations",
+    "design_time_s": "wall-clock time of TubeDesign (s; timing column)",
+    "x0_in_XN": "x0 in X_N = X̄_N ⊕ Z (controller 2 feasible)",
+    "x0_in_XN_bar": "x0 in X̄_N (controller 1, started at x̄[0] = x0, feasible)",
+}
+_SET_HELP = {
+    "Z_area": "area of Z on the axis' (p, v) plane (m^2/s)", "Z_vertices": "vertices of Z",
+    "u_bar_bound": "b of |ū| <= b, Ū = U ⊖ KZ (m/s^2; < 0: Ū empty)", "Xf_facets": "facets of X̄_f",
+    "Xf_area": "area of X̄_f (m^2/s)", "Xf_iterations": "iterations of the X̄_f algorithm (6.2)",
+    "XN_area": "area of X̄_N (m^2/s)",
+}
+_RUN_HELP = {
+    "cost_mean": "mean over runs of sum_k x'Qx + u'Pu (true state and input, all axes)",
+    "cost_max": "largest run cost", "settle_s_mean": "mean over settled runs of the time after which x stays in Z "
+    "(every axis; s)", "settle_s_max": "largest settling time of the settled runs (s)",
+    "unsettled_runs": "runs not in Z at the end", "x_margin_min": "min over runs, steps and X-box rows of "
+    "b_i - a_i x (m or m/s; < 0: violation)", "u_margin_min": "same for the U box (m/s^2)",
+    "x_violations": "steps with x outside X, all runs", "tube_exits": "steps with x outside x̄ ⊕ Z, all runs",
+    "nonoptimal_steps": "steps whose QP status was not optimal (fallback used), all runs",
+    "solve_time_mean_s": "mean QP solve time per step (s; timing column)",
+    "solve_time_max_s": "largest QP solve time of a step (s; timing column)",
+}
+COLUMN_HELP = {**_HEAD_HELP, **{f"{m}_{a}": f"{_SET_HELP[m]}, axis {a}" for m in SET_METRICS for a in AXES},
+               **{f"{c}_{m}": f"{_RUN_HELP[m]}, {'TubeMPC' if c == 'tube' else 'ModifiedTubeMPC'}"
+                  for c in CONTROLLERS for m in RUN_METRICS}}
 
 
 # --------------------------------------------------------------------------------------------- the sweep
@@ -296,7 +333,7 @@ def evaluate_task(task: Task) -> dict:
 
     comb = task.combination
     out = {"index": comb.index, "run_start": task.run_start, "status": "ok", "reason": "", "detail": "",
-           "sets": {}, "design_time_s": float("nan"), "x0_in_XN": None, "runs": {c: [] for c in CONTROLLERS},
+           "sets": {}, "design_time_s": float("nan"), "x0_in_XN": None, "x0_in_XN_bar": None, "runs": {c: [] for c in CONTROLLERS},
            "plot": None}
     try:
         sc = comb.scenario(task.scenario)
@@ -333,7 +370,9 @@ def evaluate_task(task: Task) -> dict:
     pa = design.axes[ai]
     out["plot"] = {"Z": pa.Z.vertices, "X_f": pa.X_f.vertices, "X_N": pa.X_N.vertices}
     x0 = np.asarray(sc.x0, float)
-    out["x0_in_XN"] = bool(design.contains_initial_state(x0))
+    out["x0_in_XN"] = bool(design.contains_initial_state(x0))  # controller 2 feasible (4.2)
+    # controller 1 starts its nominal system at x̄[0] = x0: feasible when x0 ∈ X̄_N (else it falls back)
+    out["x0_in_XN_bar"] = all(bool(ax.X_N.contains(x0[list(ax.state_index)], tol=1e-9)) for ax in design.axes)
     if not out["x0_in_XN"]:
         return {**out, "status": "infeasible", "reason": "x0_not_in_XN",
                 "detail": f"x0 = {x0.tolist()} is outside X_N = X̄_N ⊕ Z (4.2); use slower K_f poles or a longer "
@@ -424,6 +463,7 @@ def assemble(spec: SweepSpec, results: list) -> SweepResult:
             "z_eps": comb.z_eps if comb.tube_method == "mrpi_outer" else None, "runs": spec.runs,
             "steps": spec.steps, "seed": spec.seed, "status": first["status"], "reason": first["reason"],
             "detail": first["detail"], "design_time_s": first["design_time_s"], "x0_in_XN": first["x0_in_XN"],
+            "x0_in_XN_bar": first["x0_in_XN_bar"],
         })
         row.update(first["sets"])
         if first["status"] == "ok":

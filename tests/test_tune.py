@@ -54,6 +54,11 @@ def test_serial_rows_are_complete(serial):
     assert res.pareto and all(rows[i]["pareto_best"] == "1" for i in res.pareto)
     assert all("_time_" in c for c in tuning.TIMING_COLUMNS) and "design_time_s" in tuning.TIMING_COLUMNS
     assert "modified_settle_s_mean" not in tuning.TIMING_COLUMNS
+    assert set(tuning.COLUMN_HELP) == set(tuning.COLUMNS)
+    # K_f {0.8, 0.6}: x0 in X_N but not in X̄_N -> controller 1 starts infeasible and falls back
+    assert rows[1]["x0_in_XN"] == "1" and rows[1]["x0_in_XN_bar"] == "0"
+    assert int(rows[1]["tube_nonoptimal_steps"]) > 0 and int(rows[1]["modified_nonoptimal_steps"]) == 0
+    assert rows[0]["x0_in_XN_bar"] == "1" and int(rows[0]["tube_nonoptimal_steps"]) == 0
 
 
 @pytest.mark.timeout(60)
@@ -224,6 +229,7 @@ def test_cli_writes_csv_plots_and_prints_the_pareto_choice(tmp_path, capsys):
     assert "Pareto-best of 8" in text and "infeasible:" in text
     best = [r["combination"] for r in rows if r["pareto_best"] == "1"]
     assert best and all(any(line.split()[0] == b for line in text.splitlines() if line.strip()) for b in best)
+    assert (out / "tuning_columns.txt").read_text().splitlines()[0].startswith("combination: ")
     for name in ("tune_z.png", "tune_u_bar.png", "tune_terminal.png", "tune_pareto.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000

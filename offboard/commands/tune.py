@@ -49,7 +49,8 @@ def add_parser(subparsers) -> None:
                    help="run on this running dask.distributed scheduler instead of local processes")
     p.add_argument("--axis", choices=("x", "y", "z"), default=None,
                    help="axis of the plotted sets and of the Pareto choice (default: the wall axis, else y)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory (tuning.csv, tune_*.png)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output directory (tuning.csv, tuning_columns.txt with the meaning of each column, tune_*.png)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=run)
 
@@ -103,8 +104,10 @@ def run(args) -> int:
         result = tuning.run_sweep(spec, workers=args.workers, scheduler=args.scheduler, on_task_done=on_done)
     csv_path = out / "tuning.csv"
     csv_path.write_text(tuning.csv_text(result.rows))
+    help_path = out / "tuning_columns.txt"
+    help_path.write_text("".join(f"{c}: {tuning.COLUMN_HELP[c]}\n" for c in tuning.COLUMNS))
     print(pareto_text(result))
-    written = [csv_path]
+    written = [csv_path, help_path]
     if not args.no_plots:
         written += write_plots(result, out)
     for p in written:
