@@ -7,6 +7,10 @@ controllers (prefix tube_ = TubeMPC 4.1, modified_ = ModifiedTubeMPC 4.2) over -
 runs of the sampled model from the scenario's x0, over all three axes. Columns with "_time_" in their name
 are wall-clock timings; all others are identical for a seed whatever --workers or --scheduler.
 
+--scheduler tcp://HOST:PORT sends the same tasks to a running dask.distributed cluster (`dask scheduler`,
+`dask worker tcp://HOST:PORT` on each machine); its workers need this package installed (pip install
+'tubeflight[tune]'), not the scenario file (the parsed scenario travels with each task).
+
 Example (the paper's grid): offboard tune --k-poles "0.3,0.2 0.7,0.6 0.9,0.8" \\
     --kf-poles "0.97,0.95 0.9,0.8 0.8,0.6" --runs 10 --out tune-out
 """
@@ -140,18 +144,19 @@ def pareto_text(result) -> str:
     lines = [f"Pareto-best of {len(rows)} (non-dominated over {obj}; {which}; sets on axis {a}"
              + (", costs over all axes):" if runs else "):")]
     head = (f"  {'#':>3} {'K poles':<10} {'K_f poles':<10} {'Z':<9} {'Z_area':>8} {'Z_vert':>6} {'|u_bar|':>7} "
-            f"{'Xf_fac':>6} {'Xf_area':>8} {'XN_area':>8} {'cost_tube':>9} {'cost_mod':>9} {'settle_mod':>10} "
-            f"{'tube_exits':>10}")
+            f"{'Xf_fac':>6} {'Xf_area':>8} {'XN_area':>8} {'cost_1':>8} {'cost_2':>8} {'settle_2_s':>10} "
+            f"{'exits_1+2':>9}")
     lines.append(head)
+    lines.append("      (1 = TubeMPC 4.1, 2 = ModifiedTubeMPC 4.2: mean cost, mean settling time to Z, tube exits)")
     for i in result.pareto:
         r = rows[i]
         lines.append(
             f"  {r['combination']:>3} {r['k_poles']:<10} {r['kf_poles']:<10} {_z_label(r):<9} "
             f"{_f(r[f'Z_area_{a}'], '8.5f')} {_f(r[f'Z_vertices_{a}'], '6d')} {_f(r[f'u_bar_bound_{a}'], '7.3f')} "
             f"{_f(r[f'Xf_facets_{a}'], '6d')} {_f(r[f'Xf_area_{a}'], '8.4f')} {_f(r[f'XN_area_{a}'], '8.4f')} "
-            f"{_f(r['tube_cost_mean'], '9.3f')} {_f(r['modified_cost_mean'], '9.3f')} "
-            f"{_f(r['modified_settle_s_mean'], '9.2f')}s "
-            f"{_f((r['tube_tube_exits'] or 0) + (r['modified_tube_exits'] or 0), '10d')}")
+            f"{_f(r['tube_cost_mean'], '8.3f')} {_f(r['modified_cost_mean'], '8.3f')} "
+            f"{_f(r['modified_settle_s_mean'], '10.2f')} "
+            f"{_f((r['tube_tube_exits'] or 0) + (r['modified_tube_exits'] or 0), '9d')}")
     if not result.pareto:
         lines.append("  (none: no feasible combination without violations)")
     bad = [r for r in rows if r["status"] != "ok"]
