@@ -202,3 +202,23 @@ def test_coupled_slanted_wall_halfspace():
     assert list(out["status"]) == ["optimal"] * 40
     assert np.all(out["x"] @ a <= 0.3 + 1e-9)
     assert np.all(out["in_tube"])
+
+
+@pytest.mark.parametrize("cls", [TubeMPC, ModifiedTubeMPC])
+def test_vectorized_step_equals_per_axis_path(design, cls):
+    """The vectorized post-processing of all axes gives the same steps as the per-axis path."""
+    args = (design, design.scenario.x0) if cls is TubeMPC else (design,)
+    fast, slow = cls(*args), cls(*args)
+    slow.vectorized = False
+    A, B = coupled_model(design.dt)
+    from offboard.control.closed_loop import DisturbanceModel
+
+    dm = DisturbanceModel(design, seed=4, kind="extreme")
+    x = design.scenario.x0.copy()
+    for _ in range(30):
+        rf, rs = fast.step(x), slow.step(x)
+        assert rf.status == rs.status == "optimal"
+        for f in ("u", "u_bar", "x_bar", "x_bar_traj", "u_bar_traj"):
+            assert np.allclose(getattr(rf, f), getattr(rs, f), atol=1e-8), f
+        assert rf.tube_distance == pytest.approx(rs.tube_distance, abs=1e-9)
+        x = A @ x + B @ rf.u + dm.sample(x)

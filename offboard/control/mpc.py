@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from offboard.control.design import AxisDesign, TubeDesign, _hrep
+from offboard.control.model import coupled_model
 from offboard.control.qp import DEFAULT_SOLVER, SOLVERS, QPSolver, build_qp, prediction_matrices
 
 IN_TUBE_TOL = 1e-7  # m (or m/s): tube_distance below this counts as inside x̄ ⊕ Z
@@ -90,6 +91,31 @@ class _Block:
             self.plan_x = self.plan_x + dx[None]
 
 
+class _Layout:
+    """Where each block's solution sits in the concatenated solution vector z = (z_x, z_y, z_z) (or z_coupled),
+    so that the step's post-processing is a handful of 6-D matrix products for all blocks at once."""
+
+    def __init__(self, blocks: list[_Block], N: int, modified: bool, A6, B6, K6):
+        import scipy.linalg
+
+        nz = [b.qp.C.shape[1] for b in blocks]
+        zoff = np.concatenate([[0], np.cumsum(nz)])
+        self.ix0 = np.zeros(6, dtype=int)  # z[ix0] = x̄_0 (6,) (modified controller)
+        self.iu = np.zeros((N, 3), dtype=int)  # z[iu] = ū (N, 3)
+        for k, b in enumerate(blocks):
+            off = zoff[k]
+            if modified:
+                self.ix0[b.sx] = off + np.arange(b.n)
+                off += b.n
+            for i in range(N):
+                self.iu[i, b.su] = off + i * b.m + np.arange(b.m)
+        Phi, Gam = prediction_matrices(A6, B6, N)
+        self.M = np.hstack([Phi, Gam])  # (x̄_0..x̄_N) = M (x̄_0, ū), eq. (7) stacked
+        self.K = K6
+        self.ZA = scipy.linalg.block_diag(*[b.ZA for b in blocks])  # unit-normal facets of Z (block diagonal)
+        self.Zb = np.concatenate([b.Zb for b in blocks])
+
+
 class _TubeController:
     modified = False
 
@@ -108,6 +134,9 @@ class _TubeController:
         self.K = design.K
         self.u_lower = design.scenario.u_lower.copy()
         self.u_upper = design.scenario.u_upper.copy()
+        A6, B6 = coupled_model(design.dt)
+        self._layout = _Layout(self.blocks, design.N, self.modified, A6, B6, self.K)
+        self.vectorized = True  # post-process all blocks at once when all are optimal (False: per block)
 
     def set_reference(self, r) -> None:
         """Regulate to reference r (3,) (paper axes about the reference point) from now on. The QPs are rebuilt
@@ -133,10 +162,34 @@ class _TubeController:
     def _advance(self, b: _Block, xs: np.ndarray, us: np.ndarray) -> None:
         b.plan_x, b.plan_u = xs, us
 
+    def _fast_step(self, x: np.ndarray, sols) -> StepResult:
+        """The step's result when every block solved to optimality (vectorized over the blocks)."""
+        st = self._layout
+        z = np.concatenate([sol.z for sol in sols]) if len(sols) > 1 else sols[0].z
+        xb0 = z[st.ix0] if self.modified else self.x_nominal.copy()
+        ub = z[st.iu]
+        xs = (st.M @ np.concatenate([xb0, ub.ravel()])).reshape(self.N + 1, 6)
+        e = x - xb0
+        u = ub[0] + st.K @ e
+        margin = float((st.ZA @ e - st.Zb).max())
+        for b in self.blocks:
+            self._advance(b, xs[:, b.sx], ub[:, b.su])
+        uc = np.minimum(np.maximum(u, self.u_lower), self.u_upper)
+        return StepResult(u=uc, u_bar=ub[0].copy(), x_bar=xb0, x_bar_traj=xs, u_bar_traj=ub, status="optimal",
+                          solve_time_s=sum(sol.solve_time_s for sol in sols), tube_distance=margin,
+                          in_tube=margin <= IN_TUBE_TOL, iterations=sum(sol.iterations for sol in sols),
+                          saturated=bool((np.abs(uc - u) > 1e-12).any()))
+
     def step(self, x) -> StepResult:
         """One control step at the measured state x (6,) relative to the reference; see the module docstring."""
         x = np.asarray(x, dtype=float).reshape(6)
         finite = bool(np.isfinite(x).all())
+        sols = params = None
+        if finite:
+            params = [self._param(b, x[b.sx]) for b in self.blocks]
+            sols = [b.solver.solve(p) for b, p in zip(self.blocks, params)]
+            if self.vectorized and all(sol.status == "optimal" for sol in sols):
+                return self._fast_step(x, sols)
         N = self.N
         u = np.zeros(3)
         u_bar = np.zeros(3)
@@ -148,11 +201,10 @@ class _TubeController:
         t_solve = 0.0
         iters = 0
         margin = -np.inf
-        for b in self.blocks:
+        for k, b in enumerate(self.blocks):
             xb = x[b.sx]
             if finite:
-                p = self._param(b, xb)
-                sol = b.solver.solve(p)
+                p, sol = params[k], sols[k]
                 t_solve += sol.solve_time_s
                 iters += sol.iterations
                 status = sol.status
