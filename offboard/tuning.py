@@ -187,12 +187,13 @@ def submission_order(tasks: list) -> list:
 
 
 def run_sweep(spec: SweepSpec, workers: int | None = None, scheduler: str | None = None,
-              on_task_done: Callable[[int, int], None] | None = None) -> SweepResult:
+              on_task_done: Callable[[int, int], None] | None = None, connect_timeout_s: float = 10.0) -> SweepResult:
     """Evaluate every combination of the spec; rows in combination order (see the module docstring).
 
     workers: local processes (None: all cores; 1: in this process). scheduler: the address of a running
     dask.distributed scheduler (e.g. "tcp://10.0.0.5:8786") instead of local processes. on_task_done(done,
-    total) is called after each finished task (for a progress bar)."""
+    total) is called after each finished task (for a progress bar); connect_timeout_s bounds the wait for
+    the scheduler (ConfigError when it does not answer)."""
     if spec.runs < 0 or spec.steps < 1:
         raise ConfigError("--runs/--steps: need runs >= 0 and steps >= 1")
     if spec.scenario.coupled:
@@ -201,7 +202,7 @@ def run_sweep(spec: SweepSpec, workers: int | None = None, scheduler: str | None
     if not spec.combinations:
         raise ConfigError("--k-poles/--kf-poles: the grid is empty; give at least one pole pair")
     if scheduler:
-        results = _run_dask(spec, scheduler, on_task_done)
+        results = _run_dask(spec, scheduler, on_task_done, connect_timeout_s)
     else:
         if workers is None:
             workers = cpu_count()
@@ -246,7 +247,7 @@ def _run_local(tasks: list, workers: int, on_done) -> list:
     return out
 
 
-def _run_dask(spec: SweepSpec, address: str, on_done) -> list:
+def _run_dask(spec: SweepSpec, address: str, on_done, timeout_s: float = 10.0) -> list:
     try:
         from distributed import Client, as_completed
     except ImportError:
@@ -254,7 +255,7 @@ def _run_dask(spec: SweepSpec, address: str, on_done) -> list:
     if "://" not in address:
         raise ConfigError(f"--scheduler: {address!r} is not a scheduler address; give e.g. tcp://HOST:8786")
     try:
-        client = Client(address, timeout="10s", set_as_default=False)
+        client = Client(address, timeout=f"{timeout_s}s", set_as_default=False)
     except (OSError, TimeoutError) as exc:
         raise ConfigError(f"--scheduler: cannot connect to {address} ({exc}); start `dask scheduler` and "
                           "workers there, or drop --scheduler for local processes") from None

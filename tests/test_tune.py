@@ -2,6 +2,7 @@
 
 import csv
 import io
+import socket
 import subprocess
 import sys
 
@@ -123,6 +124,29 @@ def test_dask_worker_processes_give_the_same_csv_as_local(serial):
                       dashboard_address=None) as cluster:
         res = tuning.run_sweep(small_spec(), scheduler=cluster.scheduler_address)
     assert tuning.without_timing(tuning.csv_text(res.rows)) == tuning.without_timing(text)
+
+
+@pytest.mark.timeout(60)
+def test_cli_scheduler_gives_the_same_csv_as_cli_local(tmp_path, capsys):
+    from distributed import LocalCluster
+
+    argv = ["tune", "--k-poles", "0.7,0.6", "--kf-poles", KF_SMALL, "--runs", "2", "--steps", "20", "--no-plots"]
+    assert main([*argv, "--workers", "1", "--out", str(tmp_path / "local")]) == 0
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, protocol="tcp", host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        assert main([*argv, "--scheduler", cluster.scheduler_address, "--out", str(tmp_path / "dask")]) == 0
+    assert "dask scheduler tcp://127.0.0.1:" in capsys.readouterr().out
+    a, b = ((tmp_path / d / "tuning.csv").read_text() for d in ("local", "dask"))
+    assert tuning.without_timing(a) == tuning.without_timing(b)
+
+
+@pytest.mark.timeout(30)
+def test_unreachable_scheduler_is_a_config_error():
+    from conftest import free_port
+
+    port = free_port(socket.SOCK_STREAM)  # nothing listens there
+    with pytest.raises(ConfigError, match="--scheduler: cannot connect"):
+        tuning.run_sweep(small_spec(), scheduler=f"tcp://127.0.0.1:{port}", connect_timeout_s=1.0)
 
 
 def test_sets_only_sweep_chooses_without_cost():
