@@ -10,6 +10,22 @@ Loop (sim time in integer microseconds, physics on the 1 ms grid):
     wait (select() on the sockets) until the wall clock allows the next event, unless lockstep is engaged,
     step the physics in one chunk to the next event.
 Nothing a peer sends can stop the loop: every handler is wrapped, errors are counted (`stats`).
+
+MAVLink 2, system 1 + instance, component 1. Sent (PX4 default rates in Hz, offboard link / GCS link;
+ArduPilot: HEARTBEAT only until REQUEST_DATA_STREAM or SET_MESSAGE_INTERVAL):
+  HEARTBEAT 1/1, SYS_STATUS 5/1, EXTENDED_SYS_STATE 5/1, LOCAL_POSITION_NED 50/10, ATTITUDE_QUATERNION 50/10,
+  ATTITUDE 25/20, ODOMETRY 30/- (LOCAL_NED pose, BODY_FRD velocity), GLOBAL_POSITION_INT 50/5,
+  POSITION_TARGET_LOCAL_NED 10/-, HOME_POSITION 0.5/0.5, BATTERY_STATUS 1/0.5, VFR_HUD 4/4, SYSTEM_TIME 1/1;
+  on request: AUTOPILOT_VERSION, HOME_POSITION, MESSAGE_INTERVAL, PARAM_VALUE, TIMESYNC (answers tc1 = 0
+  with tc1 = sim time ns), MISSION_COUNT 0; STATUSTEXT for events and rejections (rate-limited); COMMAND_ACK.
+Handled: COMMAND_LONG / COMMAND_INT (every one addressed to us is acked: ACCEPTED, DENIED, FAILED or
+  UNSUPPORTED; commands for other components are left alone): COMPONENT_ARM_DISARM (pre-arm checks; 21196
+  forces), NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH, NAV_LOITER_UNLIM, DO_SET_MODE, DO_CHANGE_SPEED,
+  DO_REPOSITION (COMMAND_INT), SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL, REQUEST_MESSAGE,
+  REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION; SET_MODE; SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED and
+  BODY_NED; position, velocity, acceleration per axis; NaN in a used field, the FORCE bit, another target or
+  frame: rejected); PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET; REQUEST_DATA_STREAM (ArduPilot);
+  TIMESYNC; MISSION_REQUEST_LIST. Everything else is ignored.
 """
 
 from __future__ import annotations
@@ -378,7 +394,9 @@ class Vehicle:
                 self._command(m.command, p, m, ls)
         elif t == "COMMAND_INT":
             if self._for_me(m.target_system, m.target_component):
-                p = [m.param1, m.param2, m.param3, m.param4, m.x * 1e-7, m.y * 1e-7, m.z]
+                x = math.nan if m.x == 2**31 - 1 else m.x * 1e-7  # INT32_MAX: not set
+                y = math.nan if m.y == 2**31 - 1 else m.y * 1e-7
+                p = [m.param1, m.param2, m.param3, m.param4, x, y, m.z]
                 self._command(m.command, p, m, ls, is_int=True, frame=m.frame)
         elif t == "SET_MODE":
             if m.target_system in (0, self.system_id):
@@ -634,7 +652,10 @@ class Vehicle:
                 if s.next_us <= t:
                     if s.name == "LOCAL_POSITION_NED":
                         self._lpn_sent_at[id(ls)] = t
-                    self.send(ls, self.encode(s.name, ls.link.mav))
+                    try:
+                        self.send(ls, self.encode(s.name, ls.link.mav))
+                    except Exception as exc:
+                        self._error(f"stream {s.name}: {type(exc).__name__}: {exc}")
                     while s.next_us <= t:
                         s.advance()
 
@@ -672,6 +693,9 @@ class Vehicle:
                 self.lockstep.timed_out(wall_now())
                 self.stats.lockstep_misses += 1
                 self.clock.rebase()
+                self.autopilot._say_limited("lockstep", MAV_SEVERITY_WARNING,
+                                            f"Lockstep: no setpoint for t={t // 1000} ms, real time", every_s=5.0)
+                self.flush_events()
                 break
             self.poll(min(remaining, 0.05))
 
@@ -689,6 +713,19 @@ class Vehicle:
             self.poll(max(0.0, min(next_send - now, 0.05)))
         self.clock.rebase()
 
+    def _tick(self, t: int) -> None:
+        """The autopilot's 100 Hz step; a failure keeps the last good setpoint (counted, never fatal)."""
+        self._next_tick_us = t + TICK_US
+        try:
+            a, yaw = self.autopilot.update(t, TICK_US * 1e-6)
+            a = [float(x) for x in a]
+            if not (all(math.isfinite(x) for x in a) and math.isfinite(yaw)):
+                raise ValueError(f"non-finite autopilot output {a}, {yaw}")
+            self.accel_sp, self.yaw_sp = a, float(yaw)
+        except Exception as exc:
+            self._error(f"autopilot update: {type(exc).__name__}: {exc}")
+        self.flush_events()
+
     def step_once(self) -> None:
         """Handle the event at the current sim time, then advance physics to the next event."""
         self.poll(0.0)
@@ -696,9 +733,7 @@ class Vehicle:
         self._lockstep_boundary()
         t = self.clock.t_us
         if t >= self._next_tick_us:
-            self.accel_sp, self.yaw_sp = self.autopilot.update(t, TICK_US * 1e-6)
-            self._next_tick_us = t + TICK_US
-            self.flush_events()
+            self._tick(t)
         t_next = self.next_event_us()
         if not (self.cfg.lockstep and self.lockstep.engaged):
             while not self._stop:

@@ -369,3 +369,27 @@ def test_fast_framing_is_byte_identical_to_pymavlink():
     for seq, m in enumerate(msgs, start=250):
         a.seq = b.seq = seq % 256
         assert pack_v2(m, a) == m.pack(b), m.get_type()
+
+
+@pytest.mark.timeout(90)
+def test_reposition_then_return_to_launch_lands_at_home():
+    with SimProcess("--speedup", "8", "--start-ned", "0,0,-3", "--quiet") as sim:
+        c = Client(sim.remote_port)
+        c.heartbeat()
+        c.mav.param_set_send(1, 1, b"RTL_RETURN_ALT", 4.0, 9)
+        assert c.recv("PARAM_VALUE", cond=lambda p: p.param_id == "RTL_RETURN_ALT").param_value == pytest.approx(4.0)
+        lat = 47.397742 + math.degrees(4.0 / 6378137.0)  # 4 m north of home
+        c.mav.command_int_send(1, 1, 6, 192, 0, 0, -1, 1, 0, NAN, int(round(lat * 1e7)), int(round(8.545594 * 1e7)), 3.0)
+        ack = c.recv("COMMAND_ACK", cond=lambda a: a.command == 192)
+        assert ack.result == MAV_RESULT_ACCEPTED
+        there = c.recv("LOCAL_POSITION_NED", 30, cond=lambda p: abs(p.x - 4.0) < 0.2 and abs(p.vx) < 0.1)
+        assert there is not None and abs(there.z + 3.0) < 0.3
+        assert c.command(20).result == MAV_RESULT_ACCEPTED  # MAV_CMD_NAV_RETURN_TO_LAUNCH
+        assert c.wait_mode(px4_mode(4, 5)) is not None
+        climbed = c.recv("LOCAL_POSITION_NED", 30, cond=lambda p: p.z < -3.8)
+        assert climbed is not None
+        hb = c.recv("HEARTBEAT", 60, cond=lambda h: not h.base_mode & 128)  # landed at home and disarmed
+        assert hb is not None
+        p = c.position()
+        assert abs(p.x) < 0.3 and abs(p.y) < 0.3 and abs(p.z) < 0.05
+        c.close()
