@@ -192,16 +192,22 @@ def test_coupled_model_agrees_with_per_axis_on_box_scenario(design):
     assert coupled.contains_initial_state(x) == design.contains_initial_state(x)
 
 
-def test_coupled_slanted_wall_halfspace():
-    sc = load_scenario()
-    a = np.array([0.0, 0.0, -0.7071, 0.0, -0.7071, 0.0])  # a slanted wall below/behind: -(p_y + p_z)/√2 <= 0.3
-    s2 = replace(sc, halfspaces_A=a[None], halfspaces_b=np.array([0.3]))
-    d = TubeDesign(s2)
-    assert d.coupled
-    out = simulate(d, "modified", steps=40, seed=2)
-    assert list(out["status"]) == ["optimal"] * 40
-    assert np.all(out["x"] @ a <= 0.3 + 1e-9)
-    assert np.all(out["in_tube"])
+@pytest.mark.timeout(120)
+def test_coupled_slanted_wall_scenario():
+    from importlib import resources
+
+    path = resources.files("offboard").joinpath("scenarios", "slanted_wall.toml")
+    d = TubeDesign.from_scenario(str(path))
+    assert d.coupled and d.axes[0].name == "coupled"
+    a = d.scenario.halfspaces_A[0]
+    b = d.scenario.halfspaces_b[0]
+    for kind in ("tube", "modified"):
+        for seed in range(3):
+            out = simulate(d, kind, steps=40, seed=seed, disturbance="model")
+            assert list(out["status"]) == ["optimal"] * 40
+            assert np.all(out["x"] @ a <= b + 1e-9)  # the slanted half-space holds
+            assert np.all(out["in_tube"])
+            assert np.all(np.abs(out["u"]) <= 1 + 1e-12)
 
 
 @pytest.mark.parametrize("cls", [TubeMPC, ModifiedTubeMPC])

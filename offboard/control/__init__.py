@@ -1,1 +1,10 @@
-"""Tube MPC design and controllers: pure computation, no I/O, no MAVLink."""
+"""Tube MPC design and controllers: pure computation, no I/O, no MAVLink (paper axes x, y, z up; SI units).
+
+    scenario.py     load_scenario(path=None) -> Scenario (validated TOML; ConfigError names the field)
+    model.py        eq. (6) per axis and coupled 6-D, place_poles / lqr_gain, terminal_cost (Q_f of (14))
+    disturbance.py  W from the [disturbance] acceleration bounds (outer polytope of the ZOH-integrated box)
+    design.py       TubeDesign: K, W, Z, X̄ = X ⊖ Z, Ū = U ⊖ KZ, K_f, Q_f, X̄_f, X̄_N (per axis or coupled 6-D)
+    qp.py           the condensed parametric QPs of P_N and P̌_N, built once; QPSolver (daqp, proxsuite, qpsolvers)
+    mpc.py          TubeMPC (4.1), ModifiedTubeMPC (4.2), StepResult
+    closed_loop.py  simulate(design, "tube" | "modified", x0, steps, seed) on the linear model
+"""

@@ -120,8 +120,9 @@ class _Reader:
             raise ConfigError(f"scenario {self.source}: [{section}]: must be a table; write [{section}]")
         return t
 
-    def number(self, t: dict, section: str, key: str, default=None, lo=None, hi=None, lo_open=False):
+    def number(self, t: dict, section: str, key: str, default=None, lo=None, hi=None, lo_open=False, label=None):
         v = t.get(key, default)
+        key = label or key
         if v is None:
             self.fail(section, key, "missing; add it (see offboard/scenarios/paper.toml)")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -145,8 +146,9 @@ class _Reader:
             self.fail(section, key, f"must be <= {hi}, got {v}")
         return int(v)
 
-    def vector(self, t: dict, section: str, key: str, sizes: tuple[int, ...], default=None) -> np.ndarray:
+    def vector(self, t: dict, section: str, key: str, sizes: tuple[int, ...], default=None, label=None) -> np.ndarray:
         v = t.get(key, default)
+        key = label or key
         if v is None:
             self.fail(section, key, f"missing; give {' or '.join(map(str, sizes))} numbers")
         if isinstance(v, (int, float)) and not isinstance(v, bool) and 1 in sizes:
@@ -225,8 +227,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         key = f"halfspace[{i}]"
         if not isinstance(h, dict):
             r.fail("constraints", key, "must be a table with a = [6 numbers], b = number")
-        a = r.vector(h, "constraints", f"{key}.a", (6,))
-        b = r.number(h, "constraints", f"{key}.b")
+        a = r.vector(h, "constraints", "a", (6,), label=f"{key}.a")
+        b = r.number(h, "constraints", "b", label=f"{key}.b")
         if np.linalg.norm(a) == 0:
             r.fail("constraints", f"{key}.a", "must not be all zeros")
         if b <= 0:
