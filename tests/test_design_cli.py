@@ -94,3 +94,17 @@ def test_tube_too_large_for_X_is_a_config_error():
 
     with pytest.raises(ConfigError, match="p_z"):  # slow poles: Z_6 is taller than X allows on z (p_z >= -0.2)
         TubeDesign.from_scenario(k_poles=(0.9, 0.8))
+
+
+@pytest.mark.parametrize("change", [dict(k_poles=None), dict(kf_poles=None), dict(tube_method="mrpi_outer")])
+def test_lqr_gains_and_mrpi_tube_options(change):
+    from dataclasses import replace
+
+    from offboard.control.closed_loop import simulate
+    from offboard.control.scenario import load_scenario
+
+    d = TubeDesign(replace(load_scenario(), **change))
+    for a in d.axes:
+        assert is_rpi(a.Z, a.A + a.B @ a.K, a.W) and a.X_f_invariant
+    out = simulate(d, "modified", steps=30, seed=1, disturbance="extreme")
+    assert list(out["status"]) == ["optimal"] * 30 and np.all(out["in_tube"])

@@ -60,6 +60,7 @@ class AxisDesign:
     Z_support: object  # callable: directions (k, n) -> support of Z (cheap, also for the 6-D product)
     mpi_iterations: int = 0
     mpi_stopped_by: str = ""
+    X_f_invariant: bool = True  # False only if the Hausdorff rule stopped the MPI iteration early
     timings: dict = field(default_factory=dict)
     Z_parts: list = field(default_factory=list)  # per-axis Z of the coupled model's product
 
@@ -281,10 +282,11 @@ class TubeDesign:
                                     g0 / np.linalg.norm(F0, axis=1), sc.terminal_max_iter)
             X_f = Polytope(FA, Fb)
             stopped = "exact" if iters < sc.terminal_max_iter else "max_iter"
+            invariant = stopped == "exact"
         else:
             res = max_positive_invariant(AKf, Polytope(F0, g0), rule=sc.terminal_rule, tol=sc.terminal_tol,
                                          max_iter=sc.terminal_max_iter)
-            X_f, iters, stopped = res.set, res.iterations, res.stopped_by
+            X_f, iters, stopped, invariant = res.set, res.iterations, res.stopped_by, bool(res.invariant)
         tm["X_f"] = time.perf_counter() - t0
         if X_f.is_empty:
             raise ConfigError(f"scenario {sc.source}: X̄_f is empty on axis {st.name}; use faster [feedback] "
@@ -300,7 +302,8 @@ class TubeDesign:
             name=st.name, state_index=st.sx, input_index=st.su, A=st.A, B=st.B, K=st.K, K_f=st.K_f, Q=st.Q,
             P=st.P, Q_f=st.Q_f, W=st.W, X=X, U=st.U, Z=st.Z, X_bar=X_bar, U_bar=U_bar, X_f=X_f, X_N=X_N,
             X_N_full=X_N_full, kz_lower=st.kz_lo, kz_upper=st.kz_hi, u_bar_lower=st.ul, u_bar_upper=st.uu,
-            Z_support=st.Z_support, mpi_iterations=int(iters), mpi_stopped_by=str(stopped), timings=tm,
+            Z_support=st.Z_support, mpi_iterations=int(iters), mpi_stopped_by=str(stopped),
+            X_f_invariant=invariant, timings=tm,
             Z_parts=st.Z_parts)
 
     # ----------------------------------------------------------------------------------- queries
