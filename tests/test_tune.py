@@ -183,6 +183,17 @@ def test_infeasible_combinations_are_rows_with_a_reason():
     assert "(none" in text and "Z_not_in_X(z)" in text and "x0_not_in_XN" in text
 
 
+def test_plots_of_an_all_infeasible_sweep(tmp_path):
+    from offboard.commands.tune import PLOTS, write_plots
+
+    sc = load_scenario(None)
+    spec = tuning.SweepSpec(sc, tuning.grid([(0.9, 0.8), (0.05, 0.02)], [(0.9, 0.8)], base=sc), runs=1, steps=5)
+    res = tuning.run_sweep(spec, workers=1)
+    assert all(r["status"] == "infeasible" for r in res.rows)
+    paths = write_plots(res, tmp_path)
+    assert [p.name for p in paths] == list(PLOTS) and all(p.stat().st_size > 5000 for p in paths)
+
+
 def test_axis_tube_agrees_with_the_design():
     sc = load_scenario(None).with_poles((0.7, 0.6), (0.9, 0.8))
     d = TubeDesign(sc)

@@ -289,7 +289,10 @@ def write_plots(result, out: Path) -> list:
         ax.set_xlabel(lab[0])
         ax.set_ylabel(lab[1])
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, f"no feasible design for K poles {k_ref}", ha="center", transform=ax.transAxes)
     x = np.arange(len(kfs))
     ax3b = ax3.twinx()
     for j, k in enumerate(ks):
