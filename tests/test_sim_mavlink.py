@@ -238,7 +238,7 @@ def test_offboard_rules_acceleration_and_failsafe():
 
 @pytest.mark.timeout(90)
 def test_velocity_and_position_setpoints_in_offboard():
-    with SimProcess("--speedup", "4", "--start-ned", "0,0,-3", "--quiet") as sim:
+    with SimProcess("--speedup", "8", "--start-ned", "0,0,-3", "--quiet") as sim:
         c = Client(sim.remote_port)
         c.heartbeat()
         vel_mask = 0x0C07 | 0x1C0  # ignore position, accel, yaw, yaw rate
@@ -252,13 +252,13 @@ def test_velocity_and_position_setpoints_in_offboard():
 
         velocity(0, 1.0, 0)
         assert c.set_mode_px4(6).result == MAV_RESULT_ACCEPTED
-        end = time.monotonic() + 1.5
+        end = time.monotonic() + 0.8
         while time.monotonic() < end:
             velocity(0, 1.0, 0)
             time.sleep(0.05)
         p = c.position()
         assert p.vy == pytest.approx(1.0, abs=0.3) and abs(p.vx) < 0.2
-        end = time.monotonic() + 3.0
+        end = time.monotonic() + 1.6
         while time.monotonic() < end:
             position(2.0, 0.0, -4.0)
             time.sleep(0.05)
@@ -328,7 +328,7 @@ def test_gcs_link_and_instance_offsets_system_id():
         hb, ghb = c.heartbeat(), g.heartbeat()
         assert hb.get_srcSystem() == 4 and ghb.get_srcSystem() == 4
         assert g.command(512, 148).result == MAV_RESULT_ACCEPTED  # the GCS link answers too
-        assert c.command(400, 1, target=(1, 1)) is None  # addressed to system 1: not us, no ack
+        assert c.command(400, 1, target=(1, 1), timeout=1.0) is None  # addressed to system 1: not us, no ack
         assert c.command(400, 1).result == MAV_RESULT_ACCEPTED
         assert g.recv("HEARTBEAT", cond=lambda h: h.base_mode & 128) is not None  # state shared by both links
         assert g.wait_text("Armed") is not None  # STATUSTEXT goes to every link
