@@ -27,6 +27,7 @@ def closed_loop_times(design, ctrl, seeds: int, steps: int, step_fn=None) -> tup
     """
     A, B = coupled_model(design.dt)
     times, cpu = [], []
+    NOT_OPTIMAL[0] = 0
     for seed in range(seeds):
         c = ctrl()
         dm = DisturbanceModel(design, seed=seed)
@@ -34,11 +35,21 @@ def closed_loop_times(design, ctrl, seeds: int, steps: int, step_fn=None) -> tup
         for _ in range(steps):
             c0 = time.thread_time_ns()
             t0 = time.perf_counter()
-            u = (step_fn or (lambda c, x: c.step(x).u))(c, x)
+            u = (step_fn or _step_u)(c, x)
             times.append(time.perf_counter() - t0)
             cpu.append((time.thread_time_ns() - c0) * 1e-9)
             x = A @ x + B @ u + dm.sample(x)
     return np.array(times), np.array(cpu)
+
+
+NOT_OPTIMAL = [0]  # steps whose status was not "optimal" in the last closed_loop_times run
+
+
+def _step_u(c, x):
+    r = c.step(x)
+    if r.status != "optimal":
+        NOT_OPTIMAL[0] += 1
+    return r.u
 
 
 class CvxpyTube:
@@ -188,12 +199,14 @@ def main(argv=None) -> int:
     print(f"paper scenario, N = {design.N}, three 2-D axes; {args.seeds} closed-loop runs x {args.steps} steps "
           f"(cvxpy: {args.cvxpy_seeds} runs)")
     rows = []
+    bad = {}
     for name, make in (("ModifiedTubeMPC", lambda s: (lambda: ModifiedTubeMPC(design, solver=s))),
                        ("TubeMPC", lambda s: (lambda: TubeMPC(design, x0, solver=s)))):
         res = {}
         for solver in ("daqp", "proxsuite"):
             closed_loop_times(design, make(solver), 1, 5)  # warm up imports and caches
             res[solver] = stats(closed_loop_times(design, make(solver), args.seeds, args.steps))
+            bad[(name, solver)] = NOT_OPTIMAL[0]
         modified = name == "ModifiedTubeMPC"
         res["cvxpy"] = stats(closed_loop_times(
             design, lambda: CvxpyTube(design, modified, x0), args.cvxpy_seeds, args.steps,
@@ -208,6 +221,8 @@ def main(argv=None) -> int:
             w, w99, c, c99 = res[backend]
             print(f"{name:18s} {label:26s} {w:9.1f} {w99:9.1f} {c:9.1f} {c99:9.1f}          "
                   f"{cw / w:18.1f} {cw99 / w99:9.1f} {cc / c:8.1f}")
+    print("steps not solved to optimality (all are feasible: recursive feasibility; each falls back): "
+          + ", ".join(f"{n} {s}: {k}/{args.seeds * args.steps}" for (n, s), k in bad.items()))
     cs = condensed_vs_sparse(design, max(1, args.seeds // 2), args.steps)
     (cm_, c99_), (sm_, s99_) = cs["condensed"], cs["sparse"]
     print(f"one axis QP of P̌_N with daqp (the solve alone, same optima): condensed (17 variables) median "
