@@ -52,7 +52,8 @@ _HEAD_HELP = {
     "z_iterations": "i of Z_i (rpi_sequence)", "z_eps": "precision of mrpi_outer",
     "runs": "closed-loop runs per controller", "steps": "control periods per run", "seed": "base seed",
     "status": "ok | infeasible",
-    "reason": "space-separated codes: U_bar_empty(axis), Z_not_in_X(axis), Xf_empty, x0_not_in_XN, design_failed",
+    "reason": ("space-separated codes: U_bar_empty(axis), Z_not_in_X(axis), Xf_empty, x0_not_in_XN, "
+               "design_failed, bad_poles"),
     "detail": "the numbers behind the reason",
     "pareto_best": "1 if non-dominated over pareto_objectives(axis) among feasible rows without violations",
     "design_time_s": "wall-clock time of TubeDesign (s; timing column)",
@@ -298,7 +299,10 @@ def axis_tube(scenario: Scenario, axis: int) -> dict:
     lo, hi = accel_bounds(sc)
     W = Polytope(*zoh_disturbance_hrep(lo[i], hi[i], sc.dt, sc.disturbance.arc_facets))
     AK = A + B @ K
-    Z = rpi_sequence(AK, W, sc.tube_iterations)[-1] if sc.tube_method == "rpi_sequence" else mrpi_outer(AK, W, sc.tube_eps).Z
+    if sc.tube_method == "rpi_sequence":
+        Z = rpi_sequence(AK, W, sc.tube_iterations)[-1]
+    else:
+        Z = mrpi_outer(AK, W, sc.tube_eps).Z
     kz_hi, kz_lo = float(Z.support(K[0])), -float(Z.support(-K[0]))
     ub_lo, ub_hi = sc.u_lower[i] - kz_lo, sc.u_upper[i] - kz_hi
     r = np.zeros(2)
@@ -334,8 +338,8 @@ def evaluate_task(task: Task) -> dict:
 
     comb = task.combination
     out = {"index": comb.index, "run_start": task.run_start, "status": "ok", "reason": "", "detail": "",
-           "sets": {}, "design_time_s": float("nan"), "x0_in_XN": None, "x0_in_XN_bar": None, "runs": {c: [] for c in CONTROLLERS},
-           "plot": None}
+           "sets": {}, "design_time_s": float("nan"), "x0_in_XN": None, "x0_in_XN_bar": None,
+           "runs": {c: [] for c in CONTROLLERS}, "plot": None}
     try:
         sc = comb.scenario(task.scenario)
     except ConfigError as exc:
@@ -357,7 +361,8 @@ def evaluate_task(task: Task) -> dict:
         msg = str(exc)
         code = "Xf_empty" if "X̄_f is empty" in msg else "design_failed"
         out["plot"] = {"Z": tubes[ai]["Z"].vertices, "X_f": None, "X_N": None}
-        return {**out, "status": "infeasible", "reason": code, "detail": msg.splitlines()[0] if msg else type(exc).__name__}
+        detail = msg.splitlines()[0] if msg else type(exc).__name__
+        return {**out, "status": "infeasible", "reason": code, "detail": detail}
     out["design_time_s"] = time.perf_counter() - t0
     for ax in design.axes:
         a = ax.name
