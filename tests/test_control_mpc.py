@@ -228,3 +228,13 @@ def test_vectorized_step_equals_per_axis_path(design, cls):
             assert np.allclose(getattr(rf, f), getattr(rs, f), atol=1e-8), f
         assert rf.tube_distance == pytest.approx(rs.tube_distance, abs=1e-9)
         x = A @ x + B @ rf.u + dm.sample(x)
+
+
+def test_closed_loop_with_actuator_lag(design):
+    """A 50 ms first-order lag on the applied acceleration stays within the scenario's tracking allowance."""
+    for kind in ("tube", "modified"):
+        out = simulate(design, kind, steps=50, seed=2, actuator_lag_s=0.05)
+        assert list(out["status"]) == ["optimal"] * 50 and np.all(out["in_tube"])
+        assert out["a"].shape == (51, 3) and np.abs(out["a"][-1]).max() < 0.2
+    with pytest.raises(ValueError):
+        simulate(design, "tube", steps=2, actuator_lag_s=-1)

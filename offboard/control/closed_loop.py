@@ -30,10 +30,11 @@ def _sub_intervals(dt: float, hold: float) -> tuple[np.ndarray, np.ndarray]:
 class DisturbanceModel:
     """Draws w (6,) for one period from the scenario's disturbance model (see module docstring)."""
 
-    def __init__(self, design: TubeDesign, seed: int = 0, kind: str = "model"):
+    def __init__(self, design: TubeDesign, seed: int = 0, kind: str = "model", tracking: bool = True):
         if kind not in ("model", "extreme", "none"):
             raise ValueError("kind must be 'model', 'extreme' or 'none'")
         self.kind = kind
+        self.tracking = tracking  # False: no random tracking-error term (e.g. a simulated lag makes the real one)
         self.rng = np.random.default_rng(seed)
         sc = design.scenario
         self.d = sc.disturbance
@@ -63,7 +64,7 @@ class DisturbanceModel:
         d = self.d
         k = len(self.gp)
         acc = (self.rng.uniform(-1, 1, (3, k)) * d.random_accel_max_mps2
-               + self.rng.uniform(-1, 1, (3, k)) * d.tracking_accel_max_mps2)
+               + self.rng.uniform(-1, 1, (3, k)) * (d.tracking_accel_max_mps2 if self.tracking else 0.0))
         if self.kind == "extreme":
             acc = np.sign(self.rng.uniform(-1, 1, (3, 1))) * (d.random_accel_max_mps2 + d.tracking_accel_max_mps2)
             acc = np.repeat(acc, k, axis=1)
@@ -78,17 +79,36 @@ class DisturbanceModel:
         return w
 
 
+def lag_model(dt: float, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretization of one axis p' = v, v' = a, a' = (u - a) / tau: (A (3,3), B (3,1))."""
+    import scipy.linalg
+
+    Ac = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, -1.0 / tau, 1.0 / tau], [0.0, 0.0, 0.0, 0.0]])
+    Md = scipy.linalg.expm(Ac * dt)
+    return Md[:3, :3], Md[:3, 3:]
+
+
 def simulate(design: TubeDesign, controller_kind: str = "modified", x0=None, steps: int = 60, seed: int = 0,
-             disturbance: str = "model", solver: str = "daqp") -> dict:
+             disturbance: str = "model", solver: str = "daqp", actuator_lag_s: float = 0.0) -> dict:
     """Run the closed loop for `steps` periods; returns arrays (paper axes, relative to the reference):
     t (steps+1,), x (steps+1, 6), u, u_bar (steps, 3), x_bar (steps, 6), w (steps, 6), status (steps,) str,
-    tube_distance, solve_time_s (steps,), in_tube (steps,) bool, x_bar_traj (steps, N+1, 6)."""
+    tube_distance, solve_time_s (steps,), in_tube (steps,) bool, x_bar_traj (steps, N+1, 6).
+
+    actuator_lag_s > 0: the applied acceleration follows u through a first-order lag of that time constant
+    (a crude attitude loop) instead of instantly; the random tracking-error term of the disturbance model is
+    then left out (the lag makes the real one), so runs show whether the scenario's tracking allowance covers
+    it (see in_tube). Also returned then: a (steps+1, 3), the applied acceleration at each sample."""
     if controller_kind not in ("tube", "modified"):
         raise ValueError("controller_kind must be 'tube' (TubeMPC) or 'modified' (ModifiedTubeMPC)")
     x = np.array(design.scenario.x0 if x0 is None else x0, float).reshape(6)
     ctrl = TubeMPC(design, x, solver=solver) if controller_kind == "tube" else ModifiedTubeMPC(design, solver=solver)
+    if actuator_lag_s < 0:
+        raise ValueError("actuator_lag_s must be >= 0")
     A, B = coupled_model(design.dt)
-    dm = DisturbanceModel(design, seed=seed, kind=disturbance)
+    dm = DisturbanceModel(design, seed=seed, kind=disturbance, tracking=actuator_lag_s == 0)
+    if actuator_lag_s > 0:
+        Al, Bl = lag_model(design.dt, actuator_lag_s)
+        acc = np.zeros(3)
     N = design.N
     out = {
         "t": np.arange(steps + 1) * design.dt, "x": np.zeros((steps + 1, 6)), "u": np.zeros((steps, 3)),
@@ -98,6 +118,8 @@ def simulate(design: TubeDesign, controller_kind: str = "modified", x0=None, ste
         "x_bar_traj": np.zeros((steps, N + 1, 6)),
     }
     out["x"][0] = x
+    if actuator_lag_s > 0:
+        out["a"] = np.zeros((steps + 1, 3))
     for k in range(steps):
         r = ctrl.step(x)
         w = dm.sample(x)
@@ -106,6 +128,13 @@ def simulate(design: TubeDesign, controller_kind: str = "modified", x0=None, ste
         out["in_tube"][k] = r.in_tube
         out["x_bar_traj"][k] = r.x_bar_traj
         out["w"][k] = w
-        x = A @ x + B @ r.u + w
+        if actuator_lag_s > 0:
+            for i in range(3):
+                s3 = Al @ np.array([x[2 * i], x[2 * i + 1], acc[i]]) + Bl[:, 0] * r.u[i]
+                x[2 * i], x[2 * i + 1], acc[i] = s3
+            x = x + w
+            out["a"][k + 1] = acc
+        else:
+            x = A @ x + B @ r.u + w
         out["x"][k + 1] = x
     return out
