@@ -150,7 +150,7 @@ def test_lossy_delayed_link_both_controllers_no_violation(tmp_path, design):
         v = violations(report, design)
         assert v["state_samples"] >= 350 and v["input_samples"] >= 50
         assert (v["state"], v["input"]) == (0, 0), (controller, v)
-        assert report.tube_end_ms - report.tube_start_ms == 10_000
+        assert 10_000 <= report.tube_end_ms - report.tube_start_ms <= 10_300  # a lost boundary state shifts it
         assert report.steps >= 60  # some boundary states were lost on the way: those periods are skipped
 
 
