@@ -115,3 +115,18 @@ def test_disturbance_flags_reach_the_physics():
                 c.mav.command_long_send(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)  # offboard: nothing holds it
         assert east[-1] < -0.1 and east[-1] < east[5]
         c.close()
+
+
+@pytest.mark.timeout(60)
+def test_offboard_sim_forwards_sigterm_and_exits_zero():
+    proc = subprocess.Popen([sys.executable, "-m", "offboard", "sim", *_ports(), "--quiet"], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().startswith("sim ready")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+        assert "stopped at t=" in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
