@@ -92,8 +92,21 @@ def test_infeasible_design_is_a_config_error():
 def test_tube_too_large_for_X_is_a_config_error():
     from offboard.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="p_z"):  # slow poles: Z_6 is taller than X allows on z (p_z >= -0.2)
-        TubeDesign.from_scenario(k_poles=(0.9, 0.8))
+    with pytest.raises(ConfigError, match="Z ⊄ X on z: the tube Z spans p_z") as e:  # slow poles: Z_6 is taller
+        TubeDesign.from_scenario(k_poles=(0.9, 0.8))                                 # than X allows (p_z >= -0.2)
+    assert "[constraints] x_lower/x_upper" in str(e.value) and "enlarge X" in str(e.value)
+
+
+def test_design_cli_refuses_x0_outside_X_N(tmp_path):
+    from importlib import resources
+
+    text = resources.files("offboard").joinpath("scenarios", "paper.toml").read_text()
+    p = tmp_path / "x0.toml"
+    p.write_text(text.replace("x0 = [0.5, 0.0, 0.5, 0.0, 0.5, 0.0]", "x0 = [0.5, 0.0, -0.45, -0.9, 0.5, 0.0]"))
+    out = run_cli("--scenario", str(p))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    line = out.stderr.strip()
+    assert "\n" not in line and "[initial] x0" in line and "X_N" in line
 
 
 @pytest.mark.parametrize("change", [dict(k_poles=None), dict(kf_poles=None), dict(tube_method="mrpi_outer")])

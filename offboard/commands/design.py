@@ -50,12 +50,16 @@ def run(args) -> int:
     t0 = time.perf_counter()
     design = TubeDesign.from_scenario(args.scenario, k_poles=k, kf_poles=kf)
     total = time.perf_counter() - t0
+    sc = design.scenario
+    if not design.contains_initial_state(sc.x0):
+        raise ConfigError(f"scenario {sc.source}: [initial] x0: {sc.x0.tolist()} is outside X_N = X̄_N ⊕ Z, the "
+                          "feasible set of the controllers; choose x0 inside X_N, or enlarge X_N with K_f poles "
+                          "closer to 1 ([feedback] kf_poles) or a longer horizon")
     if args.plot:
         write_plots(design, Path(args.plot))
     if args.json:
         print(json.dumps(design.to_dict()))
         return 0
-    sc = design.scenario
     print(f"scenario {sc.name} ({sc.source}): dt {sc.dt} s, N {sc.N}, "
           f"{'coupled 6-D model' if design.coupled else 'per-axis 2-D models'}, K poles {sc.k_poles or 'lqr'}, "
           f"K_f poles {sc.kf_poles or 'lqr'}, Z = "
@@ -81,7 +85,7 @@ def run(args) -> int:
             print(f"  X̄_N: area {_area(a.X_N):.5g}, {len(a.X_N.b)} facets   ({tm.get('X_N', 0) * 1e3:.2f} ms)")
         else:
             print("  X̄_N: not computed for the 6-D model (membership is checked by an LP)")
-    print(f"x0 = {sc.x0.tolist()} in X_N: {design.contains_initial_state(sc.x0)}")
+    print(f"x0 = {sc.x0.tolist()} is in X_N = X̄_N ⊕ Z")
     return 0
 
 

@@ -167,6 +167,8 @@ class TubeDesign:
         self.coupled = scenario.coupled
         self.reference = np.array(scenario.reference if reference is None else reference, float).reshape(3)
         self._static = _static if _static is not None else self._build_static()
+        if _static is None:
+            self._check_Z_in_X()
         self.check_reference(self.reference)
         self.axes = [self._build_block(s) for s in self._static]
 
@@ -322,6 +324,32 @@ class TubeDesign:
     @property
     def u_upper(self) -> np.ndarray:
         return self.scenario.u_upper.copy()
+
+    def _check_Z_in_X(self) -> None:
+        """The remark of section 3: Z ⊂ X (in its interior) is needed for a nonempty X̄ = X ⊖ Z."""
+        sc = self.scenario
+        for st in self._static:
+            A, b = self._state_constraints(st, np.zeros(3))
+            hz = st.Z_support(A)
+            bad = np.where(hz >= b - 1e-9)[0]
+            if len(bad) == 0:
+                continue
+            j = int(bad[0])
+            n = len(st.sx)
+            if j < 2 * n:  # a box row: name the state and both extents
+                k = j % n
+                i = st.sx[k]
+                name = ("p_" if i % 2 == 0 else "v_") + AXES[i // 2]
+                e = np.zeros(len(st.sx))
+                e[k] = 1.0
+                zlo, zhi = -float(st.Z_support(-e[None])[0]), float(st.Z_support(e[None])[0])
+                what = (f"the tube Z spans {name} in [{zlo:.3f}, {zhi:.3f}] but [constraints] x_lower/x_upper allow "
+                        f"[{sc.x_lower[i]:g}, {sc.x_upper[i]:g}]")
+            else:
+                what = (f"the tube Z reaches {hz[j]:.3f} along [constraints] halfspace[{j - 2 * n}] but b = {b[j]:g}"
+                        " (x_lower/x_upper and the half-spaces must contain Z)")
+            raise ConfigError(f"scenario {sc.source}: Z ⊄ X on {st.name}: {what}; enlarge X, or shrink Z with "
+                              "faster [feedback] k_poles or a smaller [disturbance]")
 
     def check_reference(self, r) -> None:
         """Raise ConfigError unless the state r_s = (r_x, 0, r_y, 0, r_z, 0) lies inside X ⊖ Z (the shifted
