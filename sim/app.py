@@ -441,6 +441,10 @@ class Vehicle:
             if self._for_me(m.target_system, m.target_component):
                 self.send(ls, ls.link.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(), 0,
                                                                getattr(m, "mission_type", 0)))
+        elif t in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_GLOBAL_INT", "SET_ACTUATOR_CONTROL_TARGET"):
+            if getattr(m, "target_system", 0) in (0, self.system_id):
+                ap.counters.setpoints_rejected += 1
+                ap._say_limited("unsupported:" + t, MAV_SEVERITY_WARNING, f"{t} unsupported: use LOCAL_NED")
         # HEARTBEAT and everything else: nothing to do
         self.flush_events()
 
