@@ -428,7 +428,8 @@ class TubeDesign:
                 "u_bar_bound": a.u_bar_bound.tolist(),
                 "W": pset(a.W, not big), "X": pset(a.X, True), "U": pset(a.U, True), "Z": pset(a.Z, not big),
                 "X_bar": pset(a.X_bar, not big), "U_bar": pset(a.U_bar, True), "X_f": pset(a.X_f, not big),
-                "X_N": pset(a.X_N, True) if a.X_N is not None else None,
+                "X_N": pset(a.X_N, True) if a.X_N is not None else None,  # X̄_N (nominal, 5.2)
+                "X_N_plus_Z": pset(a.X_N_full, True) if a.X_N_full is not None else None,  # X_N = X̄_N ⊕ Z (4.2)
             }
         out = {"scenario": self.scenario.name, "dt": self.dt, "N": self.N}
         if self.coupled:
