@@ -276,6 +276,7 @@ class Vehicle:
         self._stop = False
         self._boundary_done_us = -1
         self._snap_t = -1
+        self._peers_noted: set = set()
         self._snap = None
 
     # ---------------------------------------------------------------- lifecycle
@@ -339,10 +340,13 @@ class Vehicle:
             if ls.link not in readable and timeout_s > 0:
                 continue
             try:
+                n_peers = len(getattr(ls.link, "peers", ()))
                 msgs = ls.link.receive()
             except Exception as exc:  # socket trouble must not end the vehicle
                 self._error(f"receive on {ls.link.name}: {exc}")
                 continue
+            if len(getattr(ls.link, "peers", ())) > n_peers:
+                self._note_new_peers(ls.link)
             for m in msgs:
                 n += 1
                 self.stats.messages_in += 1
@@ -352,6 +356,14 @@ class Vehicle:
                     self._error(f"{m.get_type()}: {type(exc).__name__}: {exc}")
         self.links = [ls for ls in self.links if not (ls.kind == "tcp" and ls.link.closed)]
         return n
+
+    def _note_new_peers(self, link) -> None:
+        """PX4 SITL behaviour: replies go to the configured remote, not to the sender; say so once per peer."""
+        for peer in sorted(link.peers - self._peers_noted):
+            self._peers_noted.add(peer)
+            if tuple(peer) != tuple(link.remote) and not self.cfg.quiet:
+                print(f"sim: {link.name} link: traffic from {peer[0]}:{peer[1]}; replies go to the configured remote "
+                      f"{link.remote[0]}:{link.remote[1]} (as PX4 SITL), not to the sender", file=sys.stderr)
 
     def _error(self, text: str) -> None:
         self.stats.handler_errors += 1
@@ -425,8 +437,6 @@ class Vehicle:
                     ap._say_limited("param:" + name, MAV_SEVERITY_WARNING, f"Param set rejected: {exc}"[:50])
                 if p is not None:
                     self._param_value(ls, p, self.params.index(p.name))
-        elif t == "SET_MESSAGE_INTERVAL":  # not a real message; handled as the command below
-            pass
         elif t == "REQUEST_DATA_STREAM":
             if self.flavour == "ardupilot" and m.target_system in (0, self.system_id):
                 groups = list(DATA_STREAM_GROUPS) if m.req_stream_id == 0 else [m.req_stream_id]
