@@ -198,16 +198,27 @@ def hull(V: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | Non
 def extreme_points(V: np.ndarray, A: np.ndarray, b: np.ndarray, ftol: float | None = None) -> np.ndarray:
     """Keep points of V that are vertices of {A x <= b}: tight facets of rank n; one per tight set."""
     n = V.shape[1]
+    if len(V) == 0:
+        return V
     if ftol is None:
         ftol = 1e-9 * scale_of(V)
     T = np.abs(V @ A.T - b) <= ftol
+    cnt = T.sum(axis=1)
+    ok = cnt >= n
+    if ok.any():
+        # batched rank test: pad each point's tight rows to the same count (zero rows keep the rank)
+        idx = np.nonzero(ok)[0]
+        mT = int(cnt[idx].max())
+        stack = np.zeros((len(idx), mT, n))
+        for r, i in enumerate(idx):
+            rows = A[T[i]]
+            stack[r, :len(rows)] = rows
+        sv = np.linalg.svd(stack, compute_uv=False)
+        ok[idx] = sv[:, n - 1] > 1e-9
     keep, seen = [], set()
-    for i in range(len(V)):
+    for i in np.nonzero(ok)[0]:
         key = np.packbits(T[i]).tobytes()
-        if key in seen:
-            continue
-        rows = A[T[i]]
-        if len(rows) >= n and np.linalg.matrix_rank(rows, tol=1e-9) == n:
+        if key not in seen:
             seen.add(key)
             keep.append(i)
     return V[keep]

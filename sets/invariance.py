@@ -42,18 +42,23 @@ def _spectral_radius_check(A_K: np.ndarray) -> np.ndarray:
     return lam
 
 
+def _slack(g: np.ndarray, tol: float) -> float:
+    """Relative slack: tol times the largest |b_i| (unit rows), so tiny and huge sets are judged alike."""
+    return tol * max(float(np.abs(g).max(initial=0.0)), 1e-300)
+
+
 def is_rpi(Z: Polytope, A_K, W: Polytope, tol: float = CONTAINS_TOL) -> bool:
-    """Definition 1: A_K Z ⊕ W ⊆ Z, checked facet-wise h_Z(A_K^T a) + h_W(a) <= b by support functions."""
+    """Definition 1: A_K Z ⊕ W ⊆ Z, checked facet-wise h_Z(A_K^T a) + h_W(a) <= b + tol * max|b|."""
     A_K = _square(A_K, "A_K")
     n = A_K.shape[0]
     _bounded_nonempty(Z, "Z", n)
     _bounded_nonempty(W, "W", n)
     F, g = Z._hrep()
-    return bool(np.all(Z.support(F @ A_K) + W.support(F) <= g + tol))
+    return bool(np.all(Z.support(F @ A_K) + W.support(F) <= g + _slack(g, tol)))
 
 
 def is_invariant(S: Polytope, A_cl, tol: float = CONTAINS_TOL) -> bool:
-    """Positive invariance A_cl S ⊆ S (Proposition 2 condition (13)), by support functions."""
+    """Positive invariance A_cl S ⊆ S (Proposition 2 condition (13)): h_S(A_cl^T a) <= b + tol * max|b|."""
     A_cl = _square(A_cl, "A_cl")
     n = A_cl.shape[0]
     if not isinstance(S, Polytope) or S.dim != n:
@@ -61,7 +66,7 @@ def is_invariant(S: Polytope, A_cl, tol: float = CONTAINS_TOL) -> bool:
     if S.is_empty:
         return True
     F, g = S._hrep()
-    return bool(np.all(S.support(F @ A_cl) <= g + tol))
+    return bool(np.all(S.support(F @ A_cl) <= g + _slack(g, tol)))
 
 
 # ---------------------------------------------------------------------------- Z_0 (Olaru et al. 2010)

@@ -567,35 +567,71 @@ def distance_to_polytope(points, P: Polytope) -> np.ndarray:
     inside = np.all(X @ A.T <= b + 1e-12 * _nd.scale_of(V), axis=1)
     out = np.zeros(len(X))
     for k in np.nonzero(~inside)[0]:
-        out[k] = _qp_distance(X[k], V)
+        d = _wolfe_distance(X[k], V)
+        out[k] = _qp_distance(X[k], A, b) if d is None else d
     return out
 
 
-def _qp_distance(x: np.ndarray, V: np.ndarray) -> float:
-    """min ||V^T λ - x|| over the simplex λ (distance to conv V): QP (proxqp) polished by KKT on its support."""
-    import qpsolvers
-    from scipy.optimize import nnls
+def _wolfe_distance(x: np.ndarray, V: np.ndarray, max_iter: int = 500) -> float | None:
+    """Distance from x to conv(V) by Wolfe's minimum-norm-point algorithm (finite, exact up to
+    round-off); None if it did not converge (the caller then solves a QP)."""
+    P = V - x
+    s2 = float(np.max(np.einsum("ij,ij->i", P, P)))
+    eps = 1e-12 * s2
+    i = int(np.argmin(np.einsum("ij,ij->i", P, P)))
+    S = [i]
+    lam = np.array([1.0])
+    y = P[i].copy()
+    for _ in range(max_iter):
+        j = int(np.argmin(P @ y))
+        if y @ y - P[j] @ y <= eps or j in S:
+            return float(np.linalg.norm(y))
+        S.append(j)
+        lam = np.append(lam, 0.0)
+        for _inner in range(len(S) + 5):
+            PS = P[S]
+            k = len(S)
+            K = np.block([[PS @ PS.T, np.ones((k, 1))], [np.ones((1, k)), np.zeros((1, 1))]])
+            mu = np.linalg.lstsq(K, np.r_[np.zeros(k), 1.0], rcond=None)[0][:k]
+            if np.all(mu > 1e-14):
+                lam = mu
+                break
+            neg = mu <= 1e-14
+            den = lam[neg] - mu[neg]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratios = np.where(den > 0, lam[neg] / den, np.inf)
+            theta = float(min(1.0, ratios.min()))
+            lam = lam + theta * (mu - lam)
+            keep = lam > 1e-14
+            if not keep.any():
+                return None
+            S = [S[t] for t in range(k) if keep[t]]
+            lam = lam[keep]
+            lam = lam / lam.sum()
+        else:
+            return None
+        y = P[S].T @ lam
+    return None
 
-    nv, n = V.shape
-    G = V @ V.T
-    q = -V @ x
-    lam = qpsolvers.solve_qp(G + 1e-14 * np.eye(nv), q, G=-np.eye(nv), h=np.zeros(nv),
-                             A=np.ones((1, nv)), b=np.ones(1), solver="proxqp", eps_abs=1e-12, eps_rel=0.0)
-    if lam is None:
-        w, _ = nnls(np.vstack([V.T, 1e6 * np.ones((1, nv))]), np.r_[x, 1e6])
-        lam = w
-    y = V.T @ lam
-    # polish: solve the KKT system exactly on the support of λ, keep it if it is optimal
-    S = np.nonzero(lam > 1e-7 * max(1.0, float(lam.max())))[0]
-    Vs = V[S]
-    K = np.block([[Vs @ Vs.T, np.ones((len(S), 1))], [np.ones((1, len(S))), np.zeros((1, 1))]])
-    sol = np.linalg.lstsq(K, np.r_[Vs @ x, 1.0], rcond=None)[0]
-    ls = sol[:-1]
-    if np.all(ls >= -1e-12):
-        y2 = Vs.T @ ls
-        r2 = x - y2
-        scale = max(1.0, float(np.abs(V).max()))
-        if np.max((V - y2) @ r2) <= 1e-9 * scale * max(float(np.linalg.norm(r2)), 1e-300):
+
+def _qp_distance(x: np.ndarray, A: np.ndarray, b: np.ndarray) -> float:
+    """min ||y - x|| s.t. A y <= b (distance to the polytope): QP (proxqp) polished by KKT on its active set."""
+    import qpsolvers
+
+    n = len(x)
+    y = qpsolvers.solve_qp(np.eye(n), -x, G=A, h=b, solver="proxqp", eps_abs=1e-12, eps_rel=0.0)
+    if y is None:
+        y = qpsolvers.solve_qp(np.eye(n), -x, G=A, h=b, solver="clarabel")
+    if y is None:
+        raise RuntimeError("distance QP failed; the polytope may be badly conditioned")
+    # polish: y = x - A_J^T μ on the active rows J with μ >= 0 (exact when J is right)
+    s = max(1.0, float(np.abs(b).max()))
+    J = np.nonzero(A @ y >= b - 1e-7 * s)[0]
+    if len(J):
+        AJ = A[J]
+        mu = np.linalg.lstsq(AJ @ AJ.T, AJ @ x - b[J], rcond=None)[0]
+        y2 = x - AJ.T @ mu
+        if np.all(mu >= -1e-12) and np.all(A @ y2 <= b + 1e-12 * s):
             y = y2
     return float(np.linalg.norm(y - x))
 

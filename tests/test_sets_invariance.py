@@ -227,3 +227,37 @@ def test_bad_inputs_give_clear_errors():
         feasible_set(A, np.ones((3, 1)), W, Polytope.box([-1], [1]), W, 3)
     with pytest.raises(ValueError, match="U is 2-D"):
         feasible_set(A, B, W, W, W, 3)
+
+
+def test_invariance_in_1d():
+    a = np.array([[0.5]])
+    W1 = Polytope.box([-1], [1])
+    Z = rpi_sequence(a, W1, 3)
+    assert Z[0].equals(Polytope.box([-2], [2]))  # |z| <= 1 / (1 - 0.5): the exact mRPI set here
+    assert all(z.equals(Polytope.box([-2], [2])) for z in Z)
+    r = mrpi_outer(a, W1, 1e-3)
+    assert is_rpi(r.Z, a, W1) and hausdorff_distance(r.Z, Polytope.box([-2], [2])) <= 1e-3
+    m = max_positive_invariant(np.array([[2.0]]), Polytope.box([-1], [1]), max_iter=50)
+    # x+ = 2x: only the origin stays -> the iteration shrinks geometrically and hits the cap
+    assert m.stopped_by == "max_iter" and m.set.volume < 1e-12
+    fs = feasible_set(np.array([[1.0]]), np.array([[1.0]]), Polytope.box([-10], [10]),
+                      Polytope.box([-1], [1]), Polytope.box([-0.5], [0.5]), 3)
+    assert [s.volume for s in fs.sequence] == pytest.approx([3.0, 5.0, 7.0])
+
+
+def test_invariance_in_3d():
+    rng = np.random.default_rng(2)
+    T = rng.normal(size=(3, 3)) + 2 * np.eye(3)
+    AK = T @ np.diag([0.6, -0.3, 0.2]) @ np.linalg.inv(T)
+    W3 = Polytope.box(-0.1 * np.ones(3), 0.1 * np.ones(3))
+    Z = rpi_sequence(AK, W3, 3)
+    for i, z in enumerate(Z):
+        assert is_rpi(z, AK, W3)
+        if i:
+            assert Z[i - 1].contains(z)
+    r = mrpi_outer(AK, W3, 1e-2, norm="2")
+    assert is_rpi(r.Z, AK, W3)
+    assert hausdorff_distance(r.Z, truncated_sum(AK, W3, 12)) <= 1e-2
+    X = Polytope.box(-np.ones(3), np.ones(3))
+    m = max_positive_invariant(AK, X)
+    assert m.stopped_by == "exact" and is_invariant(m.set, AK) and X.contains(m.set)

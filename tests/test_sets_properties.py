@@ -290,3 +290,22 @@ def test_qhull_halfspace_vs_cdd_vertices(seed, n):
     assert len(Vq) == len(Vc)
     for v in Vq:
         assert np.min(np.linalg.norm(Vc - v, axis=1)) < 1e-9
+
+
+@SETTINGS
+@given(seed=seeds, n=st.sampled_from([2, 3, 4, 6]))
+def test_point_distance_wolfe_vs_qp(seed, n):
+    # two independent exact-distance methods: Wolfe's min-norm point on vertices vs QP on facets
+    from sets.polytope import _qp_distance, _wolfe_distance
+
+    P = rand_poly(seed, n, k=n + 6)
+    rng = np.random.default_rng(seed + 4)
+    A, b = P.A, P.b
+    for x in rng.normal(size=(5, n)) * 3:
+        dw = _wolfe_distance(x, P.vertices)
+        dq = _qp_distance(x, A, b)
+        assert dw is not None
+        if P.contains(x, tol=0):
+            assert dw < 1e-9
+        else:
+            assert dw == pytest.approx(dq, rel=1e-7, abs=1e-9)
