@@ -67,6 +67,7 @@ class AgentConfig:
     heartbeat_timeout_s: float = 10.0
     status: object = None                    # callable(str) for the live one-line status, or None
     log: object = None                       # callable(str) for events, or None (print to stderr)
+    commands_at_boundaries: bool = True     # send COMMAND_LONGs just before a boundary answer (<= 0.2 s late)
     telemetry: object = None                 # callable(dict) after each MPC step (e.g. MQTT), never blocking
 
     def __post_init__(self):
@@ -199,6 +200,7 @@ class Agent:
         self._pending_reference = None
         self._land_requested = False
         self._odometry = self.cfg.state_source == "odometry"
+        self._odometry_seen = False
         self._first_answer_ms = None
         self._last_hb_vehicle_ms = 0
         self._last_status = ""
@@ -303,13 +305,14 @@ class Agent:
         t = m._type
         if t == "LOCAL_POSITION_NED":
             tb = m.time_boot_ms
-            if self._odometry:  # telemetry only (for the violation count); the state comes from ODOMETRY
+            if self._odometry_seen:  # telemetry only (for the violation count); the state comes from ODOMETRY
                 if not self.report.lpn or tb > self.report.lpn[-1][0]:
                     self.report.lpn.append((tb, m.x, m.y, m.z, m.vx, m.vy, m.vz))
                 return
             if self._on_state(tb, np.array((m.x, m.y, m.z)), np.array((m.vx, m.vy, m.vz)), m._rx_ns):
                 self.report.lpn.append((tb, m.x, m.y, m.z, m.vx, m.vy, m.vz))
         elif t == "ODOMETRY" and self._odometry:
+            self._odometry_seen = True  # until the first ODOMETRY, LOCAL_POSITION_NED stands in
             if m.frame_id != mavlink.MAV_FRAME_LOCAL_NED:
                 self.report.counters["odometry_frame_unsupported"] = \
                     self.report.counters.get("odometry_frame_unsupported", 0) + 1
@@ -378,9 +381,15 @@ class Agent:
         self._waiters.append((pred, start + int(timeout_vehicle_s * 1000), fut))
         wall = wall_timeout_s if wall_timeout_s is not None else 3.0 * timeout_vehicle_s + 10.0
         try:
-            return await asyncio.wait_for(fut, wall)
-        except asyncio.TimeoutError:
+            # asyncio.timeout, not wait_for: Python 3.11's wait_for loses a cancellation that arrives as the
+            # future completes (the mission would fly on after Ctrl-C)
+            async with asyncio.timeout(wall):
+                ok = await fut
+        except TimeoutError:
             raise LinkError(f"{what}: no progress in {wall:g} s of wall time") from None
+        if self._abort_reason is not None:  # belt and braces: never go on after an abort
+            raise asyncio.CancelledError()
+        return ok
 
     async def wait_vehicle_time(self, seconds: float) -> None:
         target = self.state.time_boot_ms + int(seconds * 1000)
@@ -407,6 +416,8 @@ class Agent:
                 accel, log = self._pd_to_x0(st), None
             else:
                 accel, log = (0.0, 0.0, 0.0), None
+            if self.link.has_deferred():
+                self.link.flush_deferred()  # commands first: a lockstep vehicle takes them at this boundary
             self.streamer.publish(tb, accel)
             # --- after the setpoint left: bookkeeping off the latency path
             self.report.latency_ns.append((phase, self.link.last_tx_ns - st.rx_ns))
@@ -671,6 +682,8 @@ class Agent:
         """The documented safe action for an abort."""
         v = self.link.vehicle
         phase = self.phase
+        self.link.defer_commands = False  # the safe action must not wait for a boundary
+        self.link.flush_deferred()
         if reason == "left_offboard":
             self.streamer.stop()
             return
@@ -693,6 +706,7 @@ class Agent:
         """Fly the whole sequence; always returns a report (outcome says how it ended)."""
         self.preflight_check()
         t_start = time.monotonic()
+        self.link.defer_commands = self.cfg.commands_at_boundaries
         tasks = [asyncio.create_task(self._reader(), name="reader"),
                  asyncio.create_task(self._control(), name="control"),
                  asyncio.create_task(self.streamer.run(), name="streamer"),
@@ -701,14 +715,16 @@ class Agent:
         aborted = asyncio.create_task(self._abort_event.wait(), name="abort")
         try:
             done, _ = await asyncio.wait([mission, aborted, *tasks], return_when=asyncio.FIRST_COMPLETED)
-            if mission in done and mission.exception() is None and self._abort_reason is None:
+            def failed(t):
+                return t.done() and not t.cancelled() and t.exception() is not None
+
+            if mission in done and not mission.cancelled() and not failed(mission) and self._abort_reason is None:
                 pass
             else:
-                if mission in done and mission.exception() is not None:
-                    exc = mission.exception()
-                    self.abort("error", f"flight stopped: {exc}")
+                if failed(mission):
+                    self.abort("error", f"flight stopped: {mission.exception()}")
                 for t in tasks:
-                    if t in done and t.exception() is not None:
+                    if failed(t):
                         self.abort("error", f"internal error in {t.get_name()}: {t.exception()!r}")
                 mission.cancel()
                 try:
@@ -717,8 +733,9 @@ class Agent:
                     pass
                 self.report.outcome = self._abort_reason or "error"
                 try:
-                    await asyncio.wait_for(self._safe_stop(self.report.outcome), 10.0)
-                except asyncio.TimeoutError:
+                    async with asyncio.timeout(10.0):
+                        await self._safe_stop(self.report.outcome)
+                except TimeoutError:
                     self._event("the safe stop did not finish within 10 s")
         finally:
             for t in (mission, aborted, *tasks):

@@ -177,6 +177,13 @@ class Link:
         self.heartbeat_hz = heartbeat_hz
         self.closed_by_peer = False
         self.last_tx_ns = 0  # perf_counter_ns when the last frame was handed to the transport
+        # defer_commands: COMMAND_LONGs wait for flush_deferred() (the agent calls it right before each
+        # boundary answer, so a lockstep vehicle takes them at a boundary: reproducible runs), or at most
+        # defer_max_s of wall time.
+        self.defer_commands = False
+        self.defer_max_s = 0.2
+        self._deferred: list = []
+        self._deferred_timer = None
         self._queue: asyncio.Queue = asyncio.Queue()
         self._transport = None
         self._peer = None
@@ -241,6 +248,8 @@ class Link:
         loop.add_reader(fd, readable)
 
     async def close(self) -> None:
+        self.defer_commands = False
+        self.flush_deferred()
         if self._hb_task is not None:
             self._hb_task.cancel()
             try:
@@ -358,8 +367,9 @@ class Link:
     async def wait_heartbeat(self, timeout_s: float = 10.0) -> VehicleStatus:
         """Wait for a heartbeat from an autopilot (component 1); detects PX4 or ArduPilot from it."""
         try:
-            await asyncio.wait_for(self._heartbeat_seen.wait(), timeout_s)
-        except asyncio.TimeoutError:
+            async with asyncio.timeout(timeout_s):  # not wait_for: it can lose a cancellation (3.11)
+                await self._heartbeat_seen.wait()
+        except TimeoutError:
             raise LinkError(f"no autopilot heartbeat on {self.url} within {timeout_s:g} s; "
                             "check the connection string and that the vehicle is running") from None
         return self.vehicle
@@ -386,6 +396,26 @@ class Link:
             int(time_boot_ms) & 0xFFFFFFFF, v.system, v.component, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_ACCEL,
             0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(accel_ned[0]), float(accel_ned[1]), float(accel_ned[2]), 0.0, 0.0))
 
+    def _send_command(self, msg) -> None:
+        if not self.defer_commands:
+            self.mav.send(msg)
+            return
+        self._deferred.append(msg)
+        if self._deferred_timer is None:
+            self._deferred_timer = asyncio.get_running_loop().call_later(self.defer_max_s, self.flush_deferred)
+
+    def has_deferred(self) -> bool:
+        return bool(self._deferred)
+
+    def flush_deferred(self) -> None:
+        """Send the commands held for the next control boundary (see ``defer_commands``)."""
+        if self._deferred_timer is not None:
+            self._deferred_timer.cancel()
+            self._deferred_timer = None
+        msgs, self._deferred = self._deferred, []
+        for m in msgs:
+            self.mav.send(m)
+
     async def command(self, command: int, *params: float, retries: int = 4, timeout_s: float = 1.0,
                       allow_denied: bool = False) -> int:
         """COMMAND_LONG with ACK handling: re-sent (confirmation + 1) when unanswered or temporarily
@@ -396,10 +426,11 @@ class Link:
         for attempt in range(retries + 1):
             fut = asyncio.get_running_loop().create_future()
             self._acks[command] = fut
-            self.mav.command_long_send(v.system, v.component, command, attempt, *p)
+            self._send_command(self.mav.command_long_encode(v.system, v.component, command, attempt, *p))
             try:
-                result = await asyncio.wait_for(fut, timeout_s)
-            except asyncio.TimeoutError:
+                async with asyncio.timeout(timeout_s):
+                    result = await fut
+            except TimeoutError:
                 continue
             finally:
                 if self._acks.get(command) is fut:

@@ -126,7 +126,6 @@ def test_demo_cli_json_tube_seed0(tmp_path, design):
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("controller,seed,references,state", [
     ("tube", 1, None, "local_position_ned"),
-    ("modified", 0, None, "local_position_ned"),
     ("modified", 3, [(0.0, 0.0, 0.0), (0.0, 0.3, 0.2)], "local_position_ned"),
     ("tube", 4, None, "odometry"),  # the state from ODOMETRY (body-frame velocity rotated to NED)
 ])
@@ -146,3 +145,25 @@ def test_lockstep_flights(tmp_path, design, controller, seed, references, state)
                                                     s["origin_ned"][2] - 0.2])
         assert s["duration_s"] == pytest.approx(8.0)
     assert len(f["boundaries"]) == s["steps"]
+
+
+@pytest.mark.timeout(120)
+def test_lockstep_is_reproducible(tmp_path, design):
+    """Same seed, same flight: the vehicle holds at t = 0 until the first setpoint, and commands go out at
+    control boundaries, so two runs give the same steps bit for bit (solver timings aside)."""
+    import asyncio
+    import csv
+
+    from offboard.commands.demo import fly_demo
+
+    runs = []
+    for k in range(2):
+        s = asyncio.run(fly_demo(controller="modified", seed=0, out=tmp_path / str(k), design=design, plots=False))
+        check_summary_against_tlog(s, design)
+        with open(tmp_path / str(k) / "steps.csv", newline="") as f:
+            rows = [{c: v for c, v in r.items() if c != "solve_time_ms"} for r in csv.DictReader(f)]
+        runs.append((s, rows))
+    (s0, r0), (s1, r1) = runs
+    assert r0 == r1 and len(r0) > 100
+    for key in ("tube_phase", "final_error_m", "in_tube_fraction", "violations", "flight_s"):
+        assert s0[key] == s1[key], key

@@ -95,7 +95,8 @@ class SimProcess:
         if speedup is not None:
             self.argv += ["--speedup", f"{speedup:g}"]
         else:
-            self.argv += ["--lockstep", "--lockstep-period", f"{period_s:g}"]
+            # wait-start: the vehicle holds at t = 0 until our first setpoint: reproducible from t = 0
+            self.argv += ["--lockstep", "--lockstep-period", f"{period_s:g}", "--lockstep-wait-start"]
         self.argv += list(extra)
         self.proc = None
         self.ready_line = ""
