@@ -17,7 +17,7 @@ ArduPilot copter custom modes: STABILIZE 0, ALT_HOLD 2, GUIDED 4, LOITER 5, RTL 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
