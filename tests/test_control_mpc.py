@@ -238,3 +238,21 @@ def test_closed_loop_with_actuator_lag(design):
         assert out["a"].shape == (51, 3) and np.abs(out["a"][-1]).max() < 0.2
     with pytest.raises(ValueError):
         simulate(design, "tube", steps=2, actuator_lag_s=-1)
+
+
+def test_tube_mpc_starts_from_the_modified_problem_when_x0_is_outside_X_bar_N(design):
+    """x0 in X_N but not in X̄_N: TubeMPC takes x̄[0] from P̌_N(x0) and keeps the tube from the first step."""
+    rng = np.random.default_rng(0)
+    found = 0
+    for _ in range(400):
+        x0 = rng.uniform(design.scenario.x_lower, design.scenario.x_upper) * 0.6
+        ctrl = TubeMPC(design, x0)
+        if ctrl._nominal_feasible(x0) or not design.contains_initial_state(x0):
+            continue
+        found += 1
+        assert not np.allclose(ctrl.x_nominal, x0)
+        out = simulate(design, "tube", x0=x0, steps=30, seed=found, disturbance="extreme")
+        _check_run(design, out)
+        if found == 3:
+            break
+    assert found == 3

@@ -251,16 +251,47 @@ class _TubeController:
 class TubeMPC(_TubeController):
     """Controller 1 (paper 4.1): P_N(x̄[k]) along the nominal trajectory x̄[k+1] = A x̄[k] + B ū_0 (eq. 7),
     started at x̄[0] = x0; u = ū_0 + K(x - x̄[k]). The nominal problems do not depend on x (they could be
-    precomputed); they are solved online here, warm-started."""
+    precomputed); they are solved online here, warm-started.
+
+    Start (reset): x̄[0] = x0 when x0 is in X̄_N (feasible for P_N). Otherwise, when x0 is in X_N = X̄_N ⊕ Z,
+    x̄[0] is the optimal x̄_0 of the modified problem P̌_N(x0): then x0 ∈ x̄[0] ⊕ Z and P_N(x̄[0]) is feasible,
+    so the tube guarantees hold from the first step. Outside X_N, x̄[0] = x0 and the first step falls back."""
 
     modified = False
 
     def __init__(self, design: TubeDesign, x0, solver: str = DEFAULT_SOLVER, eps: float = 1e-9):
         super().__init__(design, solver=solver, eps=eps)
+        self.reset(x0)
+
+    def reset(self, x0) -> None:
+        """Restart the nominal trajectory at the measured state x0 (6,) relative to the reference (see class)."""
         x0 = np.asarray(x0, float).reshape(6)
         if not np.all(np.isfinite(x0)):
             raise ValueError("x0 must be 6 finite numbers (p_x, v_x, p_y, v_y, p_z, v_z) relative to the reference")
         self.x_nominal = x0.copy()  # x̄[k], 6-vector
+        for b in self.blocks:
+            b.plan_x = b.plan_u = None
+        if not self._nominal_feasible(x0) and self.design.contains_initial_state(x0):
+            r = ModifiedTubeMPC(self.design, solver=self.solver_name, eps=self.eps).step(x0)
+            if r.status == "optimal":
+                self.x_nominal = r.x_bar.copy()
+
+    def _nominal_feasible(self, x: np.ndarray) -> bool:
+        """x̄ in X̄_N (per axis), i.e. P_N(x̄) feasible."""
+        for a in self.design.axes:
+            xa = x[list(a.state_index)]
+            if a.X_N is not None:
+                if not a.X_N.contains(xa, tol=1e-9):
+                    return False
+            else:  # coupled: an LP on P_N's constraints
+                from scipy.optimize import linprog
+
+                qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, _hrep(a.X_bar), _hrep(a.U_bar), _hrep(a.X_f), self.N)
+                r = linprog(np.zeros(qp.C.shape[1]), A_ub=qp.C, b_ub=qp.d + qp.E @ xa,
+                            bounds=[(None, None)] * qp.C.shape[1], method="highs")
+                if r.status != 0 or not a.X_bar.contains(xa, tol=1e-9):
+                    return False
+        return True
 
     def _param(self, b: _Block, xb: np.ndarray) -> np.ndarray:
         return self.x_nominal[b.sx]
