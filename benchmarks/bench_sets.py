@@ -4,7 +4,7 @@ Baseline = what a user writes without this library: vertices in numpy, pycddlib 
 (redundancy removal of the V-representation) after every Minkowski step, scipy ConvexHull for areas,
 scipy linprog for the invariance checks of the Ω iteration.  Both run in the same process, same data.
 
-    python benchmarks/bench_sets.py [--repeat 30]
+    python benchmarks/bench_sets.py [--repeat 50]
 """
 from __future__ import annotations
 
@@ -101,26 +101,37 @@ def ours_fig2(A_K, W, k):
     return [(z.volume, len(z.vertices)) for z in Z]
 
 
-def timeit(fn, repeat):
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    ts.sort()
+def _stats(ts):
+    ts = sorted(ts)
     return statistics.median(ts), ts[min(len(ts) - 1, int(0.99 * len(ts)))]
 
 
-def row(name, ours, base):
-    (mo, po), (mb, pb) = ours, base
+def compare(ours, base, repeat, base_repeat=None):
+    """Time both, interleaved (ours, baseline, ours, ...) so machine load hits them alike."""
+    ours(), base()  # warm-up
+    base_repeat = base_repeat or repeat
+    to, tb = [], []
+    for i in range(max(repeat, base_repeat)):
+        if i < repeat:
+            t0 = time.perf_counter()
+            ours()
+            to.append(time.perf_counter() - t0)
+        if i < base_repeat:
+            t0 = time.perf_counter()
+            base()
+            tb.append(time.perf_counter() - t0)
+    return _stats(to), _stats(tb)
+
+
+def row(name, pair):
+    (mo, po), (mb, pb) = pair
     print(f"{name:<28} ours median {mo * 1e3:8.3f} ms (p99 {po * 1e3:8.3f})   "
           f"baseline median {mb * 1e3:8.3f} ms (p99 {pb * 1e3:8.3f})   ratio {mb / mo:6.1f}x")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--repeat", type=int, default=50)
     args = ap.parse_args(argv)
     K = gain([0.7, 0.6])
     A_K = A + B @ K
@@ -134,10 +145,9 @@ def main(argv=None):
     print(f"{'i':>2} {'area (ours)':>14} {'v (ours)':>8} {'area (baseline)':>16} {'v (baseline)':>12}")
     for i, ((a, v), (ab, vb)) in enumerate(zip(ours, base)):
         print(f"{i:>2} {a:14.8f} {v:8d} {ab:16.8f} {vb:12d}")
-    t_ours = timeit(lambda: ours_fig2(A_K, W, 8), args.repeat)
-    t_base = timeit(lambda: baseline_fig2(A_K, 8), args.repeat)
+    t_ours, t_base = compare(lambda: ours_fig2(A_K, W, 8), lambda: baseline_fig2(A_K, 8), args.repeat)
     print()
-    row("Figure 2 (Z_0..Z_8)", t_ours, t_base)
+    row("Figure 2 (Z_0..Z_8)", (t_ours, t_base))
     print(f"  aim: ours < 5 ms -> {'MET' if t_ours[0] < 5e-3 else 'NOT MET'}; "
           f">= 10x -> {'MET' if t_base[0] / t_ours[0] >= 10 else 'NOT MET'}")
 
@@ -148,8 +158,8 @@ def main(argv=None):
         assert sb == r.s
         print(f"  eps={eps:.0e}: s={r.s:3d} alpha={r.alpha:.3e} vertices={len(r.Z.vertices):4d} "
               f"area={r.Z.volume:.8f} (baseline area {ConvexHull(Zb).volume:.8f}, vertices {len(Zb)})")
-        row(f"  mrpi_outer eps={eps:.0e}", timeit(lambda: mrpi_outer(A_K, W, eps), max(5, args.repeat // 3)),
-            timeit(lambda: baseline_mrpi(A_K, eps), max(3, args.repeat // 10)))
+        row(f"  mrpi_outer eps={eps:.0e}", compare(lambda: mrpi_outer(A_K, W, eps), lambda: baseline_mrpi(A_K, eps),
+                                                   args.repeat, max(3, args.repeat // 10)))
 
     print("\nMaximal positively invariant set (section 6.2), K_f poles {0.95, 0.90}")
     Kf = gain([0.95, 0.90])
@@ -164,8 +174,8 @@ def main(argv=None):
     print(f"  ours: {res.iterations} iterations, stopped by {res.stopped_by}, {len(res.set.vertices)} vertices, "
           f"area {res.set.volume:.6f}; baseline: {itb} iterations, {len(Fb)} facets, "
           f"area {ConvexHull(Polytope(Fb, gb).vertices).volume:.6f}")
-    row("  max_positive_invariant", timeit(lambda: max_positive_invariant(A_cl, Omega0), max(5, args.repeat // 3)),
-        timeit(lambda: baseline_mpi(A_cl, F0, g0), 3))
+    row("  max_positive_invariant", compare(lambda: max_positive_invariant(A_cl, Omega0),
+                                            lambda: baseline_mpi(A_cl, F0, g0), args.repeat, max(3, args.repeat // 5)))
 
 
 if __name__ == "__main__":

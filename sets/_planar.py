@@ -42,9 +42,9 @@ def _seg_dist(q: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
     e = r - p
     L2 = np.einsum("ij,ij->i", e, e)
     t = np.einsum("ij,ij->i", q - p, e)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t = np.where(L2 > 0, t / np.where(L2 > 0, L2, 1.0), 0.0)
-    t = np.clip(t, 0.0, 1.0)
+    pos = L2 > 0
+    t = np.where(pos, t / np.where(pos, L2, 1.0), 0.0)
+    t = np.minimum(np.maximum(t, 0.0), 1.0)
     d = q - (p + t[:, None] * e)
     return np.sqrt(np.einsum("ij,ij->i", d, d))
 
@@ -123,52 +123,48 @@ def hull(points: np.ndarray) -> np.ndarray:
     return clean_loop(np.array(loop, dtype=float), tol)
 
 
-def _rotate_to_bottom(V: np.ndarray) -> np.ndarray:
-    i = int(np.lexsort((V[:, 0], V[:, 1]))[0])
-    return np.roll(V, -i, axis=0)
+def _bottom(V: np.ndarray) -> int:
+    """Index of the lowest vertex (smallest y, then smallest x)."""
+    y = V[:, 1]
+    i = int(np.argmin(y))
+    cand = np.flatnonzero(y == y[i])
+    return int(cand[np.argmin(V[cand, 0])]) if len(cand) > 1 else i
 
 
-def minkowski_sum(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Minkowski sum of two convex CCW loops by merging their edges by polar angle (O(n+m) edges)."""
-    if len(P) == 0 or len(Q) == 0:
-        return np.zeros((0, 2))
-    P = _rotate_to_bottom(P)
-    Q = _rotate_to_bottom(Q)
-    start = P[0] + Q[0]
-    edges = []
-    for L in (P, Q):
-        if len(L) >= 2:
-            edges.append(_next(L) - L)
-    if not edges:
-        return start[None, :]
-    E = np.vstack(edges)
-    ang = np.arctan2(E[:, 1], E[:, 0])
-    ang = np.where(ang < 0, ang + 2 * np.pi, ang)
-    order = np.argsort(ang, kind="stable")
-    E = E[order]
-    V = start + np.vstack([np.zeros((1, 2)), np.cumsum(E[:-1], axis=0)])
-    return clean_loop(V)
+def _edge_merge(loops: list[np.ndarray]) -> np.ndarray:
+    """Sum of convex CCW loops: start at the sum of their lowest vertices, then all edges by angle.
 
-
-def minkowski_sum_many(loops: list[np.ndarray]) -> np.ndarray:
-    """Minkowski sum of several convex CCW loops in one edge merge (all edges sorted by angle once)."""
+    From a polygon's lowest vertex its CCW edges have increasing polar angle in [0, 2π), whatever
+    vertex the loop starts at, so the loops need no rotation."""
     if any(len(L) == 0 for L in loops):
         return np.zeros((0, 2))
     start = np.zeros(2)
     edges = []
     for L in loops:
-        L = _rotate_to_bottom(L)
-        start = start + L[0]
+        start = start + L[_bottom(L)]
         if len(L) >= 2:
             edges.append(_next(L) - L)
     if not edges:
         return start[None, :]
-    E = np.vstack(edges)
+    E = np.concatenate(edges) if len(edges) > 1 else edges[0]
     ang = np.arctan2(E[:, 1], E[:, 0])
-    ang = np.where(ang < 0, ang + 2 * np.pi, ang)
+    ang[ang < 0] += 2 * np.pi
     E = E[np.argsort(ang, kind="stable")]
-    V = start + np.vstack([np.zeros((1, 2)), np.cumsum(E[:-1], axis=0)])
+    V = np.empty((len(E), 2))
+    V[0] = start
+    np.cumsum(E[:-1], axis=0, out=V[1:])
+    V[1:] += start
     return clean_loop(V)
+
+
+def minkowski_sum(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Minkowski sum of two convex CCW loops by merging their edges by polar angle (O(n+m) edges)."""
+    return _edge_merge([P, Q])
+
+
+def minkowski_sum_many(loops: list[np.ndarray]) -> np.ndarray:
+    """Minkowski sum of several convex CCW loops in one edge merge (all edges sorted by angle once)."""
+    return _edge_merge(loops)
 
 
 def linear_map(M: np.ndarray, V: np.ndarray) -> np.ndarray:
@@ -216,8 +212,8 @@ def area(V: np.ndarray) -> float:
     """Shoelace area of a CCW loop (0 for fewer than 3 vertices)."""
     if len(V) < 3:
         return 0.0
-    x, y = V[:, 0], V[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+    N = _next(V)
+    return 0.5 * float(np.dot(V[:, 0], N[:, 1]) - np.dot(N[:, 0], V[:, 1]))
 
 
 def normals_bounded(A: np.ndarray) -> bool:

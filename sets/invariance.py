@@ -125,8 +125,12 @@ def _modal_z0(A_K: np.ndarray, W: Polytope) -> Polytope:
         return Polytope.from_vertices(np.zeros((1, n)))
     if n == 2 and all(kind == "real" for kind, _ in blocks):
         c1, c2 = h[0], h[2]
-        V = np.array([[c1, -c2], [c1, c2], [-c1, c2], [-c1, -c2]]) @ T.T
-        return Polytope.from_vertices(V)
+        V = np.array([[c1, -c2], [c1, c2], [-c1, c2], [-c1, -c2]]) @ T.T  # CCW box corners, mapped
+        if np.linalg.det(T) < 0:
+            V = V[::-1]
+        if min(c1, c2) <= 0:
+            return Polytope.from_vertices(V)
+        return Polytope._from_loop(_planar.clean_loop(V))
     return Polytope(G @ Tinv, h)
 
 
