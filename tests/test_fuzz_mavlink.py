@@ -532,3 +532,85 @@ def test_fuzz_agent_never_answers_the_third_socket(tmp_path, agent_fuzzed_by_255
 @pytest.fixture(scope="module")
 def agent_fuzzed_by_255(tmp_path_factory):
     return _agent_flight_under_fuzz(tmp_path_factory.mktemp("fuzz255"), src_system=255)
+
+
+# ------------------------------------------------------------------------------------------ lockstep spoofing
+LOCKSTEP_SPOOF_BUG = ("sim/app.py Vehicle.handle (line ~370): every SET_POSITION_TARGET_LOCAL_NED on the offboard "
+                      "link calls lockstep.answer(time_boot_ms) BEFORE the autopilot validates it, so one setpoint "
+                      "for another system (target 99) stamped 0xFFFFFFFF sets sim/clock.py Lockstep.answered_ms to "
+                      "~49 days: the gate never holds again and lockstep silently becomes free running")
+
+
+def _lockstep_probe(tmp_path):
+    """A lockstep sim (timeout 5 s) answered by a well-behaved client; returns the vehicle-time advance (ms)
+    over 1 s of wall time without answers: (before any spoof, after one spoofed setpoint for system 99)."""
+    lst, remote, gcs = free_port(), free_port(), free_port()
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", remote))
+    proc = subprocess.Popen([sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{lst}", "--udp-remote",
+                             f"127.0.0.1:{remote}", "--gcs-listen", "off", "--lockstep", "--lockstep-period", "0.1",
+                             "--lockstep-timeout", "5", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True, cwd=ROOT, env={**os.environ, "MAVLINK20": "1"})
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    newest = [-1]
+
+    def pump(seconds, answer):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            for data in udp_chunks(rx)(0.02):
+                for m in parser.parse_buffer(data) or []:
+                    if m.get_type() == "LOCAL_POSITION_NED":
+                        newest[0] = max(newest[0], m.time_boot_ms)
+                        if answer and m.time_boot_ms % 100 == 0:
+                            rx.sendto(mavlink.MAVLink_set_position_target_local_ned_message(
+                                m.time_boot_ms, 1, 1, 1, 0x0C3F, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav),
+                                ("127.0.0.1", lst))
+
+    def silent_advance():
+        pump(0.3, answer=True)
+        t0 = newest[0]
+        pump(1.0, answer=False)
+        adv = newest[0] - t0
+        pump(0.3, answer=True)  # answer the held boundary: the gate releases
+        return adv
+
+    try:
+        assert proc.stdout.readline().startswith("sim ready")
+        pump(1.0, answer=True)
+        before = silent_advance()
+        spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        spoof.sendto(mavlink.MAVLink_set_position_target_local_ned_message(
+            0xFFFFFFFF, 99, 1, 1, 0x0C3F, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav), ("127.0.0.1", lst))
+        spoof.close()
+        after = silent_advance()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        rx.close()
+    return before, after
+
+
+@pytest.fixture(scope="module")
+def lockstep_probe(tmp_path_factory):
+    return _lockstep_probe(tmp_path_factory.mktemp("lockstep"))
+
+
+@pytest.mark.timeout(30)
+def test_lockstep_holds_when_unanswered(lockstep_probe):
+    """The control experiment: unanswered, the lockstep vehicle holds at the next boundary (it advanced at
+    most one period plus a stream interval in 1 s of wall time)."""
+    before, _ = lockstep_probe
+    assert 0 <= before <= 150, before
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.xfail(strict=True, reason=LOCKSTEP_SPOOF_BUG)
+def test_lockstep_ignores_a_setpoint_for_another_system(lockstep_probe):
+    _, after = lockstep_probe
+    assert 0 <= after <= 150, f"after one spoofed setpoint the vehicle ran {after} ms in 1 s unanswered"
