@@ -532,7 +532,7 @@ class Agent:
 
     def _log_step(self, tb, x_rel, res, ref, accel) -> None:
         rep = self.report
-        in_window = self.phase == "tube" or tb == rep.tube_end_ms
+        in_window = self.phase == "tube"  # the answer to the state at tube_end_ms is not the tube phase's
         if in_window:
             rep.steps += 1
             rep.statuses[res.status] += 1
@@ -547,7 +547,7 @@ class Agent:
                 self._event(f"steps.csv: write failed ({exc}); no more step rows")
 
     def _write_step(self, tb, in_window, res, x_rel, ref, accel) -> None:
-        self.steplog.write(tb, self.phase if in_window else "tube_done", res.status, res.in_tube,
+        self.steplog.write(tb, self.phase, res.status, res.in_tube,
                            res.tube_distance, res.solve_time_s, x_rel, res.x_bar, res.u, res.u_bar, ref, accel)
 
     # -------------------------------------------------------------- supervisor

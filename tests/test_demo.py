@@ -21,13 +21,15 @@ REQUIRED = ["controller", "autopilot", "seed", "duration_s", "reference_ned", "X
 
 def tlog_facts(path, start_ms, end_ms, X_ned, U_ned, reference_ned, dt_ms=100):
     """Recompute, from the tlog alone, what the summary claims about the tube window."""
-    lpn, sent, heartbeats, commands = [], [], [], []
+    lpn, sent, heartbeats, commands, echo = [], [], [], [], []
     for m in read_tlog(path):
         t, src = m.get_type(), m.get_srcSystem()
         if t == "LOCAL_POSITION_NED" and src == 1:
             lpn.append((m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz))
         elif t == "SET_POSITION_TARGET_LOCAL_NED" and src == 255:
             sent.append((m.time_boot_ms, m.afx, m.afy, m.afz, m.type_mask, m.coordinate_frame, m.target_system))
+        elif t == "POSITION_TARGET_LOCAL_NED" and src == 1:  # the vehicle's echo of the setpoint it uses
+            echo.append((m.time_boot_ms, m.afx, m.afy, m.afz))
         elif t == "HEARTBEAT" and src == 1:
             heartbeats.append((m.custom_mode, m.base_mode))
         elif t == "COMMAND_LONG" and src == 255:
@@ -35,16 +37,19 @@ def tlog_facts(path, start_ms, end_ms, X_ned, U_ned, reference_ned, dt_ms=100):
     win = np.array([r[1:] for r in lpn if start_ms <= r[0] <= end_ms])
     lo, hi = np.array(X_ned["lower"]), np.array(X_ned["upper"])
     state_viol = int(np.sum(np.any((win < lo - 1e-4) | (win > hi + 1e-4), axis=1)))
-    sw = np.array([r[1:4] for r in sent if start_ms <= r[0] <= end_ms])
     ulo, uhi = np.array(U_ned["lower"]), np.array(U_ned["upper"])
-    input_viol = int(np.sum(np.any((sw < ulo - 1e-5) | (sw > uhi + 1e-5), axis=1)))
+    ew = np.array([r[1:4] for r in echo if start_ms < r[0] <= end_ms]).reshape(-1, 3)  # applied in the window
+    sw = np.array([r[1:4] for r in sent if start_ms <= r[0] < end_ms]).reshape(-1, 3)  # answers in the window
+    uw = ew if len(ew) else sw  # the vehicle's own telemetry when it streams it
+    input_viol = int(np.sum(np.any((uw < ulo - 1e-5) | (uw > uhi + 1e-5), axis=1)))
     last = [r for r in lpn if start_ms <= r[0] <= end_ms][-1]
     final_err = float(np.linalg.norm(np.array(last[1:4]) - np.array(reference_ned)))
     answered = {r[0] for r in sent}
     boundaries = sorted({r[0] for r in lpn if start_ms <= r[0] <= end_ms and r[0] % dt_ms == 0})
     return {"state": state_viol, "input": input_viol, "final_error_m": final_err, "lpn": lpn, "sent": sent,
             "window_states": len(win), "unanswered": [b for b in boundaries if b not in answered],
-            "boundaries": boundaries, "heartbeats": heartbeats, "commands": commands}
+            "boundaries": boundaries, "heartbeats": heartbeats, "commands": commands, "echo": echo,
+            "input_samples": len(uw), "input_source": "vehicle" if len(ew) else "sent"}
 
 
 def tube_size_m(design) -> float:
@@ -65,6 +70,12 @@ def check_summary_against_tlog(s, design):
     assert w["end_boot_ms"] - w["start_boot_ms"] == pytest.approx(s["duration_s"] * 1000)
     f = tlog_facts(s["tlog"], w["start_boot_ms"], w["end_boot_ms"], s["X_ned"], s["U_ned"], s["reference_ned"])
     assert s["violations"] == {"state": f["state"], "input": f["input"]} == {"state": 0, "input": 0}
+    assert (s["telemetry_samples"]["input"], s["telemetry_samples"]["input_source"]) == \
+        (f["input_samples"], f["input_source"])
+    if f["echo"]:  # the vehicle applied what the agent sent: every echoed acceleration was sent
+        sent_a = {tuple(np.float32(r[1:4])) for r in f["sent"]}
+        assert all(tuple(np.float32(e[1:4])) in sent_a for e in f["echo"]
+                   if w["start_boot_ms"] < e[0] <= w["end_boot_ms"])
     assert s["final_error_m"] == pytest.approx(f["final_error_m"], abs=1e-6)
     assert s["final_error_m"] <= tube_size_m(design)
     assert f["window_states"] >= 10 * s["duration_s"]  # the vehicle's telemetry covered the window
@@ -121,6 +132,7 @@ def test_demo_cli_json_tube_seed0(tmp_path, design):
         assert d.returncode == 0 and d.stdout.count("SET_POSITION_TARGET_LOCAL_NED") == len(f["sent"])
     steps = (out / "steps.csv").read_text().splitlines()
     assert steps[0].startswith("time_boot_ms,phase,status") and len(steps) - 1 >= s["steps"]
+    assert s["steps"] == 100  # 10 s at dt = 0.1 s
 
 
 @pytest.mark.timeout(120)
@@ -144,7 +156,7 @@ def test_lockstep_flights(tmp_path, design, controller, seed, references, state)
         assert s["reference_ned"] == pytest.approx([s["origin_ned"][0], s["origin_ned"][1] + 0.3,
                                                     s["origin_ned"][2] - 0.2])
         assert s["duration_s"] == pytest.approx(8.0)
-    assert len(f["boundaries"]) == s["steps"]
+    assert len(f["boundaries"]) == s["steps"] + 1  # states t0 .. t1; the MPC steps answer t0 .. t1 - dt
 
 
 @pytest.mark.timeout(120)

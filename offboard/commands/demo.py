@@ -170,9 +170,11 @@ def state_input_boxes_ned(scenario, frame) -> tuple[dict, dict]:
 
 
 def count_violations(report, X_ned: dict, U_ned: dict, tol_state=1e-4, tol_input=1e-5) -> dict:
-    """State and input violations over the tube window, from the vehicle's own telemetry:
-    LOCAL_POSITION_NED against X, the vehicle's POSITION_TARGET_LOCAL_NED echo against U (or, when the
-    vehicle does not stream it, the setpoints sent)."""
+    """State and input violations over the tube window [t0, t1] (t0: the first state the MPC answered,
+    t1: the state at which its last command, answering t1 - dt, had acted), from the vehicle's telemetry:
+    LOCAL_POSITION_NED stamped in [t0, t1] against X; the vehicle's POSITION_TARGET_LOCAL_NED echo stamped
+    in (t0, t1] (the setpoint it was applying) against U, or, when the vehicle does not stream it, the
+    setpoints sent answering states in [t0, t1)."""
     t0, t1 = report.tube_start_ms, report.tube_end_ms
     out = {"state": 0, "input": 0, "state_samples": 0, "input_samples": 0, "input_source": "vehicle"}
     if t0 is None:
@@ -182,10 +184,10 @@ def count_violations(report, X_ned: dict, U_ned: dict, tol_state=1e-4, tol_input
     out["state"] = int(np.sum(np.any((S < lo - tol_state) | (S > hi + tol_state), axis=1)))
     out["state_samples"] = len(S)
     ulo, uhi = np.array(U_ned["lower"]), np.array(U_ned["upper"])
-    T = np.array([r[1:4] for r in report.targets if t0 <= r[0] <= t1]).reshape(-1, 3)
+    T = np.array([r[1:4] for r in report.targets if t0 < r[0] <= t1]).reshape(-1, 3)
     if len(T) == 0:
         out["input_source"] = "sent"
-        T = np.array([r[1:4] for r in report.sent if t0 <= r[0] <= t1]).reshape(-1, 3)
+        T = np.array([r[1:4] for r in report.sent if t0 <= r[0] < t1]).reshape(-1, 3)
     out["input"] = int(np.sum(np.any((T < ulo - tol_input) | (T > uhi + tol_input), axis=1)))
     out["input_samples"] = len(T)
     return out
