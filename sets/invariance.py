@@ -164,7 +164,15 @@ def _schur_z0(A_K: np.ndarray, W: Polytope, lam: np.ndarray) -> Polytope:
 
 
 def rpi_sequence(A_K, W: Polytope, k: int) -> list[Polytope]:
-    """Nested RPI sets Z_0 ⊇ ... ⊇ Z_k with Z_{i+1} = A_K Z_i ⊕ W (Olaru et al. 2010; Figure 2)."""
+    """Nested RPI sets Z_0 ⊇ ... ⊇ Z_k with Z_{i+1} = A_K Z_i ⊕ W (Olaru et al. 2010; Figure 2).
+
+    Z_0 = {x : |V^-1 x| <= (I - |Λ|)^-1 max_{w∈W} |V^-1 w|} for A_K = V Λ V^-1 (complex pairs: real
+    2x2 blocks bounded by a regular polygon; defective A_K: a box in scaled real-Schur coordinates).
+    Raises ValueError if A_K is not Schur.  In 2-D a vertex is merged once it lies within
+    REL_TOL * scale of its neighbours' chord, so for a box W and real poles the vertex count is
+    exactly 4(k+1) while A_K^k W stays resolvable in double precision (k <= 43 for the paper's
+    double integrator, poles {0.7, 0.6}) and then saturates; the set stays correct (tests: k = 100).
+    """
     A_K = _square(A_K, "A_K")
     n = A_K.shape[0]
     _bounded_nonempty(W, "W", n)

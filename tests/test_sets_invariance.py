@@ -44,7 +44,7 @@ def test_rpi_sequence_nested_rpi_and_vertex_count():
 def test_rpi_sequence_100_iterations_stays_correct():
     Z = rpi_sequence(A_K, W, 100)
     counts = [len(z.vertices) for z in Z]
-    assert counts[:31] == [4 * (k + 1) for k in range(31)]  # exact where vertices are resolvable
+    assert counts[:41] == [4 * (k + 1) for k in range(41)]  # exact while vertices are resolvable
     assert all(c <= 4 * (k + 1) for k, c in enumerate(counts))
     assert counts[-1] >= 100
     z = Z[-1]
