@@ -288,3 +288,23 @@ def test_tiny_and_huge_scales():
         P = Polytope.box([-s, -s], [s, s]) + Polytope.from_vertices([[0, 0], [s, 0], [0, s]])
         assert len(P.vertices) == 5
         assert P.volume == pytest.approx(4 * s * s + 4 * s * s + 0.5 * s * s)
+
+
+def test_numpy_operands_defer_to_polytope():
+    P = square()
+    assert isinstance(np.float64(2.0) * P, Polytope) and (np.float64(2.0) * P).volume == pytest.approx(16)
+    assert isinstance(np.eye(2) @ P, Polytope)
+    assert (np.array([1.0, 1.0]) + P).equals(Polytope.box([0, 0], [2, 2]))
+    with pytest.raises(TypeError):
+        P @ np.eye(2)
+
+
+def test_pickle_roundtrip_keeps_both_representations():
+    import pickle
+
+    for P in (square() + Polytope.from_vertices([[0, 0], [1, 2]]), Polytope.box(np.zeros(4), np.ones(4)),
+              Polytope([[1, 0], [0, 1]], [1, 1])):
+        Q = pickle.loads(pickle.dumps(P))
+        assert Q.dim == P.dim and Q.is_bounded == P.is_bounded
+        if P.is_bounded:
+            assert Q.equals(P)
