@@ -133,6 +133,11 @@ def test_demo_cli_json_tube_seed0(tmp_path, design):
     steps = (out / "steps.csv").read_text().splitlines()
     assert steps[0].startswith("time_boot_ms,phase,status") and len(steps) - 1 >= s["steps"]
     assert s["steps"] == 100  # 10 s at dt = 0.1 s
+    for name in ("positions.png", "inputs.png", "phase_y.png"):
+        (out / name).unlink()
+    q = subprocess.run([sys.executable, "-m", "offboard", "plot", str(out)], capture_output=True, text=True,
+                       timeout=60, cwd=ROOT)
+    assert q.returncode == 0 and (out / "phase_y.png").stat().st_size > 0, q.stderr
 
 
 @pytest.mark.timeout(120)
