@@ -137,14 +137,13 @@ class _Udp(asyncio.DatagramProtocol):
 
     def datagram_received(self, data, addr):
         link = self.link
-        if not link._fixed_peer and link._peer != addr:
+        if link._on_bytes(data) and not link._fixed_peer and link._peer != addr:
+            # udpin: answer the address the vehicle's frames come from (never an address that only sent junk
+            # or another system's traffic)
             first = link._peer is None
             link._peer = addr
-            link._on_bytes(data)
             if first:
                 link.send_heartbeat()  # be known to the vehicle at once
-            return
-        link._on_bytes(data)
 
     def error_received(self, exc):
         self.link.counters["io_errors"] += 1
@@ -166,13 +165,15 @@ class Link:
     """One MAVLink 2 connection to one vehicle (system found from its autopilot heartbeat, component 1)."""
 
     def __init__(self, url: str = "udpin:0.0.0.0:14540", *, tlog=None, source_system: int = 255,
-                 source_component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER, heartbeat_hz: float = 1.0):
+                 source_component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER, heartbeat_hz: float = 1.0,
+                 target_system: int | None = None):
         self.url = url
         self.kind, self.host, self.port = parse_url(url)
         self.tlog = tlog
         self.mav = mavlink.MAVLink(_Wire(self), srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
         self.vehicle = VehicleStatus()
+        self.target_system = target_system  # None: the first autopilot heard (component 1)
         self.counters = collections.Counter()
         self.heartbeat_hz = heartbeat_hz
         self.closed_by_peer = False
@@ -300,15 +301,17 @@ class Link:
         self.counters["sent"] += 1
 
     # ------------------------------------------------------------------ receive
-    def _on_bytes(self, data: bytes) -> None:
+    def _on_bytes(self, data: bytes) -> bool:
+        """Parse, log and dispatch incoming bytes; True if they carried a frame from the vehicle."""
         rx_ns = time.perf_counter_ns()
         try:
             msgs = self.mav.parse_buffer(data)
         except Exception:  # the codec's own errors on garbage: drop, count
             self.counters["bad_data"] += 1
-            return
+            return False
         if not msgs:
-            return
+            return False
+        from_vehicle = False
         now = time.time()
         tlog = self.tlog
         for m in msgs:
@@ -328,6 +331,9 @@ class Link:
                 if m._header.srcComponent != 1 or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                     continue
                 if not v.system:
+                    if self.target_system is not None and src != self.target_system:
+                        self.counters["other_system"] += 1
+                        continue
                     v.system = src
                     v.component = m._header.srcComponent
                     v.autopilot = {mavlink.MAV_AUTOPILOT_PX4: "px4",
@@ -343,6 +349,9 @@ class Link:
                 self.counters["before_heartbeat"] += 1
                 continue
             elif t == "COMMAND_ACK":
+                if m.target_system not in (0, self.mav.srcSystem):
+                    self.counters["ack_for_other"] += 1
+                    continue
                 fut = self._acks.get(m.command)
                 if fut is not None and not fut.done() and m.result != mavlink.MAV_RESULT_IN_PROGRESS:
                     fut.set_result(m.result)
@@ -351,7 +360,9 @@ class Link:
             elif t == "STATUSTEXT":
                 v.statustext.append(m.text)
             self.counters["received"] += 1
+            from_vehicle = True
             self._queue.put_nowait(m)
+        return from_vehicle
 
     async def recv(self):
         """The next message from the vehicle (None when a stream connection closed)."""

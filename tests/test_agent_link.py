@@ -107,8 +107,9 @@ def test_link_ardupilot_tcp_detects_flavour_and_switches_guided(tmp_path):
 
 @pytest.mark.timeout(60)
 def test_agent_keeps_only_newest_state_through_duplicating_reordering_proxy(tmp_path):
-    """The simulator's datagrams pass a real UDP proxy that duplicates and reorders them: the agent drops
-    every duplicate or older LOCAL_POSITION_NED, and still flies the tube phase within the constraints."""
+    """The simulator's datagrams pass a real UDP proxy that duplicates, reorders and corrupts them, and a
+    stranger sends junk and another system's frames to the agent's port: the agent drops every duplicate or
+    older LOCAL_POSITION_NED and every bad frame (counted), keeps answering the vehicle, and flies."""
     from offboard import TubeDesign
     from offboard.agent import Agent, AgentConfig
     from offboard.netem import Impairment, UdpProxy
@@ -116,16 +117,32 @@ def test_agent_keeps_only_newest_state_through_duplicating_reordering_proxy(tmp_
     async def main():
         agent_port, proxy_port = _free_udp_port(), _free_udp_port()
         proxy = UdpProxy(("127.0.0.1", proxy_port), ("127.0.0.1", agent_port),
-                         forward=Impairment(duplicate=0.3, reorder=0.3, reorder_delay_s=0.015), seed=7)
+                         forward=Impairment(duplicate=0.3, reorder=0.3, reorder_delay_s=0.015, corrupt=0.05),
+                         seed=7)
         await proxy.start()
         sim = SimProcess(agent_port=proxy_port, speedup=2.0)
         await sim.start()
-        link = Link(f"udpin:127.0.0.1:{agent_port}")
+        link = Link(f"udpin:127.0.0.1:{agent_port}", target_system=1)  # the stranger's heartbeat may come first
+
+        async def stranger():
+            import socket
+
+            mav = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+            hb = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(mav)
+            lpn = mavlink.MAVLink_local_position_ned_message(10**8, 50.0, 50.0, 50.0, 9.0, 9.0, 9.0).pack(mav)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                while True:
+                    for junk in (b"\xfd\x09garbage" * 3, hb, lpn):
+                        s.sendto(junk, ("127.0.0.1", agent_port))
+                    await asyncio.sleep(0.05)
+
+        junk = asyncio.create_task(stranger())
         try:
             await link.open()
             agent = Agent(link, TubeDesign.from_scenario(None), AgentConfig(hold_s=2.0))
             rep = await agent.run()
         finally:
+            junk.cancel()
             await link.close()
             await sim.stop()
             await proxy.stop()
@@ -134,6 +151,8 @@ def test_agent_keeps_only_newest_state_through_duplicating_reordering_proxy(tmp_
     rep = asyncio.run(main())
     assert rep.outcome == "completed", rep.message
     assert rep.counters["stale_drops"] > 20  # duplicates and overtaken states were dropped ...
+    assert rep.counters["bad_data"] > 0 and rep.counters["other_system"] > 20  # ... and so were junk and strangers
+    assert max(r[0] for r in rep.lpn) < 10**8  # the stranger's state was never used
     t = np.array([r[0] for r in rep.lpn])
     assert np.all(np.diff(t) > 0)  # ... and the state the agent used only ever moved forward in time
     assert rep.steps >= 20 and 2000 <= rep.tube_end_ms - rep.tube_start_ms < 2100  # a boundary state may be lost

@@ -29,6 +29,8 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("fly", help="fly the tube MPC on a MAVLink vehicle", description=__doc__.split("\n\n")[0])
     p.add_argument("--connect", default="udpin:0.0.0.0:14540", metavar="URL",
                    help="udpin:HOST:PORT (default udpin:0.0.0.0:14540), udpout:HOST:PORT, tcp:HOST:PORT, DEV,BAUD")
+    p.add_argument("--target-system", type=int, default=None, metavar="N",
+                   help="fly only MAVLink system N (default: the first autopilot heard)")
     p.add_argument("--scenario", default=None, metavar="FILE", help="scenario TOML (default: the paper's)")
     p.add_argument("--controller", choices=("tube", "modified"), default="tube")
     p.add_argument("--reference", action="append", default=None, metavar="x,y,z",
@@ -103,7 +105,7 @@ async def fly(args) -> int:
                       land=not args.no_land, state_source=args.state, status=None if args.quiet else status, log=log_all,
                       telemetry=telemetry if bridge is not None else None)
     design = TubeDesign.from_scenario(args.scenario)
-    link = Link(args.connect, tlog=TlogWriter(args.tlog))
+    link = Link(args.connect, tlog=TlogWriter(args.tlog), target_system=args.target_system)
     agent = Agent(link, design, cfg, steplog=StepLog(args.steps))
     agent.preflight_check()  # x0 in X_N, references admissible: before connecting/arming
     try:
