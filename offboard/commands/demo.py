@@ -347,11 +347,21 @@ def run(args) -> int:
     if not 0.5 <= args.altitude <= 100:
         raise ConfigError("--altitude: must be in [0.5, 100] m")
     quiet = args.json
-    log = None if quiet else (lambda text: print(f"  {text}", file=sys.stderr))
+    tty = sys.stderr.isatty() and not quiet
+
+    def log(text):
+        print(("\r" + " " * 150 + "\r" if tty else "") + f"  {text}", file=sys.stderr, flush=True)
+
+    def status(line):
+        print("\r  " + line[:148].ljust(148), end="", file=sys.stderr, flush=True)
+
     summary = asyncio.run(fly_demo(
         controller=args.controller, autopilot=args.autopilot, lockstep=args.speedup is None, speedup=args.speedup,
         seed=args.seed, out=args.out or DEFAULT_OUT, scenario_path=args.scenario, duration_s=args.duration,
-        altitude_m=args.altitude, plots=not args.no_plots, log=log))
+        altitude_m=args.altitude, plots=not args.no_plots, log=None if quiet else log,
+        status=status if tty else None))
+    if tty:
+        print("\r" + " " * 150 + "\r", end="", file=sys.stderr)
     if args.json:
         print(json.dumps(summary))
     else:
