@@ -19,10 +19,10 @@ _TS = struct.Struct(">Q")
 class TlogWriter:
     """Appends MAVLink frames to a tlog file, buffered; ``flush()`` is called by the agent's supervisor."""
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, append: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "ab", buffering=1 << 16)
+        self._f = open(self.path, "ab" if append else "wb", buffering=1 << 16)
         self.frames = 0
 
     def write(self, frame: bytes, t_unix_s: float | None = None) -> None:
