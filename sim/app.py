@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import inspect
 import math
+from collections import deque
 import select
 import signal
 import sys
@@ -181,6 +182,7 @@ class LinkState:
     def __init__(self, link, kind: str, rates: dict[str, float], now_us: int):
         self.link = link
         self.kind = kind
+        self.pending: deque = deque()  # received, not yet handled (lockstep: handled at boundaries)
         self.defaults = {n: int(round(1e6 / hz)) for n, hz in rates.items() if hz > 0}
         self.streams: dict[str, Stream] = {}
         for n, iv in self.defaults.items():
@@ -317,45 +319,60 @@ class Vehicle:
             fds.append(self.tcp_server)
         return fds
 
-    def poll(self, timeout_s: float = 0.0) -> int:
-        """Wait up to timeout_s for traffic on any socket, then handle everything that arrived."""
-        fds = self._fds()
-        if timeout_s > 0:
-            try:
-                readable, _, _ = select.select(fds, [], [], timeout_s)
-            except InterruptedError:
-                return 0
-            except ValueError:
-                readable = fds
-            if not readable:
-                return 0
-        else:
-            readable = fds
+    def poll(self, timeout_s: float = 0.0, until_answer: bool = False) -> int:
+        """Wait up to timeout_s for traffic on any socket, read it all, then handle the queued messages in order.
+
+        until_answer (lockstep hold): on the control links, stop right after the setpoint that releases the
+        clock; what came after it waits in the queue for the next boundary. With no socket reads between
+        boundaries while lockstep is engaged, every message then takes effect at a boundary fixed by the
+        order the client sent it in: the run is reproducible, commands included."""
+        self._read(0.0 if any(ls.pending for ls in self.links) else timeout_s)
         n = 0
-        if self.tcp_server and self.tcp_server in readable:
-            for tl in self.tcp_server.accept():
-                rates = PX4_RATES["gcs"] if self.flavour == "px4" else ARDUPILOT_RATES
-                self.links.append(LinkState(tl, "tcp", rates, self.clock.t_us))
         for ls in list(self.links):
-            if ls.link not in readable and timeout_s > 0:
-                continue
-            try:
-                n_peers = len(getattr(ls.link, "peers", ()))
-                msgs = ls.link.receive()
-            except Exception as exc:  # socket trouble must not end the vehicle
-                self._error(f"receive on {ls.link.name}: {exc}")
-                continue
-            if len(getattr(ls.link, "peers", ())) > n_peers:
-                self._note_new_peers(ls.link)
-            for m in msgs:
+            q = ls.pending
+            control = ls.kind in ("offboard", "tcp")
+            while q:
+                m = q.popleft()
                 n += 1
                 self.stats.messages_in += 1
                 try:
                     self.handle(m, ls)
                 except Exception as exc:
                     self._error(f"{m.get_type()}: {type(exc).__name__}: {exc}")
-        self.links = [ls for ls in self.links if not (ls.kind == "tcp" and ls.link.closed)]
+                if until_answer and control and not self.lockstep.holding:
+                    break
+        self.links = [ls for ls in self.links if not (ls.kind == "tcp" and ls.link.closed and not ls.pending)]
         return n
+
+    def _read(self, timeout_s: float) -> None:
+        """select() up to timeout_s, then read every readable socket into its link's queue."""
+        fds = self._fds()
+        if timeout_s > 0:
+            try:
+                readable, _, _ = select.select(fds, [], [], timeout_s)
+            except InterruptedError:
+                return
+            except ValueError:
+                readable = fds
+            if not readable:
+                return
+        else:
+            readable = fds
+        if self.tcp_server and self.tcp_server in readable:
+            for tl in self.tcp_server.accept():
+                rates = PX4_RATES["gcs"] if self.flavour == "px4" else ARDUPILOT_RATES
+                self.links.append(LinkState(tl, "tcp", rates, self.clock.t_us))
+        for ls in self.links:
+            if (timeout_s > 0 and ls.link not in readable) or ls.link.closed:
+                continue
+            try:
+                n_peers = len(getattr(ls.link, "peers", ()))
+                ls.pending.extend(ls.link.receive())
+            except Exception as exc:  # socket trouble must not end the vehicle
+                self._error(f"receive on {ls.link.name}: {exc}")
+                continue
+            if len(getattr(ls.link, "peers", ())) > n_peers:
+                self._note_new_peers(ls.link)
 
     def _note_new_peers(self, link) -> None:
         """PX4 SITL behaviour: replies go to the configured remote, not to the sender; say so once per peer."""
@@ -711,20 +728,22 @@ class Vehicle:
                                             f"Lockstep: no setpoint for t={t // 1000} ms, real time", every_s=5.0)
                 self.flush_events()
                 break
-            self.poll(min(remaining, 0.05))
+            self.poll(min(remaining, 0.05), until_answer=True)
 
     def _wait_for_first_setpoint(self) -> None:
         """--lockstep-wait-start: hold at t = 0 (no wall timeout) until the first setpoint arrives, re-sending the
         t = 0 state and a HEARTBEAT every 0.1 s of wall time for a client that is still starting up."""
         next_send = wall_now() + 0.1
-        while self.lockstep.answered_ms < 0 and not self._stop:
+        ls_ = self.lockstep
+        ls_.engaged, ls_.waiting_ms, ls_.wait_started = True, 0, wall_now()  # a hold at t = 0 with no timeout
+        while ls_.holding and not self._stop:
             now = wall_now()
             if now >= next_send:
                 for ls in self._control_links():
                     self.send(ls, self.encode("HEARTBEAT", ls.link.mav))
                     self.send(ls, self.encode("LOCAL_POSITION_NED", ls.link.mav))
                 next_send = now + 0.1
-            self.poll(max(0.0, min(next_send - now, 0.05)))
+            self.poll(max(0.0, min(next_send - now, 0.05)), until_answer=True)
         self.clock.rebase()
 
     def _tick(self, t: int) -> None:
@@ -742,7 +761,8 @@ class Vehicle:
 
     def step_once(self) -> None:
         """Handle the event at the current sim time, then advance physics to the next event."""
-        self.poll(0.0)
+        if not (self.cfg.lockstep and self.lockstep.engaged):
+            self.poll(0.0)  # (engaged lockstep: messages are handled at the boundaries only)
         self.send_due_streams()
         self._lockstep_boundary()
         t = self.clock.t_us

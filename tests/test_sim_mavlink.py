@@ -267,8 +267,12 @@ def test_velocity_and_position_setpoints_in_offboard():
         c.close()
 
 
-def _lockstep_run(seed: int, n_answers: int) -> list[tuple]:
-    """Fly a lockstep run from t = 0 answering every boundary state; return the boundary states seen."""
+def _lockstep_run(seed: int, n_answers: int, jitter_s: float = 0.0) -> list[tuple]:
+    """Fly a lockstep run from t = 0 answering every boundary state, with mode commands sent right after some
+    answers (and, with jitter, random wall-clock delays everywhere); return the boundary states seen."""
+    import random
+
+    rnd = random.Random(seed + 1000)
     args = ("--lockstep", "--lockstep-wait-start", "--lockstep-timeout", "5", "--start-ned", "0,0,-2", "--seed", str(seed),
             "--random-accel", "0.3", "--quiet")
     with SimProcess(*args) as sim:
@@ -279,10 +283,16 @@ def _lockstep_run(seed: int, n_answers: int) -> list[tuple]:
                        and (not states or p.time_boot_ms > states[-1][0]))
             assert m is not None
             states.append((m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+            if jitter_s:
+                time.sleep(rnd.uniform(0, jitter_s))
             a = 0.5 * math.sin(m.time_boot_ms / 700.0)
             c.accel(a, -a, 0.0, time_boot_ms=m.time_boot_ms)
-            if len(states) == 3:
-                c.mav.command_long_send(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)
+            if jitter_s:
+                time.sleep(rnd.uniform(0, jitter_s))
+            if len(states) in (3, 25):
+                c.mav.command_long_send(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)  # OFFBOARD
+            if len(states) == 18:
+                c.mav.command_long_send(1, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)  # HOLD
         assert sim.stop() == 0
         assert "misses 0" in sim.stderr()
         c.close()
@@ -292,7 +302,7 @@ def _lockstep_run(seed: int, n_answers: int) -> list[tuple]:
 @pytest.mark.timeout(90)
 def test_lockstep_is_reproducible_from_a_seed():
     a = _lockstep_run(7, 40)
-    b = _lockstep_run(7, 40)
+    b = _lockstep_run(7, 40, jitter_s=0.004)  # different wall-clock timing, same messages in the same order
     c = _lockstep_run(8, 40)
     # every boundary from t = 0 on, none skipped, and both runs see the same states bit for bit
     assert [s[0] for s in a] == list(range(0, 4000, 100))
