@@ -2,7 +2,8 @@
 
 Loop (sim time in integer microseconds, physics on the 1 ms grid):
   at each event time t (a stream due, the 100 Hz autopilot tick, a lockstep boundary):
-    read every socket without blocking and handle the messages,
+    read every socket without blocking and handle the messages (engaged lockstep: only at boundaries, see
+      `poll`, so that every message takes effect at a boundary fixed by its send order: reproducible runs),
     send the telemetry due at t (state at t, time_boot_ms = t // 1000),
     at a lockstep boundary send LOCAL_POSITION_NED on the offboard link and, if engaged, hold the clock
       until the answering setpoint arrives (select() on the sockets) or the wall timeout passes,

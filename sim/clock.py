@@ -6,7 +6,10 @@ Three ways to run (CONTRACTS.md D):
   lockstep        between lockstep boundaries sim time runs as fast as the CPU allows; at each boundary
                   the vehicle holds its clock until the offboard link answers the boundary state (or a
                   wall-clock timeout passes, after which it free-runs at the pace above until the
-                  setpoints come back). The lockstep bookkeeping lives in `Lockstep`.
+                  setpoints come back). The lockstep bookkeeping lives in `Lockstep`. While engaged, the
+                  vehicle reads its sockets only at boundaries (sim/app.py), so a run is reproducible from
+                  the seed and the client's message order, whatever the wall-clock timing; with
+                  --lockstep-wait-start it also holds at t = 0 until the first setpoint (reproducible from t = 0).
 
 Sim time is an integer count of microseconds so that stream schedules (multiples of their interval in
 time_boot_ms) never drift. Nothing here reads sockets.
