@@ -366,4 +366,4 @@ def run(args) -> int:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
-    return 0 if summary["outcome"] == "completed" else 1
+    return {"completed": 0, "interrupted": 130}.get(summary["outcome"], 1)
