@@ -575,6 +575,12 @@ def distance_to_polytope(points, P: Polytope) -> np.ndarray:
 def _wolfe_distance(x: np.ndarray, V: np.ndarray, max_iter: int = 500) -> float | None:
     """Distance from x to conv(V) by Wolfe's minimum-norm-point algorithm (finite, exact up to
     round-off); None if it did not converge (the caller then solves a QP)."""
+    y = _wolfe_nearest(x, V, max_iter)
+    return None if y is None else float(np.linalg.norm(y - x))
+
+
+def _wolfe_nearest(x: np.ndarray, V: np.ndarray, max_iter: int = 500) -> np.ndarray | None:
+    """Nearest point of conv(V) to x (Wolfe 1976), or None if it did not converge."""
     P = V - x
     s2 = float(np.max(np.einsum("ij,ij->i", P, P)))
     eps = 1e-12 * s2
@@ -585,7 +591,7 @@ def _wolfe_distance(x: np.ndarray, V: np.ndarray, max_iter: int = 500) -> float 
     for _ in range(max_iter):
         j = int(np.argmin(P @ y))
         if y @ y - P[j] @ y <= eps or j in S:
-            return float(np.linalg.norm(y))
+            return x + y
         S.append(j)
         lam = np.append(lam, 0.0)
         for _inner in range(len(S) + 5):

@@ -296,16 +296,24 @@ def test_qhull_halfspace_vs_cdd_vertices(seed, n):
 @given(seed=seeds, n=st.sampled_from([2, 3, 4, 6]))
 def test_point_distance_wolfe_vs_qp(seed, n):
     # two independent exact-distance methods: Wolfe's min-norm point on vertices vs QP on facets
-    from sets.polytope import _qp_distance, _wolfe_distance
+    from sets.polytope import _qp_distance, _wolfe_distance, _wolfe_nearest
 
     P = rand_poly(seed, n, k=n + 6)
     rng = np.random.default_rng(seed + 4)
     A, b = P.A, P.b
+    V = P.vertices
     for x in rng.normal(size=(5, n)) * 3:
-        dw = _wolfe_distance(x, P.vertices)
+        dw = _wolfe_distance(x, V)
         dq = _qp_distance(x, A, b)
         assert dw is not None
         if P.contains(x, tol=0):
             assert dw < 1e-9
-        else:
-            assert dw == pytest.approx(dq, rel=1e-7, abs=1e-9)
+            continue
+        # optimality certificate: y ∈ P and, with u = (x - y)/|x - y|, the lower bound u.x - h_P(u)
+        # (valid for every unit u) equals |x - y|
+        y = _wolfe_nearest(x, V)
+        u = (x - y) / np.linalg.norm(x - y)
+        assert P.contains(y, tol=1e-9)
+        assert dw - (u @ x - P.support(u)) <= 1e-9
+        assert dq >= dw - 1e-9          # the QP cannot beat the exact distance
+        assert dq <= dw * (1 + 1e-6) + 1e-9  # and interior-point round-off stays small
