@@ -2,6 +2,7 @@
 maximal positively invariant set Ω (6.2) and the N-step feasible set X̄_N (5.2)."""
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -94,6 +95,8 @@ def _modal_z0(A_K: np.ndarray, W: Polytope) -> Polytope:
             cols += [v.real, v.imag]
             blocks.append(("complex", abs(lam[i])))
     T = np.column_stack(cols)
+    if np.linalg.cond(T) > 1e10:  # e.g. a repeated real eigenvalue whose eigenvectors came out parallel
+        return _schur_z0(A_K, W, lam)
     Tinv = np.linalg.inv(T)
     Zw = WV @ Tinv.T  # disturbance vertices in modal coordinates
     rows, rhs = [], []
@@ -131,6 +134,10 @@ def _modal_z0(A_K: np.ndarray, W: Polytope) -> Polytope:
         if min(c1, c2) <= 0:
             return Polytope.from_vertices(V)
         return Polytope._from_loop(_planar.clean_loop(V))
+    if all(kind == "real" for kind, _ in blocks) and n <= 10 and np.all(h > 0):
+        c = h[::2]  # box in modal coordinates: its 2^n corners mapped by T are the vertices
+        corners = np.array(list(itertools.product(*[(-cj, cj) for cj in c])))
+        return Polytope.from_vertices(corners @ T.T)
     return Polytope(G @ Tinv, h)
 
 

@@ -184,6 +184,7 @@ def test_feasible_set_both_methods_agree():
     np.array([[0.5, 1.0], [0.0, 0.5]]),            # defective (Jordan block): scaled real-Schur Z_0
     np.array([[0.0, 1.0], [0.0, 0.0]]),            # deadbeat / nilpotent: singular maps
     np.array([[0.9, 0.0], [0.0, -0.9]]),           # negative real pole
+    0.5 * np.eye(2),                               # repeated but diagonalizable
 ])
 def test_rpi_sequence_special_spectra(A_K):
     Z = rpi_sequence(A_K, W, 5)
