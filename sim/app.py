@@ -215,6 +215,7 @@ class SimStats:
     lockstep_holds: int = 0
     lockstep_misses: int = 0
     overruns: int = 0
+    foreign_stamps: int = 0  # setpoints stamped later than the vehicle's clock (not lockstep answers)
 
 
 def _make_quadrotor(cfg: SimConfig) -> Quadrotor:
@@ -415,7 +416,10 @@ class Vehicle:
         ap = self.autopilot
         if t == "SET_POSITION_TARGET_LOCAL_NED":
             if ls.kind in ("offboard", "tcp") and self.cfg.lockstep:
-                self.lockstep.answer(int(m.time_boot_ms), wall_now())
+                if m.time_boot_ms <= self.clock.t_us // 1000:  # a stamp from the future is another clock's
+                    self.lockstep.answer(int(m.time_boot_ms), wall_now())
+                else:
+                    self.stats.foreign_stamps += 1
             ap.setpoint_local_ned(m.time_boot_ms, m.target_system, m.target_component, m.coordinate_frame, m.type_mask,
                                   (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate)
         elif t == "COMMAND_LONG":
