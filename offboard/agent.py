@@ -695,11 +695,17 @@ class Agent:
         airborne = v.armed and v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
         if phase in COMMANDING_PHASES or (reason in ("interrupted", "hold") and airborne
                                           and phase not in ("landed", "land")):
+            target = "BRAKE" if v.autopilot == "ardupilot" else "HOLD"
             try:
                 await self.link.hold()
-                self._event("vehicle commanded to " + ("BRAKE" if v.autopilot == "ardupilot" else "HOLD"))
+                self._event(f"vehicle commanded to {target}")
+                deadline = time.monotonic() + 2.0  # confirm from the vehicle's heartbeat (1 Hz)
+                while v.mode != target and time.monotonic() < deadline:
+                    await asyncio.sleep(0.02)
+                self._event(f"vehicle in {target}" if v.mode == target else
+                            f"{target} accepted but not yet shown in the heartbeat (mode {v.mode})")
             except LinkError as exc:
-                self._event(f"could not command Hold: {exc}")
+                self._event(f"could not command {target}: {exc}")
         self.streamer.stop()
 
     async def run(self) -> FlightReport:

@@ -24,3 +24,31 @@ def test_ardupilot_lockstep_flight(tmp_path, controller):
     assert {4.0, 9.0} <= modes  # GUIDED for the flight, LAND at the end
     assert any(c[0] == mavlink.MAV_CMD_NAV_TAKEOFF for c in f["commands"])
     assert f["heartbeats"][-1][1] & mavlink.MAV_MODE_FLAG_SAFETY_ARMED == 0  # landed and disarmed
+
+
+@pytest.mark.timeout(60)
+def test_ardupilot_interrupt_brakes(tmp_path):
+    """Ctrl-C (agent.interrupt) on ArduPilot: zero acceleration, then BRAKE (custom mode 17), acknowledged."""
+    from offboard import TubeDesign
+    from offboard.commands.demo import fly_demo
+    from offboard.logs import read_tlog
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    held = {}
+
+    def on_sim(sim, agent):
+        held["agent"] = agent
+
+    def log(text):
+        if text.startswith("tube phase:"):
+            asyncio.get_running_loop().call_later(0.05, held["agent"].interrupt)
+
+    s = asyncio.run(fly_demo(autopilot="ardupilot", out=tmp_path, design=TubeDesign.from_scenario(None),
+                             plots=False, on_sim=on_sim, log=log))
+    assert s["outcome"] == "interrupted" and "BRAKE" in s["message"]
+    msgs = list(read_tlog(s["tlog"]))
+    brake = [m for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_DO_SET_MODE
+             and m.param2 == 17]
+    acks = [m for m in msgs if m.get_type() == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_DO_SET_MODE]
+    assert brake and acks[-1].result == mavlink.MAV_RESULT_ACCEPTED
+    assert any(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1 and m.custom_mode == 17 for m in msgs)
