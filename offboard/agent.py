@@ -486,7 +486,9 @@ class Agent:
         ctrl = self._prebuilt
         self._prebuilt = None
         if ctrl is not None and self.cfg.controller == "tube":
-            ctrl.x_nominal = np.array(x_rel, dtype=float)  # TubeMPC: the nominal starts at the measured x
+            # TubeMPC: the nominal starts at the measured x (or, when x is in X_N but not in X̄_N, at the
+            # modified problem's x̄₀ so that the tube holds from the first step)
+            ctrl.reset(np.array(x_rel, dtype=float))
         elif ctrl is None:
             ctrl = self._make_controller(x_rel)
         self.ctrl = ctrl
