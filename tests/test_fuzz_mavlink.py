@@ -221,14 +221,17 @@ def check_vehicle_answers(send, recv_chunks, timeout_s: float = 8.0) -> dict:
     """Send SET_MESSAGE_INTERVAL (HEARTBEAT at 1 Hz, LOCAL_POSITION_NED at 50 Hz: the fuzz may legitimately
     have changed any stream's rate) to the vehicle; facts: its ack, and the LOCAL_POSITION_NED (time_boot_ms)
     and HEARTBEATs from 1/1 that follow."""
-    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    # component 191: only this checker uses it, so the vehicle's ack to it (target_component 191) is ours and
+    # not one of the fuzz's own commands
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     facts = {"ack": None, "lpn": [], "heartbeat": 0}
     deadline = time.monotonic() + timeout_s
     last_send = 0.0
     while time.monotonic() < deadline:
-        if facts["ack"] is None and time.monotonic() - last_send > 0.5:
+        done = facts["ack"] is not None and len(facts["lpn"]) >= 20 and facts["heartbeat"] >= 1
+        if not done and time.monotonic() - last_send > 0.5:  # re-sent until it took effect (floods drop some)
             send(mavlink.MAVLink_command_long_message(1, 1, 511, 0, 0, 1_000_000, 0, 0, 0, 0, 0).pack(mav))
             send(mavlink.MAVLink_command_long_message(1, 1, 511, 0, 32, 20000, 0, 0, 0, 0, 0).pack(mav))
             last_send = time.monotonic()
@@ -237,7 +240,7 @@ def check_vehicle_answers(send, recv_chunks, timeout_s: float = 8.0) -> dict:
                 t = m.get_type()
                 if m.get_srcSystem() != 1 or m.get_srcComponent() != 1:
                     continue
-                if t == "COMMAND_ACK" and m.command == 511 and m.target_system == 255:
+                if t == "COMMAND_ACK" and m.command == 511 and m.target_system == 255 and m.target_component == 191:
                     facts["ack"] = m.result
                 elif t == "LOCAL_POSITION_NED":
                     facts["lpn"].append(m.time_boot_ms)
@@ -426,12 +429,6 @@ def test_fuzzer_makes_what_it_says():
     assert kinds["ok"] > 1000 and kinds["bad"] > 300 and nan_setpoints > 20, (kinds, nan_setpoints)
 
 
-AGENT_PEER_BUG = ("offboard/link.py _Udp.datagram_received (lines ~138-146): on udpin the agent takes ANY "
-                  "sender as its peer (`if not link._fixed_peer and link._peer != addr: link._peer = addr`), "
-                  "even for garbage, so a third socket's datagrams redirect the agent's setpoints away from "
-                  "the vehicle: the vehicle loses offboard, goes to Hold, the flight is lost")
-
-
 def _agent_flight_under_fuzz(tmp_path, src_system: int):
     """Fly `offboard fly` against the simulator (real time) and fuzz the agent's udpin port from a third socket
     while the tube MPC is in command, with frames from system src_system (1: claiming to be the vehicle).
@@ -522,7 +519,6 @@ def test_fuzz_agent_port_from_a_third_socket_agent_still_flies(tmp_path, agent_f
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.xfail(strict=True, reason=AGENT_PEER_BUG)
 def test_fuzz_agent_never_answers_the_third_socket(tmp_path, agent_fuzzed_by_255):
     """... and it never sends its setpoints (or anything) to the stranger instead of the vehicle."""
     _, _, _, _, stolen = agent_fuzzed_by_255
@@ -535,18 +531,21 @@ def agent_fuzzed_by_255(tmp_path_factory):
 
 
 # ------------------------------------------------------------------------------------------ lockstep spoofing
-LOCKSTEP_SPOOF_BUG = ("sim/app.py Vehicle.handle (line ~370): every SET_POSITION_TARGET_LOCAL_NED on the offboard "
-                      "link calls lockstep.answer(time_boot_ms) BEFORE the autopilot validates it, so one setpoint "
-                      "for another system (target 99) stamped 0xFFFFFFFF sets sim/clock.py Lockstep.answered_ms to "
-                      "~49 days: the gate never holds again and lockstep silently becomes free running")
+LOCKSTEP_TARGET_BUG = ("sim/app.py Vehicle.handle (lines ~417-420): a SET_POSITION_TARGET_LOCAL_NED counts as the "
+                       "lockstep answer before the autopilot checks its target ids, so setpoints addressed to "
+                       "another system (target 99: e.g. a second vehicle's agent on the same port) advance this "
+                       "vehicle's clock although its own agent is silent")
 
 
 def _lockstep_probe(tmp_path):
-    """A lockstep sim (timeout 5 s) answered by a well-behaved client; returns the vehicle-time advance (ms)
-    over 1 s of wall time without answers: (before any spoof, after one spoofed setpoint for system 99)."""
-    lst, remote, gcs = free_port(), free_port(), free_port()
+    """A lockstep sim (timeout 5 s) answered by a well-behaved client. Returns the vehicle-time advance (ms)
+    over 1 s of wall time in which that client does not answer: {"none": nobody else speaks, "future": one setpoint
+    for system 99 stamped 0xFFFFFFFF arrived just before, "wrong_target": a third socket answers every boundary
+    state, but addressed to system 99}."""
+    lst, remote = free_port(), free_port()
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", remote))
+    spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     proc = subprocess.Popen([sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{lst}", "--udp-remote",
                              f"127.0.0.1:{remote}", "--gcs-listen", "off", "--lockstep", "--lockstep-period", "0.1",
                              "--lockstep-timeout", "5", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
@@ -556,35 +555,39 @@ def _lockstep_probe(tmp_path):
     parser.robust_parsing = True
     newest = [-1]
 
-    def pump(seconds, answer):
+    def setpoint(tb, target):
+        return mavlink.MAVLink_set_position_target_local_ned_message(
+            tb, target, 1, 1, 0x0C3F, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav)
+
+    def pump(seconds, answer, wrong_target=False):
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             for data in udp_chunks(rx)(0.02):
                 for m in parser.parse_buffer(data) or []:
                     if m.get_type() == "LOCAL_POSITION_NED":
                         newest[0] = max(newest[0], m.time_boot_ms)
-                        if answer and m.time_boot_ms % 100 == 0:
-                            rx.sendto(mavlink.MAVLink_set_position_target_local_ned_message(
-                                m.time_boot_ms, 1, 1, 1, 0x0C3F, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav),
-                                ("127.0.0.1", lst))
+                        if m.time_boot_ms % 100 == 0:
+                            if answer:
+                                rx.sendto(setpoint(m.time_boot_ms, 1), ("127.0.0.1", lst))
+                            elif wrong_target:  # from the same socket: a peer that addresses someone else
+                                rx.sendto(setpoint(m.time_boot_ms, 99), ("127.0.0.1", lst))
 
-    def silent_advance():
+    def silent_advance(kind):
         pump(0.3, answer=True)
+        if kind == "future":
+            spoof.sendto(setpoint(0xFFFFFFFF, 99), ("127.0.0.1", lst))
         t0 = newest[0]
-        pump(1.0, answer=False)
+        pump(1.0, answer=False, wrong_target=kind == "wrong_target")
         adv = newest[0] - t0
-        pump(0.3, answer=True)  # answer the held boundary: the gate releases
+        rx.sendto(setpoint(newest[0] // 100 * 100, 1), ("127.0.0.1", lst))  # answer the held boundary
+        pump(0.5, answer=True)
+        assert newest[0] - t0 > adv + 200, "the vehicle did not resume after the held boundary was answered"
         return adv
 
     try:
         assert proc.stdout.readline().startswith("sim ready")
         pump(1.0, answer=True)
-        before = silent_advance()
-        spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        spoof.sendto(mavlink.MAVLink_set_position_target_local_ned_message(
-            0xFFFFFFFF, 99, 1, 1, 0x0C3F, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav), ("127.0.0.1", lst))
-        spoof.close()
-        after = silent_advance()
+        return {kind: silent_advance(kind) for kind in ("none", "future", "wrong_target")}
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -593,7 +596,7 @@ def _lockstep_probe(tmp_path):
             proc.kill()
             proc.wait()
         rx.close()
-    return before, after
+        spoof.close()
 
 
 @pytest.fixture(scope="module")
@@ -605,12 +608,17 @@ def lockstep_probe(tmp_path_factory):
 def test_lockstep_holds_when_unanswered(lockstep_probe):
     """The control experiment: unanswered, the lockstep vehicle holds at the next boundary (it advanced at
     most one period plus a stream interval in 1 s of wall time)."""
-    before, _ = lockstep_probe
-    assert 0 <= before <= 150, before
+    assert 0 <= lockstep_probe["none"] <= 150, lockstep_probe
 
 
 @pytest.mark.timeout(30)
-@pytest.mark.xfail(strict=True, reason=LOCKSTEP_SPOOF_BUG)
-def test_lockstep_ignores_a_setpoint_for_another_system(lockstep_probe):
-    _, after = lockstep_probe
-    assert 0 <= after <= 150, f"after one spoofed setpoint the vehicle ran {after} ms in 1 s unanswered"
+def test_lockstep_ignores_a_setpoint_stamped_in_the_future(lockstep_probe):
+    """One stray setpoint stamped 0xFFFFFFFF must not release the gate for ever (before sim commit 12b644d it
+    made the vehicle free-run, ~58 s of vehicle time per wall second)."""
+    assert 0 <= lockstep_probe["future"] <= 150, lockstep_probe
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.xfail(strict=True, reason=LOCKSTEP_TARGET_BUG)
+def test_lockstep_ignores_setpoints_for_another_system(lockstep_probe):
+    assert 0 <= lockstep_probe["wrong_target"] <= 150, lockstep_probe

@@ -55,20 +55,12 @@ CASES = {
 }
 
 # Z not inside X: the tube Z is taller than X on p_y (X's p_y range 0.02 m above the reference) or on v_y.
-# The design detects it only indirectly, through check_reference, and the line names the reference and an
-# (empty or wrong) p_y range instead of [constraints] x_lower/x_upper and the fix.
 Z_NOT_IN_X = {
     "Z_not_in_X_position": (_sub(r"^x_upper = .*$", "x_upper = [5.0, 1.0, 0.02, 1.0, 1.0, 1.0]"),
                             [("x_lower", "x_upper", "[constraints]"), ("larger", "enlarge", "smaller", "shrink")]),
     "Z_not_in_X_velocity": (_sub(r"^x_lower = .*$", "x_lower = [-5.0, -1.0, -0.5, -0.05, -0.2, -1.0]"),
                             [("x_lower", "x_upper", "[constraints]"), ("larger", "enlarge", "smaller", "shrink")]),
 }
-Z_BUG = ("offboard/control/design.py TubeDesign: no 'Z inside X' check; the violation surfaces in "
-         "check_reference (design.py ~line 334-342), whose line blames the reference and prints only the p_y "
-         "range (empty, or one that contains the reference when the velocity row fails)")
-
-X0_BUG = ("offboard/commands/design.py line 82-83: `offboard design` prints 'x0 = [...] in X_N: False' on "
-          "stdout and exits 0 for an x0 outside X_N, instead of one error line naming [initial] x0, exit 2")
 HAS_DESIGN = importlib.util.find_spec("offboard.commands.design") is not None
 COMMANDS = [
     pytest.param("design", marks=pytest.mark.skipif(not HAS_DESIGN, reason="`offboard design` not built yet")),
@@ -119,18 +111,12 @@ def test_bad_scenario_one_line_exit_2(tmp_path, capsys, command, case):
     bad = tmp_path / f"{case}.toml"
     bad.write_text(text)
     p = run_cli(command, bad, tmp_path, capsys)
-    try:
-        check_one_clear_line(p, command, words)
-    except AssertionError:
-        if command == "design" and case == "x0_outside_X_N":
-            pytest.xfail(X0_BUG)  # known bug, reported; passes once it is fixed
-        raise
+    check_one_clear_line(p, command, words)
     if command == "demo":
         assert not (tmp_path / "out" / "flight.tlog").exists()  # refused before the simulator started
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.xfail(strict=True, reason=Z_BUG)
 @pytest.mark.parametrize("command", COMMANDS)
 @pytest.mark.parametrize("case", sorted(Z_NOT_IN_X))
 def test_Z_not_inside_X_names_the_constraints(tmp_path, capsys, command, case):
