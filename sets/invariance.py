@@ -187,6 +187,13 @@ def rpi_sequence(A_K, W: Polytope, k: int) -> list[Polytope]:
         raise ValueError(f"k must be a nonnegative integer, got {k}")
     _spectral_radius_check(A_K)
     Z = [_modal_z0(A_K, W)]
+    if n == 2:  # straight on the CCW loops (same operations as A_K @ Z + W, without the wrappers)
+        WV = W._need_vertices("W")
+        V = Z[0]._need_vertices("Z_0")
+        for _ in range(int(k)):
+            V = _planar.minkowski_sum(_planar.linear_map(A_K, V), WV)
+            Z.append(Polytope._from_loop(V))
+        return Z
     for _ in range(int(k)):
         Z.append(A_K @ Z[-1] + W)
     return Z
