@@ -315,7 +315,7 @@ def test_fuzz_vehicle_udp_ports_then_it_still_answers(tmp_path):
 
 
 KNOWN_SIM_ERROR = re.compile(r"command 51[01]: (OverflowError|ValueError): cannot convert float")
-SIM_NAN_BUG = ("sim/app.py lines 452, 458, 461 (_command_result, MAV_CMD_SET/GET_MESSAGE_INTERVAL): int(p[0]) / "
+SIM_NAN_BUG = ("sim/app.py lines 507, 513, 516 (_command_result, MAV_CMD_SET/GET_MESSAGE_INTERVAL): int(p[0]) / "
                "int(p[1]) on a NaN or inf param raises; the handler's catch-all acks MAV_RESULT_FAILED and counts a "
                "handler error, instead of MAV_RESULT_DENIED for an invalid param")
 
@@ -531,7 +531,7 @@ def agent_fuzzed_by_255(tmp_path_factory):
 
 
 # ------------------------------------------------------------------------------------------ lockstep spoofing
-LOCKSTEP_TARGET_BUG = ("sim/app.py Vehicle.handle (lines ~417-420): a SET_POSITION_TARGET_LOCAL_NED counts as the "
+LOCKSTEP_TARGET_BUG = ("sim/app.py Vehicle.handle (lines ~417-421): a SET_POSITION_TARGET_LOCAL_NED counts as the "
                        "lockstep answer before the autopilot checks its target ids, so setpoints addressed to "
                        "another system (target 99: e.g. a second vehicle's agent on the same port) advance this "
                        "vehicle's clock although its own agent is silent")

@@ -28,7 +28,7 @@ from conftest import free_port  # noqa: E402
 from offboard.logs import STEP_FIELDS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-TLOG_BUG = ("offboard/logs.py TlogWriter.__init__ (line ~24: open(..., buffering=1 << 16)) with the agent's "
+TLOG_BUG = ("offboard/logs.py TlogWriter.__init__ (line 25: open(..., buffering=1 << 16)) with the agent's "
             "supervisor flushing only every 0.25 s (offboard/agent.py _supervisor): a SIGKILL loses up to "
             "0.25 s (in lockstep, seconds of vehicle time) of the tlog that steps.csv already holds")
 
