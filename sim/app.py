@@ -414,6 +414,7 @@ class Vehicle:
     def handle(self, m, ls: LinkState) -> None:
         t = m.get_type()
         ap = self.autopilot
+        ap.now_us = self.clock.t_us  # messages are stamped with the sim time they are handled at
         if t == "SET_POSITION_TARGET_LOCAL_NED":
             if ls.kind in ("offboard", "tcp") and self.cfg.lockstep:
                 if m.time_boot_ms <= self.clock.t_us // 1000:  # a stamp from the future is another clock's

@@ -343,7 +343,7 @@ class Autopilot:
             if self.mode in ("LAND", "RTL"):
                 return prefix + f"not allowed in {self.mode.title()} mode"
         else:
-            if self.mode in ("LAND", "RTL"):
+            if self.mode in ("LAND", "RTL", "BRAKE"):
                 return prefix + f"Mode not armable ({self.mode})"
         return ""
 
