@@ -112,6 +112,18 @@ def free_run(sim_seconds: float) -> float:
     return sim_seconds / wall, sim_seconds / cpu
 
 
+def real_time_run(sim_seconds: float) -> dict:
+    """The vehicle paced at real time (1 kHz physics, default streams, no client): does it keep up?"""
+    listen, remote = free_port(), free_port()
+    cmd = [sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{listen}", "--udp-remote", f"127.0.0.1:{remote}",
+           "--gcs-listen", "off", "--start-ned", "0,0,-2", "--duration", str(sim_seconds), "--quiet"]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=sim_seconds * 3 + 60)
+    err = proc.stderr
+    return {"wall": float(re.search(r"loop wall ([0-9.]+) s", err).group(1)),
+            "cpu": float(re.search(r"cpu ([0-9.]+) s", err).group(1)),
+            "overruns": int(re.search(r"overruns (\d+)", err).group(1))}
+
+
 def pct(xs, q):
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
@@ -123,6 +135,10 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     print(f"sim seconds per run {args.sim_seconds:g}, repeats {args.repeats}, python {sys.version.split()[0]}")
+    rt = real_time_run(min(args.sim_seconds, 10.0))
+    rt_s = min(args.sim_seconds, 10.0)
+    print(f"real time (speedup 1, 1 kHz physics, default streams): {rt_s:g} sim s in {rt['wall']:.3f} wall s, "
+          f"CPU {rt['cpu']:.3f} s ({100 * rt['cpu'] / rt['wall']:.1f} % of a core), overruns {rt['overruns']}")
     base = [free_run(args.sim_seconds) for _ in range(args.repeats)]
     base_med = statistics.median(b[0] for b in base)
     print(f"baseline free-run vehicle (Hold, default PX4 streams, no client): {base_med:8.1f} sim s / wall s, "
