@@ -216,6 +216,8 @@ def mrpi_outer(A_K, W: Polytope, eps: float = 1e-3, norm: str = "inf", s_max: in
 
     norm="inf": Raković's M(s) = max_j max(Σ h_W(±A_K^i^T e_j)), so Z ⊆ F_∞ ⊕ ε B_∞ (as in the paper).
     norm="2": M(s) = Σ_i max_{w∈vert W} ||A_K^i w||_2, so the Euclidean Hausdorff distance to F_∞ is <= ε.
+    Returns MRPIResult(Z, s, alpha, eps, norm).  2-D: one edge merge of the s polygons (fast); n-D: s
+    vertex-pair Minkowski sums with qhull, whose vertex count grows fast beyond 3-D (use per-axis sets).
     """
     A_K = _square(A_K, "A_K")
     n = A_K.shape[0]
