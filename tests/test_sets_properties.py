@@ -317,3 +317,24 @@ def test_point_distance_wolfe_vs_qp(seed, n):
         assert dw - (u @ x - P.support(u)) <= 1e-9
         assert dq >= dw - 1e-9          # the QP cannot beat the exact distance
         assert dq <= dw * (1 + 1e-6) + 1e-9  # and interior-point round-off stays small
+
+
+@SETTINGS
+@given(seed=seeds)
+def test_feasible_set_minkowski_path_vs_lifted_projection(seed):
+    # X̄_{i+1} = X̄ ∩ A^-1 (X̄_i ⊕ -B Ū) against vertex enumeration of the lifted (x, u) set + projection
+    from sets import feasible_set
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(2, 2)) * 0.6 + np.eye(2)
+    assume(abs(np.linalg.det(A)) > 0.2)
+    B = rng.normal(size=(2, 1))
+    X = Polytope.box(-rng.uniform(0.5, 2, 2), rng.uniform(0.5, 2, 2))
+    U = Polytope.box([-rng.uniform(0.1, 1)], [rng.uniform(0.1, 1)])
+    Xf = Polytope.box(-rng.uniform(0.05, 0.3, 2), rng.uniform(0.05, 0.3, 2))
+    r1 = feasible_set(A, B, X, U, Xf, 3)
+    r2 = feasible_set(A, B, X, U, Xf, 3, method="projection")
+    for s1, s2 in zip(r1.sequence, r2.sequence):
+        assert s1.is_empty == s2.is_empty
+        if not s1.is_empty:
+            assert hausdorff_distance(s1, s2) < 1e-8
