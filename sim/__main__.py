@@ -60,7 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     v.add_argument("--random-hold", type=float, default=0.02, help="hold time of each random draw (s)")
     v.add_argument("--wind", metavar="N,E,D", help="constant wind (m/s)")
     v.add_argument("--drag", type=float, default=0.0, help="linear drag coefficient on air-relative velocity (1/s)")
-    p.add_argument("--quiet", action="store_true", help="only the ready line on stdout; no event log on stderr")
+    p.add_argument("--quiet", action="store_true",
+                   help="no event log on stderr (the ready line and the one-line exit summary stay)")
 
 
 def config_from_args(args):
