@@ -219,7 +219,7 @@ def udp_stats(summary: dict, design, controller: str, seed: int) -> RunStats:
         r.input_violations = int(np.sum(um < -1e-5))
         r.worst_input_margin = float(um.min())
     st = read_steps(Path(summary["out_dir"]) / "steps.csv")
-    win = (st["time_boot_ms"] >= t0) & (st["time_boot_ms"] <= t1)
+    win = (st["time_boot_ms"] >= t0) & (st["time_boot_ms"] < t1)  # the MPC steps of the window: t0 .. t1 - dt
     r.steps = int(np.sum(win))
     if r.steps:
         r.outside_tube = int(np.sum(~st["in_tube"][win]))
