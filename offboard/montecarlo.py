@@ -54,6 +54,7 @@ class RunStats:
     completed: bool = True
     message: str = ""
     final_error_m: float | None = None
+    outcome: str = "completed"
 
 
 @dataclass
@@ -192,7 +193,8 @@ def udp_stats(summary: dict, design, controller: str, seed: int) -> RunStats:
     from offboard.logs import read_steps, read_tlog
 
     r = RunStats(controller=controller, loop="udp", seed=seed, completed=summary["outcome"] == "completed",
-                 message=summary.get("message", ""), final_error_m=summary.get("final_error_m"))
+                 message=summary.get("message", ""), final_error_m=summary.get("final_error_m"),
+                 outcome=summary["outcome"])
     t0, t1 = summary["tube_phase"]["start_boot_ms"], summary["tube_phase"]["end_boot_ms"]
     if t0 is None:
         r.completed = False
@@ -246,7 +248,8 @@ async def udp_run(design, controller: str, seed: int, duration_s: float, out_dir
         s = await fly_demo(controller=controller, seed=seed, out=out_dir, scenario_path=scenario_path,
                            duration_s=duration_s, design=design, plots=False)
     except (RuntimeError, OSError) as exc:
-        return RunStats(controller=controller, loop="udp", seed=seed, completed=False, message=str(exc))
+        return RunStats(controller=controller, loop="udp", seed=seed, completed=False, message=str(exc),
+                        outcome="error")
     return udp_stats(s, design, controller, seed)
 
 
@@ -294,7 +297,10 @@ async def _udp_all(design, summaries, runs, seed, duration_s, scenario_path, out
         for s in summaries:
             for k in range(runs):
                 d = base / f"{s.controller}-{seed + k}"
-                s.add(await udp_run(design, s.controller, seed + k, duration_s, d, scenario_path))
+                r = await udp_run(design, s.controller, seed + k, duration_s, d, scenario_path)
+                if r.outcome == "interrupted":  # Ctrl-C: the demo's handler ended this flight; stop the loop
+                    raise KeyboardInterrupt
+                s.add(r)
                 bar.update()
 
 
