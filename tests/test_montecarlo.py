@@ -148,3 +148,40 @@ def test_cli_udp_two_runs_json(tmp_path):
         assert flight["violations"] == {"state": 0, "input": 0}
         assert s["steps"] == flight["steps"]
         assert s["outside_tube"] == round((1 - flight["in_tube_fraction"]) * flight["steps"])
+
+
+@pytest.mark.timeout(60)
+def test_cli_udp_ctrl_c_stops_the_loop_and_its_simulator(tmp_path):
+    """SIGINT during the first UDP flight: the loop stops (exit 130, one line), no second flight starts, and
+    the simulator child it started is gone."""
+    import signal
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "offboard", "montecarlo", "--loop", "udp", "--runs", "3",
+                          "--controller", "tube", "--out", str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env={**os.environ, "MAVLINK20": "1"})
+    sims = []
+    try:
+        deadline = time.monotonic() + 40
+        csv = tmp_path / "tube-0" / "steps.csv"
+        while time.monotonic() < deadline and not (csv.exists() and csv.read_text().count("\n") > 5):
+            for task in Path(f"/proc/{p.pid}/task").glob("*"):
+                try:
+                    sims += [int(x) for x in (task / "children").read_text().split() if int(x) not in sims]
+                except OSError:
+                    pass
+            time.sleep(0.02)
+        assert csv.exists(), "the first flight did not start"
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, (p.returncode, err[-2000:])
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "offboard montecarlo: interrupted"
+    assert not (tmp_path / "tube-1").exists()
+    assert sims
+    time.sleep(0.5)
+    for pid in sims:
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
