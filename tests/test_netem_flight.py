@@ -5,7 +5,8 @@
 
 - 10% loss and 20 ± 10 ms delay in each direction, REAL TIME (so the delay acts on the loop as it would on a
   radio link): both controllers finish the paper's flight with no state or input violation in the vehicle's
-  telemetry. The paper's W is kept (it absorbed the added delay in these runs; see the report).
+  telemetry. The paper's W is kept: the loss and delay do outgrow it (TubeMPC leaves its tube for a few per
+  cent of the steps), but it cannot be enlarged enough with the paper's U and K (see the test).
 - duplicated and reordered datagrams (both directions): the agent never acts on an older state than one it
   already used: the time_boot_ms it answers (tlog: its SET_POSITION_TARGET_LOCAL_NED, in send order; CSV:
   its steps) only increases.
@@ -140,8 +141,23 @@ def test_lossy_delayed_link_both_controllers_no_violation(tmp_path, design):
             fly_through_proxy(tmp_path, design, c, forward=imp, reverse=imp, seed=k + 1)
             for k, c in enumerate(("tube", "modified"))))
 
-    for (report, proxy, _, _, _), controller in zip(asyncio.run(main()), ("tube", "modified")):
+    from offboard.logs import read_steps
+    from offboard.montecarlo import z_gauge
+
+    for (report, proxy, _, _, csv), controller in zip(asyncio.run(main()), ("tube", "modified")):
         assert report.outcome == "completed", (controller, report.message)
+        st = read_steps(csv)
+        win = (st["time_boot_ms"] >= report.tube_start_ms) & (st["time_boot_ms"] < report.tube_end_ms)
+        g = z_gauge(design, st["x"][win] - st["x_bar"][win])
+        print(f"\nnetem 10% loss, 20±10 ms, real time, {controller}: {report.steps} MPC steps, in tube "
+              f"{100 * np.mean(report.in_tube):.1f}%, max Z gauge {g.max():.3f}, statuses {dict(report.statuses)}")
+        # the lost and late datagrams act as a disturbance beyond W (a lost state skips a period: u is held
+        # 0.2 s): TubeMPC's error may leave Z for a few steps (the constraints still hold, checked below).
+        # W cannot be enlarged to cover it with the paper's U and K (tracking_accel_max_mps2 = 0.4 already
+        # gives KZ ⊄ U), so the paper's W is kept. ModifiedTubeMPC re-centres x̄_0 on x every step.
+        assert np.mean(report.in_tube) >= 0.85, controller
+        if controller == "modified":
+            assert g.max() <= 1 + 1e-6
         c = proxy.counters
         # the proxy really impaired the flight: about 10% lost each way, all delayed
         for d in ("forward", "reverse"):
