@@ -157,7 +157,7 @@ def test_lossy_delayed_link_both_controllers_no_violation(tmp_path, design):
         # gives KZ ⊄ U), so the paper's W is kept. ModifiedTubeMPC re-centres x̄_0 on x every step.
         assert np.mean(report.in_tube) >= 0.85, controller
         if controller == "modified":
-            assert g.max() <= 1 + 1e-6
+            assert g.max() <= 1 + 1e-3  # (the CSV keeps 6 significant digits)
         c = proxy.counters
         # the proxy really impaired the flight: about 10% lost each way, all delayed
         for d in ("forward", "reverse"):
