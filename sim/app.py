@@ -282,6 +282,7 @@ class Vehicle:
         self._snap_t = -1
         self._peers_noted: set = set()
         self._snap = None
+        self.truth = None  # sim.mqtt_truth.TruthPublisher when --mqtt is given (offer() at every event)
 
     # ---------------------------------------------------------------- lifecycle
     def ready_line(self) -> str:
@@ -313,6 +314,9 @@ class Vehicle:
                 pass
         if self.tcp_server:
             self.tcp_server.close()
+        if self.truth is not None:
+            self.truth.close()
+            print(self.truth.summary(), file=sys.stderr, flush=True)
 
     # ---------------------------------------------------------------- I/O helpers
     def _fds(self) -> list:
@@ -770,6 +774,8 @@ class Vehicle:
         if not (self.cfg.lockstep and self.lockstep.engaged):
             self.poll(0.0)  # (engaged lockstep: messages are handled at the boundaries only)
         self.send_due_streams()
+        if self.truth is not None:
+            self.truth.offer(self)  # never blocks: due at the wall-time rate, else returns at once
         self._lockstep_boundary()
         t = self.clock.t_us
         if t >= self._next_tick_us:
