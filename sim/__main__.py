@@ -62,6 +62,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     v.add_argument("--drag", type=float, default=0.0, help="linear drag coefficient on air-relative velocity (1/s)")
     p.add_argument("--quiet", action="store_true",
                    help="no event log on stderr (the ready line and the one-line exit summary stay)")
+    from sim.mqtt_truth import add_arguments as add_mqtt_arguments
+
+    add_mqtt_arguments(p)  # --mqtt URL --mqtt-vehicle NAME --mqtt-rate HZ (vehicle truth; sim/mqtt_truth.py)
 
 
 def config_from_args(args):
@@ -138,9 +141,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         cfg = config_from_args(args)
+        from sim import mqtt_truth
+
+        truth_cfg = mqtt_truth.config_from_args(args)  # None without --mqtt; ValueError (exit 2) without paho
         from sim.app import Vehicle, install_signal_handlers
 
         vehicle = Vehicle(cfg)
+        if truth_cfg is not None:
+            vehicle.truth = mqtt_truth.TruthPublisher(truth_cfg, log=mqtt_truth.stderr_log(cfg.quiet))
+            vehicle.truth.start()
     except OSError as exc:
         print(f"sim: error: cannot open a socket: {exc}; choose free ports (--udp-listen, --gcs-listen, --tcp) or another --instance",
               file=sys.stderr)
