@@ -497,11 +497,11 @@ def _recv_all(sock) -> list[bytes]:
 
 
 @pytest.mark.timeout(60)
-def test_fuzz_agent_port_spoofing_the_vehicle_never_crashes_it(tmp_path):
+def test_fuzz_agent_port_spoofing_the_vehicle_never_crashes_it(agent_fuzzed_as_vehicle):
     """Hostile frames that even claim the vehicle's ids (1/1: unsigned MAVLink cannot tell them apart, e.g. a
     HEARTBEAT with a garbage mode): the agent may stop (it reports 'left offboard' and does not fight), but
     its process never crashes: a clean exit with its one-line report, no traceback, no internal error."""
-    code, err, sent, alive, _ = _agent_flight_under_fuzz(tmp_path, src_system=1)
+    code, err, sent, alive, _ = agent_fuzzed_as_vehicle
     assert sent >= 1_000
     assert "Traceback" not in err and "internal error" not in err, err[-3000:]
     assert code in (0, 3), err[-2000:]  # 0 completed; 3 a reported abort
@@ -523,6 +523,24 @@ def test_fuzz_agent_never_answers_the_third_socket(tmp_path, agent_fuzzed_by_255
     """... and it never sends its setpoints (or anything) to the stranger instead of the vehicle."""
     _, _, _, _, stolen = agent_fuzzed_by_255
     assert stolen == [], f"the agent sent {len(stolen)} datagrams to the fuzzing socket"
+
+
+SPOOF_ADDRESS_BUG = ("offboard/link.py Link._on_bytes (the HEARTBEAT branch) / offboard/agent.py Agent._dispatch "
+                     "(HEARTBEAT -> left_offboard): on udpin a frame that claims the vehicle's ids (1/1) is believed "
+                     "from ANY address, so one garbage HEARTBEAT from a third socket ends the flight ('left offboard'); "
+                     "the vehicle's address is known (the udpin peer) and could be required for its frames")
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.xfail(strict=True, reason=SPOOF_ADDRESS_BUG)
+def test_fuzz_agent_frames_claiming_the_vehicle_from_another_address_do_not_end_the_flight(agent_fuzzed_as_vehicle):
+    code, err, _, _, _ = agent_fuzzed_as_vehicle
+    assert code == 0 and "offboard fly: completed" in err, err[-1500:]
+
+
+@pytest.fixture(scope="module")
+def agent_fuzzed_as_vehicle(tmp_path_factory):
+    return _agent_flight_under_fuzz(tmp_path_factory.mktemp("fuzz1"), src_system=1)
 
 
 @pytest.fixture(scope="module")
