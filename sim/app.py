@@ -130,6 +130,7 @@ class SimConfig:
     disturbances: object = None  # sim.disturbances.DisturbanceConfig or None
     duration_s: float | None = None
     quiet: bool = False
+    signing_key: bytes | None = None  # 32-byte MAVLink 2 signing key (sim/signing.py); None: unsigned links
 
     def resolved(self) -> "SimConfig":
         """Fill the instance-dependent defaults (PX4 SITL / ArduPilot SITL port conventions)."""
@@ -273,6 +274,13 @@ class Vehicle:
                                  rates_for("gcs"), 0)
             self.links.append(self.gcs)
         self.tcp_server = TcpServer(cfg.tcp, self.system_id) if cfg.tcp_enabled else None
+        self.signing = None  # sim.signing.SigningGuard: signs all sent; drops unsigned/forged/replayed (counted)
+        if cfg.signing_key is not None:
+            from sim.signing import SigningGuard
+
+            self.signing = SigningGuard(cfg.signing_key)
+            for i, ls in enumerate(self.links):
+                self.signing.attach(ls.link.mav, link_id=i)
         self.accel_sp = np.array([0.0, 0.0, 9.80665])
         self.yaw_sp = float(self.quad.euler[2])
         self._next_tick_us = 0
@@ -301,6 +309,8 @@ class Vehicle:
             clock = f"speedup {c.speedup:g}"
         parts.append(f"clock {clock}")
         parts.append(f"vehicle {c.vehicle} seed {c.seed}")
+        if self.signing is not None:
+            parts.append("signing on")
         return ", ".join(parts)
 
     def request_stop(self, *_args) -> None:
@@ -348,7 +358,16 @@ class Vehicle:
                 if until_answer and control and not self.lockstep.holding:
                     break
         self.links = [ls for ls in self.links if not (ls.kind == "tcp" and ls.link.closed and not ls.pending)]
+        if self.signing is not None and self.signing.rejected:
+            self._report_signing()
         return n
+
+    def _report_signing(self) -> None:
+        """Rejected (unsigned, forged, replayed) frames: one STATUSTEXT with the running count, <= 1 per wall s."""
+        text = self.signing.report_due(wall_now())
+        if text:
+            self.autopilot.say(MAV_SEVERITY_WARNING, text)
+            self.flush_events()
 
     def _read(self, timeout_s: float) -> None:
         """select() up to timeout_s, then read every readable socket into its link's queue."""
@@ -366,6 +385,8 @@ class Vehicle:
             readable = fds
         if self.tcp_server and self.tcp_server in readable:
             for tl in self.tcp_server.accept():
+                if self.signing is not None:
+                    self.signing.attach(tl.mav, link_id=len(self.links))
                 rates = PX4_RATES["gcs"] if self.flavour == "px4" else ARDUPILOT_RATES
                 self.links.append(LinkState(tl, "tcp", rates, self.clock.t_us))
         for ls in self.links:
@@ -814,6 +835,8 @@ class Vehicle:
                   f"cpu {time.process_time() - cpu0:.3f} s; messages in {s.messages_in} out {s.messages_out}; "
                   f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; overruns {s.overruns}; "
                   f"handler errors {s.handler_errors}", file=sys.stderr, flush=True)
+            if self.signing is not None:
+                print(f"sim: {self.signing.summary()}", file=sys.stderr, flush=True)
             self.close()
         return 0
 
