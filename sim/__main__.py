@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--gcs-listen", metavar="HOST:PORT", help="GCS link listen (default 127.0.0.1:18570+I; 'off' disables the GCS link)")
     g.add_argument("--gcs-remote", metavar="HOST:PORT", help="GCS link remote (default 127.0.0.1:14550)")
     g.add_argument("--tcp", metavar="HOST:PORT", help="TCP endpoint (ardupilot default 127.0.0.1:5760+10*I; 'off' disables)")
+    g.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing: FILE holds 32 raw bytes or a passphrase (key = SHA-256), mode 600; "
+                        "all sent frames are signed, unsigned/forged/replayed ones (but HEARTBEAT, RADIO_STATUS) dropped")
     g.add_argument("--home", metavar="LAT,LON,ALT", help="home (deg, deg, m AMSL) of the NED origin (default PX4 SITL 47.397742,8.545594,488)")
     c = p.add_argument_group("clock")
     m = c.add_mutually_exclusive_group()
@@ -108,8 +111,17 @@ def config_from_args(args):
         speedup=speedup, lockstep=args.lockstep, lockstep_period_s=args.lockstep_period,
         lockstep_timeout_s=args.lockstep_timeout, lockstep_wait_start=args.lockstep_wait_start, seed=args.seed, vehicle=args.vehicle, start_ned=start,
         start_yaw_rad=math.radians(args.start_yaw), home=home, disturbances=disturbances,
-        duration_s=args.duration, quiet=args.quiet,
+        duration_s=args.duration, quiet=args.quiet, signing_key=_signing_key(args),
     )
+
+
+def _signing_key(args):
+    """--signing-key FILE -> 32-byte key or None; ValueError (one line, exit 2) for a loose or unreadable file."""
+    if getattr(args, "signing_key", None) is None:
+        return None
+    from sim.signing import load_key
+
+    return load_key(args.signing_key, "--signing-key")
 
 
 def _disturbances(args):
