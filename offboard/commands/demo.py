@@ -43,6 +43,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--altitude", type=float, default=2.0, metavar="M",
                    help="height of the reference point above the take-off point (default 2 m)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    from offboard.mqtt import add_mqtt_arguments
+
+    add_mqtt_arguments(p)  # the agent's state/status/events/commands AND the simulator's truth, one broker
     p.set_defaults(func=run)
 
 
@@ -339,6 +342,56 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def sim_mqtt_args(args) -> list[str]:
+    """The demo's --mqtt options as the simulator's flags: its truth goes to the same broker and vehicle name
+    (<prefix>/<vehicle>/truth and .../sim_status beside the agent's .../state)."""
+    if not getattr(args, "mqtt", None):
+        return []
+    out = ["--mqtt", args.mqtt, "--mqtt-vehicle", args.mqtt_vehicle, "--mqtt-rate", f"{args.mqtt_rate:g}"]
+    for flag, value in (("--mqtt-ca", args.mqtt_ca), ("--mqtt-cert", args.mqtt_cert), ("--mqtt-key", args.mqtt_key),
+                        ("--mqtt-password-file", args.mqtt_password_file)):
+        if value:
+            out += [flag, value]
+    return out + (["--mqtt-insecure"] if args.mqtt_insecure else [])
+
+
+async def fly_demo_mqtt(mqtt_cfg, args, **kw) -> dict:
+    """fly_demo with the agent's MqttBridge (as `offboard fly --mqtt`) and the simulator's truth on one broker."""
+    from offboard.commands.fly import _apply_commands
+    from offboard.mqtt import MqttBridge, state_message
+
+    agent_ref, tasks = {}, []
+
+    def validate(cmd):
+        agent = agent_ref.get("agent")
+        return "the agent is not flying yet" if agent is None else agent.refuse_reason(cmd.kind, cmd.reference)
+
+    bridge = MqttBridge(mqtt_cfg, vehicle=args.mqtt_vehicle, validator=validate, rate_hz=args.mqtt_rate)
+    log = kw.pop("log", None)
+
+    def log_all(text):
+        if log is not None:
+            log(text)
+        bridge.publish_event("agent", text=text)
+
+    def on_sim(_sim, agent):
+        agent_ref["agent"] = agent
+        tasks.append(asyncio.create_task(_apply_commands(bridge, agent), name="mqtt-commands"))
+
+    await bridge.start()
+    summary = None
+    try:
+        summary = await fly_demo(**kw, log=log_all, on_sim=on_sim, sim_extra=sim_mqtt_args(args),
+                                 agent_overrides={"telemetry": lambda st: bridge.publish_state(state_message(**st))})
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        bridge.publish_event("flight_end", outcome=summary["outcome"] if summary else "error")
+        await bridge.stop()
+    return summary
+
+
 def run(args) -> int:
     if args.duration <= 0:
         raise ConfigError("--duration: must be > 0 seconds; e.g. --duration 10")
@@ -355,7 +408,11 @@ def run(args) -> int:
     def status(line):
         print("\r  " + line[:148].ljust(148), end="", file=sys.stderr, flush=True)
 
-    summary = asyncio.run(fly_demo(
+    from offboard.mqtt import config_from_args as mqtt_config
+
+    mqtt_cfg = mqtt_config(args)  # None without --mqtt
+    demo = fly_demo if mqtt_cfg is None else (lambda **kw: fly_demo_mqtt(mqtt_cfg, args, **kw))
+    summary = asyncio.run(demo(
         controller=args.controller, autopilot=args.autopilot, lockstep=args.speedup is None, speedup=args.speedup,
         seed=args.seed, out=args.out or DEFAULT_OUT, scenario_path=args.scenario, duration_s=args.duration,
         altitude_m=args.altitude, plots=not args.no_plots, log=None if quiet else log,
