@@ -41,6 +41,14 @@ MAV_SEVERITY_CRITICAL, MAV_SEVERITY_WARNING, MAV_SEVERITY_NOTICE, MAV_SEVERITY_I
 MAV_AUTOPILOT_PX4, MAV_AUTOPILOT_ARDUPILOTMEGA = 12, 3
 FORCE_DISARM_MAGIC = 21196
 
+# Setpoint sanity bounds (NED, SI): a used field beyond these is refused as absurd ("Setpoint rejected: absurd
+# value", STATUSTEXT rate-limited), like NaN/inf. Far beyond any multirotor (10 g, 100 m/s, 10 km, two turns).
+SETPOINT_POS_MAX_M = 10_000.0      # |x|, |y|, |z| of a position setpoint about the local origin
+SETPOINT_VEL_MAX_MPS = 100.0       # |v| (Euclidean norm of the used components)
+SETPOINT_ACCEL_MAX_MPS2 = 100.0    # |a| (Euclidean norm of the used components)
+SETPOINT_YAW_MAX_RAD = 4 * math.pi
+SETPOINT_YAW_RATE_MAX_RPS = 20.0
+
 # SET_POSITION_TARGET_*.type_mask bits (set = ignore)
 POS_IGNORE = (1, 2, 4)
 VEL_IGNORE = (8, 16, 32)
@@ -414,6 +422,8 @@ class Autopilot:
             used += [v for v in (Y, YR) if v is not None]
             if not all(math.isfinite(float(x)) for x in used):
                 reason = "Setpoint rejected: NaN or infinite value"
+            elif _absurd(P, V, A, Y, YR):
+                reason = "Setpoint rejected: absurd value " + _absurd(P, V, A, Y, YR)
             elif np.isnan(P).all() and np.isnan(V).all() and np.isnan(A).all():
                 reason = "Setpoint rejected: no position, velocity or accel"
             elif np.isfinite(P).any() and frame == MAV_FRAME_BODY_NED:
@@ -628,6 +638,21 @@ class Autopilot:
     def _battery(self, dt_s: float) -> None:
         if self.armed:
             self.battery_remaining = max(0.0, self.battery_remaining - dt_s / 1800.0)  # ~30 min endurance
+
+
+def _absurd(P, V, A, Y, YR) -> str:
+    """Which used setpoint field is beyond the sanity bounds ("" if none); NaN components are unused."""
+    if np.nanmax(np.abs(P), initial=0.0) > SETPOINT_POS_MAX_M:
+        return "pos"
+    if math.sqrt(np.nansum(np.square(V))) > SETPOINT_VEL_MAX_MPS:
+        return "vel"
+    if math.sqrt(np.nansum(np.square(A))) > SETPOINT_ACCEL_MAX_MPS2:
+        return "accel"
+    if Y is not None and abs(Y) > SETPOINT_YAW_MAX_RAD:
+        return "yaw"
+    if YR is not None and abs(YR) > SETPOINT_YAW_RATE_MAX_RPS:
+        return "yaw rate"
+    return ""
 
 
 def _wrap(a: float) -> float:
