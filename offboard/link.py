@@ -10,6 +10,11 @@ Every frame sent and received is written to the tlog (if one is given). Incoming
 transport callback; messages from the vehicle update ``link.vehicle`` (heartbeat mode, armed, landed state),
 resolve pending COMMAND_ACKs, and are queued for the agent's reader task (``await link.recv()``).
 Traffic that is corrupt or from another system is dropped and counted (``link.counters``).
+
+Signing (``signing_key``, offboard/signing.py): every frame sent is MAVLink 2 signed; received frames with a
+bad signature or a replayed/stale timestamp are dropped (``signing_dropped_*`` counters). With
+``require_signing`` unsigned frames are dropped too, and an autopilot whose HEARTBEAT is unsigned or signed
+with another key is refused by ``wait_heartbeat`` (LinkError, before anything is armed).
 """
 
 from __future__ import annotations
@@ -166,12 +171,21 @@ class Link:
 
     def __init__(self, url: str = "udpin:0.0.0.0:14540", *, tlog=None, source_system: int = 255,
                  source_component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER, heartbeat_hz: float = 1.0,
-                 target_system: int | None = None):
+                 target_system: int | None = None, signing_key: bytes | None = None, require_signing: bool = False):
         self.url = url
         self.kind, self.host, self.port = parse_url(url)
         self.tlog = tlog
         self.mav = mavlink.MAVLink(_Wire(self), srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
+        if require_signing and signing_key is None:
+            raise ConfigError("--require-signing: needs the key; give --signing-key FILE")
+        self.signing = None  # offboard.signing.SigningGuard when a key is given
+        self.signing_refusal = ""  # why the vehicle was refused (unsigned / other key), for wait_heartbeat
+        if signing_key is not None:
+            from offboard.signing import SigningGuard
+
+            self.signing = SigningGuard(signing_key, require_signing=require_signing)
+            self.signing.attach(self.mav, link_id=0)
         self.vehicle = VehicleStatus()
         self.target_system = target_system  # None: the first autopilot heard (component 1)
         self.counters = collections.Counter()
@@ -316,7 +330,10 @@ class Link:
         tlog = self.tlog
         for m in msgs:
             if m._type == "BAD_DATA":
-                self.counters["bad_data"] += 1
+                if self.signing is not None and m.reason == "Invalid signature":
+                    self._signing_drop(m.data)
+                else:
+                    self.counters["bad_data"] += 1
                 continue
             if tlog is not None:
                 tlog.write(m.get_msgbuf(), now)
@@ -364,6 +381,27 @@ class Link:
             self._queue.put_nowait(m)
         return from_vehicle
 
+    def _signing_drop(self, frame) -> None:
+        """A frame the signing guard dropped: count it; an autopilot heartbeat refused -> refuse the vehicle."""
+        for k, n in self.signing.counters().items():
+            if k.startswith("signing_dropped"):
+                self.counters[k] = n
+        if len(frame) < 10 or frame[0] != 253:
+            return
+        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+        src, comp = frame[5], frame[6]
+        if msg_id != mavlink.MAVLINK_MSG_ID_HEARTBEAT or comp != 1 or self.vehicle.system:
+            return
+        if self.target_system is not None and src != self.target_system:
+            return
+        why = {"unsigned": "sends unsigned frames", "bad_signature": "signs with another key",
+               "replay": "sends replayed or stale signed frames"}.get(self.signing.last_drop, "fails the signature check")
+        self.signing_refusal = (f"the autopilot (system {src}) {why}; refusing it with --require-signing: give the "
+                                "vehicle the same --signing-key, or drop --require-signing" if why.startswith("sends unsigned")
+                                else f"the autopilot (system {src}) {why}; give both sides the same --signing-key")
+        if self._heartbeat_seen is not None:
+            self._heartbeat_seen.set()
+
     async def recv(self):
         """The next message from the vehicle (None when a stream connection closed)."""
         return await self._queue.get()
@@ -381,8 +419,12 @@ class Link:
             async with asyncio.timeout(timeout_s):  # not wait_for: it can lose a cancellation (3.11)
                 await self._heartbeat_seen.wait()
         except TimeoutError:
+            if self.signing_refusal:
+                raise LinkError(self.signing_refusal) from None
             raise LinkError(f"no autopilot heartbeat on {self.url} within {timeout_s:g} s; "
                             "check the connection string and that the vehicle is running") from None
+        if not self.vehicle.system and self.signing_refusal:
+            raise LinkError(self.signing_refusal)
         return self.vehicle
 
     # --------------------------------------------------------------------- send
@@ -401,7 +443,12 @@ class Link:
                 self.send_heartbeat()
 
     def send_accel_setpoint(self, time_boot_ms: int, accel_ned) -> None:
-        """SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_LOCAL_NED, type_mask 0x0C3F: a kinematic NED acceleration."""
+        """SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_LOCAL_NED, type_mask 0x0C3F: a kinematic NED acceleration.
+        A non-finite acceleration is never sent (counted ``setpoints_refused_nonfinite``; the agent's own
+        _safe_accel already makes every command finite and inside U)."""
+        if not all(math.isfinite(float(a)) for a in accel_ned[:3]):
+            self.counters["setpoints_refused_nonfinite"] += 1
+            return
         v = self.vehicle
         self.mav.send(mavlink.MAVLink_set_position_target_local_ned_message(
             int(time_boot_ms) & 0xFFFFFFFF, v.system, v.component, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_ACCEL,
