@@ -43,6 +43,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--altitude", type=float, default=2.0, metavar="M",
                    help="height of the reference point above the take-off point (default 2 m)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing on both sides: the simulator and the agent get this key (32 raw bytes "
+                        "or a passphrase, mode 600); the agent then requires signing")
     from offboard.mqtt import add_mqtt_arguments
 
     add_mqtt_arguments(p)  # the agent's state/status/events/commands AND the simulator's truth, one broker
@@ -244,7 +247,7 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
 async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup=None, seed=0, out=DEFAULT_OUT,
                    scenario_path=None, duration_s=10.0, altitude_m=2.0, plots=True, log=None, status=None,
                    agent_overrides=None, design=None, sim_extra=(), start_ned=(0.0, 0.0, 0.0), on_sim=None,
-                   transport="udp") -> dict:
+                   transport="udp", signing_key_path=None) -> dict:
     """Start the simulator, fly, land, write the logs; returns the summary dict."""
     from offboard import TubeDesign, load_scenario
     from offboard.agent import Agent, AgentConfig, default_reference_ned
@@ -262,6 +265,12 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
     if design is None:
         design = TubeDesign.from_scenario(scenario_path)
     _preflight(design, cfg, scenario)
+    signing_key = None
+    if signing_key_path is not None:
+        from offboard.signing import load_key
+
+        signing_key = load_key(signing_key_path, "--signing-key")  # ConfigError before any process starts
+        sim_extra = [*sim_extra, "--signing-key", str(signing_key_path)]
     sim = SimProcess(autopilot=autopilot, lockstep=speedup is None, speedup=speedup, seed=seed,
                      period_s=scenario.dt, extra=[*sim_disturbance_args(scenario, frame), *sim_extra],
                      start_ned=start_ned, transport=transport)
@@ -272,7 +281,7 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
     steplog = StepLog(out_dir / "steps.csv")
     await sim.start()
     try:
-        link = Link(sim.url, tlog=tlog)
+        link = Link(sim.url, tlog=tlog, signing_key=signing_key, require_signing=signing_key is not None)
         await link.open()
         try:
             agent = Agent(link, design, cfg, steplog=steplog)
@@ -290,10 +299,12 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
         tlog.close()
         steplog.close()
         await sim.stop()
+    vehicle_signing = await _vehicle_signing_line(sim) if signing_key is not None else None
     mode = "lockstep" if speedup is None else f"speedup {speedup:g}"
     summary = summarize(report, scenario, frame, seed=seed, tlog_path=tlog_path, out_dir=out_dir, mode=mode,
                         wall_s=time.monotonic() - t_wall)
     summary["tube_wall_s"] = report.tube_wall_s
+    summary["signing"] = _signing_summary(report, signing_key is not None, vehicle_signing)
     summary["scenario"] = str(Path(scenario_path).resolve()) if scenario_path else None
     if plots:
         from offboard.plots import plot_flight
@@ -301,6 +312,31 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
         summary["plots"] = [str(p) for p in plot_flight(out_dir, design=design, report=report, frame=frame)]
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+async def _vehicle_signing_line(sim) -> str | None:
+    """The simulator's exit line "sim: signing rejected N (...)" (read what is left of its output)."""
+    try:
+        rest = await asyncio.wait_for(sim.proc.stdout.read(), 2.0)
+        sim.output.extend(rest.decode(errors="replace").splitlines())
+    except (asyncio.TimeoutError, ValueError, RuntimeError, AttributeError):
+        pass
+    return next((line for line in reversed(sim.output) if line.startswith("sim: signing rejected")), None)
+
+
+def _signing_summary(report, enabled: bool, vehicle_line: str | None) -> dict:
+    """Signing figures: the vehicle's rejections (its exit line) and the agent's drops (link counters)."""
+    import re
+
+    out = {"enabled": enabled}
+    if not enabled:
+        return out
+    m = re.match(r"sim: signing rejected (\d+)", vehicle_line or "")
+    out["vehicle_rejected"] = int(m.group(1)) if m else None
+    out["vehicle"] = vehicle_line[len("sim: "):] if vehicle_line else None
+    out["agent_dropped"] = {k[len("signing_dropped_"):]: int(report.counters.get(k, 0)) for k in
+                            ("signing_dropped_unsigned", "signing_dropped_bad_signature", "signing_dropped_replay")}
+    return out
 
 
 def _preflight(design, cfg, scenario) -> None:
@@ -337,6 +373,10 @@ def format_summary(s: dict) -> str:
                      f"p99 {s['solve_time_ms']['p99']:.2f} ms")
     lines.append(f"  wall time {s['wall_s']:.1f} s; logs in {s['out_dir']} (flight.tlog, steps.csv, summary.json"
                  + (", plots" if s.get("plots") else "") + ")")
+    sg = s.get("signing") or {}
+    if sg.get("enabled"):
+        lines.append(f"  signing: vehicle rejected {sg.get('vehicle_rejected')}, agent dropped "
+                     + ", ".join(f"{k} {v}" for k, v in (sg.get("agent_dropped") or {}).items()))
     if s["outcome"] != "completed":
         lines.append(f"  {s['message']}")
     return "\n".join(lines)
@@ -416,7 +456,7 @@ def run(args) -> int:
         controller=args.controller, autopilot=args.autopilot, lockstep=args.speedup is None, speedup=args.speedup,
         seed=args.seed, out=args.out or DEFAULT_OUT, scenario_path=args.scenario, duration_s=args.duration,
         altitude_m=args.altitude, plots=not args.no_plots, log=None if quiet else log,
-        status=status if tty else None))
+        status=status if tty else None, signing_key_path=args.signing_key))
     if tty:
         print("\r" + " " * 150 + "\r", end="", file=sys.stderr)
     if args.json:

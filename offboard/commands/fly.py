@@ -49,6 +49,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--tlog", default="flight.tlog", metavar="FILE", help="telemetry log (default flight.tlog)")
     p.add_argument("--steps", default="steps.csv", metavar="FILE", help="per-step CSV (default steps.csv)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing: FILE holds 32 raw bytes or a passphrase (key = SHA-256), mode 600; "
+                        "everything sent is signed, badly signed or replayed frames are dropped")
+    p.add_argument("--require-signing", action="store_true",
+                   help="with --signing-key: drop unsigned frames and refuse an unsigned vehicle before arming")
     from offboard.mqtt import add_mqtt_arguments
 
     add_mqtt_arguments(p)
@@ -105,7 +110,13 @@ async def fly(args) -> int:
                       land=not args.no_land, state_source=args.state, status=None if args.quiet else status, log=log_all,
                       telemetry=telemetry if bridge is not None else None)
     design = TubeDesign.from_scenario(args.scenario)
-    link = Link(args.connect, tlog=TlogWriter(args.tlog), target_system=args.target_system)
+    from offboard.signing import load_key
+
+    if args.require_signing and not args.signing_key:
+        raise ConfigError("--require-signing: needs the key; give --signing-key FILE")
+    key = load_key(args.signing_key, "--signing-key") if args.signing_key else None
+    link = Link(args.connect, tlog=TlogWriter(args.tlog), target_system=args.target_system, signing_key=key,
+                require_signing=args.require_signing)
     agent = Agent(link, design, cfg, steplog=StepLog(args.steps))
     agent.preflight_check()  # x0 in X_N, references admissible: before connecting/arming
     try:
