@@ -441,7 +441,7 @@ class Vehicle:
         ap = self.autopilot
         ap.now_us = self.clock.t_us  # messages are stamped with the sim time they are handled at
         if t == "SET_POSITION_TARGET_LOCAL_NED":
-            if ls.kind in ("offboard", "tcp") and self.cfg.lockstep:
+            if ls.kind in ("offboard", "tcp") and self.cfg.lockstep and self._for_me(m.target_system, m.target_component):
                 if m.time_boot_ms <= self.clock.t_us // 1000:  # a stamp from the future is another clock's
                     self.lockstep.answer(int(m.time_boot_ms), wall_now())
                 else:
@@ -528,12 +528,12 @@ class Vehicle:
     def _command_result(self, command: int, p: list[float], ls: LinkState, is_int: bool, frame: int):
         now = self.clock.t_us
         follow = None
-        if command == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
+        if command in (510, 511) and not all(math.isfinite(v) for v in p[:2]):
+            res = MAV_RESULT_DENIED  # a NaN/inf message id or interval is bad input, not a handler failure
+        elif command == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
             name = MSG_NAMES.get(int(p[0]))
             if name is None or name in ("AUTOPILOT_VERSION",):
                 res = MAV_RESULT_UNSUPPORTED
-            elif not math.isfinite(p[1]):
-                res = MAV_RESULT_DENIED
             else:
                 ls.set_rate(name, int(p[1]), now)
                 res = MAV_RESULT_ACCEPTED

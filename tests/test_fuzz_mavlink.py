@@ -315,13 +315,9 @@ def test_fuzz_vehicle_udp_ports_then_it_still_answers(tmp_path):
 
 
 KNOWN_SIM_ERROR = re.compile(r"command 51[01]: (OverflowError|ValueError): cannot convert float")
-SIM_NAN_BUG = ("sim/app.py lines 507, 513, 516 (_command_result, MAV_CMD_SET/GET_MESSAGE_INTERVAL): int(p[0]) / "
-               "int(p[1]) on a NaN or inf param raises; the handler's catch-all acks MAV_RESULT_FAILED and counts a "
-               "handler error, instead of MAV_RESULT_DENIED for an invalid param")
 
 
 @pytest.mark.timeout(30)
-@pytest.mark.xfail(strict=True, reason=SIM_NAN_BUG)
 def test_vehicle_denies_nan_message_interval_without_handler_error(tmp_path):
     sim = SimUnderTest(tmp_path)
     try:
@@ -549,10 +545,6 @@ def agent_fuzzed_by_255(tmp_path_factory):
 
 
 # ------------------------------------------------------------------------------------------ lockstep spoofing
-LOCKSTEP_TARGET_BUG = ("sim/app.py Vehicle.handle (lines ~417-421): a SET_POSITION_TARGET_LOCAL_NED counts as the "
-                       "lockstep answer before the autopilot checks its target ids, so setpoints addressed to "
-                       "another system (target 99: e.g. a second vehicle's agent on the same port) advance this "
-                       "vehicle's clock although its own agent is silent")
 
 
 def _lockstep_probe(tmp_path):
@@ -637,6 +629,5 @@ def test_lockstep_ignores_a_setpoint_stamped_in_the_future(lockstep_probe):
 
 
 @pytest.mark.timeout(30)
-@pytest.mark.xfail(strict=True, reason=LOCKSTEP_TARGET_BUG)
 def test_lockstep_ignores_setpoints_for_another_system(lockstep_probe):
     assert 0 <= lockstep_probe["wrong_target"] <= 150, lockstep_probe
