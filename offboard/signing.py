@@ -1,8 +1,8 @@
 """MAVLink 2 message signing for the agent's link: the key file, and a guard that checks every signed frame.
 
-Key file (`--signing-key FILE`): exactly 32 bytes are the raw secret key; anything else is a passphrase
-(surrounding whitespace and the trailing newline stripped) and the key is SHA-256(passphrase), as MAVProxy's
-`signing setup` and QGroundControl make it. A file that its group or others may read (mode & 0o077) is
+Key file (`--signing-key FILE`): exactly 32 bytes are the raw secret key (unless they are a line of text
+ending in a newline); anything else is a passphrase (surrounding whitespace and the trailing newline stripped)
+and the key is SHA-256(passphrase), as MAVProxy's `signing setup` and QGroundControl make it. A file that its group or others may read (mode & 0o077) is
 refused: the key is the only thing that tells our frames from anyone's.
 
 Frames (mavlink.io "Message Signing"): a signed frame carries link id (8 bits), timestamp (48 bits, 10 us
@@ -47,9 +47,18 @@ def signing_timestamp(unix_s: float | None = None) -> int:
     return int((t - MAVLINK_EPOCH_UNIX_S) * 100_000)
 
 
+def _is_text_line(data: bytes) -> bool:
+    """A passphrase line: UTF-8 text ending in a newline, no control characters but whitespace."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return text.endswith("\n") and all(ch.isprintable() or ch in " \t\r\n" for ch in text)
+
+
 def key_from_bytes(data: bytes) -> bytes:
     """The key file's content -> the 32-byte secret: 32 bytes as they are, else SHA-256 of the passphrase."""
-    if len(data) == 32:
+    if len(data) == 32 and not _is_text_line(data):
         return bytes(data)
     phrase = data.strip()
     if not phrase:
