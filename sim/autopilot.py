@@ -430,7 +430,8 @@ class Autopilot:
                 reason = "Setpoint rejected: body-frame position unsupported"
         if reason:
             self.counters.setpoints_rejected += 1
-            self._say_limited(reason.split(":")[1].split()[0], MAV_SEVERITY_WARNING, reason)
+            key = reason.split(":")[1].split()[0]
+            self._say_limited(reason if key == "absurd" else key, MAV_SEVERITY_WARNING, reason)  # absurd: per field
             return False
         if frame == MAV_FRAME_BODY_NED:  # body-aligned (yaw only) velocity/acceleration
             c, s = math.cos(self.quad.euler[2]), math.sin(self.quad.euler[2])
