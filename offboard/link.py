@@ -136,19 +136,32 @@ class _Wire:
         self.link._write(buf)
 
 
+# udpin: seconds of silence from the vehicle's address after which another address may take over as the
+# vehicle (a restarted vehicle or a re-routed radio link); until then other addresses are dropped.
+PEER_TAKEOVER_SILENCE_S = 2.0
+
 class _Udp(asyncio.DatagramProtocol):
     def __init__(self, link):
         self.link = link
 
     def datagram_received(self, data, addr):
         link = self.link
+        now = time.monotonic()
+        if not link._fixed_peer and link._peer is not None and addr != link._peer \
+                and now - link._peer_rx_s < PEER_TAKEOVER_SILENCE_S:
+            # udpin: once the vehicle's address is known, frames from any other address are not the vehicle's,
+            # whatever ids they claim (a spoofed HEARTBEAT must not end a flight); counted, dropped
+            link.counters["other_address"] += 1
+            return
         if link._on_bytes(data) and not link._fixed_peer and link._peer != addr:
             # udpin: answer the address the vehicle's frames come from (never an address that only sent junk
-            # or another system's traffic)
+            # or another system's traffic); a new address takes over only after the old one fell silent
             first = link._peer is None
             link._peer = addr
             if first:
                 link.send_heartbeat()  # be known to the vehicle at once
+        if addr == link._peer:
+            link._peer_rx_s = now
 
     def error_received(self, exc):
         self.link.counters["io_errors"] += 1
@@ -202,6 +215,7 @@ class Link:
         self._queue: asyncio.Queue = asyncio.Queue()
         self._transport = None
         self._peer = None
+        self._peer_rx_s = 0.0  # monotonic time of the last datagram from the udpin peer
         self._fixed_peer = False
         self._serial_fd = None
         self._acks: dict[int, asyncio.Future] = {}

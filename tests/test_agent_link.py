@@ -151,7 +151,8 @@ def test_agent_keeps_only_newest_state_through_duplicating_reordering_proxy(tmp_
     rep = asyncio.run(main())
     assert rep.outcome == "completed", rep.message
     assert rep.counters["stale_drops"] > 20  # duplicates and overtaken states were dropped ...
-    assert rep.counters["bad_data"] > 0 and rep.counters["other_system"] > 20  # ... and so were junk and strangers
+    # ... and so were junk and strangers (dropped by address once the vehicle is known, else by system id)
+    assert rep.counters["bad_data"] > 0 and rep.counters["other_system"] + rep.counters["other_address"] > 20
     assert max(r[0] for r in rep.lpn) < 10**8  # the stranger's state was never used
     t = np.array([r[0] for r in rep.lpn])
     assert np.all(np.diff(t) > 0)  # ... and the state the agent used only ever moved forward in time

@@ -521,14 +521,9 @@ def test_fuzz_agent_never_answers_the_third_socket(tmp_path, agent_fuzzed_by_255
     assert stolen == [], f"the agent sent {len(stolen)} datagrams to the fuzzing socket"
 
 
-SPOOF_ADDRESS_BUG = ("offboard/link.py Link._on_bytes (the HEARTBEAT branch) / offboard/agent.py Agent._dispatch "
-                     "(HEARTBEAT -> left_offboard): on udpin a frame that claims the vehicle's ids (1/1) is believed "
-                     "from ANY address, so one garbage HEARTBEAT from a third socket ends the flight ('left offboard'); "
-                     "the vehicle's address is known (the udpin peer) and could be required for its frames")
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.xfail(strict=True, reason=SPOOF_ADDRESS_BUG)
 def test_fuzz_agent_frames_claiming_the_vehicle_from_another_address_do_not_end_the_flight(agent_fuzzed_as_vehicle):
     code, err, _, _, _ = agent_fuzzed_as_vehicle
     assert code == 0 and "offboard fly: completed" in err, err[-1500:]
