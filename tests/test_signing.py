@@ -338,3 +338,88 @@ def test_signed_demo_flight_lockstep_zero_rejections_everything_signed(tmp_path,
             assert all(lo[i] - 1e-6 <= a[i] <= hi[i] + 1e-6 for i in range(3)), a
             n["setpoints"] += 1
     assert n["agent"] > 100 and n["vehicle"] > 1000 and n["setpoints"] > 100, n
+
+
+# ------------------------------------------------------------------------------ TCP clients, fuzzed frames
+def _tcp_client(port: int):
+    from pymavlink import mavutil
+
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            return mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=255, source_component=190,
+                                              retries=0)
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def _ack(conn, command: int, timeout: float):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.3)
+        if m is not None and m.command == command:
+            return m
+    return None
+
+
+@pytest.mark.timeout(60)
+def test_tcp_client_of_a_signed_ardupilot_vehicle_must_sign_too(key_file):
+    port = free_port(__import__("socket").SOCK_STREAM)
+    with SimProcess("--autopilot", "ardupilot", "--tcp", f"127.0.0.1:{port}", "--signing-key", str(key_file)) as sim:
+        conn = _tcp_client(port)
+        try:
+            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            assert hb is not None and hb._header.incompat_flags & SIGNED
+            conn.mav.command_long_send(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)  # REQUEST_MESSAGE, unsigned
+            assert _ack(conn, 512, 1.5) is None
+            conn.setup_signing(_key(), sign_outgoing=True, link_id=2)
+            conn.mav.command_long_send(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)
+            ack = _ack(conn, 512, 3.0)
+            assert ack is not None and ack.result == 0 and ack._signed
+        finally:
+            conn.close()
+        sim.stop()
+        err = sim.stderr()
+    assert "signing rejected 1 (unsigned 1, bad signature 0, replayed 0)" in err, err
+
+
+@pytest.mark.timeout(90)
+def test_mutated_signed_frames_are_all_rejected_and_the_vehicle_still_answers(key_file):
+    import random
+
+    rng = random.Random(6)
+    with SimProcess("--signing-key", str(key_file), "--quiet") as sim:
+        c = _signed_client(sim.remote_port, _key(), link_id=4)
+        try:
+            assert c.heartbeat() is not None
+            good = [c.mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(c.mav),
+                    c.mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0x0C3F, 0, 0, 0, 0, 0, 0, 0, 0, -1, 0, 0).pack(c.mav),
+                    c.mav.param_set_encode(1, 1, b"COM_OF_LOSS_T", 9.0, 9).pack(c.mav)]
+            vehicle = ("127.0.0.1", sim.listen_port)
+            sent = 0
+            for i in range(6000):
+                f = bytearray(rng.choice(good))
+                for _ in range(rng.randint(1, 4)):  # flip bytes anywhere after the magic and the length
+                    f[rng.randrange(2, len(f))] ^= rng.randrange(1, 256)
+                c.conn.port.sendto(bytes(f), vehicle)
+                sent += 1
+                if i % 200 == 0:
+                    c.drain()
+                    time.sleep(0.005)
+            c.drain()
+            assert not _armed(c), "no mutated arm command may be accepted"
+            ack = c.command(ARM, 1, timeout=3.0)  # a fresh signed command still works
+            assert ack is not None and ack.result == 0
+            c.mav.param_request_read_send(1, 1, b"COM_OF_LOSS_T", -1)
+            pv = c.recv("PARAM_VALUE", 3.0)
+            assert pv is not None and abs(pv.param_value - 1.0) < 1e-6, "no mutated PARAM_SET may be accepted"
+            c.command(ARM, 0, timeout=3.0)
+        finally:
+            c.close()
+        sim.stop()
+        err = sim.stderr()
+    assert "handler errors 0" in err, err
+    m = re.search(r"accepted (\d+) signed", err)
+    assert m and int(m.group(1)) <= 6, err  # only our own few clean commands (and their retries)
