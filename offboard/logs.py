@@ -17,12 +17,13 @@ _TS = struct.Struct(">Q")
 
 
 class TlogWriter:
-    """Appends MAVLink frames to a tlog file, buffered; ``flush()`` is called by the agent's supervisor."""
+    """Appends MAVLink frames to a tlog file, unbuffered: each frame is handed to the OS as it is written, so a
+    killed run keeps every frame up to the kill (one write syscall per frame, a few microseconds)."""
 
     def __init__(self, path: str | os.PathLike, append: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "ab" if append else "wb", buffering=1 << 16)
+        self._f = open(self.path, "ab" if append else "wb", buffering=0)
         self.frames = 0
 
     def write(self, frame: bytes, t_unix_s: float | None = None) -> None:

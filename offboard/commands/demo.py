@@ -77,6 +77,25 @@ def sim_disturbance_args(scenario, frame) -> list[str]:
     return args
 
 
+def _exit_with_parent(parent_pid: int):
+    """A preexec_fn: the simulator child gets SIGTERM when the demo process dies, even by SIGKILL (Linux
+    PR_SET_PDEATHSIG); elsewhere a no-op (the demo's own cleanup still stops it on a normal exit)."""
+
+    def preexec() -> None:
+        if not sys.platform.startswith("linux"):
+            return
+        import ctypes
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            return
+        if os.getppid() != parent_pid:  # the parent died before prctl took effect
+            os._exit(0)
+
+    return preexec
+
+
 class SimProcess:
     """`python -m sim` as a child process on free 127.0.0.1 ports; ``url`` is the agent's side."""
 
@@ -112,7 +131,8 @@ class SimProcess:
     async def start(self, timeout_s: float = 30.0) -> "SimProcess":
         self.proc = await asyncio.create_subprocess_exec(
             *self.argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT,
-            env={**os.environ, "MAVLINK20": "1"}, start_new_session=True)
+            env={**os.environ, "MAVLINK20": "1"}, start_new_session=True,
+            preexec_fn=_exit_with_parent(os.getpid()))
         deadline = time.monotonic() + timeout_s
         while True:
             try:
