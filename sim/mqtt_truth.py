@@ -203,6 +203,7 @@ class TruthStats:
     published: int = 0  # handed to the network thread
     dropped: int = 0  # due but not connected, or the previous one still queued
     connects: int = 0
+    connect_failures: int = 0
     disconnects: int = 0
     last_error: str | None = None
 
@@ -222,6 +223,7 @@ class TruthPublisher:
         self._last_t_us = -1
         self._pending = None  # MQTTMessageInfo of the last truth message handed over
         self._connected = threading.Event()
+        self._unreachable_said = False
         self._closing = False
         c = self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2,
                                       client_id=f"tubeflight-sim-{cfg.vehicle}-{uuid.uuid4().hex[:8]}",
@@ -239,6 +241,7 @@ class TruthPublisher:
         c.reconnect_delay_set(min_delay=0.5, max_delay=5)
         c.on_connect = self._on_connect
         c.on_disconnect = self._on_disconnect
+        c.on_connect_fail = self._on_connect_fail
         c.on_message = self._on_message
 
     # ------------------------------------------------------------------ lifecycle
@@ -309,6 +312,7 @@ class TruthPublisher:
             return
         self.stats.connects += 1
         self._pending = None
+        self._unreachable_said = False
         client.subscribe(self.topic_status, qos=1)
         client.publish(self.topic_status, STATUS_ONLINE, qos=1, retain=True)
         self._connected.set()
@@ -322,6 +326,13 @@ class TruthPublisher:
             if not self._closing:
                 self.stats.last_error = f"disconnected: {reason_code}"
                 self._log(f"sim: mqtt: lost {self.cfg.url} ({reason_code}); reconnecting in the background")
+
+    def _on_connect_fail(self, _client, _userdata) -> None:
+        self.stats.connect_failures += 1
+        self.stats.last_error = f"cannot reach {self.cfg.url}"
+        if not self._unreachable_said:  # once per outage, not at every retry
+            self._unreachable_said = True
+            self._log(f"sim: mqtt: cannot reach {self.cfg.url}; retrying in the background (the sim flies on)")
 
     def _on_message(self, client, _userdata, msg) -> None:
         """An old connection's late will read back as ``offline`` while we are up: say ``online`` again."""

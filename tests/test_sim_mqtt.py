@@ -395,3 +395,35 @@ def test_demo_mqtt_publishes_agent_state_and_sim_truth_side_by_side(broker, tmp_
         assert all(abs(a - b) < 0.05 for a, b in zip(s["position_ned"], p_true)), (s, t0, t1)
         compared += 1
     assert compared >= 3, ([s["time"] for s in states], [t["time"] for t in truth])
+
+
+@needs_broker
+@pytest.mark.timeout(40)
+def test_broker_that_appears_later_is_found_and_a_stale_offline_is_corrected():
+    import socket
+
+    port = free_port(socket.SOCK_STREAM)
+    mav = MavlinkListener()
+    proc = start_sim("--mqtt", f"mqtt://127.0.0.1:{port}", "--mqtt-vehicle", "late", "--speedup", "2",
+                     mavlink_port=mav.port)
+    b = sub = None
+    try:
+        mav.wait_sim_ms(2000)  # flying with no broker at all
+        b = Broker.start(port=port)
+        sub = Subscriber(b.port, "tubeflight/late/#")
+        i = sub.wait_for(lambda t, p: t.endswith("/sim_status") and p == b"online", 20)
+        sub.wait_for(lambda t, p: t.endswith("/truth"), 10, start=i)
+        # an old connection's last will arriving late must not leave the dashboard reading "offline"
+        sub.client.publish("tubeflight/late/sim_status", "offline", qos=1, retain=True).wait_for_publish(5)
+        j = sub.wait_for(lambda t, p: t.endswith("/sim_status") and p == b"offline", 10, start=i + 1)
+        sub.wait_for(lambda t, p: t.endswith("/sim_status") and p == b"online", 10, start=j + 1)
+        proc.send_signal(signal.SIGINT)
+        rc, err = finish(proc)
+    finally:
+        kill_quietly(proc)
+        mav.close()
+        if sub is not None:
+            sub.close()
+        if b is not None:
+            b.stop()
+    assert rc == 0 and "cannot reach" in err and "1 connects" in err, err
