@@ -434,15 +434,21 @@ async def fly_demo_mqtt(mqtt_cfg, args, **kw) -> dict:
             log(text)
         bridge.publish_event("agent", text=text)
 
-    def on_sim(_sim, agent):
+    caller_on_sim = kw.pop("on_sim", None)
+    sim_extra = [*kw.pop("sim_extra", ()), *sim_mqtt_args(args)]
+    overrides = {**(kw.pop("agent_overrides", None) or {}),
+                 "telemetry": lambda st: bridge.publish_state(state_message(**st))}
+
+    def on_sim(sim, agent):
         agent_ref["agent"] = agent
         tasks.append(asyncio.create_task(_apply_commands(bridge, agent), name="mqtt-commands"))
+        if caller_on_sim is not None:
+            caller_on_sim(sim, agent)
 
     await bridge.start()
     summary = None
     try:
-        summary = await fly_demo(**kw, log=log_all, on_sim=on_sim, sim_extra=sim_mqtt_args(args),
-                                 agent_overrides={"telemetry": lambda st: bridge.publish_state(state_message(**st))})
+        summary = await fly_demo(**kw, log=log_all, on_sim=on_sim, sim_extra=sim_extra, agent_overrides=overrides)
     finally:
         for t in tasks:
             t.cancel()
