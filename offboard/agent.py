@@ -24,6 +24,7 @@ current reference; the wire is local NED (offboard.frames).
 
 from __future__ import annotations
 
+import array
 import asyncio
 import collections
 import math
@@ -99,6 +100,63 @@ class State:
     rx_ns: int = 0
 
 
+class Record:
+    """Rows of ``width`` numbers kept in one flat array('d'): 8 bytes a number, where a list of tuples of
+    floats costs about 40 (the flight record of a 1 h flight at 50 Hz is ~10 MiB instead of ~110 MiB).
+    ``text_first``: the first column holds short strings (e.g. a phase name), stored as codes.
+    Reads like a list of tuples: len, bool, [i] (negative too), iteration."""
+
+    __slots__ = ("width", "_a", "_codes", "_names")
+
+    def __init__(self, width: int, text_first: bool = False):
+        self.width = int(width)
+        self._a = array.array("d")
+        self._codes: dict | None = {} if text_first else None
+        self._names: list = []
+
+    def append(self, row) -> None:
+        if len(row) != self.width:
+            raise ValueError(f"a row of this record has {self.width} values, not {len(row)}")
+        if self._codes is not None:
+            code = self._codes.get(row[0])
+            if code is None:
+                code = self._codes[row[0]] = len(self._names)
+                self._names.append(row[0])
+            self._a.append(code)
+            self._a.extend(row[1:])
+        else:
+            self._a.extend(row)
+
+    def __len__(self) -> int:
+        return len(self._a) // self.width
+
+    def __bool__(self) -> bool:
+        return len(self._a) > 0
+
+    def _row(self, i: int) -> tuple:
+        w = self.width
+        vals = self._a[i * w:(i + 1) * w]
+        first = self._names[int(vals[0])] if self._codes is not None else _num(vals[0])
+        return (first, *(_num(v) for v in vals[1:]))
+
+    def __getitem__(self, i: int) -> tuple:
+        n = len(self)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError("record index out of range")
+        return self._row(i)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self._row(i)
+
+
+def _num(v: float):
+    """An integer-valued float back as int (time_boot_ms, type_mask, ns), else the float."""
+    return int(v) if v.is_integer() and abs(v) < 2 ** 53 else v
+
+
 @dataclass
 class FlightReport:
     """What happened: the outcome, the tube window in vehicle time, and the vehicle's own telemetry."""
@@ -111,16 +169,16 @@ class FlightReport:
     tube_end_ms: int | None = None
     steps: int = 0
     statuses: collections.Counter = field(default_factory=collections.Counter)
-    solve_times_s: list = field(default_factory=list)
-    in_tube: list = field(default_factory=list)
-    lpn: list = field(default_factory=list)          # (time_boot_ms, n, e, d, vn, ve, vd) accepted states
-    targets: list = field(default_factory=list)      # (time_boot_ms, afx, afy, afz, type_mask) vehicle echo
-    sent: list = field(default_factory=list)         # (time_boot_ms, a_n, a_e, a_d) each new setpoint
+    solve_times_s: array.array = field(default_factory=lambda: array.array("d"))
+    in_tube: array.array = field(default_factory=lambda: array.array("b"))
+    lpn: Record = field(default_factory=lambda: Record(7))          # (time_boot_ms, n, e, d, vn, ve, vd) accepted states
+    targets: Record = field(default_factory=lambda: Record(5))      # (time_boot_ms, afx, afy, afz, type_mask) vehicle echo
+    sent: Record = field(default_factory=lambda: Record(4))         # (time_boot_ms, a_n, a_e, a_d) each new setpoint
     events: list = field(default_factory=list)       # (wall_s, text)
     counters: dict = field(default_factory=dict)
     reference_ned: tuple | None = None
     references_ned: list = field(default_factory=list)
-    latency_ns: list = field(default_factory=list)   # (phase, ns) boundary-state arrival -> its setpoint sent
+    latency_ns: Record = field(default_factory=lambda: Record(2, text_first=True))   # (phase, ns) boundary-state arrival -> its setpoint sent
     wall_s: float = 0.0
     tube_wall_s: float | None = None  # wall seconds from the first to the last MPC step of the window
     first_answer: tuple | None = None  # (time_boot_ms, monotonic s) of the first state answered

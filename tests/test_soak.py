@@ -111,14 +111,10 @@ def test_soak_30_minutes_lockstep_memory_clock_queues(soak):
           f"statuses {s['statuses']}")
 
 
-HISTORY_BUG = ("offboard/agent.py FlightReport (lpn, sent, latency_ns, solve_times_s, in_tube, targets; appended in "
-               "Agent._dispatch, _control and _log_step for the whole flight): the agent keeps every state and "
-               "setpoint in memory, so its RSS grows without bound (~55 MiB per 30 min at 50 Hz here, ~110 MiB/h)")
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-@pytest.mark.xfail(strict=True, reason=HISTORY_BUG)
 def test_soak_agent_memory_is_flat_including_its_report(soak):
     _, S, _, _ = soak
     k = len(S) // 3
