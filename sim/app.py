@@ -27,6 +27,9 @@ Handled: COMMAND_LONG / COMMAND_INT (every one addressed to us is acked: ACCEPTE
   BODY_NED; position, velocity, acceleration per axis; NaN in a used field, the FORCE bit, another target or
   frame: rejected); PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET; REQUEST_DATA_STREAM (ArduPilot);
   TIMESYNC; MISSION_REQUEST_LIST. Everything else is ignored.
+Signing (--signing-key, sim/signing.py): every link signs all it sends; only frames signed with the key and a
+  fresh timestamp reach the handlers above (unsigned HEARTBEAT and RADIO_STATUS excepted); rejections are
+  counted and said in one STATUSTEXT per wall second at most ("Signing: N rejected (unsig U bad B old O)").
 """
 
 from __future__ import annotations
