@@ -290,7 +290,7 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
         from offboard.signing import load_key
 
         signing_key = load_key(signing_key_path, "--signing-key")  # ConfigError before any process starts
-        sim_extra = [*sim_extra, "--signing-key", str(signing_key_path)]
+        sim_extra = [*sim_extra, "--signing-key", str(Path(signing_key_path).resolve())]
     sim = SimProcess(autopilot=autopilot, lockstep=speedup is None, speedup=speedup, seed=seed,
                      period_s=scenario.dt, extra=[*sim_disturbance_args(scenario, frame), *sim_extra],
                      start_ned=start_ned, transport=transport)
