@@ -423,3 +423,21 @@ def test_mutated_signed_frames_are_all_rejected_and_the_vehicle_still_answers(ke
     assert "handler errors 0" in err, err
     m = re.search(r"accepted (\d+) signed", err)
     assert m and int(m.group(1)) <= 6, err  # only our own few clean commands (and their retries)
+
+
+@pytest.mark.timeout(120)
+def test_fly_requiring_signing_flies_a_signed_lockstep_vehicle_with_zero_rejections(tmp_path, key_file):
+    agent_port = free_port()
+    with SimProcess("--udp-remote", f"127.0.0.1:{agent_port}", "--lockstep", "--lockstep-wait-start",
+                    "--signing-key", str(key_file), "--quiet") as sim:
+        r = subprocess.run([sys.executable, "-m", "offboard", "fly", "--connect", f"udpin:127.0.0.1:{agent_port}",
+                            "--signing-key", str(key_file), "--require-signing", "--quiet", "--hold", "3",
+                            "--tlog", str(tmp_path / "f.tlog"), "--steps", str(tmp_path / "s.csv")],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=100,
+                           env={**os.environ, "PYTHONPATH": str(REPO)})
+        sim.stop()
+        sim_err = sim.stderr()
+    assert r.returncode == 0 and "completed" in r.stderr, r.stderr
+    assert "signing rejected 0 (" in sim_err, sim_err
+    m = re.search(r"accepted (\d+) signed", sim_err)
+    assert m and int(m.group(1)) > 50, sim_err
