@@ -31,9 +31,13 @@ services:
 
   sim:
     <<: *tubeflight
+    # the paper scenario's wall and random force in NED, as `offboard demo` maps them: the agent's default
+    # reference point is NED (-0.5, -0.5, -2.0), so the wall (paper y = -0.8 about it) is the plane east = -1.3.
+    # --mqtt: the vehicle's truth on tubeflight/uav1/truth beside the agent's estimate on .../state
     command: ["python", "-m", "sim", "--autopilot", "px4", "--seed", "1",
-              "--wall-point", "0,-0.8,0", "--wall-normal", "0,1,0", "--wall-accel", "0.25",
-              "--wall-decay", "0.3", "--random-accel", "0.1", "--random-hold", "0.02"]
+              "--wall-point=-0.5,-1.3,-2", "--wall-normal=0,1,0", "--wall-accel", "0.25",
+              "--wall-decay", "0.3", "--random-accel", "0.1", "--random-hold", "0.02",
+              "--mqtt", "mqtt://mosquitto:1883", "--mqtt-vehicle", "uav1"]
 
   agent:
     <<: *tubeflight
