@@ -190,8 +190,7 @@ def test_duplicated_reordered_datagrams_never_make_the_agent_go_back_in_time(tmp
     c = proxy.counters["forward"]
     assert c.duplicated > 200 and c.reordered > 200
     assert report.counters["stale_drops"] > 100  # the agent saw the old and the doubled states ...
-    t = np.array(answered_times(tlog))
-    assert len(t) > 200
+    t = np.array(answered_times(tlog))  # new answers and their re-sends (the re-send count follows wall time)
     assert np.all(np.diff(t) >= 0), t[np.nonzero(np.diff(t) < 0)[0][:5]]  # re-sends repeat, never go back
     new = t[np.concatenate([[True], np.diff(t) > 0])]
     assert len(new) >= 150 and np.all(np.diff(new) > 0)

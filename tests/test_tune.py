@@ -56,9 +56,11 @@ def test_serial_rows_are_complete(serial):
     assert all("_time_" in c for c in tuning.TIMING_COLUMNS) and "design_time_s" in tuning.TIMING_COLUMNS
     assert "modified_settle_s_mean" not in tuning.TIMING_COLUMNS
     assert set(tuning.COLUMN_HELP) == set(tuning.COLUMNS)
-    # K_f {0.8, 0.6}: x0 in X_N but not in X̄_N -> controller 1 starts infeasible and falls back
+    # K_f {0.8, 0.6}: x0 in X_N but not in X̄_N -> controller 1 starts from the x̄₀ of the modified problem
+    # (x0 in x̄₀ ⊕ Z, TubeMPC.reset), so both controllers solve every step to optimality and stay in the tube
     assert rows[1]["x0_in_XN"] == "1" and rows[1]["x0_in_XN_bar"] == "0"
-    assert int(rows[1]["tube_nonoptimal_steps"]) > 0 and int(rows[1]["modified_nonoptimal_steps"]) == 0
+    assert int(rows[1]["tube_nonoptimal_steps"]) == 0 and int(rows[1]["modified_nonoptimal_steps"]) == 0
+    assert int(rows[1]["tube_tube_exits"]) == 0
     assert rows[0]["x0_in_XN_bar"] == "1" and int(rows[0]["tube_nonoptimal_steps"]) == 0
 
 
