@@ -109,26 +109,12 @@ def parse_spec(spec: str, base: dict, what: str) -> dict:
 
 def impairments_from_args(args: argparse.Namespace) -> dict[str, Impairment]:
     base: dict = {}
-    if args.loss is not None:
-        base["loss"] = parse_probability(args.loss, "--loss")
-    if args.delay is not None:
-        base["delay_s"] = parse_seconds(args.delay, "--delay")
-    if args.jitter is not None:
-        base["jitter_s"] = parse_seconds(args.jitter, "--jitter")
-    if args.duplicate is not None:
-        base["duplicate"] = parse_probability(args.duplicate, "--duplicate")
-    if args.reorder is not None:
-        base["reorder"] = parse_probability(args.reorder, "--reorder")
-    if args.reorder_delay is not None:
-        base["reorder_delay_s"] = parse_seconds(args.reorder_delay, "--reorder-delay")
-    if args.corrupt is not None:
-        base["corrupt"] = parse_probability(args.corrupt, "--corrupt")
-    if args.corrupt_bits is not None:
-        base["corrupt_bits"] = args.corrupt_bits
+    for key, (name, conv) in _KEYS.items():  # the flags carry the same names as the SPEC keys
+        value = getattr(args, key.replace("-", "_"))
+        if value is not None:
+            base[name] = value if conv is None else conv(value, f"--{key}")  # corrupt-bits: argparse int
     if args.partition:
         base["partitions"] = tuple(parse_partition(p) for p in args.partition)
-    if args.partition_every is not None:
-        base["partition_every_s"] = parse_seconds(args.partition_every, "--partition-every")
     out = {}
     for d in DIRECTIONS:
         spec = getattr(args, d)
