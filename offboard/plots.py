@@ -16,6 +16,16 @@ import numpy as np
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
+
+def _save(fig, path):
+    """Lay out, write (110 dpi) and close one figure; returns its path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
 def tube_extent(design) -> np.ndarray | None:
     """Extent of Z on each state (support along +e_i, and minus the support along -e_i), shape (2, 6)
     [upper, lower], from design.axes (per-axis 2-D Z or the coupled 6-D Z); None when unavailable."""
@@ -87,11 +97,7 @@ def plot_flight(out_dir, design=None, report=None, frame=None, steps_csv=None, s
     axes[0].legend(loc="upper right", fontsize=8)
     axes[0].set_title("Position relative to the reference (paper axes, z up)")
     axes[-1].set_xlabel("vehicle time since the tube phase started [s]")
-    fig.tight_layout()
-    p = out_dir / "positions.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out_dir / "positions.png"))
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     for i, ax in enumerate(axes):
@@ -106,11 +112,7 @@ def plot_flight(out_dir, design=None, report=None, frame=None, steps_csv=None, s
     axes[0].legend(loc="upper right", fontsize=8)
     axes[0].set_title("Inputs (paper axes, z up)")
     axes[-1].set_xlabel("vehicle time since the tube phase started [s]")
-    fig.tight_layout()
-    p = out_dir / "inputs.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out_dir / "inputs.png"))
 
     fig, ax = plt.subplots(figsize=(6, 5))
     V = _z_projection(design, (2, 3)) if design is not None else None
@@ -128,9 +130,5 @@ def plot_flight(out_dir, design=None, report=None, frame=None, steps_csv=None, s
     ax.set_title("Wall axis phase plane with tube cross-sections x̄ ⊕ Z")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    p = out_dir / "phase_y.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out_dir / "phase_y.png"))
     return paths
