@@ -10,14 +10,7 @@ import numpy as np
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
 
-REL_TOL = 1e-12
-
-
-def scale_of(V: np.ndarray) -> float:
-    if V.size == 0:
-        return 1.0
-    s = float(np.max(np.abs(V)))
-    return s if s > 1e-300 else 1e-300
+from ._planar import REL_TOL, scale_of  # one merge rule for both paths
 
 
 def unique_rows(M: np.ndarray, tol: float) -> np.ndarray:
