@@ -239,19 +239,17 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     Hb = np.array(Hb)
 
     f = r.table("feedback")
-    k_poles = kf_poles = None
-    if f.get("k") == "lqr":
-        pass
-    elif "k_poles" in f:
-        k_poles = _check_poles(source, "feedback", "k_poles", r.vector(f, "feedback", "k_poles", (2,)))
-    else:
-        r.fail("feedback", "k_poles", "missing; give k_poles = [a, b] or k = \"lqr\"")
-    if f.get("kf") == "lqr":
-        pass
-    elif "kf_poles" in f:
-        kf_poles = _check_poles(source, "feedback", "kf_poles", r.vector(f, "feedback", "kf_poles", (2,)))
-    else:
-        r.fail("feedback", "kf_poles", "missing; give kf_poles = [a, b] or kf = \"lqr\"")
+
+    def gain_poles(gain: str):
+        """[feedback] `<gain>_poles = [a, b]`, or None for `<gain> = "lqr"`."""
+        key = f"{gain}_poles"
+        if f.get(gain) == "lqr":
+            return None
+        if key in f:
+            return _check_poles(source, "feedback", key, r.vector(f, "feedback", key, (2,)))
+        r.fail("feedback", key, f"missing; give {key} = [a, b] or {gain} = \"lqr\"")
+
+    k_poles, kf_poles = gain_poles("k"), gain_poles("kf")
 
     t = r.table("tube", required=False)
     method = r.choice(t, "tube", "method", ("rpi_sequence", "mrpi_outer"), default="rpi_sequence")
