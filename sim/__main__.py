@@ -81,6 +81,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     v.add_argument("--drag", type=number(0, 100, "1/s"), default=0.0, help="linear drag coefficient on air-relative velocity (1/s)")
     p.add_argument("--quiet", action="store_true",
                    help="no event log on stderr (the ready line and the one-line exit summary stay)")
+    p.add_argument("--truth-log", metavar="FILE", default=None,
+                   help="write the true state (vehicle time, NED position and velocity, the estimate's error) as "
+                        "CSV at 50 Hz of vehicle time (sim/truth_log.py); `offboard identify LOG FILE` pairs it")
     from sim.mqtt_truth import add_arguments as add_mqtt_arguments
 
     add_mqtt_arguments(p)  # --mqtt URL --mqtt-vehicle NAME --mqtt-rate HZ (vehicle truth; sim/mqtt_truth.py)
@@ -184,6 +187,15 @@ def main(argv: list[str] | None = None) -> int:
         from sim.app import Vehicle, install_signal_handlers
 
         vehicle = Vehicle(cfg)
+        if getattr(args, "truth_log", None):
+            from sim.truth_log import TruthLog
+
+            try:
+                vehicle.truth_log = TruthLog(args.truth_log)
+            except OSError as exc:
+                vehicle.close()
+                raise ValueError(f"--truth-log {args.truth_log}: cannot write ({exc.strerror}); give a writable "
+                                 "path") from None
         if truth_cfg is not None:
             vehicle.truth = mqtt_truth.TruthPublisher(truth_cfg, log=mqtt_truth.stderr_log(cfg.quiet))
             vehicle.truth.start()

@@ -327,6 +327,7 @@ class Vehicle:
         self._peers_noted: set = set()
         self._snap = None
         self.truth = None  # sim.mqtt_truth.TruthPublisher when --mqtt is given (offer() at every event)
+        self.truth_log = None  # sim.truth_log.TruthLog when --truth-log is given (offer() at every event)
 
     def _rates(self, kind: str) -> dict[str, float]:
         """Default stream rates (Hz) of a link of this kind ("offboard", "gcs", "tcp") for this flavour."""
@@ -388,6 +389,8 @@ class Vehicle:
         if self.truth is not None:
             self.truth.close()
             print(self.truth.summary(), file=sys.stderr, flush=True)
+        if self.truth_log is not None:
+            self.truth_log.close()
 
     # ---------------------------------------------------------------- I/O helpers
     def _fds(self) -> list:
@@ -956,6 +959,8 @@ class Vehicle:
         self.send_due_streams()
         if self.truth is not None:
             self.truth.offer(self)  # never blocks: due at the wall-time rate, else returns at once
+        if self.truth_log is not None:
+            self.truth_log.offer(self)  # the true state on the 20 ms grid of vehicle time
         self._lockstep_boundary()
         t = self.clock.t_us
         if t >= self._next_tick_us:
