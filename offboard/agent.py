@@ -29,6 +29,15 @@ controller's safe fallback and says so; a vehicle that leaves OFFBOARD (GUIDED o
 the agent stops commanding and reports. Ctrl-C (``interrupt()``) commands zero acceleration and Hold (PX4) /
 Brake (ArduPilot).
 
+Timing: each MPC step gets the state's vehicle time (t_s = time_boot_ms / 1000) and its age (age_s: the
+vehicle's clock now minus t_s, plus the uplink latency RTT / 2, both from the link's TIMESYNC round trips;
+0 while unknown, e.g. without `timesync_probe_hz`) for the controller's delay compensation.
+
+Honest reporting (FlightReport.tube_figures, outcome_line): per MPC step of the tube window the in-tube flag,
+the Z gauge of x - x̄_0 and whether the controller's one-step residual lay in W; a control period whose
+boundary state never came is a stale period; a flight with any step outside Z or residual outside W ends
+"completed, tube NOT held on N steps (...)".
+
 Frames: the controller's state is the paper's (p_x, v_x, p_y, v_y, p_z, v_z), z up, relative to the
 current reference; the wire is local NED (offboard.frames).
 """
@@ -85,6 +94,8 @@ class AgentConfig:
     log: object = None                       # callable(str) for events, or None (print to stderr)
     commands_at_boundaries: bool = True     # send COMMAND_LONGs just before a boundary answer (<= 0.2 s late)
     telemetry: object = None                 # callable(dict) after each MPC step (e.g. MQTT), never blocking
+    timesync_probe_hz: float = 0.0           # our own TIMESYNC requests (latency, clock map, state age); 0: none
+    max_age_s: float = 0.5                   # a state age estimated beyond this is not trusted (0 is given)
 
     def __post_init__(self):
         if self.controller not in ("tube", "modified"):
@@ -192,6 +203,12 @@ class FlightReport:
     statuses: collections.Counter = field(default_factory=collections.Counter)
     solve_times_s: array.array = field(default_factory=lambda: array.array("d"))
     in_tube: array.array = field(default_factory=lambda: array.array("b"))
+    z_gauge: array.array = field(default_factory=lambda: array.array("d"))       # per MPC step; nan: unknown
+    residual_in_W: array.array = field(default_factory=lambda: array.array("b"))  # 1 in W, 0 outside, -1 none
+    ages_s: array.array = field(default_factory=lambda: array.array("d"))        # age_s given to the controller
+    z_gauge_source: str = ""           # "controller" (StepResult.z_gauge) | "agent" (from the design's Z) | ""
+    stale_periods: int = 0             # control periods of the tube window with no fresh state at their boundary
+    link: dict = field(default_factory=dict)   # Link.stats.as_dict() at the end of the flight
     lpn: Record = field(default_factory=lambda: Record(7))          # (time_boot_ms, n, e, d, vn, ve, vd) accepted states
     targets: Record = field(default_factory=lambda: Record(5))      # (time_boot_ms, afx, afy, afz, type_mask) vehicle echo
     sent: Record = field(default_factory=lambda: Record(4))         # (time_boot_ms, a_n, a_e, a_d) each new setpoint
@@ -211,6 +228,47 @@ class FlightReport:
     arming_tries: int = 0
     refusals: dict = field(default_factory=dict)   # the autopilot's own reasons ("arming: text") -> count
     airborne_start: bool = False       # picked up in the air (no arming, no take-off)
+
+    def tube_figures(self) -> dict:
+        """The tube guarantee over the MPC steps of the tube window: in-tube fraction, worst Z gauge, the
+        one-step residuals outside W, stale periods, the state ages compensated."""
+        n = len(self.in_tube)
+        outside_z = sum(1 for v in self.in_tube if not v)
+        res = [v for v in self.residual_in_W if v >= 0]
+        outside_w = sum(1 for v in res if v == 0)
+        broken = sum(1 for k in range(n) if not self.in_tube[k]
+                     or (k < len(self.residual_in_W) and self.residual_in_W[k] == 0))
+        g = [v for v in self.z_gauge if math.isfinite(v)]
+        ages = sorted(self.ages_s)
+        return {
+            "steps": n,
+            "in_tube_fraction": (n - outside_z) / n if n else None,
+            "outside_tube": outside_z,
+            "max_z_gauge": (max(g) if g else None), "z_gauge_source": self.z_gauge_source or None,
+            "z_gauge_nonfinite": sum(1 for v in self.z_gauge if math.isinf(v)),
+            "residual_steps": len(res), "residual_outside_W": outside_w,
+            "residual_outside_W_fraction": outside_w / len(res) if res else None,
+            "tube_not_held_steps": broken, "tube_held": broken == 0,
+            "stale_periods": self.stale_periods,
+            "age_s": {"p50": ages[len(ages) // 2] if ages else None, "max": ages[-1] if ages else None},
+        }
+
+    def outcome_line(self, figures: dict | None = None) -> str:
+        """The outcome, honestly: e.g. "completed", or "completed, tube NOT held on 3 steps (x - x̄ outside Z
+        on 3, residual outside W on 5)"."""
+        return outcome_line(self.outcome, figures if figures is not None else self.tube_figures())
+
+
+def outcome_line(outcome: str, f: dict) -> str:
+    """``outcome`` plus, when some MPC step broke the tube guarantee, on how many and why (``f``:
+    FlightReport.tube_figures())."""
+    n = f.get("tube_not_held_steps") or 0
+    if not n:
+        return outcome
+    why = [f"x - x̄ outside Z on {f.get('outside_tube', 0)}"]
+    if f.get("residual_steps"):
+        why.append(f"residual outside W on {f.get('residual_outside_W', 0)}")
+    return f"{outcome}, tube NOT held on {n} step{'s' if n != 1 else ''} ({', '.join(why)})"
 
 
 class SetpointStreamer:
@@ -329,6 +387,11 @@ class Agent:
         self._first_state_ms = None
         self._last_text_logged = None
         self._hb_vehicle_ms = -10**9
+        self._prev_step_ms = None      # the previous MPC step of the tube window (stale periods)
+        self._step_kw = None           # (controller, True if its step takes t_s / age_s)
+        self._gauge_failed = False
+        if self.cfg.timesync_probe_hz and self.cfg.timesync_probe_hz > 0:
+            link.timesync_probe_hz = float(self.cfg.timesync_probe_hz)
 
     # ------------------------------------------------------------------ checks
     def preflight_check(self) -> None:
@@ -815,7 +878,8 @@ class Agent:
                     self._tube_done.set_result(tb)
         ref = self.references[self._ref_index]
         x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), ref)
-        res = self.ctrl.step(x_rel)
+        self._age_s = self._state_age_s(tb)
+        res = self._ctrl_step(x_rel, tb, self._age_s)
         accel = self._safe_accel(res.u)
         if res.status != "optimal" and not self._fallback_said:
             self._fallback_said = True
@@ -823,6 +887,63 @@ class Agent:
         elif res.status == "optimal":
             self._fallback_said = False
         return accel, (x_rel, res, ref)
+
+    def _state_age_s(self, tb: int) -> float:
+        """The controller's age_s: from the measurement (vehicle time tb) to when this command takes effect on
+        the vehicle = (the vehicle's clock now - tb) + the uplink latency (RTT / 2), from the link's TIMESYNC
+        round trips. 0 while either is unknown, or when the estimate is negative or beyond max_age_s."""
+        stats = self.link.stats
+        now = stats.vehicle_time_s()
+        up = stats.one_way_s()
+        if now is None or up is None:
+            return 0.0
+        age = now - tb / 1000.0 + up * (stats.clock_rate() or 1.0)
+        if -stats.CLOCK_TOLERANCE_S <= age < 0.0:  # within the clock map's own error of "no age"
+            return 0.0
+        if not (0.0 <= age <= self.cfg.max_age_s):
+            self.report.counters["age_untrusted"] = self.report.counters.get("age_untrusted", 0) + 1
+            return 0.0
+        return float(age)
+
+    def _ctrl_step(self, x_rel, tb: int, age_s: float):
+        """controller.step with the measurement's vehicle time and age when the controller takes them."""
+        ctrl = self.ctrl
+        if self._step_kw is None or self._step_kw[0] is not ctrl:
+            import inspect
+
+            try:
+                params = inspect.signature(ctrl.step).parameters
+                takes = ("t_s" in params and "age_s" in params) or any(
+                    p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+            except (TypeError, ValueError):
+                takes = False
+            self._step_kw = (ctrl, takes)
+        if self._step_kw[1]:
+            return ctrl.step(x_rel, t_s=tb / 1000.0, age_s=age_s)
+        return ctrl.step(x_rel)
+
+    def _gauge(self, res, x_rel) -> float:
+        """The Minkowski gauge of x - x̄_0 in Z: the controller's own (StepResult.z_gauge), else computed from
+        the design's Z; nan when neither is available."""
+        g = getattr(res, "z_gauge", None)
+        if g is not None:
+            self.report.z_gauge_source = "controller"
+            g = float(g)
+            return g if not math.isnan(g) else math.inf
+        if self._gauge_failed:
+            return math.nan
+        try:
+            from offboard.montecarlo import z_gauge
+
+            d = np.asarray(x_rel, dtype=float) - np.asarray(res.x_bar, dtype=float)
+            if not np.all(np.isfinite(d)):
+                return math.inf
+            g = float(z_gauge(self.ctrl.design if hasattr(self.ctrl, "design") else self.design0, d)[0])
+            self.report.z_gauge_source = self.report.z_gauge_source or "agent"
+            return g
+        except Exception:  # noqa: BLE001 - a design whose Z the agent cannot gauge (e.g. 3-state axes)
+            self._gauge_failed = True
+            return math.nan
 
     def _log_step(self, tb, x_rel, res, ref, accel) -> None:
         rep = self.report
@@ -832,6 +953,13 @@ class Agent:
             rep.statuses[res.status] += 1
             rep.solve_times_s.append(res.solve_time_s)
             rep.in_tube.append(bool(res.in_tube))
+            rep.z_gauge.append(self._gauge(res, x_rel))
+            inw = getattr(res, "residual_in_W", None)
+            rep.residual_in_W.append(-1 if inw is None else int(bool(inw)))
+            rep.ages_s.append(getattr(self, "_age_s", 0.0))
+            if self._prev_step_ms is not None and tb - self._prev_step_ms > self.dt_ms:
+                rep.stale_periods += (tb - self._prev_step_ms + self.dt_ms // 2) // self.dt_ms - 1
+            self._prev_step_ms = tb
         self._last_step = (tb, x_rel, res)
         if self.steplog is not None and not self.report.counters.get("steplog_failed"):
             try:
@@ -1101,6 +1229,7 @@ class Agent:
         rep.wall_s = time.monotonic() - t_start
         rep.autopilot = rep.autopilot or self.link.vehicle.autopilot
         rep.counters.update(dict(self.link.counters), stale_drops=self.stale_drops, resent=self.streamer.resent)
+        rep.link = self.link.stats.as_dict()
         if rep.lpn:
             rep.first_boot_ms, rep.last_boot_ms = rep.lpn[0][0], rep.lpn[-1][0]
             rep.last_state = (self.state.time_boot_ms, self.state.wall_s)

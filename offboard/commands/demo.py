@@ -3,6 +3,11 @@ scenario's near-wall disturbances, flies the agent from x0 to the reference with
 and writes DIR/flight.tlog, DIR/steps.csv, DIR/*.png and DIR/summary.json.
 
 Default: lockstep (fast and reproducible), seed 0, the paper's scenario, PX4 flavour, --out ./demo-out.
+
+The summary says what the tube guarantee rests on (as `offboard fly`'s): in-tube fraction, worst Z gauge, the
+one-step residuals outside W, MAVLink loss, latency (our TIMESYNC round trips; free-running only: in lockstep
+the vehicle's clock waits for each answer, so there is no latency to measure or compensate) and stale control
+periods. A flight that broke the tube ends "completed, tube NOT held on N steps (...)"; --strict exits 1 then.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from offboard.errors import ConfigError
 from offboard.procs import exit_with_parent as _exit_with_parent  # the simulator child dies with the demo
 
 DEFAULT_OUT = "demo-out"
+ESTIMATE_NOISE = ("off", "px4-sih", "mocap")  # the simulator's --estimate-noise presets
 
 
 def add_parser(subparsers) -> None:
@@ -48,6 +54,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--altitude", type=metres(0.5, 100, what="a height"), default=2.0, metavar="M",
                    help="height of the reference point above the take-off point (default 2 m)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when the tube was not held (an MPC step with x - x̄ outside Z, or a one-step "
+                        "residual outside W; the summary says on how many steps); default: exit 0")
+    p.add_argument("--estimate-noise", choices=ESTIMATE_NOISE, default="off",
+                   help="noise on the simulator's published estimate (python -m sim --estimate-noise): off "
+                        "(default), px4-sih or mocap")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing on both sides: the simulator and the agent get this key (32 raw bytes "
                         "or a passphrase, mode 600); the agent then requires signing")
@@ -224,11 +236,15 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
         if window:
             final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
     st = np.array(report.solve_times_s) * 1e3
+    from offboard.commands.fly import link_figures
+
+    tube = report.tube_figures()
     return {
         "controller": report.controller,
         "autopilot": report.autopilot,
         "seed": seed,
         "outcome": report.outcome,
+        "outcome_line": report.outcome_line(tube),
         "message": report.message,
         "mode": mode,
         "duration_s": (t1 - t0) / 1000.0 if t0 is not None else 0.0,
@@ -250,8 +266,8 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
                     "ready_boot_s": report.ready_boot_ms / 1000.0 if report.ready_boot_ms is not None else None,
                     "arming_tries": report.arming_tries, "picked_up_airborne": report.airborne_start,
                     "refusals": dict(report.refusals)},
-        "link": {k: report.counters.get(k, 0) for k in
-                 ("sent", "received", "resent", "stale_drops", "bad_data", "other_system")},
+        "tube": tube,
+        "link": link_figures(report),
         "events": [text for _, text in report.events],
         "flight_s": ((report.last_boot_ms - report.first_boot_ms) / 1000.0) if report.lpn else 0.0,
         "wall_s": wall_s,
@@ -264,8 +280,9 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
 async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup=None, seed=0, out=DEFAULT_OUT,
                    scenario_path=None, duration_s=10.0, altitude_m=2.0, plots=True, log=None, status=None,
                    agent_overrides=None, design=None, sim_extra=(), start_ned=(0.0, 0.0, 0.0), on_sim=None,
-                   transport="udp", signing_key_path=None, require_log=False) -> dict:
-    """Start the simulator, fly, land, write the logs; returns the summary dict."""
+                   transport="udp", signing_key_path=None, require_log=False, estimate_noise="off") -> dict:
+    """Start the simulator, fly, land, write the logs; returns the summary dict. Free-running (speedup), the
+    agent measures the latency with its own TIMESYNC requests (2 Hz) unless agent_overrides say otherwise."""
     from offboard import TubeDesign, load_scenario
     from offboard.agent import Agent, AgentConfig, default_reference_ned
     from offboard.frames import ReferenceFrame
@@ -276,8 +293,11 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     scenario = load_scenario(scenario_path)
+    if estimate_noise not in ESTIMATE_NOISE:
+        raise ConfigError(f"--estimate-noise: must be one of {', '.join(ESTIMATE_NOISE)}, got {estimate_noise!r}")
+    overrides = {"timesync_probe_hz": 0.0 if speedup is None else 2.0, **(agent_overrides or {})}
     cfg = AgentConfig(controller=controller, hold_s=duration_s, altitude_m=altitude_m, log=log, status=status,
-                      **(agent_overrides or {}))
+                      **overrides)
     frame = ReferenceFrame(cfg.reference_ned or default_reference_ned(scenario.x0, altitude_m))
     if design is None:
         design = TubeDesign.from_scenario(scenario_path)
@@ -289,6 +309,8 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
 
         signing_key = load_key(signing_key_path, "--signing-key")  # ConfigError before any process starts
         sim_extra = [*sim_extra, "--signing-key", str(Path(signing_key_path).resolve())]
+    if estimate_noise != "off":
+        sim_extra = [*sim_extra, "--estimate-noise", estimate_noise]
     sim = SimProcess(autopilot=autopilot, lockstep=speedup is None, speedup=speedup, seed=seed,
                      period_s=scenario.dt, extra=[*sim_disturbance_args(scenario, frame), *sim_extra],
                      start_ned=start_ned, transport=transport)
@@ -322,6 +344,7 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
     summary = summarize(report, scenario, frame, seed=seed, tlog_path=tlog_path, out_dir=out_dir, mode=mode,
                         wall_s=time.monotonic() - t_wall)
     summary["tube_wall_s"] = report.tube_wall_s
+    summary["estimate_noise"] = estimate_noise
     summary["signing"] = _signing_summary(report, signing_key is not None, vehicle_signing)
     summary["log_failures"] = log_failures.failures  # the live list: failures after the flight land in it too
     summary["scenario"] = str(Path(scenario_path).resolve()) if scenario_path else None
@@ -390,7 +413,7 @@ def format_summary(s: dict) -> str:
     v = s["violations"]
     lines = [
         f"demo: {'TubeMPC' if s['controller'] == 'tube' else 'ModifiedTubeMPC'} on the {s['autopilot']} simulator "
-        f"({s['mode']}, seed {s['seed']}): {s['outcome']}",
+        f"({s['mode']}, seed {s['seed']}): {s.get('outcome_line', s['outcome'])}",
         f"  tube phase: {s['duration_s']:.1f} s of vehicle time "
         f"(boot {s['tube_phase']['start_boot_ms']} .. {s['tube_phase']['end_boot_ms']} ms), {s['steps']} MPC steps",
         f"  violations in the vehicle's telemetry: state {v['state']}, input {v['input']} "
@@ -407,6 +430,10 @@ def format_summary(s: dict) -> str:
         lines.append(f"  final error {s['final_error_m']:.3f} m; in tube {100 * (s['in_tube_fraction'] or 0):.0f}% "
                      f"of steps; solve time median {s['solve_time_ms']['median']:.2f} ms, "
                      f"p99 {s['solve_time_ms']['p99']:.2f} ms")
+    if "tube" in s:
+        from offboard.commands.fly import format_tube_lines
+
+        lines += [f"  {line}" for line in format_tube_lines(s["tube"], s["link"])]
     lines.append(f"  wall time {s['wall_s']:.1f} s; logs in {s['out_dir']} (flight.tlog, steps.csv, summary.json"
                  + (", plots" if s.get("plots") else "") + ")")
     sg = s.get("signing") or {}
@@ -501,11 +528,16 @@ def run(args) -> int:
         seed=args.seed, out=demo_out_dir(args.out, DEFAULT_OUT, overwrite=args.overwrite),
         require_log=args.require_log, scenario_path=args.scenario, duration_s=args.duration,
         altitude_m=args.altitude, plots=not args.no_plots, log=None if quiet else log,
-        status=status if tty else None, signing_key_path=args.signing_key))
+        status=status if tty else None, signing_key_path=args.signing_key,
+        estimate_noise=getattr(args, "estimate_noise", "off")))
     if tty:
         print("\r" + " " * 150 + "\r", end="", file=sys.stderr)
     if args.json:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
-    return {"completed": 0, "interrupted": 130}.get(summary["outcome"], 1)
+    code = {"completed": 0, "interrupted": 130}.get(summary["outcome"], 1)
+    if code == 0 and getattr(args, "strict", False) and not summary["tube"]["tube_held"]:
+        print(f"demo: --strict: {summary['outcome_line']}", file=sys.stderr)
+        return 1
+    return code

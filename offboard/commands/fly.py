@@ -8,7 +8,10 @@ GUIDED, arms, takes off with no setpoint until the height is reached. The MPC ta
 state is in its feasible set (until then the autopilot's position control carries the vehicle toward the
 start point at <= --transit-speed); it regulates to the reference(s) and lands. The summary (and --json)
 gives the time to ready, arming tries, refusal reasons, in-tube fraction, final error and the constraint
-violations in the vehicle's own telemetry. Ctrl-C: zero acceleration, then Hold/Brake.
+violations in the vehicle's own telemetry, and what the tube guarantee rests on: the worst Z gauge, the
+one-step residuals outside W, the MAVLink loss, the latency (TIMESYNC round trips) and the stale control
+periods. A flight with any MPC step outside the tube (or a residual outside W) ends "completed, tube NOT held
+on N steps (...)"; with --strict it then exits 1. Ctrl-C: zero acceleration, then Hold/Brake.
 """
 
 from __future__ import annotations
@@ -69,6 +72,12 @@ def add_parser(subparsers) -> None:
                    help="refuse before arming when the start point is farther than this from the vehicle "
                         "(default 20 m)")
     p.add_argument("--json", action="store_true", help="print the flight summary as one JSON object on stdout")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when the tube was not held (an MPC step with x - x̄ outside Z, or a one-step "
+                        "residual outside W; the closing line says on how many steps); default: exit 0")
+    p.add_argument("--timesync-rate", type=hertz(0, 50), default=2.0, metavar="HZ",
+                   help="our own TIMESYNC requests per second, for the latency, the vehicle's clock and the state "
+                        "age given to the controller (default 2; 0: none, latency unknown, age 0)")
     p.add_argument("--tlog", default="flight.tlog", metavar="FILE", help="telemetry log (default flight.tlog)")
     p.add_argument("--steps", default="steps.csv", metavar="FILE", help="per-step CSV (default steps.csv)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
@@ -138,7 +147,8 @@ async def fly(args) -> int:
                       altitude_m=args.altitude, setpoint_rate_hz=args.rate, stale_timeout_s=args.stale_timeout,
                       land=not args.no_land, state_source=args.state, status=None if args.quiet else status, log=log_all,
                       telemetry=telemetry if bridge is not None else None, ready_timeout_s=args.ready_timeout,
-                      transit_speed_mps=args.transit_speed, max_transit_m=args.max_transit)
+                      transit_speed_mps=args.transit_speed, max_transit_m=args.max_transit,
+                      timesync_probe_hz=getattr(args, "timesync_rate", 2.0))
     design = TubeDesign.from_scenario(args.scenario)
     design.require_invariant_terminal_set()  # X̄_f proved invariant, else refused before connecting/arming
     _check_start_distance(design, cfg)
@@ -186,15 +196,19 @@ async def fly(args) -> int:
         print(file=sys.stderr)
     if report.outcome == "refused":  # before arming (e.g. a start point too far away): one line, exit 2
         raise ConfigError(report.message)
-    print(f"offboard fly: {report.outcome}: {report.message}", file=sys.stderr)
     summary = flight_summary(report, design, agent.frame)
+    print(f"offboard fly: {summary['outcome_line']}: {report.message}", file=sys.stderr)
     for line in format_flight_summary(summary):
         print(f"offboard fly: {line}", file=sys.stderr)
     if getattr(args, "json", False):
         import json
 
         print(json.dumps(summary))
-    return {"completed": 0, "interrupted": 130, "hold": 0}.get(report.outcome, 3)
+    code = {"completed": 0, "interrupted": 130, "hold": 0}.get(report.outcome, 3)
+    if code == 0 and getattr(args, "strict", False) and not summary["tube"]["tube_held"]:
+        print(f"offboard fly: --strict: {summary['outcome_line']}", file=sys.stderr)
+        return 1
+    return code
 
 
 def _check_start_distance(design, cfg) -> None:
@@ -232,9 +246,10 @@ def flight_summary(report, design, frame) -> dict:
         window = [r for r in report.lpn if t0 <= r[0] <= t1]
         if window:
             final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
+    tube = report.tube_figures()
     return {
-        "outcome": report.outcome, "message": report.message, "autopilot": report.autopilot,
-        "controller": report.controller,
+        "outcome": report.outcome, "outcome_line": report.outcome_line(tube), "message": report.message,
+        "autopilot": report.autopilot, "controller": report.controller,
         "time_to_ready_s": report.ready_wall_s,
         "ready_boot_s": report.ready_boot_ms / 1000.0 if report.ready_boot_ms is not None else None,
         "arming_tries": report.arming_tries, "picked_up_airborne": report.airborne_start,
@@ -246,8 +261,46 @@ def flight_summary(report, design, frame) -> dict:
         "telemetry_samples": {"state": viol["state_samples"], "input": viol["input_samples"],
                               "input_source": viol["input_source"]},
         "not_optimal": sum(v for k, v in report.statuses.items() if k != "optimal"),
+        "tube": tube,
+        "link": link_figures(report),
         "wall_s": report.wall_s,
     }
+
+
+def link_figures(report) -> dict:
+    """The link under the flight: MAVLink loss (the vehicle's sequence numbers), one-way latency (RTT / 2 of
+    our TIMESYNC requests, ms), stale control periods of the tube window, and the link's counters."""
+    ls = report.link or {}
+    lat = ls.get("latency_ms") or {"samples": 0, "p50": None, "p99": None, "max": None}
+    return {"mavlink_received": ls.get("mavlink_received", 0), "mavlink_lost": ls.get("mavlink_lost", 0),
+            "loss_fraction": ls.get("loss_fraction"), "duplicates": ls.get("duplicates", 0),
+            "reordered": ls.get("reordered", 0), "per_component": ls.get("per_component", {}),
+            "latency_ms": lat, "timesync_probes": ls.get("timesync_probes", {}), "clock": ls.get("clock"),
+            "stale_periods": report.stale_periods,
+            **{k: report.counters.get(k, 0) for k in
+               ("sent", "received", "resent", "stale_drops", "bad_data", "other_system")}}
+
+
+def format_tube_lines(tube: dict, link: dict) -> list[str]:
+    """The guarantee's lines of the closing summary (fly and demo)."""
+    lines = []
+    if tube["steps"]:
+        g = tube["max_z_gauge"]
+        res = (f"{tube['residual_outside_W']} of {tube['residual_steps']} one-step residuals outside W"
+               if tube["residual_steps"] else "no one-step residuals from the controller")
+        lines.append(f"tube: in tube {100 * (tube['in_tube_fraction'] or 0):.1f}% of {tube['steps']} MPC steps, "
+                     f"worst Z gauge {'n/a' if g is None else f'{g:.3f}'} (<= 1 inside), {res}"
+                     + (f"; state age given p50 {1e3 * tube['age_s']['p50']:.1f} ms, max "
+                        f"{1e3 * tube['age_s']['max']:.1f} ms" if tube["age_s"]["max"] else ""))
+    lat = link["latency_ms"]
+    loss = link["loss_fraction"]
+    lines.append(f"link: MAVLink loss {'n/a' if loss is None else f'{100 * loss:.1f}%'} "
+                 f"({link['mavlink_lost']} lost of {link['mavlink_received'] + link['mavlink_lost']} by sequence "
+                 f"number; {link['duplicates']} duplicated, {link['reordered']} reordered), latency "
+                 + (f"p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms ({lat['samples']} TIMESYNC round trips / 2)"
+                    if lat["samples"] else "n/a (no TIMESYNC round trips)")
+                 + f", {link['stale_periods']} stale control periods")
+    return lines
 
 
 def format_flight_summary(s: dict) -> list[str]:
@@ -267,6 +320,8 @@ def format_flight_summary(s: dict) -> list[str]:
         v, n = s["violations"], s["telemetry_samples"]
         lines.append(f"violations in the vehicle's telemetry: state {v['state']} ({n['state']} LOCAL_POSITION_NED), "
                      f"input {v['input']} ({n['input']} {'POSITION_TARGET_LOCAL_NED' if n['input_source'] == 'vehicle' else 'setpoints sent'})")
+    if "tube" in s:
+        lines += format_tube_lines(s["tube"], s["link"])
     return lines
 
 
