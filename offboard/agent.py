@@ -933,12 +933,16 @@ class Agent:
         if self._gauge_failed:
             return math.nan
         try:
-            from offboard.montecarlo import z_gauge
-
             d = np.asarray(x_rel, dtype=float) - np.asarray(res.x_bar, dtype=float)
             if not np.all(np.isfinite(d)):
                 return math.inf
-            g = float(z_gauge(self.ctrl.design if hasattr(self.ctrl, "design") else self.design0, d)[0])
+            design = getattr(self.ctrl, "design", None) or self.design0
+            if hasattr(design, "z_gauge"):
+                g = float(design.z_gauge(np.asarray(x_rel, dtype=float), np.asarray(res.x_bar, dtype=float)))
+            else:
+                from offboard.montecarlo import z_gauge
+
+                g = float(z_gauge(design, d)[0])
             self.report.z_gauge_source = self.report.z_gauge_source or "agent"
             return g
         except Exception:  # noqa: BLE001 - a design whose Z the agent cannot gauge (e.g. 3-state axes)

@@ -16,7 +16,15 @@ Per run (`RunStats`) and per controller (`Summary`):
   worst_input_margin the same for the inputs and U (m/s^2)
   infeasible         controller steps whose status was not "optimal" (infeasible, failed or fallback)
   max_z_gauge        max over steps of the Minkowski gauge of x - x̄_0 in Z, max_i (a_i . z) / b_i per axis
-                     block: <= 1 exactly when x - x̄_0 is in Z
+                     block: <= 1 exactly when x - x̄_0 is in Z (udp: the controller's own StepResult.z_gauge
+                     when it gives one)
+  in_tube_fraction   steps inside the tube / steps
+  residual_steps     steps with a one-step residual w (linear: the w drawn; udp: the controller's
+                     StepResult.residual, x_hat_{k+1} - A x_hat_k - B u_k), residual_outside_W those outside W
+  tube_broken        the run had a step outside the tube or a residual outside W ("tube NOT held")
+  udp only, the link under the flight: loss_fraction (MAVLink sequence-number gaps of the vehicle's frames),
+  latency_p50_ms / latency_p99_ms (one-way, RTT / 2 of the agent's TIMESYNC requests; None in lockstep, where
+  the vehicle's clock waits for each answer), stale_periods (control periods with no fresh state)
 All in paper axes (x, y, z up) relative to the reference; the udp loop converts the NED telemetry.
 """
 
@@ -55,6 +63,19 @@ class RunStats:
     message: str = ""
     final_error_m: float | None = None
     outcome: str = "completed"
+    in_tube_fraction: float | None = None
+    residual_steps: int = 0
+    residual_outside_W: int = 0
+    tube_not_held_steps: int = 0
+    loss_fraction: float | None = None
+    latency_p50_ms: float | None = None
+    latency_p99_ms: float | None = None
+    stale_periods: int = 0
+    outcome_line: str = ""
+
+    @property
+    def tube_broken(self) -> bool:
+        return self.tube_not_held_steps > 0
 
 
 @dataclass
@@ -75,6 +96,12 @@ class Summary:
     infeasible: int = 0
     max_z_gauge: float = 0.0
     worst_gauge_seed: int | None = None
+    residual_steps: int = 0
+    residual_outside_W: int = 0
+    tube_broken_runs: int = 0
+    worst_loss_fraction: float | None = None
+    worst_latency_p99_ms: float | None = None
+    stale_periods: int = 0
     runs_detail: list = field(default_factory=list)
 
     def add(self, r: RunStats) -> None:
@@ -90,7 +117,24 @@ class Summary:
         if r.max_z_gauge > self.max_z_gauge or self.worst_gauge_seed is None:
             self.max_z_gauge = max(self.max_z_gauge, r.max_z_gauge)
             self.worst_gauge_seed = r.seed
+        self.residual_steps += r.residual_steps
+        self.residual_outside_W += r.residual_outside_W
+        self.tube_broken_runs += int(r.tube_broken)
+        self.stale_periods += r.stale_periods
+        if r.loss_fraction is not None:
+            self.worst_loss_fraction = max(self.worst_loss_fraction or 0.0, r.loss_fraction)
+        if r.latency_p99_ms is not None:
+            self.worst_latency_p99_ms = max(self.worst_latency_p99_ms or 0.0, r.latency_p99_ms)
         self.runs_detail.append(r)
+
+    @property
+    def in_tube_fraction(self) -> float | None:
+        return 1.0 - self.outside_tube / self.steps if self.steps else None
+
+    @property
+    def tube_held(self) -> bool:
+        """No run had a step outside the tube or a one-step residual outside W."""
+        return self.tube_broken_runs == 0
 
     @property
     def clean(self) -> bool:
@@ -99,11 +143,13 @@ class Summary:
 
     def as_dict(self, detail: bool = True) -> dict:
         d = {k: v for k, v in asdict(self).items() if k != "runs_detail"}
-        for k in ("worst_state_margin", "worst_input_margin"):
+        for k in ("worst_state_margin", "worst_input_margin", "max_z_gauge"):
             if not math.isfinite(d[k]):
                 d[k] = None
+        d["in_tube_fraction"] = self.in_tube_fraction
+        d["tube_held"] = self.tube_held
         if detail:
-            d["runs_detail"] = [_finite(asdict(r)) for r in self.runs_detail]
+            d["runs_detail"] = [_finite({**asdict(r), "tube_broken": r.tube_broken}) for r in self.runs_detail]
         return d
 
 
@@ -179,12 +225,26 @@ def linear_run(design, controller: str, seed: int, steps: int, disturbance: str 
     um = input_margins(design, out["u"])
     g = z_gauge(design, out["x"][:-1] - out["x_bar"])
     status = out["status"]
-    return RunStats(
+    outside = ~np.asarray(out["in_tube"], dtype=bool)
+    r = RunStats(
         controller=controller, loop="linear", seed=seed, steps=steps,
         state_violations=int(np.sum(sm < -1e-9)), input_violations=int(np.sum(um < -1e-9)),
-        outside_tube=int(np.sum(~out["in_tube"])), worst_state_margin=float(sm.min()),
+        outside_tube=int(np.sum(outside)), worst_state_margin=float(sm.min()),
         worst_input_margin=float(um.min()), infeasible=int(sum(s != "optimal" for s in status)),
-        max_z_gauge=float(g.max()), final_error_m=float(np.linalg.norm(out["x"][-1][[0, 2, 4]])))
+        max_z_gauge=float(g.max()), final_error_m=float(np.linalg.norm(out["x"][-1][[0, 2, 4]])),
+        in_tube_fraction=float(1.0 - np.mean(outside)) if steps else None)
+    broken = outside.copy()
+    contains = getattr(design, "W_contains", None)
+    if contains is not None and "w" in out:
+        try:
+            in_w = np.array([bool(contains(w)) for w in np.asarray(out["w"], float)])
+        except Exception:  # noqa: BLE001 - a design whose W_contains does not take these residuals
+            in_w = None
+        if in_w is not None and len(in_w) == len(broken):
+            r.residual_steps, r.residual_outside_W = len(in_w), int(np.sum(~in_w))
+            broken |= ~in_w
+    r.tube_not_held_steps = int(np.sum(broken))
+    return r
 
 
 # ------------------------------------------------------------------------------------------ udp loop
@@ -227,6 +287,20 @@ def udp_stats(summary: dict, design, controller: str, seed: int) -> RunStats:
         r.outside_tube = int(np.sum(~st["in_tube"][win]))
         r.infeasible = int(sum(s != "optimal" for s, w in zip(st["status"], win) if w))
         r.max_z_gauge = float(z_gauge(design, st["x"][win] - st["x_bar"][win]).max())
+    tube, link = summary.get("tube") or {}, summary.get("link") or {}
+    if tube.get("max_z_gauge") is not None and tube.get("z_gauge_source") == "controller":
+        r.max_z_gauge = float(tube["max_z_gauge"])  # the controller's own gauge (e.g. 3-state lag axes)
+    if tube.get("z_gauge_nonfinite"):
+        r.max_z_gauge = math.inf
+    r.in_tube_fraction = tube.get("in_tube_fraction")
+    r.residual_steps = int(tube.get("residual_steps") or 0)
+    r.residual_outside_W = int(tube.get("residual_outside_W") or 0)
+    r.tube_not_held_steps = int(tube.get("tube_not_held_steps") or 0)
+    r.stale_periods = int(tube.get("stale_periods") or 0)
+    r.loss_fraction = link.get("loss_fraction")
+    lat = link.get("latency_ms") or {}
+    r.latency_p50_ms, r.latency_p99_ms = lat.get("p50"), lat.get("p99")
+    r.outcome_line = summary.get("outcome_line", r.outcome)
     return r
 
 
@@ -240,13 +314,14 @@ def _paper_reference(summary: dict) -> np.ndarray:
 
 
 async def udp_run(design, controller: str, seed: int, duration_s: float, out_dir: Path,
-                  scenario_path=None) -> RunStats:
+                  scenario_path=None, estimate_noise: str = "off", sim_extra=()) -> RunStats:
     """One demo flight (simulator process over UDP, lockstep) and its RunStats."""
     from offboard.commands.demo import fly_demo
 
     try:
         s = await fly_demo(controller=controller, seed=seed, out=out_dir, scenario_path=scenario_path,
-                           duration_s=duration_s, design=design, plots=False)
+                           duration_s=duration_s, design=design, plots=False, estimate_noise=estimate_noise,
+                           sim_extra=tuple(sim_extra))
     except (RuntimeError, OSError) as exc:
         return RunStats(controller=controller, loop="udp", seed=seed, completed=False, message=str(exc),
                         outcome="error")
@@ -256,10 +331,17 @@ async def udp_run(design, controller: str, seed: int, duration_s: float, out_dir
 # ------------------------------------------------------------------------------------------ driver
 def run_montecarlo(design, controllers=CONTROLLERS, runs: int = 100, loop: str = "linear", seed: int = 0,
                    disturbance: str = "model", duration_s: float | None = None, x0: str = "scenario",
-                   scenario_path=None, out_dir=None, progress: bool | None = None) -> list[Summary]:
-    """runs seeded closed loops per controller (seeds seed .. seed + runs - 1); one Summary per controller."""
+                   scenario_path=None, out_dir=None, progress: bool | None = None, estimate_noise: str = "off",
+                   sim_extra=()) -> list[Summary]:
+    """runs seeded closed loops per controller (seeds seed .. seed + runs - 1); one Summary per controller.
+    estimate_noise, sim_extra: the udp loop's simulator (python -m sim --estimate-noise ..., extra flags)."""
     if loop not in ("linear", "udp"):
         raise ConfigError(f"--loop: must be 'linear' or 'udp', got {loop!r}")
+    if estimate_noise not in ("off", "px4-sih", "mocap"):
+        raise ConfigError(f"--estimate-noise: must be off, px4-sih or mocap, got {estimate_noise!r}")
+    if loop != "udp" and estimate_noise != "off":
+        raise ConfigError("--estimate-noise: applies to --loop udp only (the simulator's published estimate); "
+                          "drop it or use --loop udp")
     if disturbance not in ("model", "extreme"):
         raise ConfigError(f"--disturbance: must be 'model' or 'extreme', got {disturbance!r}")
     if loop == "udp" and disturbance != "model":
@@ -287,17 +369,20 @@ def run_montecarlo(design, controllers=CONTROLLERS, runs: int = 100, loop: str =
                     s.add(linear_run(design, s.controller, seed + k, steps, disturbance, x_init))
                     bar.update()
         else:
-            asyncio.run(_udp_all(design, summaries, runs, seed, duration_s, scenario_path, out_dir, bar))
+            asyncio.run(_udp_all(design, summaries, runs, seed, duration_s, scenario_path, out_dir, bar,
+                                 estimate_noise, sim_extra))
     return summaries
 
 
-async def _udp_all(design, summaries, runs, seed, duration_s, scenario_path, out_dir, bar) -> None:
+async def _udp_all(design, summaries, runs, seed, duration_s, scenario_path, out_dir, bar,
+                   estimate_noise="off", sim_extra=()) -> None:
     with tempfile.TemporaryDirectory(prefix="montecarlo-") as tmp:
         base = Path(out_dir) if out_dir is not None else Path(tmp)
         for s in summaries:
             for k in range(runs):
                 d = base / f"{s.controller}-{seed + k}"
-                r = await udp_run(design, s.controller, seed + k, duration_s, d, scenario_path)
+                r = await udp_run(design, s.controller, seed + k, duration_s, d, scenario_path, estimate_noise,
+                                  sim_extra)
                 if r.outcome == "interrupted":  # Ctrl-C: the demo's handler ended this flight; stop the loop
                     raise KeyboardInterrupt
                 s.add(r)
@@ -307,19 +392,42 @@ async def _udp_all(design, summaries, runs, seed, duration_s, scenario_path, out
 def format_table(summaries: list[Summary]) -> str:
     """The printed table: one row per controller."""
     head = ("controller", "loop", "disturb", "runs", "failed", "steps", "state viol", "input viol",
-            "outside tube", "worst X margin", "worst U margin", "infeasible", "max Z gauge")
+            "outside tube", "in tube", "resid out W", "tube broken", "worst X margin", "worst U margin",
+            "infeasible", "max Z gauge", "loss", "lat p99 ms", "stale")
     rows = []
     for s in summaries:
+        it = s.in_tube_fraction
         rows.append((s.controller, s.loop, s.disturbance, str(s.runs), str(s.failed_runs), str(s.steps),
                      str(s.state_violations), str(s.input_violations), str(s.outside_tube),
-                     _fmt(s.worst_state_margin), _fmt(s.worst_input_margin), str(s.infeasible),
-                     f"{s.max_z_gauge:.4f}"))
+                     "n/a" if it is None else f"{100 * it:.1f}%",
+                     f"{s.residual_outside_W}/{s.residual_steps}" if s.residual_steps else "n/a",
+                     f"{s.tube_broken_runs} runs", _fmt(s.worst_state_margin), _fmt(s.worst_input_margin),
+                     str(s.infeasible), f"{s.max_z_gauge:.4f}",
+                     "n/a" if s.worst_loss_fraction is None else f"{100 * s.worst_loss_fraction:.1f}%",
+                     "n/a" if s.worst_latency_p99_ms is None else f"{s.worst_latency_p99_ms:.1f}",
+                     str(s.stale_periods) if s.loop == "udp" else "n/a"))
     w = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
     line = lambda cells: "  ".join(c.rjust(w[i]) if i >= 3 else c.ljust(w[i]) for i, c in enumerate(cells))
     out = [line(head), line(["-" * n for n in w])] + [line(r) for r in rows]
     out.append("X/U margins: distance to the constraint boundary (> 0 inside; m, m/s, m/s^2); "
                "Z gauge of x - x̄: <= 1 inside the tube")
+    out.append("resid out W: one-step residuals outside W / residuals; tube broken: runs with a step outside Z "
+               "or a residual outside W; loss (worst run, MAVLink sequence numbers), lat p99 (worst run, one-way "
+               "TIMESYNC RTT / 2; n/a in lockstep), stale: control periods with no fresh state")
+    for s in summaries:
+        broken = [r for r in s.runs_detail if r.tube_broken]
+        for r in broken[:10]:
+            out.append(f"{s.controller} seed {r.seed}: {r.outcome_line or _tube_line(r)}")
+        if len(broken) > 10:
+            out.append(f"{s.controller}: ... and {len(broken) - 10} more runs with the tube NOT held (--json lists them)")
     return "\n".join(out)
+
+
+def _tube_line(r: RunStats) -> str:
+    from offboard.agent import outcome_line
+
+    return outcome_line(r.outcome, {"tube_not_held_steps": r.tube_not_held_steps, "outside_tube": r.outside_tube,
+                                    "residual_steps": r.residual_steps, "residual_outside_W": r.residual_outside_W})
 
 
 def _fmt(v: float) -> str:

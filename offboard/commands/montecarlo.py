@@ -2,7 +2,10 @@
 
 --loop linear: the sampled model in-process (fast: 1000 runs in about a minute); --loop udp: the real
 simulator process over UDP in lockstep (the demo's flight, a few seconds each). See offboard/montecarlo.py
-for what each column measures. Exit 0 when no run violated X or U and every run completed, else 1.
+for what each column measures: besides violations and margins, the in-tube fraction, the worst Z gauge, the
+one-step residuals outside W and (udp) the link's loss, latency and stale control periods; each run whose tube
+broke is listed ("tube NOT held on N steps (...)"). Exit 0 when no run violated X or U and every run
+completed, else 1; with --strict also 1 when any run broke the tube.
 """
 
 from __future__ import annotations
@@ -36,6 +39,12 @@ def add_parser(subparsers) -> None:
                         "feasible set (X̄_N for tube, X_N for modified)")
     p.add_argument("--out", default=None, metavar="DIR", help="udp loop: keep each flight's logs in DIR/<ctrl>-<seed>")
     p.add_argument("--json", action="store_true", help="print one JSON object (with per-run details)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 also when any run broke the tube (a step with x - x̄ outside Z, or a one-step "
+                        "residual outside W); default: only violations of X or U and failed runs do")
+    p.add_argument("--estimate-noise", choices=("off", "px4-sih", "mocap"), default="off",
+                   help="udp loop: noise on the simulator's published estimate (python -m sim --estimate-noise): "
+                        "off (default), px4-sih or mocap")
     p.set_defaults(func=run)
 
 
@@ -51,13 +60,22 @@ def run(args) -> int:
     design = TubeDesign.from_scenario(args.scenario)
     summaries = run_montecarlo(design, controllers, runs=args.runs, loop=args.loop, seed=args.seed,
                                disturbance=args.disturbance, duration_s=args.duration, x0=args.x0,
-                               scenario_path=args.scenario, out_dir=args.out)
+                               scenario_path=args.scenario, out_dir=args.out,
+                               estimate_noise=getattr(args, "estimate_noise", "off"))
     if args.json:
         print(json.dumps({"scenario": args.scenario, "loop": args.loop, "seed": args.seed, "runs": args.runs,
                           "duration_s": args.duration, "x0": args.x0, "disturbance": args.disturbance,
+                          "estimate_noise": getattr(args, "estimate_noise", "off"),
+                          "tube_held": all(s.tube_held for s in summaries),
                           "controllers": {s.controller: s.as_dict() for s in summaries}}))
     else:
         cmd = "offboard montecarlo " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "offboard montecarlo"
         print(f"# {cmd}")
         print(format_table(summaries))
-    return 0 if all(s.clean for s in summaries) else 1
+    if not all(s.clean for s in summaries):
+        return 1
+    if getattr(args, "strict", False) and not all(s.tube_held for s in summaries):
+        n = sum(s.tube_broken_runs for s in summaries)
+        print(f"offboard montecarlo: --strict: tube NOT held in {n} run{'s' if n != 1 else ''}", file=sys.stderr)
+        return 1
+    return 0
