@@ -1,6 +1,7 @@
 """Identify per-axis models and the disturbance set W from recorded flights, write a scenario, run the design.
 
-`offboard identify LOG... --out SCENARIO.toml [--base SCENARIO]`.
+`offboard identify LOG... --out SCENARIO.toml [--base SCENARIO]`, or
+`offboard identify --connect URL --out SCENARIO.toml [--base SCENARIO]` (fly the excitation first).
 
 Reads flights flown on acceleration-only setpoints (our tlogs, PX4 ULog, ArduPilot DataFlash .bin; .xz too),
 fits per paper axis the double integrator, a first-order lag and a pure delay (picked on held-out data),
@@ -12,6 +13,7 @@ Exit 0 when the scenario is written (whether or not the design accepts it: the r
 from __future__ import annotations
 
 import json
+import sys
 import tomllib
 from pathlib import Path
 
@@ -21,11 +23,13 @@ from offboard.errors import ConfigError
 
 
 def add_parser(subparsers) -> None:
-    from offboard.checks import finite_float, seconds
+    from offboard.checks import finite_float, integer, seconds
 
     p = subparsers.add_parser("identify", help="identify per-axis models and W from flight logs; write a scenario",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("logs", nargs="+", metavar="LOG", help="flight logs: .tlog, PX4 .ulg, ArduPilot .bin (or .xz)")
+    p.add_argument("logs", nargs="*", metavar="LOG",
+                   help="flight logs: .tlog, PX4 .ulg, ArduPilot .bin (or .xz); a truth CSV of the bundled simulator "
+                        "(python -m sim --truth-log) right after a tlog gives that flight its truth")
     p.add_argument("--out", required=True, metavar="SCENARIO.toml", help="scenario file to write")
     p.add_argument("--base", metavar="SCENARIO", help="scenario to start from (default: the paper's)")
     p.add_argument("--coverage", type=finite_float(0.5, 1.0, what="a share", lo_open=True, hi_open=True),
@@ -40,6 +44,28 @@ def add_parser(subparsers) -> None:
                    help="the LOGs record one flight (e.g. a tlog and the autopilot's log): setpoints from the one "
                         "that logs every setpoint, estimate and truth from the one with truth")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    g = p.add_argument_group("flying the excitation (--connect)")
+    g.add_argument("--connect", default=None, metavar="URL",
+                   help="fly the excitation on this vehicle first (as offboard fly --connect: udpin:HOST:PORT, "
+                        "udpout:HOST:PORT, tcp:HOST:PORT, DEV,BAUD), then identify from its tlog")
+    g.add_argument("--tlog", default=None, metavar="FILE", help="the excitation flight's tlog (default: --out with .tlog)")
+    g.add_argument("--truth", default=None, metavar="FILE",
+                   help="the vehicle's truth log of that flight (python -m sim --truth-log FILE), read after landing")
+    g.add_argument("--amplitude", type=finite_float(0.05, 10.0, "m/s²", what="an acceleration"), default=None,
+                   metavar="A", help="doublet acceleration (default: the scenario's U, per axis)")
+    g.add_argument("--box", type=finite_float(0.2, 20.0, "m", what="a distance"), default=1.0, metavar="M",
+                   help="stay within ±M of the hold point on every axis (default 1 m); a doublet whose predicted "
+                        "position would leave it is cut short")
+    g.add_argument("--doublets", type=integer(1, 20, what="a count"), default=2, metavar="N",
+                   help="doublets per axis, alternating sign, full and half amplitude (default 2)")
+    g.add_argument("--duration", type=seconds(0.2, 5.0), default=1.0, metavar="S",
+                   help="doublet pulse length T: +a for T, -a for 2T, +a for T (default 1 s)")
+    g.add_argument("--hold", type=seconds(0.5, 60.0), default=3.0, metavar="S",
+                   help="position hold before each doublet (vehicle seconds, default 3)")
+    g.add_argument("--altitude", type=finite_float(1.0, 50.0, "m", what="a height"), default=3.0, metavar="M",
+                   help="take-off height above the ground (default 3 m)")
+    g.add_argument("--ready-timeout", type=seconds(1, 3600), default=120.0, metavar="S",
+                   help="wait this long for the heartbeat, a valid estimate and arming accepted (default 120)")
     p.set_defaults(func=run)
 
 
@@ -56,28 +82,105 @@ def _split_sets(w, roles, coverage, margin, n_facets=4, symmetric=True) -> dict:
     return out
 
 
+def _pair_logs(paths: list[str]) -> list[tuple[str, str | None]]:
+    """LOG arguments -> [(flight log, truth log or None)]: a truth CSV gives truth to the tlog right before it."""
+    from offboard.identify.readers import is_truth_log
+
+    out = []
+    for p in paths:
+        if is_truth_log(p):
+            if not out or out[-1][1] is not None:
+                raise ConfigError(f"{p}: a truth log must follow the tlog of its flight (offboard identify "
+                                  "flight.tlog truth.csv)")
+            out[-1] = (out[-1][0], p)
+        else:
+            out.append((p, None))
+    return out
+
+
+def choose_model(models, fit, est, dt: float, coverage: float, margin: float) -> dict:
+    """The ONE model the scenario holds for every axis, from the per-axis fits.
+
+    Candidates: each axis's fitted model taken whole (kind, tau, delay: mixing one axis's tau with another's
+    delay would make a model no axis fitted) and the double integrator. Each is scored by the W it leaves ON
+    THE ESTIMATE on the horizontal axes (the fit part's box: sum over x and y of w_p / dt + w_v, m/s), the set
+    the tube must absorb; the smallest wins. x and y fly through the same attitude loop and should agree; where
+    they do not, this keeps the model under which both residual sets are small together. z's own fit is a
+    candidate too, but z is not scored: its thrust response differs, and under the chosen model it lands in z's W."""
+    from offboard.identify.residual_set import fit_set
+
+    cands = {("di", 0.0, 0.0): "the double integrator"}
+    for m in models:
+        if m.excitation < fit.MIN_EXCITATION:
+            continue
+        lag = m.model in ("lag", "lag+delay") and m.tau_s >= 0.01 * dt
+        key = ("lag" if lag else "di", round(m.tau_s, 6) if lag else 0.0, round(m.delay_s, 6))
+        cands.setdefault(key, f"axis {m.axis}'s {m.model}")
+    scored = []
+    for (kind, tau, delay), src in cands.items():
+        w, r = fit.residuals(est, tau, delay)
+        score = 0.0
+        for i in range(2):
+            s = fit_set(w[r == "fit", i], None, coverage, margin, 4, symmetric=True)
+            half = np.maximum(-s.lower, s.upper)
+            score += half[0] / dt + half[1]
+        scored.append((score, kind, tau, delay, src))
+    score, kind, tau, delay, src = min(scored, key=lambda c: c[0])
+    return {"kind": "first_order_lag" if kind == "lag" else "double_integrator", "tau_s": float(tau),
+            "delay_s": float(delay), "from": src, "score": float(score),
+            "candidates": [{"kind": k, "tau_s": t, "delay_s": d, "from": f, "score": float(sc)}
+                           for sc, k, t, d, f in sorted(scored)]}
+
+
 def run(args) -> int:
     from offboard.control.scenario import parse_scenario
     from offboard.identify import fit
-    from offboard.identify.readers import merge_same_flight, read_flight
+    from offboard.identify.readers import attach_truth, merge_same_flight, read_flight, read_truth_log
     from offboard.identify.report import base_text, check_design, feasibility_lines, report_text, scenario_text
     from offboard.identify.residual_set import airborne_errors, fit_set
 
-    if args.same_flight and len(args.logs) < 2:
+    connect = getattr(args, "connect", None)
+    if connect and args.logs:
+        raise ConfigError("--connect: flies its own excitation; give either LOGs or --connect, not both")
+    if not connect and not args.logs:
+        raise ConfigError("give flight LOGs to identify from, or --connect URL to fly the excitation first")
+    if not connect and (args.truth or args.tlog):
+        raise ConfigError(f"{'--truth' if args.truth else '--tlog'}: only with --connect (a truth log for LOGs "
+                          "goes right after its tlog)")
+    logs = list(args.logs)
+    if args.same_flight and len(logs) < 2:
         raise ConfigError("--same-flight: needs two or more LOGs of one flight (e.g. its tlog and the autopilot's "
                           "log); give them, or drop --same-flight")
     if args.same_flight and args.holdout == "last-flight":
         raise ConfigError("--same-flight with --holdout last-flight: the logs are one flight; use --holdout halves")
-    if args.holdout == "last-flight" and len(args.logs) < 2:
-        raise ConfigError("--holdout last-flight: needs two or more LOGs (the last one is held out); give more "
-                          "logs or use --holdout halves")
     text, base_name = base_text(args.base)
     try:
         base = parse_scenario(tomllib.loads(text), base_name)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"--base {base_name}: not valid TOML ({exc}); fix the syntax") from None
     dt = base.dt
-    flights = [read_flight(p) for p in args.logs]
+    flown = None
+    if connect:
+        from offboard.identify.excite import ExcitationFailed, fly_excitation, plan_from_args
+
+        plan = plan_from_args(args, base)
+        tlog = args.tlog or str(Path(args.out).with_suffix(".tlog"))
+        try:
+            flown = fly_excitation(connect, plan, tlog, args)
+        except ExcitationFailed as exc:
+            print(f"offboard identify: the excitation flight failed: {exc}", file=sys.stderr)
+            return 3
+        logs = [tlog] + ([args.truth] if args.truth else [])
+    pairs = _pair_logs(logs)
+    if args.holdout == "last-flight" and len(pairs) < 2:
+        raise ConfigError("--holdout last-flight: needs two or more LOGs (the last one is held out); give more "
+                          "logs or use --holdout halves")
+    flights = []
+    for log, truth in pairs:
+        f = read_flight(log)
+        if truth is not None:
+            f = attach_truth(f, read_truth_log(truth), Path(truth).name)
+        flights.append(f)
     if args.same_flight:
         flights = [merge_same_flight(flights)]
 
@@ -89,11 +192,14 @@ def run(args) -> int:
     models = fit.fit_axes(data, H)
     tau = np.array([m.tau_s for m in models])
     delay = np.array([m.delay_s for m in models])
-
     est = fit.sample(flights, dt, source="estimate", holdout=args.holdout)
-    w_est, r_est = fit.residuals(est, 0.0, 0.0)
+    chosen = choose_model(models, fit, est, dt, args.coverage, args.margin)
+    w_est, r_est = fit.residuals(est, chosen["tau_s"], chosen["delay_s"])
     W_scn = _split_sets(w_est, r_est, args.coverage, args.margin)
     W = {"scenario": W_scn, "scenario_polytope": _split_sets(w_est, r_est, args.coverage, args.margin, n_facets=8)}
+    if chosen["kind"] != "double_integrator" or chosen["delay_s"] > 0:
+        w_di, r_di = fit.residuals(est, 0.0, 0.0)
+        W["estimate_di"] = _split_sets(w_di, r_di, args.coverage, args.margin)
     if any(f.truth is not None for f in flights):
         w_t, r_t = fit.residuals(data, 0.0, 0.0)
         W["truth_di"] = _split_sets(w_t, r_t, args.coverage, args.margin)
@@ -123,29 +229,52 @@ def run(args) -> int:
     hi = np.concatenate([W_scn[ax].upper for ax in ("x", "y", "z")])
     names = ", ".join(f"{f.name} ({f.kind})" for f in flights)
     held = ", ".join(f"{ax} {100 * (s.held_share or 0):.2f} %" for ax, s in W_scn.items())
+    model_name = (f"first-order lag tau {chosen['tau_s']:.3f} s" if chosen["kind"] == "first_order_lag"
+                  else "double integrator") + (f" after a delay of {chosen['delay_s']:.3f} s"
+                                              if chosen["delay_s"] > 0 else "")
     comments = [
         f"Identified by `offboard identify` from {names}; dt {dt} s; base {base_name}.",
-        "Per-axis model found (this design still uses the double integrator): " + "; ".join(
-            f"{m.axis} {m.model} tau {m.tau_s:.3f} s delay {m.delay_s:.3f} s" for m in models) + ".",
-        f"W: one-step residuals of the double integrator on the state estimate, box symmetric about their median at "
+        f"W: one-step residuals of the state estimate (the state the controller acts on) under [model] ({model_name};"
+        " a lag state is the model's own, from u), box symmetric about their median at "
         f"{100 * args.coverage:.2f} % coverage + {args.margin:g} of its half-width; held-out share inside: {held}.",
+        "This W replaces the base's [disturbance] model (wall, random, tracking): a log holds "
+        "whatever the flight met.",
     ]
+    model_comments = [
+        "Per-axis fits: " + "; ".join(f"{m.axis} {m.model} tau {m.tau_s:.3f} s delay {m.delay_s:.3f} s"
+                                      for m in models) + ".",
+        f"ONE model for every axis: {chosen['from']}, of the candidates (each axis's fit, the double integrator) the "
+        "one whose W on the",
+        "estimate is smallest on x and y (sum of w_p / dt + w_v: "
+        + ", ".join(f"{c['from']} {c['score']:.3g}" for c in chosen["candidates"]) + " m/s).",
+    ]
+    e_box = e_comments = None
     if E is not None:
-        comments.append("E (estimate - truth) box: " + "; ".join(
-            f"{ax} p [{s.lower[0]:.3g}, {s.upper[0]:.3g}] m, v [{s.lower[1]:.3g}, {s.upper[1]:.3g}] m/s"
-            for ax, s in E.items()) + " (not part of this design: the tube here is state feedback).")
-    comments.append("This W replaces the base's [disturbance] model (wall, random, tracking): a log holds "
-                    "whatever the flight met.")
-    name = "identified-" + Path(args.logs[0]).name.split(".")[0]
-    out_text = scenario_text(text, name, lo, hi, comments)
+        e_lo = np.concatenate([E[ax].lower for ax in ("x", "y", "z")])
+        e_hi = np.concatenate([E[ax].upper for ax in ("x", "y", "z")])
+        e_box = (np.minimum(e_lo, 0.0), np.maximum(e_hi, 0.0))
+        e_held = ", ".join(f"{ax} {100 * (s.held_share or 0):.2f} %" for ax, s in E.items())
+        e_comments = [f"E: estimate minus truth while airborne, box at {100 * args.coverage:.2f} % coverage + "
+                      f"{args.margin:g} of its half-width; held-out share inside: {e_held}."]
+    else:
+        comments.append("No truth in these logs: no [estimation] section (E = {0}, the estimate taken as exact).")
+    name = "identified-" + Path(logs[0]).name.split(".")[0]
+    out_text = scenario_text(text, name, lo, hi, comments, model={k: chosen[k] for k in ("kind", "tau_s", "delay_s")},
+                             e_box=e_box, model_comments=model_comments, e_comments=e_comments or ())
     out_path = Path(args.out)
-    sc = parse_scenario(tomllib.loads(out_text), out_path.name)
     try:
         out_path.write_text(out_text, encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"--out {args.out}: cannot write ({exc.strerror}); give a writable path") from None
-    design = check_design(sc)
-    design["feasibility"] = feasibility_lines(sc, design)
+    try:
+        sc = parse_scenario(tomllib.loads(out_text), out_path.name)
+    except ConfigError as exc:  # e.g. a design that does not know [model] / [estimation] yet
+        sc = None
+        design = {"accepted": False, "reason": f"the written scenario is refused: {exc}", "axes": {},
+                  "guaranteed_x_lower": None, "guaranteed_x_upper": None, "feasibility": [], "unparsed": True}
+    if sc is not None:
+        design = check_design(sc)
+        design["feasibility"] = feasibility_lines(sc, design)
 
     res = {
         "dt": dt, "holdout": args.holdout, "window_steps": H, "coverage": args.coverage, "margin": args.margin,
@@ -156,10 +285,12 @@ def run(args) -> int:
                     for f, src in zip(flights, data.sources)],
         "models": {m.axis: {"model": m.model, "tau_s": m.tau_s, "delay_s": m.delay_s, "scores": m.scores,
                             "excitation_mps2": m.excitation, "warning": _warning(m, fit)} for m in models},
+        "scenario_model": chosen,
         "W": {k: {ax: s.to_dict() for ax, s in v.items()} for k, v in W.items()},
         "E": None if E is None else {ax: s.to_dict() for ax, s in E.items()},
         "E_holdout": "last-flight" if by_flight else "halves",
         "design": design,
+        "excitation": flown,
     }
     if args.json:
         print(json.dumps(res, default=_json_default))

@@ -1,19 +1,26 @@
 """The identification's outputs: the scenario TOML text, the design check on it, and the report (text, JSON).
 
-The scenario keeps everything of its base (X, U, x0, Q, P, N, K, ...) and replaces the [disturbance] section by
-the identified W as a box, `w_lower` / `w_upper` in (w_p [m], w_v [m/s]) per paper axis. That W is the
-one-step residual set of the design's model (the double integrator of eq. 6) as the controller sees it: on the
-state estimate, since the state-feedback tube acts on the estimate.
+The scenario keeps everything of its base (X, U, x0, Q, P, N, K, ...) and replaces three sections:
+  [model]        the prediction model, ONE for every axis: kind ("double_integrator" | "first_order_lag"), tau_s,
+                 delay_s (the base's top-level `model = ...` structure moves into it as `structure`);
+  [disturbance]  W as a box, `w_lower` / `w_upper` in (w_p [m], w_v [m/s]) per paper axis: the one-step residuals
+                 of that model ON THE STATE ESTIMATE (the state the controller acts on; a lag state is the
+                 model's own, computed from u);
+  [estimation]   E as a box, `e_lower` / `e_upper` in (p [m], v [m/s]) per axis: estimate minus truth, where a
+                 log has truth (else the section is left out: E = {0}).
 
-The design check runs TubeDesign on the written scenario. When it refuses, the reason is its own one line,
-and the check adds what would make it feasible: per axis the K(x - x̄) range KZ against U, Z's extent against
-X, and which pole pairs of the family (p, p - 0.1) fit both. The tightest box X the tube can guarantee is Z's
-bounding box (x = x̄ + z with z in Z; at the reference x̄ = 0): X must contain x̄ ⊕ Z.
+The design check runs TubeDesign on the written scenario. Whatever it says, the check also asks the design
+for each axis's K and Z (a copy of the scenario with U and X opened wide, so that the tube is built even when
+the real U or X cannot hold it) and states: KZ against U, Z ⊕ (-E) against X, and, when one fails, which pole
+pairs of the family (p, p - 0.1) fit and which |u| bound would. The tightest box X the tube can guarantee is
+the bounding box of Z ⊕ (-E) (the true state x = x̄ + (x̂ - x̄) - (x̂ - x) with x̂ - x̄ in Z and x̂ - x in E; at
+the reference x̄ = 0): X must strictly contain it.
 """
 
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 from importlib import resources
 from pathlib import Path
 
@@ -22,8 +29,11 @@ import numpy as np
 from offboard.errors import ConfigError
 
 AXES = ("x", "y", "z")
-POLE_FAMILY = tuple(round(p, 2) for p in np.arange(0.30, 0.985, 0.02))  # (p, p - 0.1)
+POLE_FAMILY = tuple(round(p, 2) for p in np.arange(0.40, 0.96, 0.05))  # (p, p - 0.1)
+WIDE_U = 100.0  # m/s^2: U of the copy that only builds K and Z
+WIDE_X = 1000.0  # m, m/s: X of that copy
 _HEADER = re.compile(r"^\s*\[")
+REPLACED = ("[disturbance]", "[model]", "[estimation]")
 
 
 def base_text(base: str | None) -> tuple[str, str]:
@@ -44,34 +54,57 @@ def _fmt(v: np.ndarray) -> str:
     return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
 
 
-def scenario_text(text: str, name: str, w_lower: np.ndarray, w_upper: np.ndarray, comments: list[str]) -> str:
-    """The base TOML text with `name` and the [disturbance] section replaced (other sections kept verbatim)."""
+def scenario_text(text: str, name: str, w_lower: np.ndarray, w_upper: np.ndarray, comments: list[str],
+                  model: dict | None = None, e_box: tuple | None = None, model_comments=(), e_comments=()) -> str:
+    """The base TOML text with `name`, [disturbance], [model] and [estimation] replaced (others kept verbatim).
+
+    model: {"kind", "tau_s", "delay_s"} (None: no [model] section, the base's top level `model` kept);
+    e_box: (e_lower (6,), e_upper (6,)) or None (no [estimation]: E = {0})."""
     lines = text.splitlines()
     first_header = next((i for i, ln in enumerate(lines) if _HEADER.match(ln)), len(lines))
-    out, named = [], False
-    for i, ln in enumerate(lines[:first_header]):
+    out, named, structure = [], False, None
+    for ln in lines[:first_header]:
         if re.match(r"^\s*name\s*=", ln):
             out.append(f"name = {_toml_str(name)}")
             named = True
+        elif model is not None and re.match(r"^\s*model\s*=", ln):
+            m = re.match(r'^\s*model\s*=\s*"([a-z_]+)"', ln)
+            structure = m.group(1) if m else None  # moves into [model] structure (TOML: one key, one meaning)
         else:
             out.append(ln)
     if not named:
         out.insert(0, f"name = {_toml_str(name)}")
-    rest = lines[first_header:]
     kept, skip = [], False
-    for ln in rest:
+    for ln in lines[first_header:]:
         if _HEADER.match(ln):
-            skip = ln.strip().startswith("[disturbance]")
+            head = ln.strip()
+            skip = any(head.startswith(h) for h in REPLACED) or (
+                model is not None and head.startswith("[model."))
+            if not skip and model is not None and head.startswith("[model"):
+                skip = True
         if not skip:
             kept.append(ln)
-    block = ["[disturbance]"] + [f"# {c}" for c in comments] + [
+    while kept and not kept[-1].strip():
+        kept.pop()
+    blocks = []
+    if model is not None:
+        blocks += [""] + ["[model]"] + [f"# {c}" for c in model_comments] + [
+            f"kind = {_toml_str(model['kind'])}",
+            f"tau_s = {model['tau_s']:.4g}         # s, first-order lag of the achieved acceleration (0: none)",
+            f"delay_s = {model['delay_s']:.4g}       # s, pure delay from the setpoint to the achieved acceleration",
+        ] + ([f"structure = {_toml_str(structure)}"] if structure else [])
+    blocks += [""] + ["[disturbance]"] + [f"# {c}" for c in comments] + [
         "# W as a box in (w_p [m], w_v [m/s]) per paper axis: (p_x, v_x, p_y, v_y, p_z, v_z)",
         f"w_lower = {_fmt(w_lower)}",
         f"w_upper = {_fmt(w_upper)}",
     ]
-    while kept and not kept[-1].strip():
-        kept.pop()
-    return "\n".join(out + kept + [""] + block) + "\n"
+    if e_box is not None:
+        blocks += [""] + ["[estimation]"] + [f"# {c}" for c in e_comments] + [
+            "# E (estimate - truth) as a box in (p [m], v [m/s]) per paper axis: (p_x, v_x, p_y, v_y, p_z, v_z)",
+            f"e_lower = {_fmt(e_box[0])}",
+            f"e_upper = {_fmt(e_box[1])}",
+        ]
+    return "\n".join(out + kept + blocks) + "\n"
 
 
 def _toml_str(s: str) -> str:
@@ -79,44 +112,51 @@ def _toml_str(s: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ design check
-def _axis_tube(sc, i: int, W, poles):
-    """(K (1,2), Z) of axis i for W with K from poles (None: the scenario's gain rule)."""
-    from offboard.control import model
-    from sets import mrpi_outer, rpi_sequence
+def _e_box(sc) -> tuple[np.ndarray, np.ndarray]:
+    el, eu = getattr(sc, "e_lower", None), getattr(sc, "e_upper", None)
+    if el is None:
+        return np.zeros(6), np.zeros(6)
+    return np.asarray(el, float), np.asarray(eu, float)
 
-    A, B = model.double_integrator(sc.dt)
-    sx = (2 * i, 2 * i + 1)
+
+def _tube_facts(sc, poles=None) -> dict:
+    """Per axis: KZ range, Z's (p, v) bounding box and Z ⊕ (-E)'s, from the design itself on a copy of sc with U
+    and X opened wide (and a horizon of 1: only K and Z are wanted). poles: other K poles (p1, p2)."""
+    from offboard.control.design import TubeDesign
+
+    wide = replace(sc, u_lower=np.full(3, -WIDE_U), u_upper=np.full(3, WIDE_U), x_lower=np.full(6, -WIDE_X),
+                   x_upper=np.full(6, WIDE_X), x0=np.zeros(6), reference=np.zeros(3), N=1,
+                   halfspaces_A=np.zeros((0, 6)), halfspaces_b=np.zeros(0))
     if poles is not None:
-        K = model.place_poles(A, B, poles)
-    elif sc.k_poles:
-        K = model.place_poles(A, B, sc.k_poles)
-    else:
-        K = model.lqr_gain(A, B, sc.Q[np.ix_(sx, sx)], sc.P[i:i + 1, i:i + 1])
-    AK = A + B @ K
-    Z = rpi_sequence(AK, W, sc.tube_iterations)[-1] if sc.tube_method == "rpi_sequence" else \
-        mrpi_outer(AK, W, sc.tube_eps).Z
-    return K, Z
-
-
-def _tube_facts(sc, i: int, W, poles=None) -> dict:
-    K, Z = _axis_tube(sc, i, W, poles)
-    V = Z.vertices
-    kz = V @ K[0]
-    return {"kz": (float(kz.min()), float(kz.max())), "z_lower": V.min(axis=0), "z_upper": V.max(axis=0)}
+        wide = wide.with_poles(k_poles=poles)
+    d = TubeDesign(wide)
+    el, eu = _e_box(sc)
+    out = {}
+    for i, ax in enumerate(AXES):
+        if len(d.axes) == 1:  # coupled: the per-axis parts of the product
+            a = d.axes[0]
+            Z, kz = a.Z_parts[i], (float(a.kz_lower[i]), float(a.kz_upper[i]))
+        else:
+            a = d.axes[i]
+            Z, kz = getattr(a, "Z_pv", a.Z), (float(a.kz_lower[0]), float(a.kz_upper[0]))
+        V = Z.vertices[:, :2]
+        zl, zu = V.min(axis=0), V.max(axis=0)
+        s = slice(2 * i, 2 * i + 2)
+        out[ax] = {"kz": kz, "z_lower": zl, "z_upper": zu, "g_lower": zl - eu[s], "g_upper": zu - el[s]}
+    return out
 
 
 def _fits(sc, i: int, f: dict) -> tuple[bool, bool]:
     ul, uu = sc.u_lower[i], sc.u_upper[i]
     kz_ok = ul - f["kz"][0] < 0 < uu - f["kz"][1]
     xl, xu = sc.x_lower[2 * i:2 * i + 2], sc.x_upper[2 * i:2 * i + 2]
-    z_ok = bool(np.all(f["z_lower"] > xl) and np.all(f["z_upper"] < xu))
+    z_ok = bool(np.all(f["g_lower"] > xl) and np.all(f["g_upper"] < xu))
     return bool(kz_ok), z_ok
 
 
 def check_design(sc) -> dict:
     """Run the design on scenario sc and explain a refusal (module docstring)."""
     from offboard.control.design import TubeDesign
-    from offboard.control.disturbance import axis_W
 
     out = {"accepted": False, "reason": None, "axes": {}, "guaranteed_x_lower": None, "guaranteed_x_upper": None}
     try:
@@ -129,38 +169,61 @@ def check_design(sc) -> dict:
         out["reason"] = str(exc)
     except ValueError as exc:  # e.g. a set operation on a degenerate W
         out["reason"] = f"scenario {sc.source}: the design failed ({exc})"
+    try:
+        facts = _tube_facts(sc)
+    except (ConfigError, ValueError) as exc:
+        out["reason"] = out["reason"] or str(exc)
+        out["tube_error"] = f"the tube itself cannot be built for this W and K: {exc}"
+        return out
+    family = {}  # poles -> facts (or None: the design refused those poles)
+
+    def with_poles(p):
+        if p not in family:
+            try:
+                family[p] = _tube_facts(sc, (p, round(p - 0.1, 2)))
+            except (ConfigError, ValueError):
+                family[p] = None
+        return family[p]
+
     gl, gu = np.zeros(6), np.zeros(6)
+    el, eu = _e_box(sc)
     for i, ax in enumerate(AXES):
-        W = axis_W(sc, i)
-        f = _tube_facts(sc, i, W)
+        f = facts[ax]
         kz_ok, z_ok = _fits(sc, i, f)
+        s = slice(2 * i, 2 * i + 2)
         info = {"kz": list(f["kz"]), "u": [float(sc.u_lower[i]), float(sc.u_upper[i])],
                 "z_lower": f["z_lower"].tolist(), "z_upper": f["z_upper"].tolist(),
-                "x_lower": sc.x_lower[2 * i:2 * i + 2].tolist(), "x_upper": sc.x_upper[2 * i:2 * i + 2].tolist(),
-                "kz_in_u": kz_ok, "z_in_x": z_ok, "poles_ok": None, "poles_kz_in_u": None}
-        gl[2 * i:2 * i + 2], gu[2 * i:2 * i + 2] = f["z_lower"], f["z_upper"]
+                "e_lower": el[s].tolist(), "e_upper": eu[s].tolist(),
+                "x_lower": sc.x_lower[s].tolist(), "x_upper": sc.x_upper[s].tolist(),
+                "kz_in_u": kz_ok, "z_in_x": z_ok, "poles_ok": None, "poles_kz_in_u": None,
+                "u_needed": float(max(-f["kz"][0], f["kz"][1]))}
+        gl[s], gu[s] = f["g_lower"], f["g_upper"]
         info["guaranteed_with"] = f"the scenario's K (poles {sc.k_poles or 'lqr'})"
         if not (kz_ok and z_ok):
             both, kz_only = [], []
             for p in POLE_FAMILY:
-                fp = _tube_facts(sc, i, W, (p, round(p - 0.1, 2)))
-                a, b = _fits(sc, i, fp)
+                fp = with_poles(p)
+                if fp is None:
+                    continue
+                a, b = _fits(sc, i, fp[ax])
                 if a:
-                    kz_only.append((p, fp))
+                    kz_only.append((p, fp[ax]))
                 if a and b:
-                    both.append((p, fp))
+                    both.append((p, fp[ax]))
             if both:
                 info["poles_ok"] = [[p, round(p - 0.1, 2)] for p, _ in both]
             if kz_only:
                 p, fp = kz_only[0]
                 info["poles_kz_in_u"] = {"poles": [p, round(p - 0.1, 2)], "z_lower": fp["z_lower"].tolist(),
-                                         "z_upper": fp["z_upper"].tolist()}
-            if not kz_ok and kz_only:  # the tube needs KZ in U first: the guarantee is with those poles
-                gl[2 * i:2 * i + 2], gu[2 * i:2 * i + 2] = fp["z_lower"], fp["z_upper"]
-                info["guaranteed_with"] = f"K poles ({p:g}, {p - 0.1:.2g}), the first of the family with KZ ⊂ U"
+                                         "z_upper": fp["z_upper"].tolist(), "g_lower": fp["g_lower"].tolist(),
+                                         "g_upper": fp["g_upper"].tolist()}
+                if not kz_ok:  # the tube needs KZ in U first: the guarantee is with those poles
+                    gl[s], gu[s] = fp["g_lower"], fp["g_upper"]
+                    info["guaranteed_with"] = f"K poles ({p:g}, {p - 0.1:.2g}), the fastest of the family with KZ ⊂ U"
             elif not kz_ok:
                 info["guaranteed_with"] = (f"the scenario's K (poles {sc.k_poles or 'lqr'}), once U holds KZ "
-                                           f"(|u| > {max(-f['kz'][0], f['kz'][1]):.3g} m/s²)")
+                                           f"(|u| > {info['u_needed']:.3g} m/s²)")
+        info["guaranteed_lower"], info["guaranteed_upper"] = gl[s].tolist(), gu[s].tolist()
         out["axes"][ax] = info
     out["guaranteed_x_lower"], out["guaranteed_x_upper"] = gl.tolist(), gu.tolist()
     if not out["accepted"]:
@@ -169,20 +232,21 @@ def check_design(sc) -> dict:
 
 
 def _what_if(sc, chk: dict) -> dict:
-    """The design again with U widened to hold KZ (+10 %) and X widened to hold Z (x 1.5) where they do not:
-    does the tube then exist, with this W and the scenario's K? (x0 is kept if inside, else moved to 0.)"""
-    from dataclasses import replace
-
+    """The design again with U widened to hold KZ (+10 %) and X widened to hold Z ⊕ (-E) (x 1.5) where they do
+    not: does the tube then exist, with this W, E and the scenario's K? (x0 is kept.)"""
     from offboard.control.design import TubeDesign
 
     ul, uu = sc.u_lower.copy(), sc.u_upper.copy()
     xl, xu = sc.x_lower.copy(), sc.x_upper.copy()
     for i, ax in enumerate(AXES):
         a = chk["axes"][ax]
-        need = 1.1 * max(-a["kz"][0], a["kz"][1])
+        need = 1.1 * a["u_needed"]
         ul[i], uu[i] = min(ul[i], -need), max(uu[i], need)
-        xl[2 * i:2 * i + 2] = np.minimum(xl[2 * i:2 * i + 2], 1.5 * np.array(a["z_lower"]))
-        xu[2 * i:2 * i + 2] = np.maximum(xu[2 * i:2 * i + 2], 1.5 * np.array(a["z_upper"]))
+        s = slice(2 * i, 2 * i + 2)
+        g_lo = np.array(chk["guaranteed_x_lower"][s]) if a["kz_in_u"] else np.array(a["z_lower"]) - a["e_upper"]
+        g_hi = np.array(chk["guaranteed_x_upper"][s]) if a["kz_in_u"] else np.array(a["z_upper"]) - a["e_lower"]
+        xl[s] = np.minimum(xl[s], 1.5 * g_lo)
+        xu[s] = np.maximum(xu[s], 1.5 * g_hi)
     alt = replace(sc, u_lower=ul, u_upper=uu, x_lower=xl, x_upper=xu)
     res = {"u_lower": ul.tolist(), "u_upper": uu.tolist(), "x_lower": xl.tolist(), "x_upper": xu.tolist(),
            "accepted": False, "reason": None, "x0_in_X_N": None}
@@ -197,35 +261,43 @@ def _what_if(sc, chk: dict) -> dict:
 
 
 def feasibility_lines(sc, chk: dict) -> list[str]:
-    """What would make the design feasible, one line per axis that does not fit."""
+    """What would make the design feasible, one line per axis that does not fit (and one per remedy)."""
     lines = []
+    if chk.get("tube_error"):
+        return [chk["tube_error"]]
     poles = sc.k_poles or "lqr"
     for ax, a in chk["axes"].items():
         if a["kz_in_u"] and a["z_in_x"]:
             continue
+        ps = a["poles_ok"]
+        fix_poles = f"K poles >= ({ps[0][0]:g}, {ps[0][1]:g})" if ps else None
         if not a["kz_in_u"]:
             lo, hi = a["kz"]
             ul, uu = a["u"]
             over = max(ul - lo, hi - uu)
-            lines.append(f"KZ ⊄ U on {ax} by {over:.3g} m/s² (K poles {poles}: K(x - x̄) spans [{lo:.3g}, {hi:.3g}], "
-                         f"U is [{ul:g}, {uu:g}]): needs |u| > {max(-lo, hi):.3g} m/s²")
+            q = a["poles_kz_in_u"]
+            alt = fix_poles or (f"K poles >= ({q['poles'][0]:g}, {q['poles'][1]:g}) (KZ ⊂ U only)" if q else None)
+            lines.append(f"KZ ⊄ U on {ax} by {over:.3g} m/s²: |u| <= {a['u_needed'] * 1.001:.3g}"
+                         + (f" or {alt}" if alt else "") + f" (K poles {poles}: K(x̂ - x̄) spans [{lo:.3g}, {hi:.3g}], "
+                         f"U is [{ul:g}, {uu:g}])")
         if not a["z_in_x"]:
-            zl, zu = a["z_lower"], a["z_upper"]
-            lines.append(f"Z ⊄ X on {ax}: Z spans p in [{zl[0]:.3g}, {zu[0]:.3g}] m, v in [{zl[1]:.3g}, {zu[1]:.3g}] m/s; "
-                         f"X is p in [{a['x_lower'][0]:g}, {a['x_upper'][0]:g}], v in [{a['x_lower'][1]:g}, "
-                         f"{a['x_upper'][1]:g}]")
-        if a["poles_ok"]:
-            ps = a["poles_ok"]
+            gl, gu = a["guaranteed_lower"], a["guaranteed_upper"]
+            lines.append(f"Z ⊕ (-E) ⊄ X on {ax}: it spans p in [{gl[0]:.3g}, {gu[0]:.3g}] m, v in [{gl[1]:.3g}, "
+                         f"{gu[1]:.3g}] m/s; X is p in [{a['x_lower'][0]:g}, {a['x_upper'][0]:g}], v in "
+                         f"[{a['x_lower'][1]:g}, {a['x_upper'][1]:g}]: X strictly larger than that"
+                         + (f", or {fix_poles}" if fix_poles else ""))
+        if ps:
             lines.append(f"  on {ax}, K poles from ({ps[0][0]:g}, {ps[0][1]:g}) to ({ps[-1][0]:g}, {ps[-1][1]:g}) "
-                         "fit both KZ ⊂ U and Z ⊂ X")
+                         "fit both KZ ⊂ U and Z ⊕ (-E) ⊂ X")
         elif a["poles_kz_in_u"]:
             q = a["poles_kz_in_u"]
-            zl, zu = q["z_lower"], q["z_upper"]
-            lines.append(f"  on {ax}, K poles ≥ ({q['poles'][0]:g}, {q['poles'][1]:g}) give KZ ⊂ U, but then Z spans "
-                         f"p in [{zl[0]:.3g}, {zu[0]:.3g}] m, v in [{zl[1]:.3g}, {zu[1]:.3g}] m/s: X must contain that")
+            gl, gu = q["g_lower"], q["g_upper"]
+            lines.append(f"  on {ax}, K poles >= ({q['poles'][0]:g}, {q['poles'][1]:g}) give KZ ⊂ U, but then Z ⊕ (-E) "
+                         f"spans p in [{gl[0]:.3g}, {gu[0]:.3g}] m, v in [{gl[1]:.3g}, {gu[1]:.3g}] m/s: X must "
+                         "contain that")
         else:
             lines.append(f"  on {ax}, no K poles (p, p - 0.1) with p in [{POLE_FAMILY[0]}, {POLE_FAMILY[-1]}] give "
-                         "KZ ⊂ U: a larger U, or a smaller W (a model with the lag, a better estimate)")
+                         "KZ ⊂ U: a larger U, or a smaller W (a better model, a better estimate)")
     return lines
 
 
@@ -253,9 +325,14 @@ def report_text(res: dict) -> str:
         lg = m["scores"]["lag"]
         L.append(f"      (lag alone: tau {lg['tau_s']:.3f} s; lag+delay: tau {m['scores']['lag+delay']['tau_s']:.3f} s, "
                  f"delay {m['scores']['lag+delay']['delay_s']:.3f} s)")
+    sm = res["scenario_model"]
+    L.append(f"scenario [model]: kind {sm['kind']}, tau_s {sm['tau_s']:.3f}, delay_s {sm['delay_s']:.3f} "
+             f"(one model for every axis: {sm['from']}, the candidate with the smallest W on the estimate on x and y: "
+             + ", ".join(f"{c['from']} {c['score']:.3g}" for c in sm["candidates"]) + " m/s)")
     L.append(f"W, one-step residual set, coverage target {100 * res['coverage']:.2f} % "
              f"(margin {res['margin']:g} of its half-width):")
-    for key, title in (("scenario", "written (double integrator, on the estimate)"),
+    for key, title in (("scenario", "written ([model] above, on the estimate: the state the controller acts on)"),
+                       ("estimate_di", "double integrator on the estimate (what the paper's model would need)"),
                        ("truth_di", "double integrator, on truth where the log has it (else the estimate)"),
                        ("chosen", "chosen model, on the fit source")):
         sets_ = res["W"].get(key)
@@ -290,6 +367,13 @@ def report_text(res: dict) -> str:
     else:
         L.append("E: no truth in these logs")
     d = res["design"]
+    ex = res.get("excitation")
+    if ex:
+        L.append(f"excitation flown on {ex['autopilot']} ({ex['url']}): {ex['doublets_flown']} doublets, "
+                 f"{ex['doublets_cut']} cut short to stay in the ±{ex['box_m']:g} m box; largest excursion from the "
+                 f"hold point {ex['max_excursion_m']:.3f} m; tlog {ex['tlog']}")
+        for n in ex.get("cut", []):
+            L.append(f"  {n}")
     L.append(f"scenario written: {res['out']} (base {res['base']})")
     if d["accepted"]:
         L.append("design: ACCEPTED")
@@ -307,8 +391,23 @@ def report_text(res: dict) -> str:
                 L.append(f"  even with U widened to hold KZ ({u} m/s²) and X to hold 1.5 Z the design refuses: "
                          f"{wi['reason']}")
     gl, gu = d["guaranteed_x_lower"], d["guaranteed_x_upper"]
-    L.append("tightest X the tube can guarantee (Z's bounding box: x stays in x̄ ⊕ Z, so X must contain it):")
+    if gl is None:
+        return "\n".join(L)
+    L.append("tightest X the tube can guarantee: the bounding box of Z ⊕ (-E) (the true x stays in x̄ ⊕ Z ⊕ (-E)); "
+             "X must be strictly larger:")
     for i, ax in enumerate(AXES):
         L.append(f"    {ax}: p in [{gl[2 * i]:.4g}, {gu[2 * i]:.4g}] m, v in [{gl[2 * i + 1]:.4g}, {gu[2 * i + 1]:.4g}] m/s"
                  f"  with {d['axes'][ax]['guaranteed_with']}")
+    L.append("per axis:")
+    for i, ax in enumerate(AXES):
+        w = res["W"]["scenario"][ax]
+        e = (res.get("E") or {}).get(ax)
+        a = d["axes"][ax]
+        L.append(f"  {ax}: model {res['models'][ax]['model']} (scenario: {sm['kind']}); W p ±{max(-w['lower'][0], w['upper'][0]):.3g} m, "
+                 f"v ±{max(-w['lower'][1], w['upper'][1]):.3g} m/s, held-out inside {_share(w['held_out_share_inside'])}; "
+                 + (f"E p ±{max(-e['lower'][0], e['upper'][0]):.3g} m, v ±{max(-e['lower'][1], e['upper'][1]):.3g} m/s, "
+                    f"held-out inside {_share(e['held_out_share_inside'])}; " if e else "E {0} (no truth); ")
+                 + f"{'fits' if a['kz_in_u'] and a['z_in_x'] else 'does NOT fit'} (KZ ⊂ U {a['kz_in_u']}, "
+                 f"Z ⊕ (-E) ⊂ X {a['z_in_x']}); guaranteed p ±{max(-gl[2 * i], gu[2 * i]):.3g} m, "
+                 f"v ±{max(-gl[2 * i + 1], gu[2 * i + 1]):.3g} m/s")
     return "\n".join(L)
