@@ -187,16 +187,35 @@ def read_tlog(path: Path, name: str) -> Flight:
     else:
         slope, icpt = 0.0, float(env[0, 1])
     a, b = 1.0 + slope, icpt
+    # A vehicle paced irregularly against the wall clock (a lockstep simulator holds at each boundary until
+    # its setpoint arrives) is not on any line: then a setpoint took effect at the newest estimate's time
+    # received before it (the boundary it answered), which is what the vehicle flew.
+    lag_line = (wall - (a * boot + b)) / a  # vehicle seconds off the line
+    irregular = len(boot) > 10 and float(np.percentile(np.abs(lag_line), 95)) > 0.05
+    newest = np.maximum.accumulate(boot)  # in arrival order (the tlog's order)
+    newest_wall = wall[np.maximum.accumulate(np.where(boot >= newest, np.arange(len(boot)), 0))]
     order = np.argsort(boot, kind="stable")
     t_est = boot[order]
     keep = np.concatenate([[True], np.diff(t_est) > 0])
     Ep = E[order][keep]
     estimate = States(t_est[keep], _ned_to_paper(Ep[:, 2:5]), _ned_to_paper(Ep[:, 5:8]))
-    notes = [f"times on the vehicle's clock (time_boot_ms); its rate against the tlog's clock is {a:.4f}"]
+    if irregular:
+        notes = ["times on the vehicle's clock (time_boot_ms); it ran irregularly against the tlog's clock "
+                 f"(95 % of the estimates within {np.percentile(np.abs(lag_line), 95):.2f} s of a line, > 0.05 s: "
+                 "e.g. lockstep): each setpoint takes the time of the newest estimate received before it, plus the "
+                 "time since it arrived (at most 0.1 s)"]
+    else:
+        notes = [f"times on the vehicle's clock (time_boot_ms); its rate against the tlog's clock is {a:.4f}"]
     if other_frames:
         notes.append(f"{other_frames} acceleration setpoints in a frame other than MAV_FRAME_LOCAL_NED ignored")
     ev.sort(key=lambda e: e[0])
-    sp_t, sp_u, segs = _piecewise([(e[0] - b) / a for e in ev], [e[1] for e in ev],
+    if irregular:
+        k = np.searchsorted(np.maximum.accumulate(wall), [e[0] for e in ev], side="right") - 1
+        ev_t = [float(newest[j] + a * min(max(e[0] - newest_wall[j], 0.0), 0.1)) if j >= 0 else (e[0] - b) / a
+                for j, e in zip(k, ev)]
+    else:
+        ev_t = [(e[0] - b) / a for e in ev]
+    sp_t, sp_u, segs = _piecewise(ev_t, [e[1] for e in ev],
                                   [_ned_to_paper(e[2])[0] for e in ev], midpoint=False)
     return _flight(name, "tlog", sp_t, sp_u, segs, estimate, None, 0.0, notes)
 
