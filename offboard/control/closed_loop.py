@@ -50,7 +50,7 @@ class DisturbanceModel:
             if parts is None:  # coupled: W is the product of per-axis W; draw per axis
                 self.W_vertices = None
                 break
-            self.W_vertices.append((a.state_index, a.W.vertices))
+            self.W_vertices.append((a.state_index, (a.W_pv if a.W_pv is not None else a.W).vertices))
         self.design = design
 
     def sample(self, x: np.ndarray) -> np.ndarray:
@@ -103,7 +103,9 @@ def simulate(design: TubeDesign, controller_kind: str = "modified", x0=None, ste
     actuator_lag_s > 0: the applied acceleration follows u through a first-order lag of that time constant
     (a crude attitude loop) instead of instantly; the random tracking-error term of the disturbance model is
     then left out (the lag makes the real one), so runs show whether the scenario's tracking allowance covers
-    it (see in_tube). Also returned then: a (steps+1, 3), the applied acceleration at each sample."""
+    it (see in_tube). Also returned then: a (steps+1, 3), the applied acceleration at each sample. A design on
+    the first-order lag model ([model] kind) is simulated on that lag (its tau_s) with the disturbance model as
+    given."""
     if controller_kind not in ("tube", "modified"):
         raise ValueError("controller_kind must be 'tube' (TubeMPC) or 'modified' (ModifiedTubeMPC)")
     x = np.array(design.scenario.x0 if x0 is None else x0, float).reshape(6)
@@ -112,6 +114,8 @@ def simulate(design: TubeDesign, controller_kind: str = "modified", x0=None, ste
         raise ValueError("actuator_lag_s must be >= 0")
     A, B = coupled_model(design.dt)
     dm = DisturbanceModel(design, seed=seed, kind=disturbance, tracking=actuator_lag_s == 0)
+    if actuator_lag_s == 0 and design.n_axis == 3:  # the design's own lag model is the plant (w in W as given)
+        actuator_lag_s = design.scenario.tau_s
     if actuator_lag_s > 0:
         Al, Bl = lag_model(design.dt, actuator_lag_s)
         acc = np.zeros(3)

@@ -10,6 +10,17 @@ Z = Z_x × Z_y × Z_z with Z_i the per-axis set of the per-axis disturbance box 
 the product is RPI for the product W, which contains the coupled W (conservative when W is truly
 coupled, exact for a box scenario). X̄, X̄_f and the QP are genuinely 6-D; X̄_N is not computed in 6-D
 (contains_initial_state solves the feasibility LP instead).
+
+The axis model ([model] kind) is the paper's double integrator (state (p, v)) or the first-order lag (state
+(p, v, a), a the achieved acceleration, see model.first_order_lag). For the lag the disturbance enters (p, v)
+only (the lag state is the controller's own, computed from its commands), and the 3-D sets carry a
+1e-6 m/s^2 thickness in a (W_A_THICKNESS) so that they stay full-dimensional for the set library.
+
+Output feedback on the vehicle's estimate (Mayne, Raković, Findeisen and Allgöwer 2006, with their observer
+replaced by the vehicle's own estimator, x̂ = y): the controller acts on the estimate x̂, W bounds the one-step
+residual of x̂ itself (x̂+ - A x̂ - B u, what a flight log measures), and E ([estimation]) bounds the estimation
+error x̂ - x. Then x̂ - x̄ ∈ Z, and the true x ∈ x̄ ⊕ Z ⊕ (-E), so the tightening is X̄ = X ⊖ (Z ⊕ (-E)) and
+Ū = U ⊖ KZ (u is computed from x̂ alone). With no [estimation] section E = {0}: the paper's state feedback.
 """
 
 from __future__ import annotations
@@ -25,9 +36,12 @@ from scipy.optimize import linprog
 from offboard.control import model
 from offboard.control.disturbance import axis_W
 from offboard.control.model import AXES, AXIS_STATES
+
+W_A_THICKNESS = 1e-6  # m/s^2: half-width of the lag models' W along a (keeps Z full-dimensional)
+Q_A_WEIGHT = 1e-3  # weight on the lag state a in the axis Q (keeps Q positive definite; a is not a goal)
 from offboard.control.scenario import Scenario, load_scenario
 from offboard.errors import ConfigError
-from sets import Polytope, feasible_set, max_positive_invariant, mrpi_outer, rpi_sequence
+from sets import Polytope, feasible_set, max_positive_invariant, mrpi_outer, rpi_sequence, template_rpi
 
 
 @dataclass
@@ -63,6 +77,38 @@ class AxisDesign:
     X_f_invariant: bool = True  # False only if the Hausdorff rule stopped the MPI iteration early
     timings: dict = field(default_factory=dict)
     Z_parts: list = field(default_factory=list)  # per-axis Z of the coupled model's product
+    full_index: tuple = ()  # indices of this block's states in the full state vector (n per axis, axis by axis)
+    E_lower: np.ndarray | None = None  # estimation error box in (p, v) of this block ((2,) or (6,)); None: {0}
+    E_upper: np.ndarray | None = None
+    W_pv: Polytope | None = None  # W in (w_p, w_v) (for the lag model W is this times a thin interval in a)
+
+    @property
+    def n(self) -> int:
+        """States of the block's model: 2 (p, v), 3 (p, v, a) or 6 (coupled)."""
+        return self.A.shape[0]
+
+    @property
+    def pv_index(self) -> list[int]:
+        """Positions of the (p, v) states inside the block's state (all of them but the lag states a)."""
+        return [k for k in range(self.n) if not (self.n == 3 and k == 2)]
+
+    @property
+    def X_pv(self) -> Polytope:
+        """X on (p, v) of this block (the box the scenario states)."""
+        return self.X if self.n != 3 else self.X.project([0, 1])
+
+    @property
+    def Z_pv(self) -> Polytope:
+        """Z projected on (p, v) (the tube a plot or a (p, v) measurement sees)."""
+        if self.n != 3:
+            return self.Z
+        if getattr(self, "_Z_pv", None) is None:
+            self._Z_pv = self.Z.project([0, 1])
+        return self._Z_pv
+
+    def z_gauge(self, z: np.ndarray) -> float:
+        """min lambda >= 0 with z in lambda Z (Z contains 0 in its interior): <= 1 iff z in Z."""
+        return float(max(0.0, np.max(self._ZA @ z / self._Zb)))
 
     @property
     def u_bar_bound(self) -> np.ndarray:
@@ -76,6 +122,16 @@ class AxisDesign:
     def __post_init__(self):
         A, b = _hrep(self.Z)
         self._ZA, self._Zb = A, b
+
+
+def _poles(poles, extra: list) -> tuple:
+    """The scenario's two poles of A + BK, plus the lag's own pole for a 3-state axis."""
+    return tuple(poles) + tuple(extra)
+
+
+def _pad(v: np.ndarray, n: int) -> np.ndarray:
+    """v (p, v) padded with zeros to n states (the lag state of a reference is 0)."""
+    return np.concatenate([v, np.zeros(n - len(v))]) if len(v) < n else v
 
 
 def _hrep(P: Polytope) -> tuple[np.ndarray, np.ndarray]:
@@ -152,6 +208,23 @@ class _Static:
     uu: np.ndarray
     timings: dict
     Z_parts: list
+    E_lower: np.ndarray | None = None  # (p, v) box of E for this block
+    E_upper: np.ndarray | None = None
+    W_pv: Polytope | None = None
+
+    def E_support(self, D: np.ndarray) -> np.ndarray:
+        """Support of -E along the rows of D (k, n): max over e in E of -d.e (0 when E = {0}); a lag state
+        has no estimation error (it is the controller's own)."""
+        D = np.atleast_2d(D)
+        if self.E_lower is None:
+            return np.zeros(len(D))
+        pv = [k for k in range(D.shape[1]) if not (D.shape[1] == 3 and k == 2)]
+        Dp = D[:, pv]
+        return np.sum(np.maximum(-Dp * self.E_lower[None], -Dp * self.E_upper[None]), axis=1)
+
+    def tight_support(self, D: np.ndarray) -> np.ndarray:
+        """Support of Z ⊕ (-E): the amount X ⊖ (Z ⊕ (-E)) takes off each constraint row."""
+        return self.Z_support(D) + self.E_support(D)
 
 
 class TubeDesign:
@@ -187,19 +260,31 @@ class TubeDesign:
 
     def _build_static(self) -> list[_Static]:
         sc = self.scenario
-        A2, B2 = model.double_integrator(sc.dt)
+        A2, B2 = model.axis_model(sc.dt, sc.axis_model, sc.tau_s)
+        n = A2.shape[0]
+        lag_pole = [float(A2[2, 2])] if n == 3 else []  # the lag's own mode is kept by K and K_f
         per_axis = []
         for i, ax in enumerate(AXES):
             tm = {}
             sx = AXIS_STATES[ax]
             Q = sc.Q[np.ix_(sx, sx)]
+            if n == 3:
+                Q = scipy.linalg.block_diag(Q, [[Q_A_WEIGHT * float(np.min(np.diag(Q)))]])
             P = sc.P[i:i + 1, i:i + 1]
-            K = _timed(tm, "K", lambda: model.place_poles(A2, B2, sc.k_poles) if sc.k_poles else
+            K = _timed(tm, "K", lambda: model.place_poles(A2, B2, _poles(sc.k_poles, lag_pole)) if sc.k_poles else
                        model.lqr_gain(A2, B2, Q, P))
-            K_f = model.place_poles(A2, B2, sc.kf_poles) if sc.kf_poles else model.lqr_gain(A2, B2, Q, P)
-            W = axis_W(sc, i)
+            K_f = (model.place_poles(A2, B2, _poles(sc.kf_poles, lag_pole)) if sc.kf_poles else
+                   model.lqr_gain(A2, B2, Q, P))
+            W_pv = axis_W(sc, i)
+            W = W_pv if n == 2 else W_pv.cartesian_product(Polytope.box([-W_A_THICKNESS], [W_A_THICKNESS]))
             AK = A2 + B2 @ K
-            if sc.tube_method == "rpi_sequence":
+            if sc.tube_method == "template":
+                res = _timed(tm, "Z", lambda: template_rpi(AK, W, K=K))
+                if not res.rpi:
+                    raise ConfigError(f"scenario {sc.source}: [tube] method = \"template\": the template set is not "
+                                      f"RPI on axis {ax} (slack {res.slack:.3g}); use method = \"rpi_sequence\"")
+                Z = res.Z
+            elif sc.tube_method == "rpi_sequence":
                 Z = _timed(tm, "Z", lambda: rpi_sequence(AK, W, sc.tube_iterations)[-1])
             else:
                 Z = _timed(tm, "Z", lambda: mrpi_outer(AK, W, sc.tube_eps).Z)
@@ -212,10 +297,13 @@ class TubeDesign:
                     f"m/s^2 but U is [{ul[0]}, {uu[0]}]; use slower [feedback] k_poles, a larger U or a smaller "
                     "[disturbance]")
             Q_f = model.terminal_cost(A2, B2, K_f, Q, P)
+            el = eu = None
+            if sc.e_lower is not None:
+                el, eu = sc.e_lower[list(sx)], sc.e_upper[list(sx)]
             per_axis.append(_Static(
                 name=ax, sx=sx, su=(i,), A=A2, B=B2, K=K, K_f=K_f, Q=Q, P=P, Q_f=Q_f, W=W, Z=Z,
                 Z_support=Z.support, kz_lo=kz_lo, kz_hi=kz_hi, U=Polytope.box(ul, uu), ul=ul - kz_lo,
-                uu=uu - kz_hi, timings=tm, Z_parts=[Z]))
+                uu=uu - kz_hi, timings=tm, Z_parts=[Z], E_lower=el, E_upper=eu, W_pv=W_pv))
         if not self.coupled:
             return per_axis
         # coupled 6-D model
@@ -245,7 +333,7 @@ class TubeDesign:
             name="coupled", sx=tuple(range(6)), su=(0, 1, 2), A=A6, B=B6, K=K6, K_f=Kf6, Q=sc.Q, P=sc.P,
             Q_f=Q_f6, W=W6, Z=Z6, Z_support=z6_support, kz_lo=kz_lo, kz_hi=kz_hi,
             U=Polytope.box(sc.u_lower, sc.u_upper), ul=sc.u_lower - kz_lo, uu=sc.u_upper - kz_hi, timings=tm,
-            Z_parts=[s.Z for s in per_axis])]
+            Z_parts=[s.Z for s in per_axis], E_lower=sc.e_lower, E_upper=sc.e_upper, W_pv=W6)]
 
     def _state_constraints(self, st: _Static, reference) -> tuple[np.ndarray, np.ndarray]:
         """H-rep (A, b) of X for this block, relative to the reference (x - r)."""
@@ -256,6 +344,10 @@ class TubeDesign:
         n = len(idx)
         A = np.vstack([np.eye(n), -np.eye(n)])
         b = np.concatenate([sc.x_upper[idx] - r6[idx], -(sc.x_lower[idx] - r6[idx])])
+        if st.A.shape[0] == 3:  # the lag state: a follows u in U, so a in [u_lower, u_upper] always
+            i = st.su[0]
+            A = np.vstack([np.hstack([A, np.zeros((2 * n, 1))]), [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]])
+            b = np.concatenate([b, [sc.u_upper[i], -sc.u_lower[i]]])
         if st.name == "coupled" and len(sc.halfspaces_b):
             A = np.vstack([A, sc.halfspaces_A])
             b = np.concatenate([b, sc.halfspaces_b - sc.halfspaces_A @ r6])
@@ -268,8 +360,8 @@ class TubeDesign:
         X = Polytope(AXh, bXh)
         nrm = np.linalg.norm(AXh, axis=1)
         t0 = time.perf_counter()
-        hz = st.Z_support(AXh)
-        X_bar = Polytope(AXh, bXh - hz)  # X ⊖ Z (10): b_i - h_Z(a_i)
+        hz = st.tight_support(AXh)
+        X_bar = Polytope(AXh, bXh - hz)  # X ⊖ (Z ⊕ (-E)) (10): b_i - h_Z(a_i) - h_{-E}(a_i)
         tm["X_bar"] = time.perf_counter() - t0
         U_bar = Polytope.box(st.ul, st.uu)
         AUb = np.vstack([np.eye(len(st.ul)), -np.eye(len(st.ul))])
@@ -305,7 +397,59 @@ class TubeDesign:
             X_N_full=X_N_full, kz_lower=st.kz_lo, kz_upper=st.kz_hi, u_bar_lower=st.ul, u_bar_upper=st.uu,
             Z_support=st.Z_support, mpi_iterations=int(iters), mpi_stopped_by=str(stopped),
             X_f_invariant=invariant, timings=tm,
-            Z_parts=st.Z_parts)
+            Z_parts=st.Z_parts, full_index=self._full_index(st), E_lower=st.E_lower, E_upper=st.E_upper,
+            W_pv=st.W_pv)
+
+    def _full_index(self, st: _Static) -> tuple:
+        if st.name == "coupled":
+            return tuple(range(6))
+        n = st.A.shape[0]
+        i = st.su[0]
+        return tuple(range(n * i, n * i + n))
+
+    # ----------------------------------------------------------------------------------- the full state
+    @property
+    def n_axis(self) -> int:
+        """States per axis: 2 (double integrator: p, v) or 3 (first-order lag: p, v, a)."""
+        return self.scenario.n_axis
+
+    @property
+    def n_full(self) -> int:
+        """Length of the full state vector: 6, or 9 for the lag model ((p, v, a) per axis, axis by axis)."""
+        return 3 * self.n_axis
+
+    def full_state(self, x, a=None) -> np.ndarray:
+        """The full state from a (p, v) 6-vector and the lag states a (3,) (None: 0); x of length n_full passes."""
+        x = np.asarray(x, float).reshape(-1)
+        if self.n_axis == 2 or len(x) == self.n_full:
+            return x.reshape(self.n_full).copy()
+        out = np.zeros(9)
+        out[[0, 1, 3, 4, 6, 7]] = x.reshape(6)
+        if a is not None:
+            out[[2, 5, 8]] = np.asarray(a, float).reshape(3)
+        return out
+
+    def pv_part(self, x_full) -> np.ndarray:
+        """The (p, v) 6-vector of a full state (or of an (k, n_full) array of them)."""
+        x_full = np.asarray(x_full, float)
+        if self.n_axis == 2:
+            return x_full.copy()
+        return x_full[..., [0, 1, 3, 4, 6, 7]]
+
+    def W_contains(self, w6, tol: float = 1e-9) -> bool:
+        """The one-step residual w (6,) = (w_p, w_v) per axis lies in W."""
+        w6 = np.asarray(w6, float).reshape(6)
+        for a in self.axes:
+            Wp = a.W_pv if a.W_pv is not None else a.W
+            if not Wp.contains(w6[list(a.state_index)], tol=tol):
+                return False
+        return True
+
+    def z_gauge(self, x, x_bar) -> float:
+        """min lambda with x - x̄ in lambda Z over the blocks (<= 1 iff x is in the tube); full states or 6-vectors
+        (a = 0)."""
+        z = self.full_state(x) - self.full_state(x_bar)
+        return max(a.z_gauge(z[list(a.full_index)]) for a in self.axes)
 
     # ----------------------------------------------------------------------------------- queries
     @property
@@ -329,21 +473,27 @@ class TubeDesign:
         sc = self.scenario
         for st in self._static:
             A, b = self._state_constraints(st, np.zeros(3))
-            hz = st.Z_support(A)
+            hz = st.tight_support(A)
             bad = np.where(hz >= b - 1e-9)[0]
             if len(bad) == 0:
                 continue
             j = int(bad[0])
             n = len(st.sx)
-            if j < 2 * n:  # a box row: name the state and both extents
+            lag = st.A.shape[0] == 3
+            with_e = " ⊕ (-E)" if st.E_lower is not None else ""
+            if lag and j >= 2 * n:  # the lag state's row: a in U
+                i = st.su[0]
+                what = (f"the tube Z spans a_{AXES[i]} up to {hz[j]:.3f} m/s^2 but U allows [{sc.u_lower[i]:g}, "
+                        f"{sc.u_upper[i]:g}]")
+            elif j < 2 * n:  # a box row: name the state and both extents
                 k = j % n
                 i = st.sx[k]
                 name = ("p_" if i % 2 == 0 else "v_") + AXES[i // 2]
-                e = np.zeros(len(st.sx))
+                e = np.zeros(st.A.shape[0])
                 e[k] = 1.0
-                zlo, zhi = -float(st.Z_support(-e[None])[0]), float(st.Z_support(e[None])[0])
-                what = (f"the tube Z spans {name} in [{zlo:.3f}, {zhi:.3f}] but [constraints] x_lower/x_upper allow "
-                        f"[{sc.x_lower[i]:g}, {sc.x_upper[i]:g}]")
+                zlo, zhi = -float(st.tight_support(-e[None])[0]), float(st.tight_support(e[None])[0])
+                what = (f"the tube Z{with_e} spans {name} in [{zlo:.3f}, {zhi:.3f}] but [constraints] x_lower/x_upper "
+                        f"allow [{sc.x_lower[i]:g}, {sc.x_upper[i]:g}]")
             else:
                 what = (f"the tube Z reaches {hz[j]:.3f} along [constraints] halfspace[{j - 2 * n}] but b = {b[j]:g}"
                         " (x_lower/x_upper and the half-spaces must contain Z)")
@@ -360,7 +510,7 @@ class TubeDesign:
         r6[[0, 2, 4]] = r
         for st in self._static:
             A, b = self._state_constraints(st, np.zeros(3))
-            margin = b - st.Z_support(A) - A @ r6[list(st.sx)]
+            margin = b - st.tight_support(A) - A @ _pad(r6[list(st.sx)], A.shape[1])
             if np.any(margin <= 1e-9):
                 j = int(np.argmin(margin))
                 if st.name == "coupled" or j >= 2 * len(st.sx):
@@ -372,7 +522,7 @@ class TubeDesign:
                                   "reference inside")
 
     def _axis_range_text(self, st: _Static, A, b) -> str:
-        hz = st.Z_support(A)
+        hz = st.tight_support(A)
         parts = []
         for k, i in enumerate(st.sx):
             if i % 2 == 0:
@@ -395,12 +545,13 @@ class TubeDesign:
             "[terminal] max_iter (e.g. 200) or use rule = \"exact\"")
 
     def contains_initial_state(self, x) -> bool:
-        """x (6,) relative to the reference is in X_N = X̄_N ⊕ Z, the feasible set of P̌_N (4.2)."""
-        x = np.asarray(x, float).reshape(6)
+        """x relative to the reference (6,, the lag states 0, or the full state) is in X_N = X̄_N ⊕ Z, the feasible
+        set of P̌_N (4.2)."""
+        x = self.full_state(x)
         if not np.all(np.isfinite(x)):
             return False
         for a in self.axes:
-            xa = x[list(a.state_index)]
+            xa = x[list(a.full_index)]
             if a.X_N_full is not None:
                 if not a.X_N_full.contains(xa, tol=1e-9):
                     return False
@@ -420,8 +571,8 @@ class TubeDesign:
     def tube_distance(self, x, x_bar) -> float:
         """Signed distance-like margin of x - x̄ to Z: max over blocks and facets of a_i.(x - x̄) - b_i (unit
         normals); <= 0 iff x is in the tube x̄ ⊕ Z."""
-        z = np.asarray(x, float).reshape(6) - np.asarray(x_bar, float).reshape(6)
-        return max(a.tube_margin(z[list(a.state_index)]) for a in self.axes)
+        z = self.full_state(x) - self.full_state(x_bar)
+        return max(a.tube_margin(z[list(a.full_index)]) for a in self.axes)
 
     # ----------------------------------------------------------------------------------- export
     def to_dict(self, vertices: bool = True) -> dict:
@@ -444,7 +595,11 @@ class TubeDesign:
                 "X_N": pset(a.X_N, True) if a.X_N is not None else None,  # X̄_N (nominal, 5.2)
                 "X_N_plus_Z": pset(a.X_N_full, True) if a.X_N_full is not None else None,  # X_N = X̄_N ⊕ Z (4.2)
             }
-        out = {"scenario": self.scenario.name, "dt": self.dt, "N": self.N}
+        sc = self.scenario
+        out = {"scenario": self.scenario.name, "dt": self.dt, "N": self.N,
+               "model": {"kind": sc.axis_model, "tau_s": sc.tau_s, "delay_s": sc.delay_s,
+                         "states": ["p", "v", "a"][:sc.n_axis]},
+               "E": None if sc.e_lower is None else {"lower": sc.e_lower.tolist(), "upper": sc.e_upper.tolist()}}
         if self.coupled:
             out["coupled"] = axes["coupled"]
         else:

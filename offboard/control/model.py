@@ -20,6 +20,36 @@ def double_integrator(dt: float) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
+MODEL_KINDS = ("double_integrator", "first_order_lag")
+
+
+def first_order_lag(dt: float, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """One axis with a lagged attitude loop: p' = v, v' = a, a' = (u - a) / tau (the achieved acceleration a
+    follows the commanded u with time constant tau_s), zero-order hold of u over dt -> (A (3,3), B (3,1)) on the
+    state (p [m], v [m/s], a [m/s^2]). Exact: with alpha = exp(-dt / tau),
+        a+ = alpha a + (1 - alpha) u,
+        v+ = v + tau (1 - alpha) a + (dt - tau (1 - alpha)) u,
+        p+ = p + dt v + (tau dt - tau^2 (1 - alpha)) a + (dt^2 / 2 - tau dt + tau^2 (1 - alpha)) u.
+    tau_s -> 0 gives the double integrator with a = u."""
+    if not tau_s > 0:
+        raise ValueError(f"tau_s must be > 0 s for the first-order lag, got {tau_s!r}")
+    al = float(np.exp(-dt / tau_s))
+    c = tau_s * (1.0 - al)
+    A = np.array([[1.0, dt, tau_s * dt - tau_s * c], [0.0, 1.0, c], [0.0, 0.0, al]])
+    B = np.array([[dt * dt / 2.0 - tau_s * dt + tau_s * c], [dt - c], [1.0 - al]])
+    return A, B
+
+
+def axis_model(dt: float, kind: str = "double_integrator", tau_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of one axis for a scenario's [model] kind: the paper's double integrator (2 states) or the
+    first-order lag (3 states, see first_order_lag)."""
+    if kind == "double_integrator":
+        return double_integrator(dt)
+    if kind == "first_order_lag":
+        return first_order_lag(dt, tau_s)
+    raise ValueError(f"model kind must be one of {', '.join(MODEL_KINDS)}, got {kind!r}")
+
+
 def coupled_model(dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Eq. (6) for the three axes together: (A (6,6), B (6,3)), block diagonal in the paper's order."""
     A2, B2 = double_integrator(dt)

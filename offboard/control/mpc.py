@@ -9,17 +9,28 @@ the controller uses the SHIFTED PREVIOUS PLAN, the standard recursive-feasibilit
 and u = ū_0 + K(x - x̄_0) clipped into U. Without a previous plan the candidate is the origin (x̄ = 0, ū = 0),
 i.e. u = K x clipped into U. A non-finite x gives status "fallback" and u = the candidate's ū_0 (no feedback).
 The result's status says which happened ("optimal" | "infeasible" | "failed" | "fallback").
+
+The full state. With the paper's double integrator the controller's state is x itself. With the first-order lag
+([model] kind = "first_order_lag") each axis has a third state, the achieved acceleration a, which no vehicle
+reports: the controller computes it from its own commands (the lag filter of what it sent), so its state is
+(p, v, a) per axis, with (p, v) measured. Delay compensation: a command computed at the measurement time t takes
+effect at t + lead, lead = [model] delay_s + age_s (step's argument: measurement age + uplink latency). The
+controller predicts the state to t + lead from the measurement with the commands already sent (exact zero-order
+hold segments of the model), and solves for that state. The one-step residual w (StepResult.residual) is then
+the predicted state minus the model's prediction of it from the previous step's state and command: over a
+regular period exactly x̂_{k+1} - A x̂_k - B u_k, the quantity W bounds.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from offboard.control.design import AxisDesign, TubeDesign, _hrep
-from offboard.control.model import coupled_model
+from offboard.control.model import axis_model
 from offboard.control.qp import DEFAULT_SOLVER, SOLVERS, QPSolver, build_qp, prediction_matrices
 
 IN_TUBE_TOL = 1e-7  # m (or m/s): tube_distance below this counts as inside x̄ ⊕ Z
@@ -41,6 +52,12 @@ class StepResult:
     iterations: int = 0  # solver iterations, summed over axes
     saturated: bool = False  # u had to be clipped into U (only possible outside the tube or in fallback)
     fallback: str = ""  # "" or why the fallback command was used, per block
+    residual: np.ndarray | None = None  # (6,) last period's one-step residual w in (p, v) per axis (None: no
+    #                                     regular previous period: first step, reset, reference change, stale)
+    residual_in_W: bool | None = None  # residual inside W (None when residual is None)
+    z_gauge: float = 0.0  # min lambda with x - x̄_0 in lambda Z (<= 1 inside the tube); inf for a non-finite x
+    x_full: np.ndarray | None = None  # the full (predicted) state the controller solved for, (n_full,)
+    x_bar_full: np.ndarray | None = None  # x̄_0 as a full state
 
     @property
     def u_tube(self) -> np.ndarray:
@@ -54,9 +71,10 @@ class _Block:
     def __init__(self, a: AxisDesign, N: int, modified: bool, solver: str, eps: float):
         self.a = a
         # the blocks are contiguous in the 6-vector and in u: slices index fastest
-        self.sx = slice(a.state_index[0], a.state_index[-1] + 1)
+        fi = a.full_index or a.state_index
+        self.sx = slice(fi[0], fi[-1] + 1)
         self.su = slice(a.input_index[0], a.input_index[-1] + 1)
-        assert list(range(6))[self.sx] == list(a.state_index) and list(range(3))[self.su] == list(a.input_index)
+        assert list(range(9))[self.sx] == list(fi) and list(range(3))[self.su] == list(a.input_index)
         self.n, self.m = a.B.shape
         self.qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, _hrep(a.X_bar), _hrep(a.U_bar), _hrep(a.X_f), N,
                            Z=_hrep(a.Z) if modified else None)
@@ -100,7 +118,7 @@ class _Layout:
 
         nz = [b.qp.C.shape[1] for b in blocks]
         zoff = np.concatenate([[0], np.cumsum(nz)])
-        self.ix0 = np.zeros(6, dtype=int)  # z[ix0] = x̄_0 (6,) (modified controller)
+        self.ix0 = np.zeros(A6.shape[0], dtype=int)  # z[ix0] = x̄_0 (n_full,) (modified controller)
         self.iu = np.zeros((N, 3), dtype=int)  # z[iu] = ū (N, 3)
         for k, b in enumerate(blocks):
             off = zoff[k]
@@ -131,12 +149,106 @@ class _TubeController:
         self.N = design.N
         self.reference = design.reference.copy()
         self.blocks = [_Block(a, design.N, self.modified, self.solver_name, self.eps) for a in design.axes]
-        self.K = design.K
+        import scipy.linalg
+
+        self.n_full = design.n_full
+        A6 = scipy.linalg.block_diag(*[a.A for a in design.axes])
+        B6 = scipy.linalg.block_diag(*[a.B for a in design.axes])
+        self.K = scipy.linalg.block_diag(*[a.K for a in design.axes])  # (3, n_full)
         self.u_lower = design.scenario.u_lower.copy()
         self.u_upper = design.scenario.u_upper.copy()
-        A6, B6 = coupled_model(design.dt)
         self._layout = _Layout(self.blocks, design.N, self.modified, A6, B6, self.K)
         self.vectorized = True  # post-process all blocks at once when all are optimal (False: per block)
+        sc = design.scenario
+        self._kind, self._tau, self.delay_s = sc.axis_model, sc.tau_s, sc.delay_s
+        self._lag = design.n_axis == 3
+        self._zoh_cache: dict = {}
+        if not hasattr(self, "_t_last"):
+            self._clear_history()
+
+    # ----------------------------------------------------------------------------------- time and prediction
+    def _clear_history(self) -> None:
+        """Forget the command schedule and the lag states (a reset: the vehicle's acceleration is taken as 0)."""
+        self._sched: deque = deque(maxlen=64)  # (time the command takes effect [s], u (3,))
+        self._a = np.zeros(3)  # lag states at the last measurement time
+        self._t_last = None  # last measurement time (s)
+        self._k = 0  # steps since the reset (the clock when t_s is not given)
+        self._prev = None  # (predicted full state, its time) of the last step, for the residual
+
+    def _zoh(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """(A, B) of the full model over a segment of h seconds (cached)."""
+        key = round(h, 6)
+        m = self._zoh_cache.get(key)
+        if m is None:
+            import scipy.linalg
+
+            Ah, Bh = axis_model(h, self._kind, self._tau) if h > 0 else (np.eye(self.design.n_axis), None)
+            if Bh is None:
+                Bh = np.zeros((self.design.n_axis, 1))
+            m = (scipy.linalg.block_diag(Ah, Ah, Ah), scipy.linalg.block_diag(Bh, Bh, Bh))
+            if len(self._zoh_cache) < 256:
+                self._zoh_cache[key] = m
+        return m
+
+    def _u_at(self, t: float) -> np.ndarray:
+        """The command in effect at time t (0 before the first)."""
+        u = np.zeros(3)
+        for te, uj in self._sched:
+            if te <= t + 1e-9:
+                u = uj
+            else:
+                break
+        return u
+
+    def _evolve(self, xf: np.ndarray, t0: float, t1: float) -> np.ndarray:
+        """The full state from t0 to t1 (>= t0) under the scheduled commands (exact zero-order hold segments)."""
+        if t1 <= t0 + 1e-9:
+            return xf
+        cuts = sorted({t0, t1, *(te for te, _ in self._sched if t0 < te < t1)})
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            Ah, Bh = self._zoh(b - a)
+            xf = Ah @ xf + Bh @ self._u_at(a)
+        return xf
+
+    def _full(self, x6: np.ndarray, a: np.ndarray) -> np.ndarray:
+        if not self._lag:
+            return x6.copy()
+        xf = np.empty(9)
+        xf[[0, 1, 3, 4, 6, 7]] = x6
+        xf[[2, 5, 8]] = a
+        return xf
+
+    def _pv(self, xf: np.ndarray) -> np.ndarray:
+        return xf if not self._lag else xf[..., [0, 1, 3, 4, 6, 7]]
+
+    def _prepare(self, x6: np.ndarray, t_s, age_s: float) -> tuple[np.ndarray, float, np.ndarray | None]:
+        """(full state at the time the command takes effect, that time, last period's residual or None)."""
+        t = float(t_s) if t_s is not None else self._k * self.design.dt
+        if self._lag and self._t_last is not None and t > self._t_last:
+            a_full = self._evolve(self._full(np.zeros(6), self._a), self._t_last, t)
+            self._a = a_full[[2, 5, 8]]
+        lead = max(0.0, self.delay_s + (float(age_s) if np.isfinite(age_s) else 0.0))
+        xf = self._evolve(self._full(x6, self._a), t, t + lead) if lead > 0 else self._full(x6, self._a)
+        t_eff = t + lead
+        w = None
+        if self._prev is not None:
+            xp, tp = self._prev
+            h = t_eff - tp
+            if abs(h - self.design.dt) <= 0.25 * self.design.dt:
+                w = self._pv(xf - self._evolve(xp, tp, t_eff))
+        self._t_last = t
+        self._k += 1
+        return xf, t_eff, w
+
+    def _commit(self, res: "StepResult", xf: np.ndarray, t_eff: float, w) -> "StepResult":
+        """Record the command sent (for the lag states and the prediction) and fill the residual fields."""
+        if np.all(np.isfinite(xf)):
+            self._sched.append((t_eff, res.u.copy()))
+            self._prev = (xf, t_eff)
+        if w is not None:
+            res.residual = w
+            res.residual_in_W = bool(self.design.W_contains(w))
+        return res
 
     def set_reference(self, r) -> None:
         """Regulate to reference r (3,) (paper axes about the reference point) from now on. The QPs are rebuilt
@@ -144,9 +256,10 @@ class _TubeController:
         be relative to r."""
         r = np.asarray(r, float).reshape(3)
         new = self.design.with_reference(r)  # raises ConfigError
-        dx = np.zeros(6)
-        dx[[0, 2, 4]] = self.reference - r
+        dx = np.zeros(self.n_full)
+        dx[[0, 3, 6] if self.n_full == 9 else [0, 2, 4]] = self.reference - r
         plans = [(b.plan_x, b.plan_u) for b in self.blocks]
+        self._prev = None  # the residual of the period across a reference change is not counted
         self._setup(new)
         for b, (px, pu) in zip(self.blocks, plans):
             b.plan_x, b.plan_u = px, pu
@@ -168,21 +281,35 @@ class _TubeController:
         z = np.concatenate([sol.z for sol in sols]) if len(sols) > 1 else sols[0].z
         xb0 = z[st.ix0] if self.modified else self.x_nominal.copy()
         ub = z[st.iu]
-        xs = (st.M @ np.concatenate([xb0, ub.ravel()])).reshape(self.N + 1, 6)
+        xs = (st.M @ np.concatenate([xb0, ub.ravel()])).reshape(self.N + 1, self.n_full)
         e = x - xb0
         u = ub[0] + st.K @ e
-        margin = float((st.ZA @ e - st.Zb).max())
+        ze = st.ZA @ e
+        margin = float((ze - st.Zb).max())
         for b in self.blocks:
             self._advance(b, xs[:, b.sx], ub[:, b.su])
         uc = np.minimum(np.maximum(u, self.u_lower), self.u_upper)
-        return StepResult(u=uc, u_bar=ub[0].copy(), x_bar=xb0, x_bar_traj=xs, u_bar_traj=ub, status="optimal",
-                          solve_time_s=sum(sol.solve_time_s for sol in sols), tube_distance=margin,
+        return StepResult(u=uc, u_bar=ub[0].copy(), x_bar=self._pv(xb0), x_bar_traj=self._pv(xs), u_bar_traj=ub,
+                          status="optimal", solve_time_s=sum(sol.solve_time_s for sol in sols), tube_distance=margin,
                           in_tube=margin <= IN_TUBE_TOL, iterations=sum(sol.iterations for sol in sols),
-                          saturated=bool((np.abs(uc - u) > 1e-12).any()))
+                          saturated=bool((np.abs(uc - u) > 1e-12).any()),
+                          z_gauge=float(max(0.0, (ze / st.Zb).max())), x_full=x, x_bar_full=xb0)
 
-    def step(self, x) -> StepResult:
-        """One control step at the measured state x (6,) relative to the reference; see the module docstring."""
-        x = np.asarray(x, dtype=float).reshape(6)
+    def step(self, x, *, t_s: float | None = None, age_s: float = 0.0) -> StepResult:
+        """One control step at the measured state x (6,) = (p, v) per axis relative to the reference, measured
+        at vehicle time t_s (s; None: regular periods), taking effect age_s seconds after the measurement plus
+        the model's delay_s; see the module docstring."""
+        x6 = np.asarray(x, dtype=float).reshape(6)
+        if not np.isfinite(x6).all():
+            return self._step(self._full(x6, self._a), np.inf, None)
+        xf, t_eff, w = self._prepare(x6, t_s, age_s)
+        return self._step(xf, t_eff, w)
+
+    def _step(self, x: np.ndarray, t_eff: float, w) -> StepResult:
+        res = self._solve_step(x)
+        return self._commit(res, x, t_eff, w)
+
+    def _solve_step(self, x: np.ndarray) -> StepResult:
         finite = bool(np.isfinite(x).all())
         sols = params = None
         if finite:
@@ -193,14 +320,15 @@ class _TubeController:
         N = self.N
         u = np.zeros(3)
         u_bar = np.zeros(3)
-        x_bar = np.zeros(6)
-        x_traj = np.zeros((N + 1, 6))
+        x_bar = np.zeros(self.n_full)
+        x_traj = np.zeros((N + 1, self.n_full))
         u_traj = np.zeros((N, 3))
         statuses = []
         reasons = []
         t_solve = 0.0
         iters = 0
         margin = -np.inf
+        gauge = 0.0
         for k, b in enumerate(self.blocks):
             xb = x[b.sx]
             if finite:
@@ -222,10 +350,12 @@ class _TubeController:
             if finite:
                 z = xb - xb0
                 ucmd = ub0 + b.K_axis @ z
-                margin = max(margin, float((b.ZA @ z - b.Zb).max()))
+                zz = b.ZA @ z
+                margin = max(margin, float((zz - b.Zb).max()))
+                gauge = max(gauge, float((zz / b.Zb).max()))
             else:
                 ucmd = ub0.copy()
-                margin = np.inf
+                margin = gauge = np.inf
             u[b.su] = ucmd
             u_bar[b.su] = ub0
             x_bar[b.sx] = xb0
@@ -242,10 +372,10 @@ class _TubeController:
             status = "fallback"
         else:
             status = "optimal"
-        return StepResult(u=uc, u_bar=u_bar, x_bar=x_bar, x_bar_traj=x_traj, u_bar_traj=u_traj, status=status,
-                          solve_time_s=t_solve, tube_distance=float(margin),
+        return StepResult(u=uc, u_bar=u_bar, x_bar=self._pv(x_bar), x_bar_traj=self._pv(x_traj), u_bar_traj=u_traj,
+                          status=status, solve_time_s=t_solve, tube_distance=float(margin),
                           in_tube=bool(margin <= IN_TUBE_TOL), iterations=iters, saturated=saturated,
-                          fallback="; ".join(reasons))
+                          fallback="; ".join(reasons), z_gauge=float(gauge), x_full=x, x_bar_full=x_bar)
 
 
 class TubeMPC(_TubeController):
@@ -268,18 +398,20 @@ class TubeMPC(_TubeController):
         x0 = np.asarray(x0, float).reshape(6)
         if not np.all(np.isfinite(x0)):
             raise ValueError("x0 must be 6 finite numbers (p_x, v_x, p_y, v_y, p_z, v_z) relative to the reference")
-        self.x_nominal = x0.copy()  # x̄[k], 6-vector
+        self._clear_history()
+        x0 = self._full(x0, self._a)
+        self.x_nominal = x0.copy()  # x̄[k], full state
         for b in self.blocks:
             b.plan_x = b.plan_u = None
         if not self._nominal_feasible(x0) and self.design.contains_initial_state(x0):
-            r = ModifiedTubeMPC(self.design, solver=self.solver_name, eps=self.eps).step(x0)
+            r = ModifiedTubeMPC(self.design, solver=self.solver_name, eps=self.eps).step(self._pv(x0))
             if r.status == "optimal":
-                self.x_nominal = r.x_bar.copy()
+                self.x_nominal = r.x_bar_full.copy()
 
     def _nominal_feasible(self, x: np.ndarray) -> bool:
         """x̄ in X̄_N (per axis), i.e. P_N(x̄) feasible."""
         for a in self.design.axes:
-            xa = x[list(a.state_index)]
+            xa = x[list(a.full_index)]
             if a.X_N is not None:
                 if not a.X_N.contains(xa, tol=1e-9):
                     return False

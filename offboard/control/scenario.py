@@ -23,7 +23,9 @@ PAPER_SCENARIO = "paper.toml"
 # every key a scenario may hold, per section ("" = top level); anything else is refused, naming the nearest
 KEYS = {
     "": ("name", "dt", "horizon", "model", "weights", "constraints", "feedback", "tube", "terminal", "initial",
-         "disturbance"),
+         "disturbance", "estimation"),
+    "model": ("kind", "tau_s", "delay_s", "structure"),
+    "estimation": ("e_lower", "e_upper"),
     "weights": ("Q", "P"),
     "constraints": ("x_lower", "x_upper", "u_lower", "u_upper", "halfspace"),
     "constraints.halfspace": ("a", "b"),
@@ -117,7 +119,7 @@ class Scenario:
     halfspaces_b: np.ndarray  # (h,)
     k_poles: tuple[float, float] | None  # None: LQR with (Q, P)
     kf_poles: tuple[float, float] | None
-    tube_method: str  # "rpi_sequence" | "mrpi_outer"
+    tube_method: str  # "rpi_sequence" | "mrpi_outer" | "template" (sets.template_rpi: a fixed template of normals)
     tube_iterations: int
     tube_eps: float
     terminal_rule: str  # "exact" | "hausdorff"
@@ -126,7 +128,19 @@ class Scenario:
     x0: np.ndarray  # (6,) initial state, paper axes, relative to the reference
     reference: np.ndarray  # (3,) reference position, paper axes, about the reference point
     disturbance: Disturbance
-    model: str = "auto"  # "auto" | "per_axis" | "coupled"
+    model: str = "auto"  # structure: "auto" | "per_axis" | "coupled"
+    # [model]: the per-axis prediction model (offboard/control/model.py axis_model)
+    axis_model: str = "double_integrator"  # or "first_order_lag" (3 states per axis: p, v, a)
+    tau_s: float = 0.0  # first-order lag of the achieved acceleration (s)
+    delay_s: float = 0.0  # pure delay setpoint -> achieved acceleration (s), compensated by forward prediction
+    # [estimation]: the estimation error set E (x_hat - x in E), a box in (p, v) per axis (6,); None: E = {0}
+    e_lower: np.ndarray | None = None
+    e_upper: np.ndarray | None = None
+
+    @property
+    def n_axis(self) -> int:
+        """States per axis of the prediction model: 2 (p, v) or 3 (p, v, a)."""
+        return 3 if self.axis_model == "first_order_lag" else 2
 
     @property
     def coupled(self) -> bool:
@@ -296,7 +310,23 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         r.fail("", "name", f"must be a one-line string of 1..100 printable characters, got {_shown(name)}")
     dt = r.number(data, "", "dt", lo=0.0, lo_open=True, hi=10.0, unit="s")
     N = r.integer(data, "", "horizon", lo=1, hi=200)
-    model = r.choice(data, "", "model", ("auto", "per_axis", "coupled"), default="auto")
+    axis_kind, tau_s, delay_s = "double_integrator", 0.0, 0.0
+    if isinstance(data.get("model"), dict):  # [model] table: the axis model (and the structure)
+        mt = data["model"]
+        r.check_keys(mt, "model")
+        model = r.choice(mt, "model", "structure", ("auto", "per_axis", "coupled"), default="auto")
+        axis_kind = r.choice(mt, "model", "kind", ("double_integrator", "first_order_lag"),
+                             default="double_integrator")
+        delay_s = r.number(mt, "model", "delay_s", default=0.0, lo=0.0, hi=1.0, unit="s")
+        if axis_kind == "first_order_lag":
+            tau_s = r.number(mt, "model", "tau_s", lo=0.0, lo_open=True, hi=10.0, unit="s")
+            if tau_s < 1e-3 * dt:
+                r.fail("model", "tau_s", f"{tau_s:g} s is negligible against dt = {dt:g} s; use kind = "
+                       "\"double_integrator\"")
+        elif "tau_s" in mt and mt["tau_s"] != 0:
+            r.fail("model", "tau_s", 'applies to kind = "first_order_lag" only; set kind or drop tau_s')
+    else:  # top-level model = "auto" | "per_axis" | "coupled" (the structure)
+        model = r.choice(data, "", "model", ("auto", "per_axis", "coupled"), default="auto")
 
     w = r.table("weights")
     r.check_keys(w, "weights")
@@ -361,7 +391,10 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
 
     t = r.table("tube", required=False)
     r.check_keys(t, "tube")
-    method = r.choice(t, "tube", "method", ("rpi_sequence", "mrpi_outer"), default="rpi_sequence")
+    # the paper's Z_i by default; the 3-state lag axes default to the template RPI set (few facets: the Minkowski
+    # sums of the RPI sequence have ~1200 facets in 3-D, which every QP step would pay for)
+    method = r.choice(t, "tube", "method", ("rpi_sequence", "mrpi_outer", "template"),
+                      default="template" if axis_kind == "first_order_lag" else "rpi_sequence")
     iters = r.integer(t, "tube", "iterations", default=6, lo=0, hi=50)
     eps = r.number(t, "tube", "eps", default=0.01, lo=0.0, lo_open=True, hi=1.0)
 
@@ -430,10 +463,27 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         r.fail("disturbance", "random_accel_max_mps2",
                "random + tracking allowance must be > 0 (W needs the origin in its interior)")
 
+    e_lower = e_upper = None
+    es = r.table("estimation", required=False)
+    r.check_keys(es, "estimation")
+    if es:
+        for k in ("e_lower", "e_upper"):
+            if k not in es:
+                r.fail("estimation", k, "missing; give both e_lower and e_upper (the corners of the E box)")
+        e_lower, e_upper = (np.tile(v, 3) if len(v) == 2 else v for v in
+                            (r.vector(es, "estimation", k, (2, 6), unit="m or m/s") for k in ("e_lower", "e_upper")))
+        if np.any(e_lower > 0) or np.any(e_upper < 0):
+            r.fail("estimation", "e_lower/e_upper", f"the box must contain 0 (no estimation error): need "
+                   f"e_lower <= 0 <= e_upper, got {e_lower.tolist()} / {e_upper.tolist()}")
+    if axis_kind != "double_integrator" and (model == "coupled" or (model == "auto" and len(Hb))):
+        r.fail("model", "kind", "the first-order lag is per axis; the coupled 6-D model (general half-spaces) uses "
+               "the double integrator: drop [[constraints.halfspace]] or use kind = \"double_integrator\"")
+
     # x0 (relative to the reference) is checked against X_N by the design, the reference by check_reference
     return Scenario(
         name=name, source=source, dt=dt, N=N, Q=Q, P=P, x_lower=xl, x_upper=xu, u_lower=ul, u_upper=uu,
         halfspaces_A=HA, halfspaces_b=Hb, k_poles=k_poles, kf_poles=kf_poles, tube_method=method,
         tube_iterations=iters, tube_eps=eps, terminal_rule=rule, terminal_tol=tol, terminal_max_iter=max_iter,
-        x0=x0, reference=ref, disturbance=dist, model=model,
+        x0=x0, reference=ref, disturbance=dist, model=model, axis_model=axis_kind, tau_s=tau_s, delay_s=delay_s,
+        e_lower=e_lower, e_upper=e_upper,
     )
