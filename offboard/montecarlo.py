@@ -169,7 +169,8 @@ def state_margins(design, X: np.ndarray) -> np.ndarray:
     X = np.atleast_2d(np.asarray(X, float))
     out = np.full(len(X), np.inf)
     for a in design.axes:
-        A, b = _unit_rows(a.X.A, a.X.b)
+        Xp = a.X_pv  # X on (p, v) (a lag model's third state is the controller's own)
+        A, b = _unit_rows(Xp.A, Xp.b)
         out = np.minimum(out, np.min(b[None, :] - X[:, list(a.state_index)] @ A.T, axis=1))
     return out
 
@@ -186,7 +187,8 @@ def z_gauge(design, D: np.ndarray) -> np.ndarray:
     D = np.atleast_2d(np.asarray(D, float))
     out = np.zeros(len(D))
     for a in design.axes:
-        A, b = _unit_rows(a.Z.A, a.Z.b)
+        Zp = a.Z_pv  # Z on (p, v): the gauge of a (p, v) deviation (the steps' own z_gauge is on the full state)
+        A, b = _unit_rows(Zp.A, Zp.b)
         if np.any(b <= 0):
             raise ValueError("Z must contain the origin in its interior for its gauge to be defined")
         out = np.maximum(out, np.max((D[:, list(a.state_index)] @ A.T) / b[None, :], axis=1))
