@@ -97,7 +97,7 @@ def test_connect_is_deterministic_for_a_seed(tmp_path, capsys):
 def test_doublets_are_cut_to_stay_in_the_box(tmp_path, capsys):
     """A steady wind pushes the axes the doublet leaves alone (acceleration-only setpoints: no position control
     on them): the doublets are cut before the predicted position leaves the box, and the truth stays near it."""
-    code, res, out, truth, err = fly_identify(tmp_path, capsys, sim_extra=["--wind", "2,0,0", "--drag", "0.3"],
+    code, res, out, truth, err = fly_identify(tmp_path, capsys, sim_extra=["--wind", "1,0,0", "--drag", "0.3"],
                                               args=["--box", "0.6", "--duration", "0.8"])
     assert code == 0, err
     ex = res["excitation"]

@@ -170,7 +170,7 @@ def read_tlog(path: Path, name: str) -> Flight:
         if accel_only and m.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
             other_frames += 1
             accel_only = False
-        ev.append((wall, accel_only, (m.afx, m.afy, m.afz)))
+        ev.append((wall, accel_only, (m.afx, m.afy, m.afz), m.time_boot_ms / 1e3))
     mlog.close()
     if not est:
         raise ConfigError(f"{name}: no LOCAL_POSITION_NED in this tlog; identification needs the vehicle's local "
@@ -202,8 +202,8 @@ def read_tlog(path: Path, name: str) -> Flight:
     if irregular:
         notes = ["times on the vehicle's clock (time_boot_ms); it ran irregularly against the tlog's clock "
                  f"(95 % of the estimates within {np.percentile(np.abs(lag_line), 95):.2f} s of a line, > 0.05 s: "
-                 "e.g. lockstep): each setpoint takes the time of the newest estimate received before it, plus the "
-                 "time since it arrived (at most 0.1 s)"]
+                 "e.g. lockstep): each setpoint takes the time of the newest estimate received before it (plus the "
+                 "time since it arrived, at most 0.1 s, unless the setpoint is stamped with that estimate's time)"]
     else:
         notes = [f"times on the vehicle's clock (time_boot_ms); its rate against the tlog's clock is {a:.4f}"]
     if other_frames:
@@ -211,7 +211,9 @@ def read_tlog(path: Path, name: str) -> Flight:
     ev.sort(key=lambda e: e[0])
     if irregular:
         k = np.searchsorted(np.maximum.accumulate(wall), [e[0] for e in ev], side="right") - 1
-        ev_t = [float(newest[j] + a * min(max(e[0] - newest_wall[j], 0.0), 0.1)) if j >= 0 else (e[0] - b) / a
+        # a setpoint stamped with that estimate's own time answers it (as the agent stamps them): exactly then
+        ev_t = [float(newest[j]) if j >= 0 and abs(e[3] - newest[j]) < 5e-4 else
+                float(newest[j] + a * min(max(e[0] - newest_wall[j], 0.0), 0.1)) if j >= 0 else (e[0] - b) / a
                 for j, e in zip(k, ev)]
     else:
         ev_t = [(e[0] - b) / a for e in ev]
