@@ -5,16 +5,67 @@ Tolerance: facets whose (unit normal, offset) agree within ``REL_TOL * scale`` a
 """
 from __future__ import annotations
 
+import contextlib
+
 import cdd
 import numpy as np
 from scipy.optimize import linprog
-from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from ._planar import REL_TOL, scale_of  # one merge rule for both paths
+
+FAST = True
+"""Vectorised n-D kernels (same results as the reference loops they replace); ``reference_path()``
+switches them off, for the tests and the benchmark that compare both."""
+
+
+@contextlib.contextmanager
+def reference_path():
+    """Run the block with the reference (loop and one-LP-per-row) n-D algorithms instead of the fast ones."""
+    global FAST
+    old, FAST = FAST, False
+    try:
+        yield
+    finally:
+        FAST = old
+
+
+def close_pairs(M: np.ndarray, tol: float, p: float = 2.0) -> np.ndarray:
+    """All pairs (i, j), i < j, of rows of M with ||M_i - M_j||_p <= tol, shape (k, 2).
+
+    Exits early (no KD-tree) when a projection on a fixed direction already separates every row from
+    its neighbour in the sorted order by more than tol: then no pair can be that close."""
+    m = len(M)
+    if m < 2:
+        return np.zeros((0, 2), dtype=int)
+    u = _PROBE[np.arange(M.shape[1]) % len(_PROBE)]
+    proj = np.sort(M @ u)
+    lip = float(np.linalg.norm(u, ord=1 if p == np.inf else 2))  # |u.d| <= lip * ||d||_p (p = 2 or inf)
+    slack = 8.0 * M.shape[1] * np.finfo(float).eps * float(np.abs(u).sum()) * float(np.abs(M).max())
+    if np.all(np.diff(proj) > lip * tol + slack):
+        return np.zeros((0, 2), dtype=int)
+    return cKDTree(M).query_pairs(tol, p=p, output_type="ndarray")
+
+
+_PROBE = np.array([1.0, 0.6180339887498949, 0.41421356237309515, 0.7320508075688772, 0.2360679774997898,
+                   0.8284271247461903])  # fixed, irrational-ish: rows rarely tie on it by accident
 
 
 def unique_rows(M: np.ndarray, tol: float) -> np.ndarray:
     """Indices of rows of M kept after merging rows within tol (max-norm) of an earlier kept row."""
+    if FAST:
+        m = len(M)
+        pairs = close_pairs(M, tol, p=np.inf)
+        if len(pairs) == 0:
+            return np.arange(m)
+        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+        starts = np.flatnonzero(np.r_[True, pairs[1:, 0] != pairs[:-1, 0]])
+        ends = np.r_[starts[1:], len(pairs)]
+        removed = np.zeros(m, dtype=bool)
+        for s0, e0 in zip(starts, ends):  # greedy in row order, as the loop below
+            if not removed[pairs[s0, 0]]:
+                removed[pairs[s0:e0, 1]] = True
+        return np.flatnonzero(~removed)
     keep = []
     rem = np.arange(len(M))
     while rem.size:
@@ -30,11 +81,19 @@ def merge_close_points(V: np.ndarray) -> np.ndarray:
     if len(V) < 2:
         return V
     tol = REL_TOL * scale_of(V)
-    from scipy.spatial import cKDTree
-
-    pairs = cKDTree(V).query_pairs(tol, output_type="ndarray")
+    pairs = close_pairs(V, tol) if FAST else cKDTree(V).query_pairs(tol, output_type="ndarray")
     if len(pairs) == 0:
         return V
+    if FAST:  # the union-find below keeps the smallest index of each cluster: so do components
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        m = len(V)
+        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
+        ncomp, label = connected_components(g, directed=False)
+        first = np.full(ncomp, m)
+        np.minimum.at(first, label, np.arange(m))
+        return V[np.sort(first)]
     parent = np.arange(len(V))
 
     def find(i):
@@ -81,13 +140,14 @@ def cdd_h_to_v(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
     return extreme_points(V, A, b, ftol=1e-6 * s), bounded
 
 
-def h_to_v(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
+def h_to_v(A: np.ndarray, b: np.ndarray, bounded: bool | None = None) -> tuple[np.ndarray, bool]:
     """Vertices of {x : A x <= b} (unit rows): qhull halfspace intersection about the Chebyshev center
-    when full-dimensional (robust), cdd otherwise; returns (vertices, bounded)."""
+    when full-dimensional (robust), cdd otherwise; returns (vertices, bounded).  bounded=True: the
+    caller already knows lp_bounded(A) (saves that LP)."""
     from scipy.spatial import HalfspaceIntersection
 
     m, n = A.shape
-    if not lp_bounded(A):
+    if not (bounded is True and FAST) and not lp_bounded(A):
         if not is_feasible(A, b):
             return np.zeros((0, n)), True
         return np.zeros((0, n)), False
@@ -117,8 +177,30 @@ def refine_vertices(V: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
         return V
     n = V.shape[1]
     s = max(1.0, scale_of(V))
-    R = np.abs(V @ A.T - b)
     out = V.copy()
+    if FAST:
+        T = tight(V, A, b, 1e-6 * s)
+        cnt = T.sum(axis=1)
+        idx = np.nonzero(cnt >= n)[0]
+        for c0 in range(0, len(idx), 2048):  # batched least squares on zero-padded tight rows
+            blk = idx[c0:c0 + 2048]
+            r, c = np.nonzero(T[blk])
+            cb = cnt[blk]
+            pos = np.arange(len(r)) - (np.cumsum(cb) - cb)[r]
+            M = np.zeros((len(blk), int(cb.max()), n))
+            y = np.zeros((len(blk), int(cb.max())))
+            M[r, pos] = A[c]
+            y[r, pos] = b[c]
+            U, sv, Vt = np.linalg.svd(M, full_matrices=False)
+            rank = np.sum(sv > np.finfo(float).eps * M.shape[1] * sv[:, :1], axis=1)  # lstsq's rcond
+            with np.errstate(divide="ignore", invalid="ignore"):
+                x = np.einsum("kji,kj->ki", Vt, np.einsum("kji,kj->ki", U, y) / sv)
+            good = (rank == n) & np.all(np.isfinite(x), axis=1)
+            good &= np.linalg.norm(x - V[blk], axis=1) <= 1e-5 * s
+            good &= np.all(x @ A.T <= b + 1e-12 * s, axis=1)
+            out[blk[good]] = x[good]
+        return out
+    R = np.abs(V @ A.T - b)
     for i in range(len(V)):
         T = R[i] <= 1e-6 * s
         if T.sum() < n:
@@ -161,10 +243,35 @@ def cdd_minimal_h(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return AA, bb
 
 
+def tight(V: np.ndarray, A: np.ndarray, b: np.ndarray, ftol: float) -> np.ndarray:
+    """|V A^T - b| <= ftol as a boolean (len V, len A) matrix, in row blocks that reuse one buffer (large
+    float temporaries cost more in page faults than in arithmetic)."""
+    out = np.empty((len(V), len(A)), dtype=bool)
+    bs = max(1, min(len(V), 65536 // max(1, len(A))))
+    buf = np.empty((bs, len(A)))
+    At = np.ascontiguousarray(A.T)
+    for s0 in range(0, len(V), bs):
+        e0 = min(s0 + bs, len(V))
+        o = buf[:e0 - s0]
+        np.matmul(V[s0:e0], At, out=o)
+        np.subtract(o, b, out=o)
+        np.abs(o, out=o)
+        np.less_equal(o, ftol, out=out[s0:e0])
+    return out
+
+
+def unique_points(V: np.ndarray) -> np.ndarray:
+    """np.unique(V, axis=0) (distinct rows, lexicographic order), by one lexsort."""
+    if not FAST or len(V) < 2:
+        return np.unique(V, axis=0)
+    S = V[np.lexsort(V.T[::-1])]
+    return S[np.r_[True, np.any(S[1:] != S[:-1], axis=1)]]
+
+
 def hull(V: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Extreme points of V and, when full-dimensional, its facets (A, b) by qhull; else (V, None, None)."""
     n = V.shape[1]
-    V = merge_close_points(np.unique(V, axis=0))
+    V = merge_close_points(unique_points(V))
     tol = REL_TOL * scale_of(V)
     if len(V) <= n:
         return V, None, None
@@ -195,9 +302,26 @@ def extreme_points(V: np.ndarray, A: np.ndarray, b: np.ndarray, ftol: float | No
         return V
     if ftol is None:
         ftol = 1e-9 * scale_of(V)
-    T = np.abs(V @ A.T - b) <= ftol
+    T = tight(V, A, b, ftol) if FAST else np.abs(V @ A.T - b) <= ftol
     cnt = T.sum(axis=1)
     ok = cnt >= n
+    if FAST:
+        idx = np.nonzero(ok)[0]
+        for c0 in range(0, len(idx), 2048):  # the same padded stacks as below, built without a loop
+            blk = idx[c0:c0 + 2048]
+            r, c = np.nonzero(T[blk])  # row-major: each point's tight rows in increasing order
+            cb = cnt[blk]
+            pos = np.arange(len(r)) - (np.cumsum(cb) - cb)[r]
+            stack = np.zeros((len(blk), int(cb.max()), n))
+            stack[r, pos] = A[c]
+            ok[blk] = np.linalg.svd(stack, compute_uv=False)[:, n - 1] > 1e-9
+        sel = np.nonzero(ok)[0]
+        if len(sel) == 0:
+            return V[sel]
+        keys = np.ascontiguousarray(np.packbits(T[sel], axis=1))
+        keys = keys.view(np.dtype((np.void, keys.shape[1]))).ravel()
+        _, first = np.unique(keys, return_index=True)  # first point of each tight set, as the loop below
+        return V[sel[np.sort(first)]]
     if ok.any():
         # batched rank test: pad each point's tight rows to the same count (zero rows keep the rank)
         idx = np.nonzero(ok)[0]

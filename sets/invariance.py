@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import _planar
+from . import _nd, _planar
 from .polytope import CONTAINS_TOL, Polytope, hausdorff_distance
 
 
@@ -66,6 +66,14 @@ def is_invariant(S: Polytope, A_cl, tol: float = CONTAINS_TOL) -> bool:
         raise ValueError(f"S must be a {n}-D Polytope")
     if S.is_empty:
         return True
+    if _nd.FAST and n <= 4 and S.is_bounded:
+        # vertices first: their hull gives the facets without one LP per row, and h_S(A_cl^T a_i) is
+        # the largest a_i . A_cl v over the vertices v
+        V = S._need_vertices("is_invariant")
+        if len(V) == 0:
+            return True
+        F, g = S._hrep()
+        return bool(np.all((F @ A_cl @ V.T).max(axis=1) <= g + _slack(g, tol)))
     F, g = S._hrep()
     return bool(np.all(S.support(F @ A_cl) <= g + _slack(g, tol)))
 

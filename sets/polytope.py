@@ -173,7 +173,7 @@ class Polytope:
             self._V = np.array([[lo], [hi]]) if hi > lo else np.array([[lo]])
             self._bounded = True
             return
-        V, bounded = _nd.h_to_v(A, b)
+        V, bounded = _nd.h_to_v(A, b, bounded=self._bounded)  # n >= 3: _bounded True came from lp_bounded(A)
         if not bounded:
             self._bounded = False
             return
@@ -215,6 +215,7 @@ class Polytope:
                     self._set_empty()
                 else:
                     self._bounded = False
+                    self._feasible = True
             else:
                 self._compute_vertices()
         return bool(self._bounded)
@@ -229,9 +230,13 @@ class Polytope:
             return len(self._V) == 0
         if self._V is not None:
             return len(self._V) == 0
+        if getattr(self, "_feasible", False) and _nd.FAST:  # an earlier LP found a point
+            return False
         empty = not _nd.is_feasible(self._Araw, self._braw)
         if empty:
             self._set_empty()
+        else:
+            self._feasible = True
         return empty
 
     def _compute_minimal_h(self):
