@@ -114,10 +114,12 @@ def simulate(design: TubeDesign, controller_kind: str = "modified", x0=None, ste
         raise ValueError("actuator_lag_s must be >= 0")
     A, B = coupled_model(design.dt)
     dm = DisturbanceModel(design, seed=seed, kind=disturbance, tracking=actuator_lag_s == 0)
+    lags = np.full(3, float(actuator_lag_s))
     if actuator_lag_s == 0 and design.n_axis == 3:  # the design's own lag model is the plant (w in W as given)
-        actuator_lag_s = design.scenario.tau_s
+        lags = np.asarray(design.scenario.tau_s, float)
+        actuator_lag_s = float(lags.max())
     if actuator_lag_s > 0:
-        Al, Bl = lag_model(design.dt, actuator_lag_s)
+        lag_AB = [lag_model(design.dt, float(t)) for t in lags]
         acc = np.zeros(3)
     N = design.N
     out = {
@@ -140,6 +142,7 @@ def simulate(design: TubeDesign, controller_kind: str = "modified", x0=None, ste
         out["w"][k] = w
         if actuator_lag_s > 0:
             for i in range(3):
+                Al, Bl = lag_AB[i]
                 s3 = Al @ np.array([x[2 * i], x[2 * i + 1], acc[i]]) + Bl[:, 0] * r.u[i]
                 x[2 * i], x[2 * i + 1], acc[i] = s3
             x = x + w

@@ -260,11 +260,11 @@ class TubeDesign:
 
     def _build_static(self) -> list[_Static]:
         sc = self.scenario
-        A2, B2 = model.axis_model(sc.dt, sc.axis_model, sc.tau_s)
-        n = A2.shape[0]
-        lag_pole = [float(A2[2, 2])] if n == 3 else []  # the lag's own mode is kept by K and K_f
         per_axis = []
         for i, ax in enumerate(AXES):
+            A2, B2 = model.axis_model(sc.dt, sc.axis_model, float(sc.tau_s[i]))
+            n = A2.shape[0]
+            lag_pole = [float(A2[2, 2])] if n == 3 else []  # the lag's own mode is kept by K and K_f
             tm = {}
             sx = AXIS_STATES[ax]
             Q = sc.Q[np.ix_(sx, sx)]
@@ -306,7 +306,7 @@ class TubeDesign:
                 uu=uu - kz_hi, timings=tm, Z_parts=[Z], E_lower=el, E_upper=eu, W_pv=W_pv))
         if not self.coupled:
             return per_axis
-        # coupled 6-D model
+        # coupled 6-D model (double integrator only: the scenario refuses the lag with it)
         A6, B6 = model.coupled_model(sc.dt)
         tm = {k: sum(s.timings.get(k, 0.0) for s in per_axis) for k in ("K", "Z")}
         if sc.k_poles:
@@ -597,7 +597,8 @@ class TubeDesign:
             }
         sc = self.scenario
         out = {"scenario": self.scenario.name, "dt": self.dt, "N": self.N,
-               "model": {"kind": sc.axis_model, "tau_s": sc.tau_s, "delay_s": sc.delay_s,
+               "model": {"kind": sc.axis_model, "tau_s": np.asarray(sc.tau_s).tolist(),
+                         "delay_s": np.asarray(sc.delay_s).tolist(),
                          "states": ["p", "v", "a"][:sc.n_axis]},
                "E": None if sc.e_lower is None else {"lower": sc.e_lower.tolist(), "upper": sc.e_upper.tolist()}}
         if self.coupled:

@@ -160,7 +160,9 @@ class _TubeController:
         self._layout = _Layout(self.blocks, design.N, self.modified, A6, B6, self.K)
         self.vectorized = True  # post-process all blocks at once when all are optimal (False: per block)
         sc = design.scenario
-        self._kind, self._tau, self.delay_s = sc.axis_model, sc.tau_s, sc.delay_s
+        self._kind = sc.axis_model
+        self._tau = np.broadcast_to(np.asarray(sc.tau_s, float), (3,)).copy()  # per axis (s)
+        self.delay_s = np.broadcast_to(np.asarray(sc.delay_s, float), (3,)).copy()  # per axis (s)
         self._lag = design.n_axis == 3
         self._zoh_cache: dict = {}
         if not hasattr(self, "_t_last"):
@@ -169,29 +171,45 @@ class _TubeController:
     # ----------------------------------------------------------------------------------- time and prediction
     def _clear_history(self) -> None:
         """Forget the command schedule and the lag states (a reset: the vehicle's acceleration is taken as 0)."""
-        self._sched: deque = deque(maxlen=64)  # (time the command takes effect [s], u (3,))
+        self._sched: deque = deque(maxlen=64)  # (measurement time + age [s], u (3,)); axis i meets u delay_s[i] later
         self._a = np.zeros(3)  # lag states at the last measurement time
         self._t_last = None  # last measurement time (s)
         self._k = 0  # steps since the reset (the clock when t_s is not given)
-        self._prev = None  # (predicted full state, its time) of the last step, for the residual
+        self._prev = None  # (predicted full state, its base time) of the last step, for the residual
 
-    def _zoh(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        """(A, B) of the full model over a segment of h seconds (cached)."""
-        key = round(h, 6)
+    def _zoh(self, h: float, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(A, B) of axis i's model over a segment of h seconds (cached)."""
+        key = (round(h, 9), i)
         m = self._zoh_cache.get(key)
         if m is None:
-            import scipy.linalg
-
-            Ah, Bh = axis_model(h, self._kind, self._tau) if h > 0 else (np.eye(self.design.n_axis), None)
-            if Bh is None:
-                Bh = np.zeros((self.design.n_axis, 1))
-            m = (scipy.linalg.block_diag(Ah, Ah, Ah), scipy.linalg.block_diag(Bh, Bh, Bh))
-            if len(self._zoh_cache) < 256:
+            n = self.design.n_axis
+            m = axis_model(h, self._kind, float(self._tau[i])) if h > 0 else (np.eye(n), np.zeros((n, 1)))
+            if len(self._zoh_cache) < 512:
                 self._zoh_cache[key] = m
         return m
 
+    def _evolve(self, xf: np.ndarray, t0: float, t1: float) -> np.ndarray:
+        """The full state from base time t0 to t1 (>= t0) under the scheduled commands: axis i from t0 + delay_i
+        to t1 + delay_i, each command acting from its base time + delay_i (exact zero-order hold segments)."""
+        if t1 <= t0 + 1e-12:
+            return xf
+        n = self.design.n_axis
+        out = xf.copy()
+        times = [te for te, _ in self._sched if t0 < te < t1]
+        cuts = [t0, *times, t1]
+        for i in range(3):
+            sl = slice(n * i, n * i + n)
+            xi = out[sl]
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                if b - a <= 1e-12:
+                    continue
+                Ah, Bh = self._zoh(b - a, i)
+                xi = Ah @ xi + Bh[:, 0] * self._u_at(a)[i]
+            out[sl] = xi
+        return out
+
     def _u_at(self, t: float) -> np.ndarray:
-        """The command in effect at time t (0 before the first)."""
+        """The command in effect at base time t (0 before the first)."""
         u = np.zeros(3)
         for te, uj in self._sched:
             if te <= t + 1e-9:
@@ -199,16 +217,6 @@ class _TubeController:
             else:
                 break
         return u
-
-    def _evolve(self, xf: np.ndarray, t0: float, t1: float) -> np.ndarray:
-        """The full state from t0 to t1 (>= t0) under the scheduled commands (exact zero-order hold segments)."""
-        if t1 <= t0 + 1e-9:
-            return xf
-        cuts = sorted({t0, t1, *(te for te, _ in self._sched if t0 < te < t1)})
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            Ah, Bh = self._zoh(b - a)
-            xf = Ah @ xf + Bh @ self._u_at(a)
-        return xf
 
     def _full(self, x6: np.ndarray, a: np.ndarray) -> np.ndarray:
         if not self._lag:
@@ -222,29 +230,54 @@ class _TubeController:
         return xf if not self._lag else xf[..., [0, 1, 3, 4, 6, 7]]
 
     def _prepare(self, x6: np.ndarray, t_s, age_s: float) -> tuple[np.ndarray, float, np.ndarray | None]:
-        """(full state at the time the command takes effect, that time, last period's residual or None)."""
+        """(full state when the command takes effect on each axis, its base time, last period's residual)."""
         t = float(t_s) if t_s is not None else self._k * self.design.dt
+        age = max(0.0, float(age_s)) if np.isfinite(age_s) else 0.0
         if self._lag and self._t_last is not None and t > self._t_last:
-            a_full = self._evolve(self._full(np.zeros(6), self._a), self._t_last, t)
-            self._a = a_full[[2, 5, 8]]
-        lead = max(0.0, self.delay_s + (float(age_s) if np.isfinite(age_s) else 0.0))
-        xf = self._evolve(self._full(x6, self._a), t, t + lead) if lead > 0 else self._full(x6, self._a)
-        t_eff = t + lead
+            # the lag states at the measurement time: their evolution from the last one (base times shifted back
+            # by each axis's delay, so the window is [t_last - delay_i, t - delay_i] in effect time)
+            a_full = self._full(np.zeros(6), self._a)
+            self._a = self._evolve_effect(a_full, self._t_last, t)[[2, 5, 8]]
+        xf = self._evolve_effect(self._full(x6, self._a), t, t + age, lead=True)
+        t_base = t + age
         w = None
         if self._prev is not None:
             xp, tp = self._prev
-            h = t_eff - tp
-            if abs(h - self.design.dt) <= 0.25 * self.design.dt:
-                w = self._pv(xf - self._evolve(xp, tp, t_eff))
+            if abs(t_base - tp - self.design.dt) <= 0.25 * self.design.dt:
+                w = self._pv(xf - self._evolve(xp, tp, t_base))
         self._t_last = t
         self._k += 1
-        return xf, t_eff, w
+        return xf, t_base, w
 
-    def _commit(self, res: "StepResult", xf: np.ndarray, t_eff: float, w) -> "StepResult":
+    def _evolve_effect(self, xf: np.ndarray, t0: float, t1: float, lead: bool = False) -> np.ndarray:
+        """Evolve a measured state from measurement time t0: lead=False to measurement time t1 (the commands in
+        effect on axis i over [t0, t1] were sent delay_i earlier); lead=True to t1 + delay_i (the time the next
+        command takes effect on axis i)."""
+        n = self.design.n_axis
+        out = xf.copy()
+        for i in range(3):
+            d = float(self.delay_s[i])
+            e0, e1 = t0, (t1 + d if lead else t1)  # effect times
+            if e1 <= e0 + 1e-12:
+                continue
+            b0, b1 = e0 - d, e1 - d  # the same window in base times
+            times = [te for te, _ in self._sched if b0 < te < b1]
+            cuts = [b0, *times, b1]
+            sl = slice(n * i, n * i + n)
+            xi = out[sl]
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                if b - a <= 1e-12:
+                    continue
+                Ah, Bh = self._zoh(b - a, i)
+                xi = Ah @ xi + Bh[:, 0] * self._u_at(a)[i]
+            out[sl] = xi
+        return out
+
+    def _commit(self, res: "StepResult", xf: np.ndarray, t_base: float, w) -> "StepResult":
         """Record the command sent (for the lag states and the prediction) and fill the residual fields."""
         if np.all(np.isfinite(xf)):
-            self._sched.append((t_eff, res.u.copy()))
-            self._prev = (xf, t_eff)
+            self._sched.append((t_base, res.u.copy()))
+            self._prev = (xf, t_base)
         if w is not None:
             res.residual = w
             res.residual_in_W = bool(self.design.W_contains(w))

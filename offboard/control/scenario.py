@@ -9,7 +9,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
@@ -131,8 +131,9 @@ class Scenario:
     model: str = "auto"  # structure: "auto" | "per_axis" | "coupled"
     # [model]: the per-axis prediction model (offboard/control/model.py axis_model)
     axis_model: str = "double_integrator"  # or "first_order_lag" (3 states per axis: p, v, a)
-    tau_s: float = 0.0  # first-order lag of the achieved acceleration (s)
-    delay_s: float = 0.0  # pure delay setpoint -> achieved acceleration (s), compensated by forward prediction
+    tau_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # per axis: lag of the achieved acceleration (s)
+    delay_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # per axis: pure delay setpoint -> achieved
+    #                                     acceleration (s), compensated by forward prediction
     # [estimation]: the estimation error set E (x_hat - x in E), a box in (p, v) per axis (6,); None: E = {0}
     e_lower: np.ndarray | None = None
     e_upper: np.ndarray | None = None
@@ -284,6 +285,17 @@ def _check_poles(source, section, key, poles) -> tuple[float, float]:
     return p
 
 
+def _per_axis(r: _Reader, t: dict, key: str, default, lo: float, hi: float) -> np.ndarray:
+    """[model] tau_s / delay_s: one number (every axis) or a list of 3 (x, y, z), each in [lo, hi] s."""
+    v = t.get(key, default)
+    vals = r.vector(t, "model", key, (1, 3), default=default, bound=hi, unit="s") if not (
+        isinstance(v, (int, float)) and not isinstance(v, bool)) else np.array([r.number(t, "model", key, default=default,
+                                                                                        lo=lo, hi=hi, unit="s")])
+    if np.any(vals < lo) or (lo == 0.0 and key == "tau_s" and np.any(vals <= 0)):
+        r.fail("model", key, f"must be {'>' if key == 'tau_s' else '>='} {lo:g} s, got {vals.tolist()}")
+    return np.repeat(vals, 3) if len(vals) == 1 else vals
+
+
 def _w_box(r: _Reader, d: dict, dk: set) -> dict:
     """[disturbance] w_lower / w_upper: W as a box in (w_p, w_v), 2 numbers (every axis) or 6 (per axis)."""
     for k in ("w_lower", "w_upper"):
@@ -310,20 +322,22 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         r.fail("", "name", f"must be a one-line string of 1..100 printable characters, got {_shown(name)}")
     dt = r.number(data, "", "dt", lo=0.0, lo_open=True, hi=10.0, unit="s")
     N = r.integer(data, "", "horizon", lo=1, hi=200)
-    axis_kind, tau_s, delay_s = "double_integrator", 0.0, 0.0
+    axis_kind, tau_s, delay_s = "double_integrator", np.zeros(3), np.zeros(3)
     if isinstance(data.get("model"), dict):  # [model] table: the axis model (and the structure)
         mt = data["model"]
         r.check_keys(mt, "model")
         model = r.choice(mt, "model", "structure", ("auto", "per_axis", "coupled"), default="auto")
         axis_kind = r.choice(mt, "model", "kind", ("double_integrator", "first_order_lag"),
                              default="double_integrator")
-        delay_s = r.number(mt, "model", "delay_s", default=0.0, lo=0.0, hi=1.0, unit="s")
+        delay_s = _per_axis(r, mt, "delay_s", 0.0, 0.0, 1.0)
         if axis_kind == "first_order_lag":
-            tau_s = r.number(mt, "model", "tau_s", lo=0.0, lo_open=True, hi=10.0, unit="s")
-            if tau_s < 1e-3 * dt:
-                r.fail("model", "tau_s", f"{tau_s:g} s is negligible against dt = {dt:g} s; use kind = "
-                       "\"double_integrator\"")
-        elif "tau_s" in mt and mt["tau_s"] != 0:
+            if "tau_s" not in mt:
+                r.fail("model", "tau_s", "missing; give the lag's time constant (s), one number or one per axis")
+            tau_s = _per_axis(r, mt, "tau_s", None, 0.0, 10.0)
+            if np.any(tau_s < 1e-3 * dt):
+                r.fail("model", "tau_s", f"{tau_s.min():g} s is negligible against dt = {dt:g} s (give at least "
+                       f"{1e-3 * dt:g} s); use kind = \"double_integrator\" for no lag")
+        elif "tau_s" in mt and mt["tau_s"] not in (0, 0.0, [0, 0, 0], [0.0, 0.0, 0.0]):
             r.fail("model", "tau_s", 'applies to kind = "first_order_lag" only; set kind or drop tau_s')
     else:  # top-level model = "auto" | "per_axis" | "coupled" (the structure)
         model = r.choice(data, "", "model", ("auto", "per_axis", "coupled"), default="auto")
