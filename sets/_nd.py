@@ -144,31 +144,48 @@ def h_to_v(A: np.ndarray, b: np.ndarray, bounded: bool | None = None) -> tuple[n
     """Vertices of {x : A x <= b} (unit rows): qhull halfspace intersection about the Chebyshev center
     when full-dimensional (robust), cdd otherwise; returns (vertices, bounded).  bounded=True: the
     caller already knows lp_bounded(A) (saves that LP)."""
-    from scipy.spatial import HalfspaceIntersection
-
     m, n = A.shape
     if not (bounded is True and FAST) and not lp_bounded(A):
         if not is_feasible(A, b):
             return np.zeros((0, n)), True
         return np.zeros((0, n)), False
+    s = max(1.0, float(np.abs(b).max()))
+    if FAST and m and float(b.min()) > 1e-7 * s and float(b.min()) >= ORIGIN_MARGIN * float(b.max()):
+        # the origin is well inside (sets about an equilibrium): the Chebyshev radius is at least
+        # min b > 1e-7 s, so the LP below would choose qhull too; polished vertices do not depend on
+        # which interior point qhull used
+        try:
+            return _halfspace_vertices(A, b, np.zeros(n), s), True
+        except (QhullError, ValueError):
+            pass
     c = np.zeros(n + 1)
     c[-1] = 1.0
     Aext = np.vstack([np.hstack([A, np.ones((m, 1))]), np.r_[np.zeros(n), -1.0]])
     status, r, sol = lp_max(c, Aext, np.r_[b, 0.0])
     if status == "infeasible":
         return np.zeros((0, n)), True
-    s = max(1.0, float(np.abs(b).max()))
     if status == "optimal" and sol[n] > 1e-7 * s:
         try:
-            hs = HalfspaceIntersection(np.hstack([A, -b[:, None]]), sol[:n])
-            P = hs.intersections
-            P = P[np.all(np.isfinite(P), axis=1)]
-            P = refine_vertices(merge_close_points(P), A, b)
-            P = P[np.all(P @ A.T <= b + 1e-7 * s, axis=1)]
-            return extreme_points(P, A, b, ftol=1e-7 * s), True
+            return _halfspace_vertices(A, b, sol[:n], s), True
         except (QhullError, ValueError):
             pass
     return cdd_h_to_v(A, b)
+
+
+ORIGIN_MARGIN = 1e-3
+"""h_to_v uses the origin as qhull's interior point when min b >= ORIGIN_MARGIN * max b (well centred)."""
+
+
+def _halfspace_vertices(A: np.ndarray, b: np.ndarray, c: np.ndarray, s: float) -> np.ndarray:
+    """Vertices of {A x <= b} from qhull's halfspace intersection about the interior point c, polished."""
+    from scipy.spatial import HalfspaceIntersection
+
+    hs = HalfspaceIntersection(np.hstack([A, -b[:, None]]), c)
+    P = hs.intersections
+    P = P[np.all(np.isfinite(P), axis=1)]
+    P = refine_vertices(merge_close_points(P), A, b)
+    P = P[np.all(P @ A.T <= b + 1e-7 * s, axis=1)]
+    return extreme_points(P, A, b, ftol=1e-7 * s)
 
 
 def refine_vertices(V: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -367,8 +384,11 @@ def lp_max(c: np.ndarray, A: np.ndarray, b: np.ndarray) -> tuple[str, float, np.
 
 
 def is_feasible(A: np.ndarray, b: np.ndarray) -> bool:
-    """True when {x : A x <= b} is nonempty (LP)."""
+    """True when {x : A x <= b} is nonempty (LP; no LP when the origin already satisfies it)."""
     n = A.shape[1]
+    slack = 1e-10 * max(1.0, float(np.abs(b).max(initial=0)))
+    if FAST and np.all(0.0 <= b + slack):
+        return True
     res = linprog(np.zeros(n), A_ub=A, b_ub=b + 1e-10 * max(1.0, float(np.abs(b).max(initial=0))),
                   bounds=[(None, None)] * n, method="highs")
     if res.status == 0:
@@ -383,8 +403,22 @@ def lp_bounded(A: np.ndarray) -> bool:
     m, n = A.shape
     if m <= n or np.linalg.matrix_rank(A) < n:
         return False
+    if FAST and _has_box_rows(A):
+        return True
     res = linprog(np.zeros(m), A_eq=A.T, b_eq=np.zeros(n), bounds=[(1.0, None)] * m, method="highs")
     return res.status == 0
+
+
+def _has_box_rows(A: np.ndarray) -> bool:
+    """A has rows +e_i and -e_i (within 1e-12) for every axis i: then A^T y = 0 with y >= 1 (add to the
+    box rows what the sum of all rows leaves over), so the Stiemke LP of lp_bounded is feasible."""
+    n = A.shape[1]
+    k = np.argmax(np.abs(A), axis=1)
+    lead = A[np.arange(len(A)), k]
+    off = np.abs(A).sum(axis=1) - np.abs(lead)
+    axis = (np.abs(lead) >= 1.0 - 1e-12) & (off <= 1e-12)
+    signed = set(zip(k[axis].tolist(), (lead[axis] > 0).tolist()))
+    return len(signed) == 2 * n
 
 
 def lp_minimal(A: np.ndarray, b: np.ndarray, tol: float = 1e-9) -> np.ndarray:
