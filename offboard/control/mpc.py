@@ -163,8 +163,19 @@ class _TubeController:
         self._kind = sc.axis_model
         self._tau = np.broadcast_to(np.asarray(sc.tau_s, float), (3,)).copy()  # per axis (s)
         self.delay_s = np.broadcast_to(np.asarray(sc.delay_s, float), (3,)).copy()  # per axis (s)
+        self._any_delay = bool(np.any(self.delay_s > 0))
         self._lag = design.n_axis == 3
         self._zoh_cache: dict = {}
+        # W on (p, v) of every block as one H-representation of the 6-vector residual (unit rows, 1e-9 tolerance)
+        WA = np.zeros((0, 6))
+        Wb = np.zeros(0)
+        for a in design.axes:
+            Wp = a.W_pv if a.W_pv is not None else a.W
+            An, bn = _hrep(Wp)
+            rows = np.zeros((len(bn), 6))
+            rows[:, list(a.state_index)] = An
+            WA, Wb = np.vstack([WA, rows]), np.concatenate([Wb, bn + 1e-9])
+        self._WA, self._Wb = WA, Wb
         if not hasattr(self, "_t_last"):
             self._clear_history()
 
@@ -188,14 +199,30 @@ class _TubeController:
                 self._zoh_cache[key] = m
         return m
 
+    def _zoh_full(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """(A, B) of the full model (all axes) over h seconds (cached)."""
+        key = ("full", round(h, 9))
+        m = self._zoh_cache.get(key)
+        if m is None:
+            import scipy.linalg
+
+            parts = [self._zoh(h, i) for i in range(3)]
+            m = (scipy.linalg.block_diag(*[p[0] for p in parts]), scipy.linalg.block_diag(*[p[1] for p in parts]))
+            if len(self._zoh_cache) < 512:
+                self._zoh_cache[key] = m
+        return m
+
     def _evolve(self, xf: np.ndarray, t0: float, t1: float) -> np.ndarray:
         """The full state from base time t0 to t1 (>= t0) under the scheduled commands: axis i from t0 + delay_i
         to t1 + delay_i, each command acting from its base time + delay_i (exact zero-order hold segments)."""
         if t1 <= t0 + 1e-12:
             return xf
         n = self.design.n_axis
-        out = xf.copy()
         times = [te for te, _ in self._sched if t0 < te < t1]
+        if not times:  # one segment (the regular period): the full block matrices at once
+            Af, Bf = self._zoh_full(t1 - t0)
+            return Af @ xf + Bf @ self._u_at(t0)
+        out = xf.copy()
         cuts = [t0, *times, t1]
         for i in range(3):
             sl = slice(n * i, n * i + n)
@@ -238,7 +265,9 @@ class _TubeController:
             # by each axis's delay, so the window is [t_last - delay_i, t - delay_i] in effect time)
             a_full = self._full(np.zeros(6), self._a)
             self._a = self._evolve_effect(a_full, self._t_last, t)[[2, 5, 8]]
-        xf = self._evolve_effect(self._full(x6, self._a), t, t + age, lead=True)
+        xf = self._full(x6, self._a)
+        if age > 0 or self._any_delay:
+            xf = self._evolve_effect(xf, t, t + age, lead=True)
         t_base = t + age
         w = None
         if self._prev is not None:
@@ -280,7 +309,7 @@ class _TubeController:
             self._prev = (xf, t_base)
         if w is not None:
             res.residual = w
-            res.residual_in_W = bool(self.design.W_contains(w))
+            res.residual_in_W = bool(np.all(self._WA @ w <= self._Wb))
         return res
 
     def set_reference(self, r) -> None:
