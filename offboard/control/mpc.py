@@ -471,7 +471,8 @@ class TubeMPC(_TubeController):
                 self.x_nominal = r.x_bar_full.copy()
 
     def _nominal_feasible(self, x: np.ndarray) -> bool:
-        """x̄ in X̄_N (per axis), i.e. P_N(x̄) feasible."""
+        """x̄ in X̄_N (per axis), i.e. P_N(x̄) feasible; x̄ a full state or (p, v) 6-vector (the lag states 0)."""
+        x = self.design.full_state(x)
         for a in self.design.axes:
             xa = x[list(a.full_index)]
             if a.X_N is not None:
