@@ -4,7 +4,11 @@ Baseline = what a user writes without this library: vertices in numpy, pycddlib 
 (redundancy removal of the V-representation) after every Minkowski step, scipy ConvexHull for areas,
 scipy linprog for the invariance checks of the Ω iteration.  Both run in the same process, same data.
 
-    python benchmarks/bench_sets.py [--repeat 50]
+3-D case: one axis of the first-order-lag model (p, v, a), W 1e-6 thick along a; the whole design chain
+(Z_6, X̄, Ω, X̄_15, X̄_15 ⊕ Z) with the fast n-D kernels against the reference loops of the same library
+(``sets._nd.reference_path()``: one LP per row, Python loops), in the same run.
+
+    python benchmarks/bench_sets.py [--repeat 50] [--repeat-3d 5]
 """
 from __future__ import annotations
 
@@ -18,7 +22,9 @@ from scipy.optimize import linprog
 from scipy.signal import place_poles
 from scipy.spatial import ConvexHull
 
-from sets import Polytope, max_positive_invariant, mrpi_outer, rpi_sequence
+from scipy.linalg import expm
+
+from sets import Polytope, _nd, feasible_set, max_positive_invariant, mrpi_outer, rpi_sequence
 
 DT = 0.1
 A = np.array([[1.0, DT], [0.0, 1.0]])
@@ -129,10 +135,67 @@ def row(name, pair):
           f"baseline median {mb * 1e3:8.3f} ms (p99 {pb * 1e3:8.3f})   ratio {mb / mo:6.1f}x")
 
 
+# ------------------------------------------------------------------------------ 3-D: first-order lag axis
+TAU = 0.05
+
+
+def lag_model(dt=DT, tau=TAU):
+    """Exact zero-order-hold discretisation of p' = v, v' = a, a' = (u - a) / tau."""
+    Ac = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / tau]])
+    Bc = np.array([[0.0], [0.0], [1.0 / tau]])
+    M = expm(np.block([[Ac, Bc], [np.zeros((1, 4))]]) * dt)
+    return M[:3, :3], M[:3, 3:]
+
+
+def lag_design(N=15):
+    """The tube design chain on one lag axis; returns the sets (for the equality check)."""
+    A3, B3 = lag_model()
+    lag = float(A3[2, 2])
+    K = -place_poles(A3, B3, [0.7, 0.6, lag]).gain_matrix
+    Kf = -place_poles(A3, B3, [0.95, 0.90, lag]).gain_matrix
+    W = Polytope.box(np.r_[W_LO, -1e-6], np.r_[W_HI, 1e-6])
+    Z = rpi_sequence(A3 + B3 @ K, W, 6)[-1]
+    X = Polytope.box([-0.5, -1.0, -1.0], [1.0, 1.0, 1.0])
+    Xbar = X - Z
+    kz = np.array([Z.support(K[0]), Z.support(-K[0])])
+    Ubar = Polytope.box([-1.0 + kz[1]], [1.0 - kz[0]])
+    F0 = np.vstack([Xbar.A, Kf, -Kf])
+    g0 = np.concatenate([Xbar.b, [1.0 - kz[0], 1.0 - kz[1]]])
+    Omega = max_positive_invariant(A3 + B3 @ Kf, Polytope(F0, g0)).set
+    XN = feasible_set(A3, B3, Xbar, Ubar, Omega, N).X_N
+    return Z, Omega, XN, XN + Z
+
+
+def lag_design_reference(N=15):
+    with _nd.reference_path():
+        return lag_design(N)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=50)
+    ap.add_argument("--repeat-3d", type=int, default=5, help="repetitions of the 3-D design chain (each path)")
+    ap.add_argument("--only-3d", action="store_true", help="run the 3-D case only")
     args = ap.parse_args(argv)
+    if not args.only_3d:
+        planar(args)
+    print("\n3-D: one first-order-lag axis (p, v, a), tau = 0.05 s, W 1e-6 thick along a: "
+          "Z_6, X̄ = X ⊖ Z, Ω, X̄_15, X̄_15 ⊕ Z")
+    fast, ref = lag_design(), lag_design_reference()
+    for name, P, Q in zip(("Z_6", "Ω", "X̄_15", "X̄_15 ⊕ Z"), fast, ref):
+        D = np.vstack([np.eye(3), -np.eye(3), _DIRS])
+        d = np.abs((P.vertices @ D.T).max(axis=0) - (Q.vertices @ D.T).max(axis=0)).max()
+        print(f"  {name:<10} vertices fast {len(P.vertices):5d} reference {len(Q.vertices):5d}   "
+              f"max support difference {d:.1e}")
+    (mo, po), (mb, pb) = compare(lag_design, lag_design_reference, args.repeat_3d, max(2, args.repeat_3d // 2))
+    print(f"{'  lag axis design (3-D)':<28} fast median {mo:7.3f} s (p99 {po:7.3f})   "
+          f"reference path median {mb:7.3f} s (p99 {pb:7.3f})   ratio {mb / mo:6.1f}x")
+
+
+_DIRS = np.random.default_rng(0).normal(size=(64, 3))
+
+
+def planar(args):
     K = gain([0.7, 0.6])
     A_K = A + B @ K
     W = Polytope.box(W_LO, W_HI)
