@@ -188,12 +188,16 @@ def read_tlog(path: Path, name: str) -> Flight:
         slope, icpt = 0.0, float(env[0, 1])
     a, b = 1.0 + slope, icpt
     # A vehicle paced irregularly against the wall clock (a lockstep simulator holds at each boundary until
-    # its setpoint arrives) is not on any line: then a setpoint took effect at the newest estimate's time
-    # received before it (the boundary it answered), which is what the vehicle flew.
+    # its setpoint arrives) is not on any line. If the setpoints are stamped with the time_boot_ms of an
+    # estimate received before them (as the agent stamps its answer to a state), each then took effect at
+    # that estimate's time: the boundary it answered. (A real-time vehicle whose estimates arrive with jitter,
+    # as PX4 SITL's do, stays on the line: its setpoints act when they arrive.)
     lag_line = (wall - (a * boot + b)) / a  # vehicle seconds off the line
-    irregular = len(boot) > 10 and float(np.percentile(np.abs(lag_line), 95)) > 0.05
-    newest = np.maximum.accumulate(boot)  # in arrival order (the tlog's order)
-    newest_wall = wall[np.maximum.accumulate(np.where(boot >= newest, np.arange(len(boot)), 0))]
+    seen = set(np.round(boot * 1e3).astype(np.int64).tolist())
+    acc_ev = [e for e in ev if e[1]]
+    stamped = sum(int(round(e[3] * 1e3)) in seen for e in acc_ev)
+    irregular = len(boot) > 10 and float(np.percentile(np.abs(lag_line), 95)) > 0.05 and \
+        len(acc_ev) > 0 and stamped >= 0.9 * len(acc_ev)
     order = np.argsort(boot, kind="stable")
     t_est = boot[order]
     keep = np.concatenate([[True], np.diff(t_est) > 0])
@@ -202,19 +206,14 @@ def read_tlog(path: Path, name: str) -> Flight:
     if irregular:
         notes = ["times on the vehicle's clock (time_boot_ms); it ran irregularly against the tlog's clock "
                  f"(95 % of the estimates within {np.percentile(np.abs(lag_line), 95):.2f} s of a line, > 0.05 s: "
-                 "e.g. lockstep): each setpoint takes the time of the newest estimate received before it (plus the "
-                 "time since it arrived, at most 0.1 s, unless the setpoint is stamped with that estimate's time)"]
+                 "e.g. lockstep), and the setpoints are stamped with the estimates they answer: each takes its stamp"]
     else:
         notes = [f"times on the vehicle's clock (time_boot_ms); its rate against the tlog's clock is {a:.4f}"]
     if other_frames:
         notes.append(f"{other_frames} acceleration setpoints in a frame other than MAV_FRAME_LOCAL_NED ignored")
     ev.sort(key=lambda e: e[0])
     if irregular:
-        k = np.searchsorted(np.maximum.accumulate(wall), [e[0] for e in ev], side="right") - 1
-        # a setpoint stamped with that estimate's own time answers it (as the agent stamps them): exactly then
-        ev_t = [float(newest[j]) if j >= 0 and abs(e[3] - newest[j]) < 5e-4 else
-                float(newest[j] + a * min(max(e[0] - newest_wall[j], 0.0), 0.1)) if j >= 0 else (e[0] - b) / a
-                for j, e in zip(k, ev)]
+        ev_t = [e[3] if int(round(e[3] * 1e3)) in seen else (e[0] - b) / a for e in ev]
     else:
         ev_t = [(e[0] - b) / a for e in ev]
     sp_t, sp_u, segs = _piecewise(ev_t, [e[1] for e in ev],

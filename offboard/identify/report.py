@@ -298,6 +298,9 @@ def feasibility_lines(sc, chk: dict) -> list[str]:
         else:
             lines.append(f"  on {ax}, no K poles (p, p - 0.1) with p in [{POLE_FAMILY[0]}, {POLE_FAMILY[-1]}] give "
                          "KZ ⊂ U: a larger U, or a smaller W (a better model, a better estimate)")
+    if not lines and not chk.get("accepted", True) and chk.get("reason"):
+        lines.append("KZ ⊂ U and Z ⊕ (-E) ⊂ X hold on (p, v) of every axis; the design refuses for another reason "
+                     f"(its own words above), e.g. a lag state's tube against U: {chk['reason']}")
     return lines
 
 
