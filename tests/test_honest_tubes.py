@@ -32,7 +32,9 @@ def scenario(**sections):
 
 @pytest.fixture(scope="module")
 def lag_design():
-    return TubeDesign(scenario(model={"kind": "first_order_lag", "tau_s": 0.05}, tube={"method": "template"}))
+    # per axis: a lag on x and z, none on y (tau 0: the double integrator in (p, v, a) form)
+    return TubeDesign(scenario(model={"kind": "first_order_lag", "tau_s": [0.05, 0.0, 0.02]},
+                               tube={"method": "template"}))
 
 
 def test_first_order_lag_is_the_exact_zero_order_hold():
@@ -52,6 +54,8 @@ def test_first_order_lag_is_the_exact_zero_order_hold():
     (dict(model={"kind": "double_integrator", "tau_s": 0.1}), "applies to kind"),
     (dict(model={"kind": "first_order_lag"}), "[model] tau_s: missing"),
     (dict(model={"kind": "first_order_lag", "tau_s": -1}), "[model] tau_s"),
+    (dict(model={"kind": "first_order_lag", "tau_s": [0.1, 0.1]}), "[model] tau_s"),
+    (dict(model={"kind": "double_integrator", "delay_s": [0.1, -0.1, 0]}), "[model] delay_s"),
     (dict(model={"kind": "first_order_lag", "tau": 0.1}), "did you mean 'tau_s'"),
     (dict(model={"kind": "first_order_lag", "tau_s": 0.1, "structure": "coupled"}), "per axis"),
     (dict(estimation={"e_lower": [-0.01, -0.01]}), "e_upper: missing"),
@@ -104,9 +108,10 @@ def test_lag_design_has_three_state_axes_in_json(lag_design):
     assert np.array(ax["A"]).shape == (3, 3) and np.array(ax["B"]).shape == (3, 1)
     assert np.array(ax["K"]).shape == (1, 3)
     # K keeps the lag's own pole
-    a = lag_design.axes[1]
+    a = lag_design.axes[0]
     eig = np.sort(np.linalg.eigvals(a.A + a.B @ a.K).real)
     assert np.allclose(eig, np.sort([0.7, 0.6, np.exp(-0.1 / 0.05)]), atol=1e-9)
+    assert np.allclose(lag_design.axes[1].A[:2, :2], model.double_integrator(0.1)[0])  # tau 0 on y
 
 
 @pytest.mark.parametrize("kind", ["tube", "modified"])
@@ -146,28 +151,33 @@ def test_a_residual_outside_W_is_reported():
     assert r.residual_in_W is False and r.residual[1] == pytest.approx(0.2, abs=1e-9)
 
 
-def _delayed_plant_run(design, delay_s, steps=30):
-    """The double integrator whose input acts delay_s late; the controller measures at t_k = k dt."""
+def _delayed_plant_run(design, delays, steps=30, age_s=0.0):
+    """The double integrator whose input acts delays[i] + age_s late on axis i; the controller measures at
+    t_k = k dt and is told the measurement's age."""
     dt = design.dt
     ctrl = ModifiedTubeMPC(design)
     x = design.scenario.x0.copy()
     u_prev = np.zeros(3)
     res = []
     for k in range(steps):
-        r = ctrl.step(x, t_s=k * dt)
+        r = ctrl.step(x, t_s=k * dt, age_s=age_s)
         res.append(r)
-        A1, B1 = model.coupled_model(delay_s)
-        A2, B2 = model.coupled_model(dt - delay_s)
-        x = A2 @ (A1 @ x + B1 @ u_prev) + B2 @ r.u
+        for i, d in enumerate(delays):
+            d = d + age_s
+            A1, B1 = model.double_integrator(d)
+            A2, B2 = model.double_integrator(dt - d)
+            xi = x[2 * i:2 * i + 2]
+            x[2 * i:2 * i + 2] = A2 @ (A1 @ xi + B1[:, 0] * u_prev[i]) + B2[:, 0] * r.u[i]
         u_prev = r.u
     return res
 
 
-def test_delay_compensation_predicts_the_state_the_command_meets():
-    delayed = TubeDesign(scenario(model={"kind": "double_integrator", "delay_s": 0.04}))
+@pytest.mark.parametrize("delays, age", [((0.04, 0.04, 0.04), 0.0), ((0.04, 0.0, 0.02), 0.03)])
+def test_delay_compensation_predicts_the_state_the_command_meets(delays, age):
+    delayed = TubeDesign(scenario(model={"kind": "double_integrator", "delay_s": list(delays)}))
     plain = TubeDesign(scenario())
-    comp = _delayed_plant_run(delayed, 0.04)
-    raw = _delayed_plant_run(plain, 0.04)
+    comp = _delayed_plant_run(delayed, delays, age_s=age)
+    raw = _delayed_plant_run(plain, delays)
     w_comp = max(np.abs(r.residual).max() for r in comp[1:])
     w_raw = max(np.abs(r.residual).max() for r in raw[1:])
     assert w_comp < 1e-9  # the prediction is exact: no residual left

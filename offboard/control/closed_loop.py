@@ -86,12 +86,11 @@ class DisturbanceModel:
 
 
 def lag_model(dt: float, tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact ZOH discretization of one axis p' = v, v' = a, a' = (u - a) / tau: (A (3,3), B (3,1))."""
-    import scipy.linalg
+    """Exact ZOH discretization of one axis p' = v, v' = a, a' = (u - a) / tau: (A (3,3), B (3,1)); tau = 0: no
+    lag (a = u)."""
+    from offboard.control.model import first_order_lag
 
-    Ac = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, -1.0 / tau, 1.0 / tau], [0.0, 0.0, 0.0, 0.0]])
-    Md = scipy.linalg.expm(Ac * dt)
-    return Md[:3, :3], Md[:3, 3:]
+    return first_order_lag(dt, tau)
 
 
 def simulate(design: TubeDesign, controller_kind: str = "modified", x0=None, steps: int = 60, seed: int = 0,

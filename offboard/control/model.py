@@ -30,10 +30,11 @@ def first_order_lag(dt: float, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
         a+ = alpha a + (1 - alpha) u,
         v+ = v + tau (1 - alpha) a + (dt - tau (1 - alpha)) u,
         p+ = p + dt v + (tau dt - tau^2 (1 - alpha)) a + (dt^2 / 2 - tau dt + tau^2 (1 - alpha)) u.
-    tau_s -> 0 gives the double integrator with a = u."""
-    if not tau_s > 0:
-        raise ValueError(f"tau_s must be > 0 s for the first-order lag, got {tau_s!r}")
-    al = float(np.exp(-dt / tau_s))
+    tau_s = 0 is that limit exactly: the double integrator in (p, v), with a = the last u (an axis with no lag
+    in a scenario whose other axes have one)."""
+    if not tau_s >= 0:
+        raise ValueError(f"tau_s must be >= 0 s for the first-order lag, got {tau_s!r}")
+    al = float(np.exp(-dt / tau_s)) if tau_s > 0 else 0.0
     c = tau_s * (1.0 - al)
     A = np.array([[1.0, dt, tau_s * dt - tau_s * c], [0.0, 1.0, c], [0.0, 0.0, al]])
     B = np.array([[dt * dt / 2.0 - tau_s * dt + tau_s * c], [dt - c], [1.0 - al]])

@@ -291,8 +291,8 @@ def _per_axis(r: _Reader, t: dict, key: str, default, lo: float, hi: float) -> n
     vals = r.vector(t, "model", key, (1, 3), default=default, bound=hi, unit="s") if not (
         isinstance(v, (int, float)) and not isinstance(v, bool)) else np.array([r.number(t, "model", key, default=default,
                                                                                         lo=lo, hi=hi, unit="s")])
-    if np.any(vals < lo) or (lo == 0.0 and key == "tau_s" and np.any(vals <= 0)):
-        r.fail("model", key, f"must be {'>' if key == 'tau_s' else '>='} {lo:g} s, got {vals.tolist()}")
+    if np.any(vals < lo):
+        r.fail("model", key, f"must be >= {lo:g} s, got {vals.tolist()}")
     return np.repeat(vals, 3) if len(vals) == 1 else vals
 
 
@@ -333,10 +333,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         if axis_kind == "first_order_lag":
             if "tau_s" not in mt:
                 r.fail("model", "tau_s", "missing; give the lag's time constant (s), one number or one per axis")
-            tau_s = _per_axis(r, mt, "tau_s", None, 0.0, 10.0)
-            if np.any(tau_s < 1e-3 * dt):
-                r.fail("model", "tau_s", f"{tau_s.min():g} s is negligible against dt = {dt:g} s (give at least "
-                       f"{1e-3 * dt:g} s); use kind = \"double_integrator\" for no lag")
+            tau_s = _per_axis(r, mt, "tau_s", None, 0.0, 10.0)  # 0 on an axis: no lag there
         elif "tau_s" in mt and mt["tau_s"] not in (0, 0.0, [0, 0, 0], [0.0, 0.0, 0.0]):
             r.fail("model", "tau_s", 'applies to kind = "first_order_lag" only; set kind or drop tau_s')
     else:  # top-level model = "auto" | "per_axis" | "coupled" (the structure)
