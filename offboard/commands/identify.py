@@ -43,6 +43,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--same-flight", action="store_true",
                    help="the LOGs record one flight (e.g. a tlog and the autopilot's log): setpoints from the one "
                         "that logs every setpoint, estimate and truth from the one with truth")
+    p.add_argument("--one-model", action="store_true",
+                   help="one model for every axis (the candidate with the smallest W on x and y) instead of each "
+                        "axis's own fit (default: per axis: [model] tau_s and delay_s per axis)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     g = p.add_argument_group("flying the excitation (--connect)")
     g.add_argument("--connect", default=None, metavar="URL",
@@ -132,6 +135,35 @@ def choose_model(models, fit, est, dt: float, coverage: float, margin: float) ->
                            for sc, k, t, d, f in sorted(scored)]}
 
 
+def per_axis_model(models, one: dict, fit, dt: float) -> dict:
+    """Each axis's own fitted model (an axis too weakly excited to be fitted keeps the one-model choice):
+    kind "first_order_lag" when any axis has a lag (tau 0 on the others), tau_s and delay_s per axis."""
+    tau, delay, src = [], [], []
+    for i, m in enumerate(models):
+        if m.excitation < fit.MIN_EXCITATION:
+            tau.append(float(one["tau_s"]) if one["kind"] == "first_order_lag" else 0.0)
+            delay.append(float(one["delay_s"]))
+            src.append(f"{m.axis}: the one-model choice (too little excitation)")
+            continue
+        lag = m.model in ("lag", "lag+delay") and m.tau_s >= 0.01 * dt
+        tau.append(round(float(m.tau_s), 6) if lag else 0.0)
+        delay.append(round(float(m.delay_s), 6))
+        src.append(f"{m.axis}: {m.model}")
+    kind = "first_order_lag" if any(t > 0 for t in tau) else "double_integrator"
+    return {**one, "kind": kind, "tau_s": tau, "delay_s": delay, "from": "each axis's own fit (" + ", ".join(src)
+            + ")", "one_model": {k: one[k] for k in ("kind", "tau_s", "delay_s", "from")}}
+
+
+def _model_name(m: dict) -> str:
+    tau, delay = np.atleast_1d(m["tau_s"]), np.atleast_1d(m["delay_s"])
+    if len(tau) == 1 and len(delay) == 1:
+        return ((f"first-order lag tau {tau[0]:.3f} s" if m["kind"] == "first_order_lag" else "double integrator")
+                + (f" after a delay of {delay[0]:.3f} s" if delay[0] > 0 else ""))
+    return "per axis: " + ", ".join(
+        f"{ax} " + (f"lag tau {t:.3f} s" if t > 0 else "double integrator") + (f" + delay {d:.3f} s" if d > 0 else "")
+        for ax, t, d in zip("xyz", np.broadcast_to(tau, 3), np.broadcast_to(delay, 3)))
+
+
 def run(args) -> int:
     from offboard.control.scenario import parse_scenario
     from offboard.identify import fit
@@ -194,10 +226,12 @@ def run(args) -> int:
     delay = np.array([m.delay_s for m in models])
     est = fit.sample(flights, dt, source="estimate", holdout=args.holdout)
     chosen = choose_model(models, fit, est, dt, args.coverage, args.margin)
-    w_est, r_est = fit.residuals(est, chosen["tau_s"], chosen["delay_s"])
+    if not args.one_model:
+        chosen = per_axis_model(models, chosen, fit, dt)
+    w_est, r_est = fit.residuals(est, np.asarray(chosen["tau_s"]), np.asarray(chosen["delay_s"]))
     W_scn = _split_sets(w_est, r_est, args.coverage, args.margin)
     W = {"scenario": W_scn, "scenario_polytope": _split_sets(w_est, r_est, args.coverage, args.margin, n_facets=8)}
-    if chosen["kind"] != "double_integrator" or chosen["delay_s"] > 0:
+    if chosen["kind"] != "double_integrator" or np.any(np.asarray(chosen["delay_s"]) > 0):
         w_di, r_di = fit.residuals(est, 0.0, 0.0)
         W["estimate_di"] = _split_sets(w_di, r_di, args.coverage, args.margin)
     if any(f.truth is not None for f in flights):
@@ -229,9 +263,7 @@ def run(args) -> int:
     hi = np.concatenate([W_scn[ax].upper for ax in ("x", "y", "z")])
     names = ", ".join(f"{f.name} ({f.kind})" for f in flights)
     held = ", ".join(f"{ax} {100 * (s.held_share or 0):.2f} %" for ax, s in W_scn.items())
-    model_name = (f"first-order lag tau {chosen['tau_s']:.3f} s" if chosen["kind"] == "first_order_lag"
-                  else "double integrator") + (f" after a delay of {chosen['delay_s']:.3f} s"
-                                              if chosen["delay_s"] > 0 else "")
+    model_name = _model_name(chosen)
     comments = [
         f"Identified by `offboard identify` from {names}; dt {dt} s; base {base_name}.",
         f"W: one-step residuals of the state estimate (the state the controller acts on) under [model] ({model_name};"
@@ -243,11 +275,14 @@ def run(args) -> int:
     model_comments = [
         "Per-axis fits: " + "; ".join(f"{m.axis} {m.model} tau {m.tau_s:.3f} s delay {m.delay_s:.3f} s"
                                       for m in models) + ".",
-        f"ONE model for every axis: {chosen['from']}, of the candidates (each axis's fit, the double integrator) the "
-        "one whose W on the",
+    ] + ([
+        f"ONE model for every axis (--one-model): {chosen['from']}, of the candidates (each axis's fit, the double "
+        "integrator) the one whose W on the",
         "estimate is smallest on x and y (sum of w_p / dt + w_v: "
         + ", ".join(f"{c['from']} {c['score']:.3g}" for c in chosen["candidates"]) + " m/s).",
-    ]
+    ] if args.one_model else [
+        "Each axis keeps its own fit (tau_s and delay_s per axis x, y, z; tau 0: no lag on that axis).",
+    ])
     e_box = e_comments = None
     if E is not None:
         e_lo = np.concatenate([E[ax].lower for ax in ("x", "y", "z")])

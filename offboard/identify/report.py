@@ -33,7 +33,7 @@ POLE_FAMILY = tuple(round(p, 2) for p in np.arange(0.40, 0.96, 0.05))  # (p, p -
 WIDE_U = 100.0  # m/s^2: U of the copy that only builds K and Z
 WIDE_X = 1000.0  # m, m/s: X of that copy
 _HEADER = re.compile(r"^\s*\[")
-REPLACED = ("[disturbance]", "[model]", "[estimation]")
+REPLACED = ("[disturbance]", "[model]", "[estimation]", "[tube]")
 
 
 def base_text(base: str | None) -> tuple[str, str]:
@@ -90,9 +90,14 @@ def scenario_text(text: str, name: str, w_lower: np.ndarray, w_upper: np.ndarray
     if model is not None:
         blocks += [""] + ["[model]"] + [f"# {c}" for c in model_comments] + [
             f"kind = {_toml_str(model['kind'])}",
-            f"tau_s = {model['tau_s']:.4g}         # s, first-order lag of the achieved acceleration (0: none)",
-            f"delay_s = {model['delay_s']:.4g}       # s, pure delay from the setpoint to the achieved acceleration",
-        ] + ([f"structure = {_toml_str(structure)}"] if structure else [])
+            f"tau_s = {_num_or_list(model['tau_s'])}         # s, first-order lag of the achieved acceleration (0: none)",
+            f"delay_s = {_num_or_list(model['delay_s'])}       # s, pure delay from the setpoint to the achieved "
+            "acceleration",
+        ] + ([f"structure = {_toml_str(structure)}"] if structure else []) + [
+            "", "[tube]",
+            "# the template RPI set (sets.template_rpi): the least RPI polytope of a fixed set of normals; its bound on",
+            "# K z is tighter than Z_6's, and it has few facets in 3-D (the lag's (p, v, a) axes)",
+            'method = "template"']
     blocks += [""] + ["[disturbance]"] + [f"# {c}" for c in comments] + [
         "# W as a box in (w_p [m], w_v [m/s]) per paper axis: (p_x, v_x, p_y, v_y, p_z, v_z)",
         f"w_lower = {_fmt(w_lower)}",
@@ -105,6 +110,13 @@ def scenario_text(text: str, name: str, w_lower: np.ndarray, w_upper: np.ndarray
             f"e_upper = {_fmt(e_box[1])}",
         ]
     return "\n".join(out + kept + blocks) + "\n"
+
+
+def _num_or_list(v) -> str:
+    a = np.atleast_1d(np.asarray(v, float))
+    if len(a) == 1 or np.all(a == a[0]):
+        return f"{a[0]:.4g}"
+    return "[" + ", ".join(f"{x:.4g}" for x in a) + "]"
 
 
 def _toml_str(s: str) -> str:
@@ -329,9 +341,14 @@ def report_text(res: dict) -> str:
         L.append(f"      (lag alone: tau {lg['tau_s']:.3f} s; lag+delay: tau {m['scores']['lag+delay']['tau_s']:.3f} s, "
                  f"delay {m['scores']['lag+delay']['delay_s']:.3f} s)")
     sm = res["scenario_model"]
-    L.append(f"scenario [model]: kind {sm['kind']}, tau_s {sm['tau_s']:.3f}, delay_s {sm['delay_s']:.3f} "
-             f"(one model for every axis: {sm['from']}, the candidate with the smallest W on the estimate on x and y: "
-             + ", ".join(f"{c['from']} {c['score']:.3g}" for c in sm["candidates"]) + " m/s)")
+    if np.ndim(sm["tau_s"]) == 0:
+        L.append(f"scenario [model]: kind {sm['kind']}, tau_s {sm['tau_s']:.3f}, delay_s {sm['delay_s']:.3f} "
+                 f"(one model for every axis: {sm['from']}, the candidate with the smallest W on the estimate on x and"
+                 " y: " + ", ".join(f"{c['from']} {c['score']:.3g}" for c in sm["candidates"]) + " m/s)")
+    else:
+        L.append(f"scenario [model]: kind {sm['kind']}, tau_s {_num_or_list(sm['tau_s'])}, delay_s "
+                 f"{_num_or_list(sm['delay_s'])} s ({sm['from']}; --one-model would take "
+                 f"{sm['one_model']['from']})")
     L.append(f"W, one-step residual set, coverage target {100 * res['coverage']:.2f} % "
              f"(margin {res['margin']:g} of its half-width):")
     for key, title in (("scenario", "written ([model] above, on the estimate: the state the controller acts on)"),
