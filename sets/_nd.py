@@ -285,6 +285,15 @@ def unique_points(V: np.ndarray) -> np.ndarray:
     return S[np.r_[True, np.any(S[1:] != S[:-1], axis=1)]]
 
 
+def _first_of_each_row(R: np.ndarray) -> np.ndarray:
+    """np.unique(R, axis=0, return_index=True)[1]: the first index of each distinct row (stable lexsort)."""
+    if not FAST or len(R) < 2:
+        return np.unique(R, axis=0, return_index=True)[1]
+    o = np.lexsort(R.T[::-1])
+    S = R[o]
+    return o[np.r_[True, np.any(S[1:] != S[:-1], axis=1)]]
+
+
 def hull(V: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Extreme points of V and, when full-dimensional, its facets (A, b) by qhull; else (V, None, None)."""
     n = V.shape[1]
@@ -305,8 +314,7 @@ def hull(V: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | Non
     b = -h.equations[:, -1]
     # qhull triangulates facets: merge coplanar ones (round to a 1e-9 grid, then a tolerance pass)
     M = np.hstack([A, b[:, None] / scale_of(V)])
-    _, first = np.unique(np.round(M * 1e9), axis=0, return_index=True)
-    first = np.sort(first)
+    first = np.sort(_first_of_each_row(np.round(M * 1e9)))
     keep = first[unique_rows(M[first], 1e-9)]
     A, b = A[keep], b[keep]
     return extreme_points(V[h.vertices], A, b), A, b

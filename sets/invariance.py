@@ -319,6 +319,8 @@ def max_positive_invariant(A_cl, X: Polytope, rule: str = "exact", tol: float = 
             break
         F, g = omega._hrep()
         new = Polytope(np.vstack([F, F @ A_cl]), np.concatenate([g, g]))
+        if _nd.FAST and new._bounded is None and omega._bounded is True:
+            new._bounded = True  # a subset of the bounded Ω_i (saves the boundedness LP)
         if rule == "hausdorff":
             if new.is_empty:
                 return MPIResult(new, it + 1, "empty", True, dists)

@@ -413,7 +413,10 @@ class Polytope:
         self._check_same_dim(other, "intersection")
         A1, b1 = self._any_hrep()
         A2, b2 = other._any_hrep()
-        return Polytope(np.vstack([A1, A2]), np.concatenate([b1, b2]))
+        out = Polytope(np.vstack([A1, A2]), np.concatenate([b1, b2]))
+        if _nd.FAST and out._bounded is None and (self._bounded is True or other._bounded is True):
+            out._bounded = True  # inside a bounded set (what lp_bounded would find, without its LP)
+        return out
 
     def cartesian_product(self, other: "Polytope") -> "Polytope":
         """P × Q = {(x, y) : x in P, y in Q} (e.g. the 6-D Z from three 2-D axis sets), no hull needed."""

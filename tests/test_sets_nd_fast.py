@@ -81,6 +81,15 @@ def test_unique_rows_equals_the_greedy_loop(seed):
 
 
 @pytest.mark.parametrize("seed", SEEDS)
+def test_first_of_each_row_and_unique_points_equal_np_unique(seed):
+    rng = np.random.default_rng(seed)
+    R = np.round(rng.normal(size=(int(rng.integers(2, 80)), 4)) * 2)
+    R[rng.random(R.shape) < 0.2] = -0.0  # signed zeros compare equal in both
+    assert np.array_equal(np.sort(_nd._first_of_each_row(R)), np.sort(np.unique(R, axis=0, return_index=True)[1]))
+    assert np.array_equal(_nd.unique_points(R), np.unique(R, axis=0))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
 def test_merge_close_points_equals_union_find(seed):
     rng = np.random.default_rng(seed)
     V = rng.normal(size=(200, 3))
