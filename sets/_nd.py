@@ -339,7 +339,15 @@ def extreme_points(V: np.ndarray, A: np.ndarray, b: np.ndarray, ftol: float | No
             pos = np.arange(len(r)) - (np.cumsum(cb) - cb)[r]
             stack = np.zeros((len(blk), int(cb.max()), n))
             stack[r, pos] = A[c]
-            ok[blk] = np.linalg.svd(stack, compute_uv=False)[:, n - 1] > 1e-9
+            # certificate first: sigma_min(stack) >= sigma_min(first n rows) >= |det| / (sigma_1..sigma_n-1)
+            # and sigma_1..sigma_n-1 <= (||M||_F^2 / (n-1))^((n-1)/2); the SVD decides the rest
+            head = stack[:, :n, :]
+            prod = (np.einsum("kij,kij->k", head, head) / max(1, n - 1)) ** ((n - 1) / 2)
+            sure = np.abs(np.linalg.det(head)) > 1e-9 * (1.0 + 1e-6) * prod
+            res = sure.copy()
+            if not sure.all():
+                res[~sure] = np.linalg.svd(stack[~sure], compute_uv=False)[:, n - 1] > 1e-9
+            ok[blk] = res
         sel = np.nonzero(ok)[0]
         if len(sel) == 0:
             return V[sel]
