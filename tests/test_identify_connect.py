@@ -42,7 +42,7 @@ def test_connect_flies_the_excitation_and_writes_model_w_and_e(tmp_path, capsys)
     assert code == 0, err
     data = tomllib.loads(out.read_text())
     m = data["model"]
-    assert m["kind"] in ("double_integrator", "first_order_lag") and m["delay_s"] >= 0
+    assert m["kind"] in ("double_integrator", "first_order_lag") and np.all(np.asarray(m["delay_s"]) >= 0)
     w_lo, w_hi = np.array(data["disturbance"]["w_lower"]), np.array(data["disturbance"]["w_upper"])
     assert w_lo.shape == (6,) and np.all(w_lo < 0) and np.all(w_hi > 0)
     e_lo, e_hi = np.array(data["estimation"]["e_lower"]), np.array(data["estimation"]["e_upper"])
