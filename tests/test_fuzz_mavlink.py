@@ -425,26 +425,30 @@ def test_fuzzer_makes_what_it_says():
     assert kinds["ok"] > 1000 and kinds["bad"] > 300 and nan_setpoints > 20, (kinds, nan_setpoints)
 
 
-def _agent_flight_under_fuzz(tmp_path, src_system: int):
+def _agent_flights_under_fuzz(tmp_path, src_systems=(1, 255)) -> dict:
     """Fly `offboard fly` against the simulator (real time) and fuzz the agent's udpin port from a third socket
     while the tube MPC is in command, with frames from system src_system (1: claiming to be the vehicle).
-    Returns (returncode, stderr, datagrams sent, agent alive right after the fuzz, datagrams the agent sent
-    back to the fuzzing socket)."""
-    async def main():
+    One flight per src_system, flown at the same time (each its own simulator, agent, ports and thread:
+    real-time flights, so side by side they take the wall time of one). Returns {src_system: (returncode, stderr,
+    datagrams sent, agent alive right after the fuzz, datagrams the agent sent back to the fuzzing socket)}."""
+    async def main(src_system: int):
         from offboard.commands.demo import SimProcess
+
+        out = tmp_path / f"src{src_system}"
+        out.mkdir()
 
         sim = SimProcess(speedup=1.0, startup="instant")  # real time: not about start-up (a 35 s warm-up)
         await sim.start()
         agent_port = sim.agent_port
         cmd = [sys.executable, "-m", "offboard", "fly", "--connect", f"udpin:127.0.0.1:{agent_port}", "--quiet",
-               "--hold", "6", "--tlog", str(tmp_path / "a.tlog"), "--steps", str(tmp_path / "a.csv")]
+               "--hold", "6", "--tlog", str(out / "a.tlog"), "--steps", str(out / "a.csv")]
         agent = await asyncio.create_subprocess_exec(*cmd, stderr=asyncio.subprocess.PIPE, cwd=ROOT,
                                                      env={**os.environ, "MAVLINK20": "1"})
         sent = 0
         stolen = []  # datagrams the AGENT sent to the fuzzing socket
         try:
             # wait for the tube phase (the CSV gets rows), then fuzz for a bounded time
-            csv = tmp_path / "a.csv"
+            csv = out / "a.csv"
             t0 = time.monotonic()
             while time.monotonic() - t0 < 25 and (not csv.exists() or csv.read_text().count("\n") < 5):
                 await asyncio.sleep(0.1)
@@ -479,7 +483,12 @@ def _agent_flight_under_fuzz(tmp_path, src_system: int):
             await sim.stop()
         return agent.returncode, err.decode(errors="replace"), sent, alive_after_fuzz, stolen
 
-    return asyncio.run(main())
+    from concurrent.futures import ThreadPoolExecutor
+
+    # a thread and an event loop each: the fuzzing loops are CPU-bound, so in one loop they would starve each other
+    with ThreadPoolExecutor(len(src_systems)) as pool:
+        futures = {s: pool.submit(asyncio.run, main(s)) for s in src_systems}
+        return {s: f.result() for s, f in futures.items()}
 
 
 def _recv_all(sock) -> list[bytes]:
@@ -492,7 +501,7 @@ def _recv_all(sock) -> list[bytes]:
     return out
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)  # (the first to ask for the two flights: their 40 s are counted here)
 def test_fuzz_agent_port_spoofing_the_vehicle_never_crashes_it(agent_fuzzed_as_vehicle):
     """Hostile frames that even claim the vehicle's ids (1/1: unsigned MAVLink cannot tell them apart, e.g. a
     HEARTBEAT with a garbage mode): the agent may stop (it reports 'left offboard' and does not fight), but
@@ -530,13 +539,18 @@ def test_fuzz_agent_frames_claiming_the_vehicle_from_another_address_do_not_end_
 
 
 @pytest.fixture(scope="module")
-def agent_fuzzed_as_vehicle(tmp_path_factory):
-    return _agent_flight_under_fuzz(tmp_path_factory.mktemp("fuzz1"), src_system=1)
+def agent_fuzz_flights(tmp_path_factory):
+    return _agent_flights_under_fuzz(tmp_path_factory.mktemp("fuzz"))
 
 
 @pytest.fixture(scope="module")
-def agent_fuzzed_by_255(tmp_path_factory):
-    return _agent_flight_under_fuzz(tmp_path_factory.mktemp("fuzz255"), src_system=255)
+def agent_fuzzed_as_vehicle(agent_fuzz_flights):
+    return agent_fuzz_flights[1]
+
+
+@pytest.fixture(scope="module")
+def agent_fuzzed_by_255(agent_fuzz_flights):
+    return agent_fuzz_flights[255]
 
 
 # ------------------------------------------------------------------------------------------ lockstep spoofing
