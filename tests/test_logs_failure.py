@@ -100,6 +100,18 @@ def _fly(tmp_path, *extra, timeout=30):
                           env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", str(ROOT))})
 
 
+def _fly_in_process(tmp_path, capsys, monkeypatch, *extra):
+    """`_fly` through the same `offboard` entry point in this process (no interpreter start and imports: the
+    first case of each test below runs the real command line, the others run here)."""
+    from offboard.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    code = main(["fly", "--connect", "udpin:127.0.0.1:9", "--quiet", *extra])
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess([], code, out.out, out.err)
+
+
 def _one_line(r, *words):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
@@ -109,7 +121,7 @@ def _one_line(r, *words):
 
 
 @pytest.mark.timeout(120)
-def test_fly_output_paths_that_cannot_be_opened_are_one_line_exit_2(tmp_path):
+def test_fly_output_paths_that_cannot_be_opened_are_one_line_exit_2(tmp_path, capsys, monkeypatch):
     (tmp_path / "adir").mkdir()
     cases = [
         (["--tlog", str(tmp_path / "adir")], ["--tlog", "is a directory"]),
@@ -118,21 +130,23 @@ def test_fly_output_paths_that_cannot_be_opened_are_one_line_exit_2(tmp_path):
         (["--steps", str(tmp_path / "no" / "s.csv")], ["--steps", "does not exist"]),
         (["--tlog", "/sys/tubeflight-test.tlog"], ["--tlog", "cannot write", "Permission denied"]),
     ]
-    for argv, words in cases:
+    for i, (argv, words) in enumerate(cases):
         if "/sys/" in argv[1] and not os.path.isdir("/sys"):
             continue
         defaults = ["--tlog", str(tmp_path / "f.tlog"), "--steps", str(tmp_path / "s.csv")]
-        _one_line(_fly(tmp_path, *defaults, *argv), *words)  # the later --tlog/--steps wins
+        r = _fly(tmp_path, *defaults, *argv) if i == 0 else _fly_in_process(tmp_path, capsys, monkeypatch,
+                                                                             *defaults, *argv)
+        _one_line(r, *words)  # the later --tlog/--steps wins
 
 
 @pytest.mark.timeout(60)
-def test_fly_refuses_to_overwrite_a_previous_runs_logs(tmp_path):
+def test_fly_refuses_to_overwrite_a_previous_runs_logs(tmp_path, capsys, monkeypatch):
     (tmp_path / "flight.tlog").write_bytes(b"\x00" * 8 + b"\xfd" + bytes(20))  # a previous run's frames
     line = _one_line(_fly(tmp_path), "--tlog", "flight.tlog", "previous run", "--overwrite")
     assert (tmp_path / "flight.tlog").stat().st_size == 29, "the old log is untouched"
     (tmp_path / "flight.tlog").unlink()
     (tmp_path / "steps.csv").write_text("time_boot_ms,phase\n1000,tube\n")
-    line = _one_line(_fly(tmp_path), "--steps", "steps.csv", "--overwrite")
+    line = _one_line(_fly_in_process(tmp_path, capsys, monkeypatch), "--steps", "steps.csv", "--overwrite")
     assert "previous run" in line and (tmp_path / "steps.csv").read_text().endswith("1000,tube\n")
 
 
