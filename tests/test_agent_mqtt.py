@@ -18,6 +18,7 @@ from test_demo import tlog_facts  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(default_kind() is None, reason="no MQTT broker available")
 @pytest.mark.timeout(90)
 def test_fly_over_mqtt_reference_change_refusal_and_land(tmp_path):

@@ -74,6 +74,7 @@ def agent_cmd(url, tmp_path, name, *extra):
             "--steps", str(tmp_path / f"{name}.csv"), *extra]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_infeasible_start_is_refused_before_arming(tmp_path):
     bad = bad_scenario(tmp_path)
@@ -105,6 +106,7 @@ def test_infeasible_start_is_refused_before_arming(tmp_path):
     assert q.returncode == 2 and "outside X_N" in q.stderr and not (tmp_path / "d" / "flight.tlog").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_stale_state_stops_mpc_commands_zero_then_hold(tmp_path, design):
     held = {}
@@ -135,6 +137,7 @@ def test_stale_state_stops_mpc_commands_zero_then_hold(tmp_path, design):
     assert f["state"] == 0 and f["input"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_offboard_loss_hold_then_restarted_agent_picks_up(tmp_path):
     async def main():
@@ -180,6 +183,7 @@ def test_offboard_loss_hold_then_restarted_agent_picks_up(tmp_path):
     assert any(c[0] == mavlink.MAV_CMD_NAV_LAND for c in f["commands"])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_real_time_flight(tmp_path, design):
     """Not lockstep: the simulator runs on the wall clock; start hovering at x0, regulate 2 s, land."""
@@ -192,6 +196,7 @@ def test_real_time_flight(tmp_path, design):
     assert any("picking it up" in e for e in s["events"])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_vehicle_leaving_offboard_is_not_fought(tmp_path, design):
     """A GCS (a real pymavlink socket on the simulator's GCS link) switches the vehicle to Hold mid-flight:
@@ -230,6 +235,7 @@ def test_vehicle_leaving_offboard_is_not_fought(tmp_path, design):
     assert after_hold and sent_after == []  # no setpoint, no mode switch after the vehicle left offboard
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_ctrl_c_commands_hold_and_exits_clearly(tmp_path):
     async def main():

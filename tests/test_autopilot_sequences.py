@@ -69,6 +69,7 @@ def _ours(tlog_path, types):
     return [m for m in read_tlog(tlog_path) if m.get_srcSystem() == 255 and m.get_type() in types]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_px4_waits_for_the_estimator_retries_arming_and_flies_the_steps(design, tmp_path):
     async def main():
@@ -100,6 +101,7 @@ def test_px4_waits_for_the_estimator_retries_arming_and_flies_the_steps(design, 
     assert asyncio.run(main()) == "LAND"
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_ardupilot_takes_off_without_a_single_setpoint_then_holds_in_guided(design, tmp_path):
     async def main():
@@ -131,6 +133,7 @@ def test_ardupilot_takes_off_without_a_single_setpoint_then_holds_in_guided(desi
     assert sent[first_sp].type_mask == 0x0DF8  # then a position setpoint for ArduPilot's own position control
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_second_flight_after_landing_switches_to_a_mode_that_can_arm(design, tmp_path, autopilot):
@@ -158,6 +161,7 @@ def test_second_flight_after_landing_switches_to_a_mode_that_can_arm(design, tmp
     assert tries == 1 and abs(d + 1.5) < 0.2
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_airborne_vehicle_is_picked_up_without_arming_or_take_off(design, tmp_path, autopilot):
@@ -176,6 +180,7 @@ def test_airborne_vehicle_is_picked_up_without_arming_or_take_off(design, tmp_pa
     assert mavlink.MAV_CMD_COMPONENT_ARM_DISARM not in cmds and mavlink.MAV_CMD_NAV_TAKEOFF not in cmds
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_estimate_never_valid_ends_with_the_autopilots_own_state(design, tmp_path):
     async def main():
@@ -189,6 +194,7 @@ def test_estimate_never_valid_ends_with_the_autopilots_own_state(design, tmp_pat
     assert "\n" not in text
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_arming_refused_until_the_deadline_names_ardupilots_reason(design, tmp_path):
     async def main():

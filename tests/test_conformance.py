@@ -59,6 +59,7 @@ def check_flight(rc: int, out: str, err: str) -> dict:
     return s
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("controller", ["tube", "modified"])
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
@@ -82,6 +83,7 @@ def test_bundled_vehicle_boot_to_landing(tmp_path, autopilot, controller):
     assert s["ready_boot_s"] > 30  # the bundled vehicle's estimator warm-up, as the real autopilots'
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("controller", ["tube", "modified"])
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])

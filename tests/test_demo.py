@@ -99,6 +99,7 @@ def design():
     return TubeDesign.from_scenario(None)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_demo_cli_json_tube_seed0(tmp_path, design):
     """The README's main job: `offboard demo --json` flies, lands and prints the summary object."""
@@ -142,6 +143,7 @@ def test_demo_cli_json_tube_seed0(tmp_path, design):
     assert q.returncode == 0 and (out / "phase_y.png").stat().st_size > 0, q.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("controller,seed,references,state", [
     ("tube", 1, None, "local_position_ned"),
@@ -166,6 +168,7 @@ def test_lockstep_flights(tmp_path, design, controller, seed, references, state)
     assert len(f["boundaries"]) == s["steps"] + 1  # states t0 .. t1; the MPC steps answer t0 .. t1 - dt
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_lockstep_is_reproducible(tmp_path, design):
     """Same seed, same flight: the vehicle holds at t = 0 until the first setpoint, and commands go out at

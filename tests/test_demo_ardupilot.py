@@ -8,6 +8,7 @@ import pytest
 from test_demo import check_summary_against_tlog
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("controller", ["tube", "modified"])
 def test_ardupilot_lockstep_flight(tmp_path, controller):
@@ -26,6 +27,7 @@ def test_ardupilot_lockstep_flight(tmp_path, controller):
     assert f["heartbeats"][-1][1] & mavlink.MAV_MODE_FLAG_SAFETY_ARMED == 0  # landed and disarmed
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_ardupilot_interrupt_brakes(tmp_path):
     """Ctrl-C (agent.interrupt) on ArduPilot: zero acceleration, then BRAKE (custom mode 17), acknowledged."""

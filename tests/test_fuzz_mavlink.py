@@ -292,6 +292,7 @@ def send_all_udp(port: int, datagrams, budget_s: float) -> int:
     return sent
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_fuzz_vehicle_udp_ports_then_it_still_answers(tmp_path):
     sim = SimUnderTest(tmp_path)
@@ -317,6 +318,7 @@ def test_fuzz_vehicle_udp_ports_then_it_still_answers(tmp_path):
 KNOWN_SIM_ERROR = re.compile(r"command 51[01]: (OverflowError|ValueError): cannot convert float")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_vehicle_denies_nan_message_interval_without_handler_error(tmp_path):
     sim = SimUnderTest(tmp_path)
@@ -361,6 +363,7 @@ def tcp_chunks(sock):
     return recv
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_fuzz_vehicle_ardupilot_tcp_then_it_still_answers(tmp_path):
     """The ArduPilot flavour's TCP port: a byte stream of hostile frames (no datagram boundaries to resync on),
@@ -501,6 +504,7 @@ def _recv_all(sock) -> list[bytes]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)  # (the first to ask for the two flights: their 40 s are counted here)
 def test_fuzz_agent_port_spoofing_the_vehicle_never_crashes_it(agent_fuzzed_as_vehicle):
     """Hostile frames that even claim the vehicle's ids (1/1: unsigned MAVLink cannot tell them apart, e.g. a
@@ -513,6 +517,7 @@ def test_fuzz_agent_port_spoofing_the_vehicle_never_crashes_it(agent_fuzzed_as_v
     assert re.search(r"offboard fly: (completed|left_offboard|stale_state)", err), err[-2000:]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_fuzz_agent_port_from_a_third_socket_agent_still_flies(tmp_path, agent_fuzzed_by_255):
     """Hostile frames from another system id (255) on the agent's port: the agent is alive after 10k+ of them,
@@ -523,6 +528,7 @@ def test_fuzz_agent_port_from_a_third_socket_agent_still_flies(tmp_path, agent_f
     assert code == 0 and "offboard fly: completed" in err, err[-2000:]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_fuzz_agent_never_answers_the_third_socket(tmp_path, agent_fuzzed_by_255):
     """... and it never sends its setpoints (or anything) to the stranger instead of the vehicle."""
@@ -532,6 +538,7 @@ def test_fuzz_agent_never_answers_the_third_socket(tmp_path, agent_fuzzed_by_255
 
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_fuzz_agent_frames_claiming_the_vehicle_from_another_address_do_not_end_the_flight(agent_fuzzed_as_vehicle):
     code, err, _, _, _ = agent_fuzzed_as_vehicle
@@ -624,6 +631,7 @@ def lockstep_probe(tmp_path_factory):
     return _lockstep_probe(tmp_path_factory.mktemp("lockstep"))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_lockstep_holds_when_unanswered(lockstep_probe):
     """The control experiment: unanswered, the lockstep vehicle holds at the next boundary (it advanced at
@@ -631,6 +639,7 @@ def test_lockstep_holds_when_unanswered(lockstep_probe):
     assert 0 <= lockstep_probe["none"] <= 150, lockstep_probe
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_lockstep_ignores_a_setpoint_stamped_in_the_future(lockstep_probe):
     """One stray setpoint stamped 0xFFFFFFFF must not release the gate for ever (before sim commit 12b644d it
@@ -638,6 +647,7 @@ def test_lockstep_ignores_a_setpoint_stamped_in_the_future(lockstep_probe):
     assert 0 <= lockstep_probe["future"] <= 150, lockstep_probe
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_lockstep_ignores_setpoints_for_another_system(lockstep_probe):
     assert 0 <= lockstep_probe["wrong_target"] <= 150, lockstep_probe

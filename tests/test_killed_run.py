@@ -180,6 +180,7 @@ def fly_killed(tmp_path_factory):
     return _fly_killed(tmp_path_factory.mktemp("flykill"))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_killed_fly_keeps_complete_csv_and_a_parseable_tlog(fly_killed):
     tlog, steps, relay_log, t_kill = fly_killed
@@ -194,6 +195,7 @@ def test_killed_fly_keeps_complete_csv_and_a_parseable_tlog(fly_killed):
     assert set(t[:10]) <= sent
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_killed_fly_tlog_holds_everything_up_to_the_kill(fly_killed):
     tlog, steps, relay_log, t_kill = fly_killed
@@ -241,6 +243,7 @@ def demo_killed(tmp_path_factory):
     return out, sim_pids, leaked
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_killed_demo_keeps_complete_csv_and_a_parseable_tlog(demo_killed):
     out, sim_pids, _ = demo_killed
@@ -252,6 +255,7 @@ def test_killed_demo_keeps_complete_csv_and_a_parseable_tlog(demo_killed):
     assert len(frames) > 100 and {"HEARTBEAT", "LOCAL_POSITION_NED", "COMMAND_LONG"} <= types
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_killed_demo_tlog_holds_every_step_of_the_csv(demo_killed):
     out, _, _ = demo_killed
@@ -265,6 +269,7 @@ def test_killed_demo_tlog_holds_every_step_of_the_csv(demo_killed):
 
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_killed_demo_simulator_exits_too(demo_killed):
     _, sim_pids, leaked = demo_killed

@@ -61,6 +61,7 @@ async def _scenario() -> None:
         assert sim.proc.poll() is None
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_on_ground_check_waits_for_the_first_attitude_instead_of_reading_mavsdk_nan():
     asyncio.run(asyncio.wait_for(_scenario(), 80))

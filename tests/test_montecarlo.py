@@ -112,6 +112,7 @@ def _cli(*args, timeout=150):
                           timeout=timeout, cwd=ROOT, env={**os.environ, "MAVLINK20": "1"})
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_cli_table_and_bad_flag():
     p = _cli("--runs", "20", "--controller", "both")
@@ -130,6 +131,7 @@ def test_cli_table_and_bad_flag():
     assert len(q.stderr.strip().splitlines()) == 1 and "--disturbance" in q.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(150)
 def test_cli_udp_two_runs_json(tmp_path):
     """One flight per controller through the real simulator process: the JSON agrees with each flight's own
@@ -150,6 +152,7 @@ def test_cli_udp_two_runs_json(tmp_path):
         assert s["outside_tube"] == round((1 - flight["in_tube_fraction"]) * flight["steps"])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_cli_udp_ctrl_c_stops_the_loop_and_its_simulator(tmp_path):
     """SIGINT during the first UDP flight: the loop stops (exit 130, one line), no second flight starts, and

@@ -163,6 +163,7 @@ class PtyStderr:
                 pass
 
 
+@pytest.mark.slow
 @needs_broker
 @pytest.mark.timeout(180)
 def test_fly_with_the_broker_down_then_up_then_lost_flies_says_so_and_acts_on_commands(tmp_path):

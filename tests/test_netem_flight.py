@@ -130,6 +130,7 @@ def violations(report, design):
     return count_violations(report, X_ned, U_ned)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_lossy_delayed_link_both_controllers_no_violation(tmp_path, design):
     from offboard.netem import Impairment
@@ -178,6 +179,7 @@ def answered_times(tlog_path):
             if m.get_srcSystem() == 255]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_duplicated_reordered_datagrams_never_make_the_agent_go_back_in_time(tmp_path, design):
     from offboard.logs import read_steps
@@ -201,6 +203,7 @@ def test_duplicated_reordered_datagrams_never_make_the_agent_go_back_in_time(tmp
     assert (v["state"], v["input"]) == (0, 0), v
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_partition_longer_than_offboard_loss_puts_vehicle_in_hold_agent_stays_out(tmp_path, design):
     from offboard.netem import Impairment

@@ -19,6 +19,7 @@ from offboard.netem import Impairment, ProxyThread, UdpProxy  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_sim_mavlink_through_a_lossy_delayed_proxy_both_ways():
     peer_port, sim_port = free_port(), free_port()

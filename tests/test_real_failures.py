@@ -45,6 +45,7 @@ def frames(tlog, src=None, types=None):
             and (types is None or m.get_type() in types)]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_ardupilot_without_a_state_for_41_s_is_waited_for_not_given_up(tmp_path, design):
     """ArduPilot SITL boots when its TCP client connects and sends LOCAL_POSITION_NED only once its EKF origin
@@ -58,6 +59,7 @@ def test_ardupilot_without_a_state_for_41_s_is_waited_for_not_given_up(tmp_path,
     assert s["violations"] == {"state": 0, "input": 0}
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_ardupilot_takeoff_is_not_cancelled_by_setpoints(tmp_path, design):
     """In GUIDED any SET_POSITION_TARGET_LOCAL_NED ends NAV_TAKEOFF. Before: zero-acceleration setpoints were
@@ -75,6 +77,7 @@ def test_ardupilot_takeoff_is_not_cancelled_by_setpoints(tmp_path, design):
     assert z_then < -2.2  # the first setpoint came once the climb had reached the height (2.5 m)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_px4_arming_retried_through_temporarily_rejected_and_its_text_whole(tmp_path, design):
     """PX4 refuses arming for ~35 s after boot (TEMPORARILY_REJECTED, "Arming denied: Resolve system health
@@ -91,6 +94,7 @@ def test_px4_arming_retried_through_temporarily_rejected_and_its_text_whole(tmp_
     assert (s.get("startup") or {}).get("refusals", {}).get(f"arming: {text}", 0) >= 1  # the reason, whole
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("controller,startup", [("tube", "realistic"), ("modified", "realistic"), ("tube", "instant")])
 def test_px4_noisy_estimate_never_blocks_the_start(tmp_path, design, controller, startup):
@@ -112,6 +116,7 @@ def test_px4_noisy_estimate_never_blocks_the_start(tmp_path, design, controller,
     assert first_accel - takeoff_done < 5000  # vehicle ms: no settling on the raw estimate
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_start_point_far_from_home_is_refused_before_connecting(tmp_path):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -129,6 +134,7 @@ def test_start_point_far_from_home_is_refused_before_connecting(tmp_path):
         assert not (tmp_path / "f.tlog").exists() or (tmp_path / "f.tlog").stat().st_size == 0
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_start_point_far_from_the_vehicle_is_refused_before_arming(tmp_path, design):
     # home is at the NED origin, but the vehicle stands 30 m north of it: only the vehicle's estimate shows it
@@ -138,6 +144,7 @@ def test_start_point_far_from_the_vehicle_is_refused_before_arming(tmp_path, des
     assert mavlink.MAV_CMD_COMPONENT_ARM_DISARM not in cmds and mavlink.MAV_CMD_NAV_TAKEOFF not in cmds
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(150)
 def test_transit_to_a_distant_start_is_speed_limited_without_overshoot(tmp_path, design):
     # the start point x0 is 8 m north of the take-off point: the autopilot's position control carries the
@@ -195,6 +202,7 @@ def test_chunks_out_of_order_duplicated_or_lost():
     assert [t.text for t in asm.expire()] == [a]  # ... so it is completed after max_age_s
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_every_timesync_request_answered_after_the_boundarys_setpoint(tmp_path, design, autopilot):

@@ -6,6 +6,7 @@ import sys
 import pytest
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_reproduce_writes_figures_and_report(tmp_path):
     out = subprocess.run([sys.executable, "-m", "offboard", "reproduce", "--out", str(tmp_path), "--steps", "40"],

@@ -162,6 +162,7 @@ def test_garbage_and_bad_messages_do_not_stop_the_vehicle(idle_sim):
     assert c.command(512, 148).result == MAV_RESULT_ACCEPTED
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_arm_takeoff_hold_land_disarm():
     with SimProcess("--speedup", "6", "--quiet") as sim:
@@ -197,6 +198,7 @@ def test_arm_takeoff_hold_land_disarm():
         c.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_offboard_rules_acceleration_and_failsafe():
     with SimProcess("--speedup", "4", "--start-ned", "0,0,-3", "--quiet") as sim:
@@ -236,6 +238,7 @@ def test_offboard_rules_acceleration_and_failsafe():
         c.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_velocity_and_position_setpoints_in_offboard():
     with SimProcess("--speedup", "8", "--start-ned", "0,0,-3", "--quiet") as sim:
@@ -299,6 +302,7 @@ def _lockstep_run(seed: int, n_answers: int, jitter_s: float = 0.0) -> list[tupl
     return states
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_lockstep_is_reproducible_from_a_seed():
     a = _lockstep_run(7, 40)
@@ -311,6 +315,7 @@ def test_lockstep_is_reproducible_from_a_seed():
     assert a != c  # another seed, another random disturbance sequence
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_lockstep_holds_then_times_out_and_runs_on():
     with SimProcess("--lockstep", "--lockstep-timeout", "0.3", "--start-ned", "0,0,-2") as sim:
@@ -329,6 +334,7 @@ def test_lockstep_holds_then_times_out_and_runs_on():
         c.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_gcs_link_and_instance_offsets_system_id():
     with SimProcess("--instance", "3", "--speedup", "2", "--quiet", gcs=True) as sim:
@@ -381,6 +387,7 @@ def test_fast_framing_is_byte_identical_to_pymavlink():
         assert pack_v2(m, a) == m.pack(b), m.get_type()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_reposition_then_return_to_launch_lands_at_home():
     with SimProcess("--speedup", "8", "--start-ned", "0,0,-3", "--quiet") as sim:

@@ -19,6 +19,7 @@ def _set_mode(c: Client, mode: int):
     return c.recv("COMMAND_ACK", cond=lambda a: a.command == 11)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_ardupilot_guided_takeoff_acceleration_and_guided_timeout():
     with SimProcess("--autopilot", "ardupilot", "--speedup", "4", "--quiet") as sim:
@@ -67,6 +68,7 @@ def test_ardupilot_guided_takeoff_acceleration_and_guided_timeout():
         c.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_ardupilot_tcp_endpoint_speaks_mavlink():
     tcp = free_port(socket.SOCK_STREAM)
@@ -85,6 +87,7 @@ def test_ardupilot_tcp_endpoint_speaks_mavlink():
             conn.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_ardupilot_lockstep_over_tcp():
     """A controller on the TCP endpoint gets the boundary states and its setpoints advance the clock."""

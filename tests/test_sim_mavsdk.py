@@ -103,6 +103,7 @@ async def _fly(sim: SimProcess) -> None:
         assert abs(final.position.down_m) < 0.05 and final.position.north_m > start.position.north_m + 0.5
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_mavsdk_flies_offboard_acceleration_and_lands():
     with SimProcess("--speedup", "2", "--quiet") as sim:
@@ -142,6 +143,7 @@ async def _fly_ardupilot(tcp_port: int) -> None:
         assert abs(final.position.down_m) < 0.05
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_mavsdk_flies_the_ardupilot_flavour_over_tcp():
     import socket

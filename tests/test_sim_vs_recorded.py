@@ -94,6 +94,7 @@ def rate(log, typ, t_from, t_to, src=1):
 
 
 # ------------------------------------------------------------------------------------------------ PX4
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_px4_startup_timeline_and_message_pattern_match_the_recorded_flight():
     rec = recorded(PX4_DIR / "doublets.tlog")
@@ -129,6 +130,7 @@ def test_px4_startup_timeline_and_message_pattern_match_the_recorded_flight():
             (0x0220000D, 0x2220803F)}
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_px4_refusal_result_and_chunked_text_match_the_recorded_flight():
     rec = recorded(PX4_DIR / "fly-arming-refused.tlog")
@@ -157,6 +159,7 @@ def test_px4_refusal_result_and_chunked_text_match_the_recorded_flight():
         assert [x for x in reassemble(texts)] == [(2, PX4_DENIED, 2)] * 2
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_px4_default_streams_match_the_recorded_set_and_rates():
     rec_logs = [recorded(PX4_DIR / n) for n in ("doublets.tlog", "fly-arming-refused.tlog", "fly-transit-timeout.tlog")]
@@ -176,6 +179,7 @@ def test_px4_default_streams_match_the_recorded_set_and_rates():
 
 
 # ------------------------------------------------------------------------------------------------ ArduPilot
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_ardupilot_startup_timeline_matches_the_recorded_flight():
     rec = recorded(AP_DIR / "doublets.tlog")
@@ -215,6 +219,7 @@ def test_ardupilot_startup_timeline_matches_the_recorded_flight():
         assert all(m.id == 0 for _, m in peer.of("STATUSTEXT"))  # ArduPilot: short texts carry id 0
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_ardupilot_sends_only_what_the_recorded_one_sends_unasked():
     rec = recorded(AP_DIR / "fly-no-state-in-10s.tlog")
@@ -252,6 +257,7 @@ def _sim_hold_std(preset: str, seconds: float = 60.0):
     return np.mean(stds, axis=0)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_px4_sih_noise_preset_within_a_factor_2_of_the_recorded_hold():
     rec = _recorded_hold_std()
