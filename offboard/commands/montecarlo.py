@@ -6,6 +6,12 @@ for what each column measures: besides violations and margins, the in-tube fract
 one-step residuals outside W and (udp) the link's loss, latency and stale control periods; each run whose tube
 broke is listed ("tube NOT held on N steps (...)"). Exit 0 when no run violated X or U and every run
 completed, else 1; with --strict also 1 when any run broke the tube.
+
+--workers N runs the loops on N local processes, --scheduler tcp://HOST:PORT on a running dask.distributed
+cluster (its workers need this package installed; the design and the scenario travel with each task); the
+udp loop then flies each run with its own simulator process on its own free 127.0.0.1 ports inside the
+worker. The table, --json and --csv are the same, seed for seed, as in one process. Several --scenario files
+make a grid (scenarios x controllers x seeds): one table per scenario, and --csv FILE writes them all.
 """
 
 from __future__ import annotations
@@ -21,7 +27,9 @@ def add_parser(subparsers) -> None:
 
     p = subparsers.add_parser("montecarlo", help="many seeded closed loops: violations, tube and margins table",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("--scenario", default=None, metavar="FILE", help="scenario TOML (default: the paper's)")
+    p.add_argument("--scenario", nargs="+", default=None, metavar="FILE",
+                   help="scenario TOML (default: the paper's); several files: a grid of scenarios x controllers "
+                        "x seeds, one table per scenario (see --csv)")
     p.add_argument("--controller", choices=("tube", "modified", "both"), default="both",
                    help="TubeMPC, ModifiedTubeMPC or both (default both)")
     p.add_argument("--runs", type=integer(1, 1_000_000, what="a number of runs"), default=100, metavar="N",
@@ -38,7 +46,17 @@ def add_parser(subparsers) -> None:
                    help="linear loop: the scenario's x0 (default) or a random start in the controller's "
                         "feasible set (X̄_N for tube, X_N for modified)")
     p.add_argument("--out", default=None, metavar="DIR", help="udp loop: keep each flight's logs in DIR/<ctrl>-<seed>")
-    p.add_argument("--json", action="store_true", help="print one JSON object (with per-run details)")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object (with per-run details); several scenarios: {\"scenarios\": [...]}, "
+                        "one such object each")
+    p.add_argument("--csv", default=None, metavar="FILE",
+                   help="also write FILE: one row per (scenario, controller) with the table's columns (kind = "
+                        "summary), then one row per run (kind = run: that run's seed and figures)")
+    w = p.add_mutually_exclusive_group()
+    w.add_argument("--workers", type=integer(1, 1024, what="a number of worker processes"), default=None,
+                   metavar="N", help="run the loops on N local worker processes (default: in this process)")
+    w.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run the loops on this running dask.distributed scheduler's workers")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 also when any run broke the tube (a step with x - x̄ outside Z, or a one-step "
                         "residual outside W); default: only violations of X or U and failed runs do")
@@ -48,30 +66,53 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _scenario_object(args, path, summaries) -> dict:
+    return {"scenario": path, "loop": args.loop, "seed": args.seed, "runs": args.runs,
+            "duration_s": args.duration, "x0": args.x0, "disturbance": args.disturbance,
+            "estimate_noise": getattr(args, "estimate_noise", "off"),
+            "tube_held": all(s.tube_held for s in summaries),
+            "controllers": {s.controller: s.as_dict() for s in summaries}}
+
+
 def run(args) -> int:
     from offboard import TubeDesign
-    from offboard.montecarlo import format_table, run_montecarlo
+    from offboard.montecarlo import csv_text, format_table, run_grid
 
     if args.runs < 1 or args.runs > 1_000_000:
         raise ConfigError(f"--runs: must be in 1..1000000, got {args.runs}; e.g. --runs 1000")
     if not 0 <= args.seed < 2**31:
         raise ConfigError(f"--seed: must be in 0..2147483647, got {args.seed}")
     controllers = ("tube", "modified") if args.controller == "both" else (args.controller,)
-    design = TubeDesign.from_scenario(args.scenario)
-    summaries = run_montecarlo(design, controllers, runs=args.runs, loop=args.loop, seed=args.seed,
-                               disturbance=args.disturbance, duration_s=args.duration, x0=args.x0,
-                               scenario_path=args.scenario, out_dir=args.out,
-                               estimate_noise=getattr(args, "estimate_noise", "off"))
+    paths = args.scenario if isinstance(args.scenario, list) else [args.scenario]
+    csv_path = getattr(args, "csv", None)
+    if csv_path is not None:
+        from pathlib import Path
+
+        if Path(csv_path).is_dir() or not Path(csv_path).resolve().parent.is_dir():
+            raise ConfigError(f"--csv: cannot write {csv_path} (a directory, or its directory does not exist); "
+                              "give a file path in an existing directory")
+    grid = [(p, TubeDesign.from_scenario(p)) for p in paths]
+    results = run_grid(grid, controllers, runs=args.runs, loop=args.loop, seed=args.seed,
+                       disturbance=args.disturbance, duration_s=args.duration, x0=args.x0, out_dir=args.out,
+                       estimate_noise=getattr(args, "estimate_noise", "off"),
+                       workers=getattr(args, "workers", None), scheduler=getattr(args, "scheduler", None))
+    if csv_path is not None:
+        try:
+            with open(csv_path, "w", encoding="utf-8", newline="") as f:
+                f.write(csv_text(list(zip(paths, results))))
+        except OSError as exc:
+            raise ConfigError(f"--csv: cannot write {csv_path} ({exc.strerror or exc}); give a writable file") from None
     if args.json:
-        print(json.dumps({"scenario": args.scenario, "loop": args.loop, "seed": args.seed, "runs": args.runs,
-                          "duration_s": args.duration, "x0": args.x0, "disturbance": args.disturbance,
-                          "estimate_noise": getattr(args, "estimate_noise", "off"),
-                          "tube_held": all(s.tube_held for s in summaries),
-                          "controllers": {s.controller: s.as_dict() for s in summaries}}))
+        objs = [_scenario_object(args, p, sums) for p, sums in zip(paths, results)]
+        print(json.dumps(objs[0] if len(objs) == 1 else {"scenarios": objs}))
     else:
         cmd = "offboard montecarlo " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "offboard montecarlo"
         print(f"# {cmd}")
-        print(format_table(summaries))
+        for i, (p, sums) in enumerate(zip(paths, results)):
+            if len(paths) > 1:
+                print(("\n" if i else "") + f"## scenario {p if p is not None else 'the paper'}")
+            print(format_table(sums))
+    summaries = [s for sums in results for s in sums]
     if not all(s.clean for s in summaries):
         return 1
     if getattr(args, "strict", False) and not all(s.tube_held for s in summaries):
