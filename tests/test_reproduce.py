@@ -24,9 +24,12 @@ def test_reproduce_writes_figures_and_report(tmp_path):
     assert "40/40" in report  # both controllers stayed in the tube at every step
 
 
-def test_reproduce_bad_out_is_exit_2(tmp_path):
+def test_reproduce_bad_out_is_exit_2(tmp_path, capsys):
+    """(in-process, through the `offboard` entry point: the command line's own exit codes are tested elsewhere)"""
+    from offboard.cli import main
+
     f = tmp_path / "file"
     f.write_text("x")
-    out = subprocess.run([sys.executable, "-m", "offboard", "reproduce", "--out", str(f / "sub")],
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "--out" in out.stderr and "Traceback" not in out.stderr
+    code = main(["reproduce", "--out", str(f / "sub")])
+    err = capsys.readouterr().err
+    assert code == 2 and "--out" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
