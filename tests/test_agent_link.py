@@ -37,6 +37,7 @@ async def _lpn_times(link, n, drain=False):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(40)
 def test_link_px4_udp_heartbeat_intervals_acks_and_tlog(tmp_path):
     async def main():
@@ -76,6 +77,7 @@ def test_link_px4_udp_heartbeat_intervals_acks_and_tlog(tmp_path):
     assert any(a.command == mavlink.MAV_CMD_NAV_TAKEOFF and a.result == mavlink.MAV_RESULT_DENIED for a in acks)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(40)
 def test_link_ardupilot_tcp_detects_flavour_and_switches_guided(tmp_path):
     async def main():
@@ -105,6 +107,7 @@ def test_link_ardupilot_tcp_detects_flavour_and_switches_guided(tmp_path):
     asyncio.run(main())
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_agent_keeps_only_newest_state_through_duplicating_reordering_proxy(tmp_path):
     """The simulator's datagrams pass a real UDP proxy that duplicates, reorders and corrupts them, and a

@@ -406,6 +406,7 @@ def test_fuzz_vehicle_ardupilot_tcp_then_it_still_answers(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ the agent
+@pytest.mark.slow
 def test_fuzzer_makes_what_it_says():
     """The generator produces the hostile kinds it claims: valid frames, bad CRCs, NaN setpoints, unknown ids."""
     fz = Fuzzer(seed=1)

@@ -71,6 +71,7 @@ def test_random_x0_lies_in_each_controllers_start_set(design):
         assert design.contains_initial_state(xm)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_linear_20_runs_both_controllers_hold_the_tube(design):
     from offboard.montecarlo import run_montecarlo

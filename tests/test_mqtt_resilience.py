@@ -303,6 +303,7 @@ def test_a_command_that_fails_to_apply_does_not_make_later_hold_and_land_unavail
     assert [(e["kind"], e["id"]) for e in events[1:]] == [("command_applied", "h1"), ("command_applied", "l1")]
 
 
+@pytest.mark.slow
 @needs_broker
 @pytest.mark.timeout(90)
 def test_a_hold_sent_the_moment_online_is_seen_is_heard():

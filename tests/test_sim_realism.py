@@ -182,6 +182,7 @@ def exit_counts(summary: str) -> tuple[int, int]:
 
 
 # ------------------------------------------------------------------------------------------------ tests
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_px4_arming_refused_during_warmup_with_chunked_text_then_accepted():
     with Sim("--autopilot", "px4", "--lockstep", "--quiet") as sim:
@@ -229,6 +230,7 @@ def _warmup_wall_s() -> float:
     return wall
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_lockstep_answered_by_timesync_through_the_ardupilot_warmup_in_well_under_2_s():
     walls = [_warmup_wall_s()]
@@ -237,6 +239,7 @@ def test_lockstep_answered_by_timesync_through_the_ardupilot_warmup_in_well_unde
     assert min(walls) < 2.0, walls
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_ardupilot_clock_waits_for_the_first_tcp_client():
     with Sim("--autopilot", "ardupilot", "--lockstep", "--quiet", tcp=True) as sim:
@@ -279,6 +282,7 @@ def _guided_takeoff(peer: Peer, then_setpoints: bool):
     return armed_at, min(z), disarmed
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_ardupilot_guided_takeoff_is_ended_by_a_setpoint():
     args = ("--autopilot", "ardupilot", "--lockstep", "--estimator-warmup", "0", "--quiet")
@@ -295,6 +299,7 @@ def test_ardupilot_guided_takeoff_is_ended_by_a_setpoint():
         assert zmin < -2.8 and not disarmed
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_arming_denied_in_land_and_accepted_in_a_mode_that_can_arm():
     with Sim("--autopilot", "ardupilot", "--lockstep", "--estimator-warmup", "0", "--quiet") as sim:
