@@ -339,7 +339,7 @@ class Runner:
         futures = client.map(_dask_call, [fn] * len(items), items, pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
         try:
-            for fut in as_completed(futures):
+            for fut in as_completed(futures, loop=client.loop):
                 yield index[fut.key], fut.result()
         except BaseException:
             client.cancel(futures)

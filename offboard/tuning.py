@@ -6,7 +6,7 @@ metrics of both controllers (TubeMPC = controller 1 of 4.1, ModifiedTubeMPC = co
 seeded disturbance runs of the sampled model (eq. 6) from the scenario's x0 (6.3).
 
 Pure computation: no CLI, no files. `run_sweep(spec)` evaluates the tasks serially, on local processes
-(concurrent.futures) or on a dask.distributed cluster, with the same rows whatever the backend or worker
+or on a dask.distributed cluster (offboard.runner, shared with `offboard montecarlo`), with the same rows whatever the backend or worker
 count: each run's disturbance seed comes from numpy's SeedSequence(seed, spawn_key=(combination, run)) and
 the aggregation is in run order. Columns whose name contains "_time_" hold wall-clock timings (they differ
 from run to run; `TIMING_COLUMNS`); every other column is deterministic for a seed.
@@ -20,9 +20,7 @@ column of COLUMNS means, with units.
 from __future__ import annotations
 
 import math
-import os
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
@@ -30,6 +28,7 @@ import numpy as np
 
 from offboard.control.scenario import AXES, Scenario
 from offboard.errors import ConfigError
+from offboard.runner import cpu_count  # noqa: F401 - offboard.tuning.cpu_count, as before
 
 CONTROLLERS = ("tube", "modified")  # TubeMPC (4.1), ModifiedTubeMPC (4.2)
 IN_Z_TOL = 1e-7  # a state counts as inside Z when every facet margin is below this (m or m/s)
@@ -202,80 +201,15 @@ def run_sweep(spec: SweepSpec, workers: int | None = None, scheduler: str | None
                           "sweeps per-axis scenarios (box X and U) only")
     if not spec.combinations:
         raise ConfigError("--k-poles/--kf-poles: the grid is empty; give at least one pole pair")
-    if scheduler:
-        results = _run_dask(spec, scheduler, on_task_done, connect_timeout_s)
-    else:
-        if workers is None:
-            workers = cpu_count()
-        if workers < 1:
-            raise ConfigError(f"--workers: must be >= 1, got {workers}")
-        tasks = make_tasks(spec, workers)
-        results = _run_local(tasks, min(workers, len(tasks)), on_task_done)
+    from offboard.runner import Runner
+
+    if scheduler is None and workers is not None and workers < 1:
+        raise ConfigError(f"--workers: must be >= 1, got {workers}")
+    with Runner(workers=workers, scheduler=scheduler, connect_timeout_s=connect_timeout_s,
+                preload=["offboard.tuning", "offboard.control.closed_loop"]) as runner:
+        tasks = make_tasks(spec, runner.parallelism)
+        results = [r for _, r in runner.map(evaluate_task, submission_order(tasks), on_done=on_task_done)]
     return assemble(spec, results)
-
-
-def cpu_count() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
-def _run_local(tasks: list, workers: int, on_done) -> list:
-    total = len(tasks)
-    out = []
-    if workers <= 1:
-        for t in tasks:
-            out.append(evaluate_task(t))
-            if on_done:
-                on_done(len(out), total)
-        return out
-    import multiprocessing
-
-    ctx = multiprocessing.get_context("forkserver")  # no fork of a threaded parent
-    ctx.set_forkserver_preload(["offboard.tuning", "offboard.control.closed_loop"])
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
-    try:
-        pending = {pool.submit(evaluate_task, t) for t in submission_order(tasks)}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in finished:
-                out.append(f.result())
-                if on_done:
-                    on_done(len(out), total)
-    finally:  # on an error or Ctrl-C: drop the queued tasks instead of waiting for them
-        pool.shutdown(wait=True, cancel_futures=True)
-    return out
-
-
-def _run_dask(spec: SweepSpec, address: str, on_done, timeout_s: float = 10.0) -> list:
-    try:
-        from distributed import Client, as_completed
-    except ImportError:
-        raise ConfigError("--scheduler: dask.distributed is not installed; pip install 'tubeflight[tune]'") from None
-    if "://" not in address:
-        raise ConfigError(f"--scheduler: {address!r} is not a scheduler address; give e.g. tcp://HOST:8786")
-    try:
-        client = Client(address, timeout=f"{timeout_s}s", set_as_default=False)
-    except (OSError, TimeoutError) as exc:
-        raise ConfigError(f"--scheduler: cannot connect to {address} ({exc}); start `dask scheduler` and "
-                          "workers there, or drop --scheduler for local processes") from None
-    try:
-        threads = sum(client.nthreads().values()) or 1
-        tasks = make_tasks(spec, threads)
-        futures = client.map(evaluate_task, submission_order(tasks), pure=False)
-        out = []
-        try:
-            for fut in as_completed(futures, loop=client.loop):
-                out.append(fut.result())
-                if on_done:
-                    on_done(len(out), len(tasks))
-        except BaseException:
-            client.cancel(futures)
-            raise
-        return out
-    finally:
-        client.close()
 
 
 # --------------------------------------------------------------------------------------------- one task
