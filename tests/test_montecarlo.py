@@ -115,8 +115,10 @@ def _cli(*args, timeout=150):
 
 @pytest.mark.slow
 @pytest.mark.timeout(60)
-def test_cli_table_and_bad_flag():
-    p = _cli("--runs", "20", "--controller", "both")
+def test_cli_table_and_bad_flag(capsys):
+    # the table's format and counts (3 runs: test_linear_20_runs_both_controllers_hold_the_tube flies the
+    # same 20 model-disturbance runs in-process and checks what they hold)
+    p = _cli("--runs", "3", "--controller", "both")
     assert p.returncode == 0, p.stderr[-2000:]
     lines = p.stdout.splitlines()
     assert lines[0].startswith("# offboard montecarlo")
@@ -125,11 +127,14 @@ def test_cli_table_and_bad_flag():
     rows = {ln.split()[0]: ln.split() for ln in lines[3:5]}
     assert set(rows) == {"tube", "modified"}
     for r in rows.values():
-        assert r[1:3] == ["linear", "model"] and r[5] == "2000"
-        assert r[3] == "20" and r[4] == "0" and r[6] == "0" and r[7] == "0"  # runs, failed, state/input viol
-    q = _cli("--loop", "udp", "--disturbance", "extreme")
-    assert q.returncode == 2 and "Traceback" not in q.stderr
-    assert len(q.stderr.strip().splitlines()) == 1 and "--disturbance" in q.stderr
+        assert r[1:3] == ["linear", "model"] and r[5] == "300"
+        assert r[3] == "3" and r[4] == "0" and r[6] == "0" and r[7] == "0"  # runs, failed, state/input viol
+    from offboard.cli import main  # the refusal in-process, through the same entry point
+
+    code = main(["montecarlo", "--loop", "udp", "--disturbance", "extreme"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1 and "--disturbance" in err
 
 
 @pytest.mark.slow
