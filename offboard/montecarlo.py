@@ -314,6 +314,9 @@ def _paper_reference(summary: dict) -> np.ndarray:
     return d * np.array([1.0, 1.0, -1.0])
 
 
+LOCKSTEP_TIMEOUT_S = 10.0  # wall seconds the simulator waits for each setpoint in a Monte Carlo flight
+
+
 async def udp_run(design, controller: str, seed: int, duration_s: float, out_dir: Path,
                   scenario_path=None, estimate_noise: str = "off", sim_extra=()) -> RunStats:
     """One demo flight (simulator process over UDP, lockstep) and its RunStats."""
@@ -322,7 +325,9 @@ async def udp_run(design, controller: str, seed: int, duration_s: float, out_dir
     try:
         s = await fly_demo(controller=controller, seed=seed, out=out_dir, scenario_path=scenario_path,
                            duration_s=duration_s, design=design, plots=False, estimate_noise=estimate_noise,
-                           sim_extra=tuple(sim_extra))
+                           # a loaded machine must not break lockstep (the simulator would run on without our
+                           # setpoint: a disturbance of the harness, not of the vehicle)
+                           sim_extra=("--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S), *sim_extra))
     except (RuntimeError, OSError) as exc:
         return RunStats(controller=controller, loop="udp", seed=seed, completed=False, message=str(exc),
                         outcome="error")
