@@ -20,7 +20,8 @@ from offboard.commands.demo import SimProcess  # noqa: E402
 @pytest.mark.timeout(600)
 def test_identified_W_holds_every_residual_of_the_udp_monte_carlo(tmp_path, capsys):
     truth, out = tmp_path / "truth.csv", tmp_path / "identified.toml"
-    sim = SimProcess(autopilot="px4", seed=1, startup="instant", extra=["--truth-log", str(truth)])
+    sim = SimProcess(autopilot="px4", seed=1, startup="instant",
+                     extra=["--truth-log", str(truth), "--lockstep-timeout", "10"])  # lockstep exact under load
     loop = asyncio.new_event_loop()
     loop.run_until_complete(sim.start())
     try:
