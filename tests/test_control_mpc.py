@@ -31,6 +31,7 @@ def _check_run(design, out):
     assert np.all(out["in_tube"]) and np.all(out["tube_distance"] <= 1e-7)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("kind", ["tube", "modified"])
 @pytest.mark.parametrize("disturbance", ["model", "extreme"])
@@ -100,6 +101,7 @@ def _cvxpy_solve(a, N, x, modified):
     return xb.value[0], ub.value
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("kind", ["tube", "modified"])
 def test_each_qp_solution_matches_cvxpy_clarabel(design, kind):
@@ -168,6 +170,7 @@ def test_reference_change_and_check(design):
         ctrl.set_reference([0.0, 0.0, 5.0])
 
 
+@pytest.mark.slow
 def test_coupled_model_agrees_with_per_axis_on_box_scenario(design):
     sc = load_scenario()
     coupled = TubeDesign(replace(sc, model="coupled"))
@@ -192,6 +195,7 @@ def test_coupled_model_agrees_with_per_axis_on_box_scenario(design):
     assert coupled.contains_initial_state(x) == design.contains_initial_state(x)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_coupled_slanted_wall_scenario():
     from importlib import resources

@@ -73,6 +73,7 @@ def test_missing_file_and_bad_toml(tmp_path):
         load_scenario(p)
 
 
+@pytest.mark.slow
 def test_cli_bad_scenario_exits_2_one_line_no_traceback(tmp_path):
     text = resources.files("offboard").joinpath("scenarios", "paper.toml").read_text()
     p = tmp_path / "bad.toml"
@@ -85,6 +86,7 @@ def test_cli_bad_scenario_exits_2_one_line_no_traceback(tmp_path):
     assert len(lines) == 1 and "k_poles" in lines[0], out.stderr
 
 
+@pytest.mark.slow
 def test_cli_bad_poles_flag_exits_2():
     out = subprocess.run([sys.executable, "-m", "offboard", "design", "--kf-poles", "0.9"],
                          capture_output=True, text=True, timeout=60)

@@ -16,6 +16,7 @@ def run_cli(*args):
                           timeout=120)
 
 
+@pytest.mark.slow
 def test_design_table_lists_each_axis():
     out = run_cli()
     assert out.returncode == 0, out.stderr
@@ -25,6 +26,7 @@ def test_design_table_lists_each_axis():
         assert word in out.stdout
 
 
+@pytest.mark.slow
 def test_design_json_schema_and_plot(tmp_path):
     out = run_cli("--json", "--k-poles", "0.8,0.7", "--kf-poles", "0.9,0.8", "--plot", str(tmp_path))
     assert out.returncode == 0, out.stderr
@@ -97,6 +99,7 @@ def test_tube_too_large_for_X_is_a_config_error():
     assert "[constraints] x_lower/x_upper" in str(e.value) and "enlarge X" in str(e.value)
 
 
+@pytest.mark.slow
 def test_design_cli_refuses_x0_outside_X_N(tmp_path):
     from importlib import resources
 

@@ -28,6 +28,7 @@ def offboard(*args, timeout=170):
                           timeout=timeout)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("poles", list(PAPER))
 def test_design_json_on_the_table_scenario_matches_the_paper(poles):
@@ -47,6 +48,7 @@ def test_design_json_on_the_table_scenario_matches_the_paper(poles):
     assert np.allclose(sorted(np.linalg.eigvals(np.array(y["A"]) + np.array(y["B"]) @ K).real), sorted(poles))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_reproduce_prints_the_table_with_residuals(tmp_path):
     out = offboard("reproduce", "--out", str(tmp_path), "--steps", "20")

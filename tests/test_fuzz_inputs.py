@@ -264,6 +264,7 @@ def _check_refusal(exc: ConfigError, path):
     assert str(path[-1]) in msg or str(path[0]) in msg, (path, msg)
 
 
+@pytest.mark.slow
 def test_every_scenario_key_refuses_hostile_values_or_designs_cleanly():
     """Each value either parses into finite numbers that the design accepts or refuses with a ConfigError, or
     is refused by parse_scenario with one line naming the key; never any other exception."""
@@ -443,6 +444,7 @@ async def _run(argv, cwd, timeout_s=60.0):
     return p.returncode, err.decode(errors="replace")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(150)
 def test_end_to_end_one_line_exit_2_and_the_real_vehicle_never_arms(tmp_path):
     """The real command lines as subprocesses. `offboard fly` runs against the real simulator process (loopback,

@@ -120,6 +120,7 @@ def _one_line(r, *words):
     return lines[0]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_fly_output_paths_that_cannot_be_opened_are_one_line_exit_2(tmp_path, capsys, monkeypatch):
     (tmp_path / "adir").mkdir()
@@ -139,6 +140,7 @@ def test_fly_output_paths_that_cannot_be_opened_are_one_line_exit_2(tmp_path, ca
         _one_line(r, *words)  # the later --tlog/--steps wins
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_fly_refuses_to_overwrite_a_previous_runs_logs(tmp_path, capsys, monkeypatch):
     (tmp_path / "flight.tlog").write_bytes(b"\x00" * 8 + b"\xfd" + bytes(20))  # a previous run's frames
@@ -221,6 +223,7 @@ async def _fly_against_sim(tmp_path, argv, preexec=None, timeout=90):
         await sim.stop()
 
 
+@pytest.mark.slow
 @needs_dev_full
 @pytest.mark.timeout(150)
 def test_fly_with_tlog_on_a_full_disk_flies_and_says_it_once(tmp_path):
@@ -232,6 +235,7 @@ def test_fly_with_tlog_on_a_full_disk_flies_and_says_it_once(tmp_path):
     assert len(read_steps(tmp_path / "s.csv")["time_boot_ms"]) > 20  # the other log is intact
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(150)
 def test_require_log_stops_the_flight_safely_when_the_step_log_fills_up_midflight(tmp_path):
     """steps.csv is written from the first control step on: with a 4 KiB file-size limit it fails after ~12 rows,
@@ -246,6 +250,7 @@ def test_require_log_stops_the_flight_safely_when_the_step_log_fills_up_midfligh
     assert hold is not None, "the vehicle was not seen in Hold, armed, after the log failure"
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("require", [False, True], ids=["goes-on", "require-log"])
 def test_demo_on_a_full_disk_flies_or_stops_and_says_so(tmp_path, require):

@@ -330,6 +330,7 @@ async def control_loop_through_broker_trouble(bridge: MqttBridge, broker: Broker
     return {name: counts[name] / (bounds[i + 1] - bounds[i]) for i, (name, _) in enumerate(PHASES)}
 
 
+@pytest.mark.slow
 @needs_broker
 @pytest.mark.timeout(60)
 def test_dead_or_hung_broker_never_slows_the_control_loop_and_bridge_reconnects():
@@ -385,6 +386,7 @@ def test_stop_is_bounded_when_the_broker_never_answers():
     run(main())
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(mosquitto_path() is None, reason="TLS and password tests need mosquitto")
 @pytest.mark.timeout(60)
 def test_tls_with_password(tmp_path):
@@ -452,6 +454,7 @@ def docstring_example() -> str:
     return textwrap.dedent(doc[start:end])
 
 
+@pytest.mark.slow
 @needs_broker
 @pytest.mark.timeout(60)
 def test_the_docstring_example_runs_and_takes_commands():

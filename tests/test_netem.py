@@ -322,6 +322,7 @@ def test_stop_cancels_delayed_datagrams_and_counts_them():
     run(main())
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_cli_runs_bounded_and_prints_counters():
     from conftest import free_port

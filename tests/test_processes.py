@@ -52,6 +52,7 @@ def _wait_gone(pid: int, timeout_s: float) -> bool:
     return False
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG and /proc are Linux")
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL, signal.SIGHUP], ids=["SIGTERM", "SIGKILL", "SIGHUP"])
@@ -89,6 +90,7 @@ def _one_line(r):
     return lines[0]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("flag", ["--udp-listen", "--gcs-listen"])
 def test_simulator_on_a_busy_udp_port_names_the_address_and_its_user(flag):
@@ -106,6 +108,7 @@ def test_simulator_on_a_busy_udp_port_names_the_address_and_its_user(flag):
         assert f"by pid {os.getpid()} (" in line, line  # this test process holds it
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_agent_udpin_on_a_busy_port_names_the_address_and_its_user(tmp_path):
     busy = _hold_udp_port()

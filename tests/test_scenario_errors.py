@@ -136,6 +136,7 @@ def test_Z_not_inside_X_is_still_refused_cleanly(tmp_path, capsys, case):
     check_one_clear_line(run_cli("demo", bad, tmp_path, capsys), "demo", [("error",)])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("command", COMMANDS)
 @pytest.mark.parametrize("case", ["malformed_toml", "U_bar_empty"])

@@ -73,7 +73,7 @@ def test_rpi_sequence_not_schur():
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("n,k", [(4, 3), (6, 1)])
+@pytest.mark.parametrize("n,k", [(4, 3), pytest.param(6, 1, marks=pytest.mark.slow)])
 def test_rpi_sequence_4d_and_6d(n, k):
     if True:
         blocks = [A_K] * (n // 2)
@@ -246,6 +246,7 @@ def test_invariance_in_1d():
     assert [s.volume for s in fs.sequence] == pytest.approx([3.0, 5.0, 7.0])
 
 
+@pytest.mark.slow
 def test_invariance_in_3d():
     rng = np.random.default_rng(2)
     T = rng.normal(size=(3, 3)) + 2 * np.eye(3)

@@ -209,6 +209,7 @@ def test_errors_are_value_errors():
         square() + Polytope([[1, 0]], [1])
 
 
+@pytest.mark.slow
 def test_plot_runs():
     import matplotlib
 

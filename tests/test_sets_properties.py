@@ -54,6 +54,7 @@ def test_support_of_minkowski_sum_is_sum(seed, n):
         assert np.min(np.abs(sums - v).max(axis=1)) < 1e-9
 
 
+@pytest.mark.slow
 def test_support_of_minkowski_sum_6d():
     P = rand_poly(1, 6, k=9)
     Q = Polytope.box(-0.1 * np.ones(6), 0.1 * np.ones(6))
@@ -76,6 +77,7 @@ def test_planar_minkowski_vs_qhull(seed):
 
 
 # ------------------------------------------------------------------------ Pontryagin
+@pytest.mark.slow
 @SETTINGS
 @given(seed=seeds, n=st.sampled_from([1, 2, 3, 4]))
 def test_pontryagin_then_minkowski_is_inside(seed, n):
@@ -184,6 +186,7 @@ def test_hausdorff_equals_support_function_formula_2d(seed):
     assert hausdorff_distance(P, Q) == pytest.approx(d_sup, rel=1e-9, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_hausdorff_support_formula_3d_qp():
     rng = np.random.default_rng(5)
     for s in range(3):
@@ -197,6 +200,7 @@ def test_hausdorff_support_formula_3d_qp():
 
 
 # ------------------------------------------------------------------------ intersection
+@pytest.mark.slow
 @SETTINGS
 @given(seed=seeds, n=st.sampled_from([2, 3]))
 def test_intersection_pointwise(seed, n):
@@ -235,6 +239,7 @@ def test_rpi_sequence_random(seed, cplx):
             assert Z[i - 1].contains(z, tol=1e-9)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=seeds)
 def test_mrpi_outer_random(seed):
@@ -253,6 +258,7 @@ def test_mrpi_outer_random(seed):
     assert hausdorff_distance(r.Z, F) <= eps
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=seeds)
 def test_mpi_is_finitely_determined_intersection(seed):
@@ -275,6 +281,7 @@ def test_mpi_is_finitely_determined_intersection(seed):
     assert np.array_equal(inside[margin], stays[margin])
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=seeds, n=st.sampled_from([3, 4]))
 def test_qhull_halfspace_vs_cdd_vertices(seed, n):
@@ -292,6 +299,7 @@ def test_qhull_halfspace_vs_cdd_vertices(seed, n):
         assert np.min(np.linalg.norm(Vc - v, axis=1)) < 1e-9
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=seeds, n=st.sampled_from([2, 3, 4, 6]))
 def test_point_distance_wolfe_vs_qp(seed, n):
@@ -319,6 +327,7 @@ def test_point_distance_wolfe_vs_qp(seed, n):
         assert dq <= dw * (1 + 1e-6) + 1e-9  # and interior-point round-off stays small
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=seeds)
 def test_feasible_set_minkowski_path_vs_lifted_projection(seed):

@@ -120,6 +120,7 @@ def test_signing_timestamp_is_mavlinks_10us_since_2015():
     assert abs(signing_timestamp() - now) < 1e5
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("argv", [
     [sys.executable, "-m", "sim"],
@@ -138,6 +139,7 @@ def test_loose_key_file_exits_2_with_one_line(tmp_path, argv):
 
 
 # ------------------------------------------------------------------------------ the vehicle, signed
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_signed_vehicle_drops_unsigned_commands_setpoints_param_writes_and_reports_without_flooding(key_file):
     with SimProcess("--signing-key", str(key_file)) as sim:
@@ -180,6 +182,7 @@ def test_signed_vehicle_drops_unsigned_commands_setpoints_param_writes_and_repor
     assert f"signing rejected {sent} (unsigned {sent}, bad signature 0, replayed 0)" in err, err
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_wrong_key_rejected_and_a_forged_future_timestamp_does_not_lock_out_the_right_key(key_file):
     with SimProcess("--signing-key", str(key_file)) as sim:
@@ -203,6 +206,7 @@ def test_wrong_key_rejected_and_a_forged_future_timestamp_does_not_lock_out_the_
             c.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_replayed_signed_frame_rejected_on_the_same_and_on_another_link(key_file):
     with SimProcess("--signing-key", str(key_file), gcs=True) as sim:
@@ -231,6 +235,7 @@ def test_replayed_signed_frame_rejected_on_the_same_and_on_another_link(key_file
     assert "signing rejected 2 (unsigned 0, bad signature 0, replayed 2)" in err, err
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_unsigned_heartbeat_is_allowed_and_counted_as_such(key_file):
     """Per the signing spec's allowance (RADIO_STATUS) and because it commands nothing: HEARTBEAT may come
@@ -270,6 +275,7 @@ async def _agent_link_against(sim: SimProcess, port: int, key: bytes, require: b
         await link.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_agent_link_requiring_signing_refuses_an_unsigned_vehicle_and_counts_the_drops():
     with SimProcess() as sim:
@@ -278,6 +284,7 @@ def test_agent_link_requiring_signing_refuses_an_unsigned_vehicle_and_counts_the
     assert counters.get("signing_dropped_unsigned", 0) > 0 and counters.get("received", 0) == 0, counters
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_agent_link_drops_a_vehicle_signed_with_another_key(key_file):
     with SimProcess("--signing-key", str(key_file)) as sim:
@@ -286,6 +293,7 @@ def test_agent_link_drops_a_vehicle_signed_with_another_key(key_file):
     assert counters.get("signing_dropped_bad_signature", 0) > 0 and counters.get("received", 0) == 0, counters
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_fly_with_require_signing_refuses_an_unsigned_vehicle_before_arming(tmp_path, key_file):
     agent_port = free_port()
@@ -303,6 +311,7 @@ def test_fly_with_require_signing_refuses_an_unsigned_vehicle_before_arming(tmp_
 
 
 # ------------------------------------------------------------------------------- a whole signed flight
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_signed_demo_flight_lockstep_zero_rejections_everything_signed(tmp_path, key_file):
     from pymavlink import mavutil
@@ -364,6 +373,7 @@ def _ack(conn, command: int, timeout: float):
     return None
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_tcp_client_of_a_signed_ardupilot_vehicle_must_sign_too(key_file):
     port = free_port(__import__("socket").SOCK_STREAM)
@@ -385,6 +395,7 @@ def test_tcp_client_of_a_signed_ardupilot_vehicle_must_sign_too(key_file):
     assert "signing rejected 1 (unsigned 1, bad signature 0, replayed 0)" in err, err
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_mutated_signed_frames_are_all_rejected_and_the_vehicle_still_answers(key_file):
     import random
@@ -425,6 +436,7 @@ def test_mutated_signed_frames_are_all_rejected_and_the_vehicle_still_answers(ke
     assert m and int(m.group(1)) <= 6, err  # only our own few clean commands (and their retries)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_fly_requiring_signing_flies_a_signed_lockstep_vehicle_with_zero_rejections(tmp_path, key_file):
     agent_port = free_port()

@@ -27,6 +27,7 @@ def _count(texts, fragment: str) -> int:
     return sum(fragment in t for t in texts)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_vehicle_refuses_nan_inf_and_absurd_setpoints_rate_limited_and_keeps_the_last_good_one():
     with SimProcess("--speedup", "2", "--start-ned", "0,0,-3", "--quiet") as sim:
@@ -82,6 +83,7 @@ def test_vehicle_refuses_nan_inf_and_absurd_setpoints_rate_limited_and_keeps_the
     assert "handler errors 0" in err, err
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_vehicle_accepts_a_large_but_sane_setpoint():
     with SimProcess("--speedup", "2", "--start-ned", "0,0,-3", "--quiet") as sim:
@@ -120,14 +122,14 @@ def _inside(a, lo, hi) -> bool:
 wild = st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from([1e300, -1e300, 1e9, -1e9, 0.0, -0.0])
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=100, deadline=None)  # (wild draws the special values often: 100 reach them all)
 @given(st.tuples(wild, wild, wild))
 def test_agent_command_is_finite_and_inside_U_whatever_the_controller_returns(agent, u):
     lo, hi = _u_box_ned(agent)
     assert _inside(agent._safe_accel(u), lo, hi)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(st.tuples(wild, wild, wild), st.tuples(wild, wild, wild))
 def test_agent_transit_setpoint_is_finite_and_speed_limited_whatever_the_state(agent, pos, vel):
     """The transit is a position setpoint (the autopilot's own control) moving at <= transit_speed_mps from

@@ -19,6 +19,7 @@ def _ports() -> list[str]:
     return ["--udp-listen", f"127.0.0.1:{free_port()}", "--udp-remote", f"127.0.0.1:{free_port()}", "--gcs-listen", "off"]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_duration_exits_zero_after_the_ready_line():
     out = _run("-m", "sim", *_ports(), "--duration", "0.5", "--speedup", "20", "--quiet")
@@ -28,6 +29,7 @@ def test_duration_exits_zero_after_the_ready_line():
     assert "offboard udp listen 127.0.0.1:" in lines[0] and "speedup 20" in lines[0]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signals_stop_the_vehicle_cleanly(sig):
@@ -67,6 +69,7 @@ def test_a_port_in_use_is_a_clear_error():
     assert out.returncode == 2 and "Traceback" not in out.stderr and "free ports" in out.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_offboard_sim_runs_the_simulator_with_the_same_options():
     out = _run("-m", "offboard", "sim", *_ports(), "--duration", "0.3", "--speedup", "20", "--quiet")
@@ -117,6 +120,7 @@ def test_disturbance_flags_reach_the_physics():
         c.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_offboard_sim_forwards_sigterm_and_exits_zero():
     proc = subprocess.Popen([sys.executable, "-m", "offboard", "sim", *_ports(), "--quiet"], cwd=REPO,

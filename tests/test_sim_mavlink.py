@@ -36,6 +36,7 @@ def _stamps(client: Client, mtype: str, n: int) -> list[int]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_heartbeat_identifies_a_px4_quadrotor_in_hold(idle_sim):
     sim, c = idle_sim
@@ -51,6 +52,7 @@ def test_heartbeat_identifies_a_px4_quadrotor_in_hold(idle_sim):
     assert es.landed_state == 1  # ON_GROUND
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_streams_at_px4_rates_aligned_to_their_interval(idle_sim):
     sim, c = idle_sim
@@ -73,6 +75,7 @@ def test_streams_at_px4_rates_aligned_to_their_interval(idle_sim):
     assert abs(q.q1 ** 2 + q.q2 ** 2 + q.q3 ** 2 + q.q4 ** 2 - 1) < 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_set_message_interval_changes_and_stops_a_stream(idle_sim):
     sim, c = idle_sim
@@ -95,6 +98,7 @@ def test_set_message_interval_changes_and_stops_a_stream(idle_sim):
     assert c.command(511, 9999, 1000).result == MAV_RESULT_UNSUPPORTED
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_request_message_timesync_and_unsupported_commands(idle_sim):
     sim, c = idle_sim
@@ -116,6 +120,7 @@ def test_request_message_timesync_and_unsupported_commands(idle_sim):
     assert c.recv("COMMAND_ACK", 1.0) is None
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_parameter_protocol(idle_sim):
     sim, c = idle_sim
@@ -146,6 +151,7 @@ def test_parameter_protocol(idle_sim):
     c.recv("PARAM_VALUE", cond=lambda p: p.param_id == "COM_OF_LOSS_T")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_garbage_and_bad_messages_do_not_stop_the_vehicle(idle_sim):
     sim, c = idle_sim
@@ -356,6 +362,7 @@ def test_px4_mode_encoding_helper():
     assert px4_mode(4, 3) == 0x03040000 and px4_mode(6) == 0x00060000
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_frames_carry_consecutive_sequence_numbers(idle_sim):
     sim, c = idle_sim

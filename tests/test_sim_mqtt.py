@@ -196,6 +196,7 @@ def test_bad_options_say_which_and_what(kw, what):
         mqtt_truth.config_from_args(_ns(**kw))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_cli_errors_are_one_line_exit_2_also_through_offboard_sim():
     for argv in ([sys.executable, "-m", "sim", "--mqtt", "tcp://127.0.0.1:1883"],
@@ -207,6 +208,7 @@ def test_cli_errors_are_one_line_exit_2_also_through_offboard_sim():
         assert "sim ready" not in p.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_without_paho_mqtt_says_pip_install_and_exits_2(tmp_path):
     blocked = tmp_path / "nopaho" / "paho"
@@ -226,6 +228,7 @@ def test_without_paho_mqtt_says_pip_install_and_exits_2(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------- truth
+@pytest.mark.slow
 @needs_broker
 @pytest.mark.timeout(40)
 def test_truth_content_rate_status_and_mavlink_agreement(broker):
@@ -283,6 +286,7 @@ def test_truth_content_rate_status_and_mavlink_agreement(broker):
     late.close()
 
 
+@pytest.mark.slow
 @needs_broker
 @pytest.mark.timeout(40)
 def test_last_will_says_offline_when_the_sim_is_killed(broker):
@@ -303,6 +307,7 @@ def test_last_will_says_offline_when_the_sim_is_killed(broker):
     late.close()
 
 
+@pytest.mark.slow
 @needs_broker
 @pytest.mark.timeout(60)
 def test_hung_then_dead_broker_never_stalls_the_sim_and_it_reconnects():
@@ -340,6 +345,7 @@ def test_hung_then_dead_broker_never_stalls_the_sim_and_it_reconnects():
     assert float(re.search(r"stopped at t=([0-9.]+) s", err).group(1)) > 6.0  # its clock ran on throughout
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(mosquitto_path() is None, reason="TLS and passwords need mosquitto")
 @pytest.mark.timeout(40)
 def test_truth_over_tls_with_a_password_file(tmp_path):
@@ -361,6 +367,7 @@ def test_truth_over_tls_with_a_password_file(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------- demo
+@pytest.mark.slow
 @needs_broker
 @pytest.mark.timeout(90)
 def test_demo_mqtt_publishes_agent_state_and_sim_truth_side_by_side(broker, tmp_path):
@@ -397,6 +404,7 @@ def test_demo_mqtt_publishes_agent_state_and_sim_truth_side_by_side(broker, tmp_
     assert compared >= 3, ([s["time"] for s in states], [t["time"] for t in truth])
 
 
+@pytest.mark.slow
 @needs_broker
 @pytest.mark.timeout(40)
 def test_broker_that_appears_later_is_found_and_a_stale_offline_is_corrected():

@@ -426,6 +426,7 @@ def test_attitude_controller_reference_matches_eq5():
     assert np.allclose(ac.torque(R_ref, np.zeros(3), R_ref), 0.0)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_pure_python_fallback_matches_the_compiled_loop():
     script = (

@@ -64,6 +64,7 @@ def test_serial_rows_are_complete(serial):
     assert rows[0]["x0_in_XN_bar"] == "1" and int(rows[0]["tube_nonoptimal_steps"]) == 0
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_two_local_workers_give_the_same_csv(serial):
     _, text = serial
@@ -101,6 +102,7 @@ def test_run_seeds_come_from_seed_combination_and_run():
     assert tuning.run_seed(3, 1, 2) == int(ss.generate_state(1, np.uint64)[0])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_dask_cluster_gives_the_same_csv_as_local(serial):
     from distributed import LocalCluster
@@ -116,6 +118,7 @@ def test_dask_cluster_gives_the_same_csv_as_local(serial):
     assert tuning.without_timing(tuning.csv_text(res.rows)) == tuning.without_timing(text)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_dask_worker_processes_give_the_same_csv_as_local(serial):
     """Two dask worker processes (tasks and results pickled over TCP on 127.0.0.1)."""
@@ -128,6 +131,7 @@ def test_dask_worker_processes_give_the_same_csv_as_local(serial):
     assert tuning.without_timing(tuning.csv_text(res.rows)) == tuning.without_timing(text)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_cli_scheduler_gives_the_same_csv_as_cli_local(tmp_path, capsys):
     from distributed import LocalCluster
@@ -185,6 +189,7 @@ def test_infeasible_combinations_are_rows_with_a_reason():
     assert "(none" in text and "Z_not_in_X(z)" in text and "x0_not_in_XN" in text
 
 
+@pytest.mark.slow
 def test_plots_of_an_all_infeasible_sweep(tmp_path):
     from offboard.commands.tune import PLOTS, write_plots
 
@@ -250,6 +255,7 @@ def test_cli_exit_2_in_a_subprocess(tmp_path):
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1 and "--k-poles" in p.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_cli_writes_csv_plots_and_prints_the_pareto_choice(tmp_path, capsys):
     out = tmp_path / "tune"
