@@ -461,14 +461,27 @@ class TubeMPC(_TubeController):
         if not np.all(np.isfinite(x0)):
             raise ValueError("x0 must be 6 finite numbers (p_x, v_x, p_y, v_y, p_z, v_z) relative to the reference")
         self._clear_history()
-        x0 = self._full(x0, self._a)
+        self._anchor(self._full(x0, self._a))
+        # the first step anchors x̄[0] again at the state it solves for (the measurement predicted to the time
+        # its command takes effect, with the lag states): the tube then holds from that step on
+        self._anchor_pending = True
+
+    def _anchor(self, x0: np.ndarray) -> None:
         self.x_nominal = x0.copy()  # x̄[k], full state
         for b in self.blocks:
             b.plan_x = b.plan_u = None
         if not self._nominal_feasible(x0) and self.design.contains_initial_state(x0):
-            r = ModifiedTubeMPC(self.design, solver=self.solver_name, eps=self.eps).step(self._pv(x0))
+            m = ModifiedTubeMPC(self.design, solver=self.solver_name, eps=self.eps)
+            r = m._solve_step(x0)
             if r.status == "optimal":
                 self.x_nominal = r.x_bar_full.copy()
+
+    def _step(self, x: np.ndarray, t_eff: float, w) -> StepResult:
+        if getattr(self, "_anchor_pending", False):
+            self._anchor_pending = False
+            if np.all(np.isfinite(x)) and not np.allclose(x, self.x_nominal, atol=0, rtol=0):
+                self._anchor(x)
+        return super()._step(x, t_eff, w)
 
     def _nominal_feasible(self, x: np.ndarray) -> bool:
         """x̄ in X̄_N (per axis), i.e. P_N(x̄) feasible; x̄ a full state or (p, v) 6-vector (the lag states 0)."""
