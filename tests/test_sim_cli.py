@@ -57,6 +57,7 @@ def test_bad_options_say_what_is_wrong_in_one_line(bad, fragment):
     assert fragment in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_a_port_in_use_is_a_clear_error():
     import socket
@@ -102,6 +103,7 @@ def test_instance_offsets_the_default_ports_and_system_id():
     assert a.tcp == ("127.0.0.1", 5780) and a.tcp_enabled is True
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_disturbance_flags_reach_the_physics():
     """A wall 0.8 m to the west pulls a vehicle that is commanded zero acceleration toward it (lockstep)."""
