@@ -235,8 +235,8 @@ def test_rpi_sequence_random(seed, cplx):
     Z = rpi_sequence(A_K, W, 6)
     for i, z in enumerate(Z):
         assert is_rpi(z, A_K, W, tol=1e-9)
-        if i:
-            assert Z[i - 1].contains(z, tol=1e-9)
+        if i:  # nested (a theorem); to round-off relative to the rows' scale (A is not unit-normalised)
+            assert Z[i - 1].contains(z, tol=1e-9 * max(1.0, float(np.abs(Z[i - 1].b).max())))
 
 
 @pytest.mark.slow
