@@ -191,7 +191,7 @@ def test_real_time_flight(tmp_path, design):
                              start_ned=(0.0, 0.0, -2.5)))
     assert s["mode"] == "speedup 1"
     check_summary_against_tlog(s, design)
-    assert 1.5 <= s["tube_wall_s"]  # it took real time
+    assert 1.0 <= s["tube_wall_s"]  # it took real time (a lockstep run takes ~0.2 s; a loaded simulator catches up)
     assert s["link"]["resent"] > 0  # the streamer re-sent between boundaries
     assert any("picking it up" in e for e in s["events"])
 

@@ -100,7 +100,8 @@ def test_demo_summary_carries_tube_and_link_figures_that_match_its_logs(tmp_path
     # the link: loopback loses nothing; the count agrees with the tlog's own sequence numbers
     n, lost = tlog_seq_loss(s["tlog"])
     assert ln["mavlink_lost"] == lost == 0 and ln["loss_fraction"] == 0.0
-    assert n - 5 <= ln["mavlink_received"] <= n and ln["per_component"]["1/1"]["received"] > 500
+    # the tlog keeps recording for a moment after the summary's counters are read (landing, shutdown)
+    assert n - max(10, 0.02 * n) <= ln["mavlink_received"] <= n and ln["per_component"]["1/1"]["received"] > 500
     # lockstep: no probes (the vehicle's clock waits for each answer), so no latency and no age
     assert ln["latency_ms"]["samples"] == 0 and ln["latency_ms"]["p50"] is None
     assert t["age_s"]["max"] == 0.0
