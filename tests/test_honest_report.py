@@ -75,6 +75,7 @@ def tlog_seq_loss(tlog, system=1):
     return n, lost
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_demo_summary_carries_tube_and_link_figures_that_match_its_logs(tmp_path, design):
     from offboard.commands.demo import fly_demo, format_summary
@@ -271,6 +272,7 @@ def test_demo_and_montecarlo_strict_exit_1_when_the_tube_broke_with_estimate_noi
     assert TUBE_LINE.search(r["outcome_line"]) and "tube NOT held in 1 run" in p.stderr
 
 
+@pytest.mark.slow
 def test_montecarlo_strict_on_the_paper_linear_loop_and_estimate_noise_needs_udp():
     p = subprocess.run([sys.executable, "-m", "offboard", "montecarlo", "--runs", "5", "--duration", "2",
                         "--controller", "modified", "--strict", "--json"],

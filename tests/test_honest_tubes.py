@@ -67,6 +67,7 @@ def test_bad_model_and_estimation_sections_say_what_to_do(sections, needle):
     assert needle in str(e.value) and "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_template_rpi_is_rpi_and_contains_the_minimal_rpi_set():
     A, B = model.first_order_lag(0.1, 0.05)
     K = model.place_poles(A, B, [0.7, 0.6, float(A[2, 2])])
@@ -101,6 +102,7 @@ def test_E_too_large_for_X_is_refused_naming_it():
     assert "Z ⊄ X" in str(err.value) and "⊕ (-E)" in str(err.value)
 
 
+@pytest.mark.slow
 def test_lag_design_has_three_state_axes_in_json(lag_design):
     d = lag_design.to_dict(vertices=False)
     assert d["model"]["kind"] == "first_order_lag" and d["model"]["states"] == ["p", "v", "a"]
@@ -114,6 +116,7 @@ def test_lag_design_has_three_state_axes_in_json(lag_design):
     assert np.allclose(lag_design.axes[1].A[:2, :2], model.double_integrator(0.1)[0])  # tau 0 on y
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["tube", "modified"])
 def test_lag_closed_loop_stays_in_the_tube_and_every_residual_is_the_injected_w(lag_design, kind):
     out = simulate(lag_design, kind, steps=80, seed=3, disturbance="extreme")

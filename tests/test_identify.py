@@ -66,6 +66,7 @@ def check_common(res, out: Path):
 
 
 # ------------------------------------------------------------------------------------------------ recorded
+@pytest.mark.slow
 @needs_flights
 def test_px4_ulog_and_tlog_give_scenarios(tmp_path, capsys):
     ulg = unxz(PX4 / "doublets.ulg.xz", tmp_path / "doublets.ulg")
@@ -90,6 +91,7 @@ def test_px4_ulog_and_tlog_give_scenarios(tmp_path, capsys):
         assert 0.5 < a / b < 2.0
 
 
+@pytest.mark.slow
 @needs_flights
 def test_px4_same_flight_tlog_setpoints_ulog_truth(tmp_path, capsys):
     ulg = unxz(PX4 / "doublets.ulg.xz", tmp_path / "doublets.ulg")
@@ -111,6 +113,7 @@ def test_px4_same_flight_tlog_setpoints_ulog_truth(tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1 and "--same-flight" in err
 
 
+@pytest.mark.slow
 @needs_flights
 def test_ardupilot_bin_lag_beats_double_integrator(tmp_path, capsys):
     binf = unxz(AP / "doublets.BIN.xz", tmp_path / "doublets.BIN")
@@ -136,6 +139,7 @@ def test_ardupilot_bin_lag_beats_double_integrator(tmp_path, capsys):
         assert max(-lo[0], hi[0]) < 0.1 and max(-lo[1], hi[1]) < 0.1
 
 
+@pytest.mark.slow
 @needs_flights
 def test_ardupilot_tlog_gives_scenario(tmp_path, capsys):
     code, res, err = identify(capsys, AP / "doublets.tlog", "--out", tmp_path / "ap_tlog.toml")
@@ -146,6 +150,7 @@ def test_ardupilot_tlog_gives_scenario(tmp_path, capsys):
         assert min(s["lag"]["held"], s["di+delay"]["held"]) < 0.6 * s["di"]["held"]
 
 
+@pytest.mark.slow
 @needs_flights
 def test_report_text_and_design_verdict(tmp_path):
     out = subprocess.run([sys.executable, "-m", "offboard", "identify", str(AP / "doublets.tlog"), "--out",
@@ -220,6 +225,7 @@ def write_synthetic_tlog(path: Path, tau=0.2, noise=0.05, seed=1, accel=True, dt
     return path
 
 
+@pytest.mark.slow
 def test_synthetic_flight_recovers_tau_and_covers_w(tmp_path, capsys):
     tau, noise, dt = 0.2, 0.05, 0.1
     log = write_synthetic_tlog(tmp_path / "synthetic.tlog", tau=tau, noise=noise, dt=dt)
@@ -240,6 +246,7 @@ def test_synthetic_flight_recovers_tau_and_covers_w(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------------------------ bad input
+@pytest.mark.slow
 def test_bad_input_is_one_line_exit_2(tmp_path, capsys):
     code = main(["identify", str(tmp_path / "missing.tlog"), "--out", str(tmp_path / "s.toml")])
     err = capsys.readouterr().err
@@ -268,6 +275,7 @@ def test_bad_input_is_one_line_exit_2(tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_quiet_vehicle_design_accepts(tmp_path, capsys):
     """A vehicle that tracks u almost at once (tau 5 ms) with a small disturbance: the double integrator's W is
     small, the design on the written scenario accepts, and the guaranteed X lies inside the paper's X."""

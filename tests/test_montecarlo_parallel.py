@@ -222,6 +222,7 @@ def test_ctrl_c_with_two_workers_leaves_no_simulator(tmp_path):
     assert not left, left
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_grid_of_scenarios_in_one_csv(tmp_path):
     """Two scenarios x two controllers x seeds: one table each and one CSV (summary rows, then run rows) whose
@@ -253,6 +254,7 @@ def test_grid_of_scenarios_in_one_csv(tmp_path):
     assert row[3] == tube_b["runs"] and row[5] == tube_b["steps"] and row[16] == f"{float(tube_b['max_z_gauge']):.4f}"
 
 
+@pytest.mark.slow
 def test_bad_parallel_options_exit_2(tmp_path):
     for argv, word in ((["--workers", "0"], "--workers"), (["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"],
                                                             "--scheduler"),
