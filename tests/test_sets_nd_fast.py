@@ -175,6 +175,7 @@ def stable_3d(seed):
     return Q @ np.diag(rng.uniform(0.3, 0.95, 3) * rng.choice([-1, 1], 3)) @ Q.T
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", SEEDS)
 def test_is_invariant_matches_reference_and_support_oracle(seed):
     A_cl = stable_3d(seed)
