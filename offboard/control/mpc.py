@@ -223,17 +223,20 @@ class _TubeController:
             Af, Bf = self._zoh_full(t1 - t0)
             return Af @ xf + Bf @ self._u_at(t0)
         out = xf.copy()
-        cuts = [t0, *times, t1]
         for i in range(3):
             sl = slice(n * i, n * i + n)
-            xi = out[sl]
-            for a, b in zip(cuts[:-1], cuts[1:]):
-                if b - a <= 1e-12:
-                    continue
-                Ah, Bh = self._zoh(b - a, i)
-                xi = Ah @ xi + Bh[:, 0] * self._u_at(a)[i]
-            out[sl] = xi
+            out[sl] = self._evolve_axis(out[sl], i, t0, t1, times)
         return out
+
+    def _evolve_axis(self, xi: np.ndarray, i: int, b0: float, b1: float, times: list) -> np.ndarray:
+        """Axis i's state over base times [b0, b1], cut at the schedule's base times `times` inside it."""
+        cuts = [b0, *times, b1]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            if b - a <= 1e-12:
+                continue
+            Ah, Bh = self._zoh(b - a, i)
+            xi = Ah @ xi + Bh[:, 0] * self._u_at(a)[i]
+        return xi
 
     def _u_at(self, t: float) -> np.ndarray:
         """The command in effect at base time t (0 before the first)."""
@@ -291,15 +294,8 @@ class _TubeController:
                 continue
             b0, b1 = e0 - d, e1 - d  # the same window in base times
             times = [te for te, _ in self._sched if b0 < te < b1]
-            cuts = [b0, *times, b1]
             sl = slice(n * i, n * i + n)
-            xi = out[sl]
-            for a, b in zip(cuts[:-1], cuts[1:]):
-                if b - a <= 1e-12:
-                    continue
-                Ah, Bh = self._zoh(b - a, i)
-                xi = Ah @ xi + Bh[:, 0] * self._u_at(a)[i]
-            out[sl] = xi
+            out[sl] = self._evolve_axis(out[sl], i, b0, b1, times)
         return out
 
     def _commit(self, res: "StepResult", xf: np.ndarray, t_base: float, w) -> "StepResult":
