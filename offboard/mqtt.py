@@ -109,7 +109,7 @@ import urllib.parse
 from dataclasses import dataclass, field
 from typing import Any, Awaitable, Callable, Mapping, Sequence
 
-from offboard.errors import ConfigError
+from offboard.errors import ConfigError, TubeflightError
 
 log = logging.getLogger("offboard.mqtt")
 
@@ -324,7 +324,7 @@ class Command:
 Validator = Callable[[Command], "str | None | Awaitable[str | None]"]
 
 
-class CommandError(ValueError):
+class CommandError(TubeflightError, ValueError):
     """A malformed command payload (the reason goes to cmd/ack, with ``id`` when the payload had one)."""
 
     def __init__(self, reason: str, id: str | None = None):

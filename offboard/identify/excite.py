@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from offboard.agent import Agent, AgentConfig
-from offboard.errors import ConfigError
+from offboard.errors import ConfigError, TubeflightError
 from offboard.frames import ned_vector_to_paper, paper_vector_to_ned
 
 SIGNS = (1.0, -1.0, -1.0, 1.0)
@@ -40,7 +40,7 @@ SETTLE_M = 0.1  # a pre-position counts as reached within this (fraction of the 
 SETTLE_MPS = 0.15  # ... and below this speed
 
 
-class ExcitationFailed(Exception):
+class ExcitationFailed(TubeflightError):
     """The excitation flight did not complete (the message says why; the tlog is kept)."""
 
 
