@@ -1,17 +1,18 @@
-"""Child processes and ports: a child that dies with its parent, and who holds a busy port (Linux /proc).
+"""Child processes and ports: a child that dies with its parent, and who holds a busy port (psutil).
 
 `exit_with_parent(pid)` is a Popen ``preexec_fn``: the child gets SIGTERM when its parent dies, even by SIGKILL
 (Linux PR_SET_PDEATHSIG); elsewhere a no-op. `port_owner("udp", host, port)` names the process that holds a local
-port ("pid 1234 (python -m sim ...)"), from /proc/net/{udp,udp6,tcp,tcp6} and /proc/*/fd, or "" when it cannot
-be found (another network namespace or user, no /proc).
+port ("pid 1234 (python -m sim ...)"), from psutil.net_connections, or "" when it cannot be found (another
+network namespace or user).
 """
 
 from __future__ import annotations
 
 import os
 import signal
-import socket
 import sys
+
+import psutil
 
 PR_SET_PDEATHSIG = 1
 
@@ -34,79 +35,28 @@ def exit_with_parent(parent_pid: int, sig: int = signal.SIGTERM):
     return preexec
 
 
-def _hex_addr(text: str) -> tuple[str, int]:
-    """/proc/net/* 'local_address' ('0100007F:3A98' or the 32-hex IPv6 form) -> (address, port)."""
-    addr, port = text.split(":")
-    raw = bytes.fromhex(addr)
-    if len(raw) == 4:
-        return socket.inet_ntop(socket.AF_INET, raw[::-1]), int(port, 16)
-    words = b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4))  # four host-order 32-bit words
-    return socket.inet_ntop(socket.AF_INET6, words), int(port, 16)
-
-
-def _inodes(proto: str, host: str, port: int) -> set[str]:
+def port_owner(proto: str, host: str, port: int) -> str:
+    """'pid N (command line)' of the process(es) (up to 3) holding the local ``proto`` ("udp"/"tcp") port, or ""."""
     wild = ("0.0.0.0", "::", "")
-    found = set()
-    for name in (proto, proto + "6"):
-        try:
-            with open(f"/proc/net/{name}") as f:
-                rows = f.read().splitlines()[1:]
-        except OSError:
-            continue
-        for row in rows:
-            cols = row.split()
-            if len(cols) < 10:
-                continue
-            try:
-                a, p = _hex_addr(cols[1])
-            except ValueError:
-                continue
-            if proto == "tcp" and cols[3] != "0A":  # only a LISTEN socket holds a TCP port
-                continue
-            a = a.removeprefix("::ffff:")
-            if p == port and (a == host or a in wild or host in wild) and cols[9] != "0":
-                found.add(cols[9])
-    return found
-
-
-def _cmdline(pid: str) -> str:
     try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            args = [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
-    except OSError:
+        conns = psutil.net_connections(proto)  # IPv4 and IPv6; pid None for a socket not ours to see
+    except (psutil.Error, OSError):
+        return ""
+    pids = dict.fromkeys(c.pid for c in conns if c.pid and c.laddr and c.laddr.port == port
+                         and (proto == "udp" or c.status == psutil.CONN_LISTEN)  # a TCP port is held by LISTEN
+                         and (c.laddr.ip.removeprefix("::ffff:") in (host, *wild) or host in wild))
+    return ", ".join(f"pid {pid} ({_cmdline(pid)})" for pid in list(pids)[:3])
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        args = psutil.Process(pid).cmdline()
+    except psutil.Error:
         return "?"
     if args and os.path.basename(args[0]).startswith("python"):
         args[0] = os.path.basename(args[0])
     text = " ".join(" ".join(args).split())  # one line, whatever the arguments hold
     return text if len(text) <= 80 else text[:77] + "..."
-
-
-def port_owner(proto: str, host: str, port: int) -> str:
-    """'pid N (command line)' of the process(es) holding the local ``proto`` ("udp"/"tcp") port, or ""."""
-    inodes = _inodes(proto, host, port)
-    if not inodes:
-        return ""
-    targets = {f"socket:[{i}]" for i in inodes}
-    owners = []
-    try:
-        pids = [d for d in os.listdir("/proc") if d.isdigit()]
-    except OSError:
-        return ""
-    for pid in pids:
-        try:
-            fds = os.listdir(f"/proc/{pid}/fd")
-        except OSError:
-            continue
-        for fd in fds:
-            try:
-                if os.readlink(f"/proc/{pid}/fd/{fd}") in targets:
-                    owners.append(f"pid {pid} ({_cmdline(pid)})")
-                    break
-            except OSError:
-                continue
-        if len(owners) >= 3:
-            break
-    return ", ".join(owners)
 
 
 def port_in_use_message(proto: str, host: str, port: int) -> str:
