@@ -9,9 +9,8 @@ It knows MAVLink numbers (commands, custom modes, type_mask bits) but does no I/
 Frames: everything here is NED (local origin at the start position's ground point), SI units.
 Times: `now_us` is sim time in microseconds (sim/clock.py).
 
-PX4 custom_mode encoding: main mode in bits 16-23, sub mode in bits 24-31.
-  POSCTL = main 3; AUTO = main 4 with sub TAKEOFF 2, LOITER 3 (Hold), RTL 5, LAND 6; OFFBOARD = main 6.
-ArduPilot copter custom modes: STABILIZE 0, ALT_HOLD 2, GUIDED 4, LOITER 5, RTL 6, LAND 9, BRAKE 17.
+Modes and their wire numbers: sim/modes.py (pymavlink's PX4 and ArduCopter tables); MAVLink numbers
+(MAV_CMD_*, MAV_RESULT_*, ...) are the dialect's own constants.
 """
 
 from __future__ import annotations
@@ -21,24 +20,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.modes import (
+    ARDUPILOT_MODES, PX4_MODES, PX4_RC_MAIN_MODES, Flavour, Mode, ardupilot_mode, mavlink, px4_custom_mode,
+    px4_decode_custom_mode, px4_main_name, px4_mode,
+)
 from sim.params_mavlink import ParamTable
 
 GRAVITY = 9.80665
 TICK_S = 0.01  # the autopilot's control period (sim/app.py calls update() at 100 Hz)
 
-# MAVLink numbers (common.xml)
-MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_DENIED = 0, 1, 2
-MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 3, 4
-MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_RETURN_TO_LAUNCH, MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF = 17, 20, 21, 22
-MAV_CMD_DO_SET_MODE, MAV_CMD_DO_CHANGE_SPEED, MAV_CMD_COMPONENT_ARM_DISARM = 176, 178, 400
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_AUTO_ENABLED, MAV_MODE_FLAG_GUIDED_ENABLED = 1, 4, 8
-MAV_MODE_FLAG_STABILIZE_ENABLED, MAV_MODE_FLAG_MANUAL_INPUT_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED = 16, 64, 128
-MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
-MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR = 1, 2
-MAV_LANDED_STATE_TAKEOFF, MAV_LANDED_STATE_LANDING = 3, 4
-MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED = 1, 8
-MAV_SEVERITY_CRITICAL, MAV_SEVERITY_WARNING, MAV_SEVERITY_NOTICE, MAV_SEVERITY_INFO = 2, 4, 5, 6
-MAV_AUTOPILOT_PX4, MAV_AUTOPILOT_ARDUPILOTMEGA = 12, 3
+# MAVLink numbers: the dialect's own (re-exported here for the app and the tests)
+M = mavlink
+MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED = M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_TEMPORARILY_REJECTED
+MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED = M.MAV_RESULT_DENIED, M.MAV_RESULT_UNSUPPORTED
+MAV_RESULT_FAILED = M.MAV_RESULT_FAILED
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED = M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_NED
+MAV_SEVERITY_CRITICAL, MAV_SEVERITY_WARNING = M.MAV_SEVERITY_CRITICAL, M.MAV_SEVERITY_WARNING
+MAV_SEVERITY_NOTICE, MAV_SEVERITY_INFO = M.MAV_SEVERITY_NOTICE, M.MAV_SEVERITY_INFO
+MAV_AUTOPILOT_PX4, MAV_AUTOPILOT_ARDUPILOTMEGA = M.MAV_AUTOPILOT_PX4, M.MAV_AUTOPILOT_ARDUPILOTMEGA
 FORCE_DISARM_MAGIC = 21196
 
 # Setpoint sanity bounds (NED, SI): a used field beyond these is refused as absurd ("Setpoint rejected: absurd
@@ -50,28 +50,22 @@ SETPOINT_YAW_MAX_RAD = 4 * math.pi
 SETPOINT_YAW_RATE_MAX_RPS = 20.0
 
 # SET_POSITION_TARGET_*.type_mask bits (set = ignore)
-POS_IGNORE = (1, 2, 4)
-VEL_IGNORE = (8, 16, 32)
-ACC_IGNORE = (64, 128, 256)
-FORCE_SET = 512
-YAW_IGNORE, YAW_RATE_IGNORE = 1024, 2048
+POS_IGNORE = (M.POSITION_TARGET_TYPEMASK_X_IGNORE, M.POSITION_TARGET_TYPEMASK_Y_IGNORE,
+              M.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+VEL_IGNORE = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE, M.POSITION_TARGET_TYPEMASK_VY_IGNORE,
+              M.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+ACC_IGNORE = (M.POSITION_TARGET_TYPEMASK_AX_IGNORE, M.POSITION_TARGET_TYPEMASK_AY_IGNORE,
+              M.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+FORCE_SET = M.POSITION_TARGET_TYPEMASK_FORCE_SET
+YAW_IGNORE, YAW_RATE_IGNORE = M.POSITION_TARGET_TYPEMASK_YAW_IGNORE, M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
-# internal mode names -> (PX4 main, sub) / ArduPilot number
-PX4_MODES = {"POSCTL": (3, 0), "HOLD": (4, 3), "TAKEOFF": (4, 2), "RTL": (4, 5), "LAND": (4, 6), "OFFBOARD": (6, 0)}
-PX4_MAIN_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED", 8: "RATTITUDE"}
-ARDUPILOT_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
-ARDUPILOT_NUMBERS = {v: k for k, v in ARDUPILOT_MODES.items()}
 # modes that hold a position point
-_HOLDING = {"POSCTL", "HOLD", "LOITER", "BRAKE"}
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """PX4's custom_mode word: main mode in bits 16-23, sub mode in bits 24-31."""
-    return ((main & 0xFF) << 16) | ((sub & 0xFF) << 24)
-
-
-def px4_decode_custom_mode(custom_mode: int) -> tuple[int, int]:
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+_HOLDING = frozenset((Mode.POSCTL, Mode.HOLD, Mode.LOITER, Mode.BRAKE))
+# HEARTBEAT base_mode flags per mode
+_MANUAL_INPUT = frozenset((Mode.POSCTL, Mode.ALT_HOLD, Mode.LOITER, Mode.STABILIZE))
+_GUIDED = frozenset((Mode.POSCTL, Mode.HOLD, Mode.TAKEOFF, Mode.RTL, Mode.LAND, Mode.OFFBOARD, Mode.GUIDED,
+                     Mode.LOITER, Mode.BRAKE))
+_AUTO = frozenset((Mode.HOLD, Mode.TAKEOFF, Mode.RTL, Mode.LAND, Mode.OFFBOARD))
 
 
 @dataclass
@@ -118,14 +112,14 @@ class Autopilot:
     """PX4-like (flavour "px4") or ArduPilot-copter-like (flavour "ardupilot") flight modes for a Quadrotor."""
 
     def __init__(self, quad, params: ParamTable, flavour: str = "px4", system_id: int = 1, component_id: int = 1):
-        if flavour not in ("px4", "ardupilot"):
+        if flavour not in tuple(Flavour):
             raise ValueError(f"autopilot flavour must be 'px4' or 'ardupilot', not {flavour!r}")
         self.quad = quad
         self.params = params
-        self.flavour = flavour
+        self.flavour = Flavour(flavour)
         self.system_id = system_id
         self.component_id = component_id
-        self.mode = "HOLD" if flavour == "px4" else "STABILIZE"
+        self.mode = Mode.HOLD if self.flavour == Flavour.PX4 else Mode.STABILIZE
         self.events: list[Event] = []
         self.counters = AutopilotCounters()
         self.setpoint: Setpoint | None = None
@@ -152,36 +146,36 @@ class Autopilot:
 
     @property
     def custom_mode(self) -> int:
-        if self.flavour == "px4":
+        if self.flavour == Flavour.PX4:
             return px4_custom_mode(*PX4_MODES[self.mode])
         return ARDUPILOT_MODES[self.mode]
 
     @property
     def base_mode(self) -> int:
-        flags = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
-        if self.mode in ("POSCTL", "ALT_HOLD", "LOITER", "STABILIZE"):
-            flags |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-        if self.mode in ("POSCTL", "HOLD", "TAKEOFF", "RTL", "LAND", "OFFBOARD", "GUIDED", "LOITER", "BRAKE"):
-            flags |= MAV_MODE_FLAG_GUIDED_ENABLED
-        if self.mode in ("HOLD", "TAKEOFF", "RTL", "LAND", "OFFBOARD"):
-            flags |= MAV_MODE_FLAG_AUTO_ENABLED
+        flags = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.mode in _MANUAL_INPUT:
+            flags |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if self.mode in _GUIDED:
+            flags |= M.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.mode in _AUTO:
+            flags |= M.MAV_MODE_FLAG_AUTO_ENABLED
         if self.armed:
-            flags |= MAV_MODE_FLAG_SAFETY_ARMED
+            flags |= M.MAV_MODE_FLAG_SAFETY_ARMED
         return flags
 
     @property
     def system_status(self) -> int:
-        return MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
+        return M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
 
     @property
     def landed_state(self) -> int:
         if self.quad.landed:
-            return MAV_LANDED_STATE_ON_GROUND
-        if self.mode == "TAKEOFF" or self.guided_takeoff:
-            return MAV_LANDED_STATE_TAKEOFF
-        if self.mode == "LAND" or (self.mode == "RTL" and self.rtl_phase == "land"):
-            return MAV_LANDED_STATE_LANDING
-        return MAV_LANDED_STATE_IN_AIR
+            return M.MAV_LANDED_STATE_ON_GROUND
+        if self.mode == Mode.TAKEOFF or self.guided_takeoff:
+            return M.MAV_LANDED_STATE_TAKEOFF
+        if self.mode == Mode.LAND or (self.mode == Mode.RTL and self.rtl_phase == "land"):
+            return M.MAV_LANDED_STATE_LANDING
+        return M.MAV_LANDED_STATE_IN_AIR
 
     @property
     def mode_name(self) -> str:
@@ -206,14 +200,14 @@ class Autopilot:
         q = self.quad
         p = np.array(q.position_ned, dtype=float)
         v = np.array(q.velocity_ned, dtype=float)
-        if mode in _HOLDING or mode in ("GUIDED", "ALT_HOLD"):
+        if mode in _HOLDING or mode in (Mode.GUIDED, Mode.ALT_HOLD):
             gain = max(self.params.si("xy_pos_gain"), 0.1)
             self.hold_point = p + np.clip(v / gain, -5.0, 5.0)  # the stopping point: no lurch back
             if q.landed:
                 self.hold_point = p.copy()
-        if mode == "RTL":
+        if mode == Mode.RTL:
             self.rtl_phase = "climb"
-        self.guided_takeoff = False if mode != "GUIDED" else self.guided_takeoff
+        self.guided_takeoff = False if mode != Mode.GUIDED else self.guided_takeoff
         self.guided_stopped = False
         if mode != self.mode:
             self.yaw_sp = float(q.euler[2])
@@ -221,36 +215,30 @@ class Autopilot:
 
     def request_mode_px4(self, main: int, sub: int) -> tuple[int, str]:
         """DO_SET_MODE / SET_MODE for PX4: (MAV_RESULT, reason)."""
-        target = None
-        for name, (m, s) in PX4_MODES.items():
-            if m == main and (s == sub or (main != 4 and sub == 0)):
-                target = name
-        if main == 4 and sub in (0, 1):  # AUTO / AUTO_READY: PX4 treats as loiter
-            target = "HOLD"
+        target = px4_mode(main, sub)  # (AUTO / AUTO_READY: Hold, as PX4 treats them)
         if target is None:
-            name = PX4_MAIN_NAMES.get(main, f"main mode {main}")
-            if main in (1, 2, 5, 7, 8):
-                return MAV_RESULT_DENIED, f"{name} denied: no RC input"
+            if main in PX4_RC_MAIN_MODES:
+                return MAV_RESULT_DENIED, f"{px4_main_name(main)} denied: no RC input"
             return MAV_RESULT_UNSUPPORTED, f"mode {main}/{sub} not supported"
-        if target == "OFFBOARD" and not self._offboard_fresh():
+        if target == Mode.OFFBOARD and not self._offboard_fresh():
             return MAV_RESULT_DENIED, "Switching to Offboard is currently not available"
-        if target == "TAKEOFF":
+        if target == Mode.TAKEOFF:
             if not self.armed:
                 return MAV_RESULT_DENIED, "Takeoff denied: disarmed"
             self._start_takeoff(self.params.si("takeoff_alt_m"))
             return MAV_RESULT_ACCEPTED, ""
-        if target == "LAND" and not self.armed:
+        if target == Mode.LAND and not self.armed:
             return MAV_RESULT_DENIED, "Land denied: disarmed"
-        if target == "RTL" and not self.armed:
+        if target == Mode.RTL and not self.armed:
             return MAV_RESULT_DENIED, "RTL denied: disarmed"
         self._enter(target)
         return MAV_RESULT_ACCEPTED, ""
 
     def request_mode_ardupilot(self, number: int) -> tuple[int, str]:
-        target = ARDUPILOT_NUMBERS.get(int(number))
+        target = ardupilot_mode(number)
         if target is None:
             return MAV_RESULT_UNSUPPORTED, f"Mode change to {number} failed: unsupported"
-        if target in ("RTL", "LAND") and not self.armed and target == "RTL":
+        if target in (Mode.RTL, Mode.LAND) and not self.armed and target == Mode.RTL:
             return MAV_RESULT_FAILED, "Mode change to RTL failed: disarmed"
         self._enter(target)
         return MAV_RESULT_ACCEPTED, ""
@@ -260,46 +248,54 @@ class Autopilot:
             return MAV_RESULT_DENIED, "Mode change denied: NaN parameter"
         if not int(base_mode) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return MAV_RESULT_UNSUPPORTED, "only custom modes are supported"
-        if self.flavour == "px4":
+        if self.flavour == Flavour.PX4:
             return self.request_mode_px4(int(custom_main_or_number), int(custom_sub))
         return self.request_mode_ardupilot(int(custom_main_or_number))
 
     def set_mode_word(self, base_mode: int, custom_mode: int) -> tuple[int, str]:
         """SET_MODE message (custom_mode as the 32-bit word)."""
-        if self.flavour == "px4":
+        if self.flavour == Flavour.PX4:
             main, sub = px4_decode_custom_mode(int(custom_mode))
             return self.set_mode(base_mode, main, sub)
         return self.set_mode(base_mode, custom_mode)
 
     # ---------------------------------------------------------------- commands
+    def request_mode(self, mode: Mode) -> tuple[int, str]:
+        """Switch to one of this flavour's modes as a mode-change request for its wire number would."""
+        if self.flavour == Flavour.PX4:
+            return self.set_mode(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *PX4_MODES[mode])
+        return self.request_mode_ardupilot(ARDUPILOT_MODES[mode])
+
     def command(self, command: int, p: list[float]) -> tuple[int, str]:
         """A COMMAND_LONG/COMMAND_INT for the flight stack: (MAV_RESULT, text for STATUSTEXT or '')."""
         self.counters.commands += 1
-        if command == MAV_CMD_COMPONENT_ARM_DISARM:
-            result = self.arm(p[0] > 0.5, int(round(p[1])) == FORCE_DISARM_MAGIC if math.isfinite(p[1]) else False)
-        elif command == MAV_CMD_DO_SET_MODE:
-            result = self.set_mode(p[0], p[1], p[2] if math.isfinite(p[2]) else 0.0)
-        elif command == MAV_CMD_NAV_TAKEOFF:
-            result = self.takeoff_command(p[6])
-        elif command == MAV_CMD_NAV_LAND:
-            result = self.land_command()
-        elif command == MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            result = self.set_mode(1, 4, 5) if self.flavour == "px4" else self.request_mode_ardupilot(6)
-        elif command == MAV_CMD_NAV_LOITER_UNLIM:
-            result = self.set_mode(1, 4, 3) if self.flavour == "px4" else self.request_mode_ardupilot(5)
-        elif command == MAV_CMD_DO_CHANGE_SPEED:
-            speed = p[1]
-            if not (math.isfinite(speed) and speed != 0.0):
-                result = (MAV_RESULT_DENIED, "Change speed denied: bad speed")
-            else:
-                self.speed_limit_mps = None if speed < 0 else float(speed)
-                result = (MAV_RESULT_ACCEPTED, "")
-        else:
+        handler = _COMMANDS.get(command)
+        if handler is None:
             self.counters.commands_unsupported += 1
             return MAV_RESULT_UNSUPPORTED, ""
+        result = handler(self, p)
         if result[0] != MAV_RESULT_ACCEPTED:
             self.counters.commands_denied += 1
         return result
+
+    def _cmd_arm_disarm(self, p: list[float]) -> tuple[int, str]:
+        return self.arm(p[0] > 0.5, int(round(p[1])) == FORCE_DISARM_MAGIC if math.isfinite(p[1]) else False)
+
+    def _cmd_set_mode(self, p: list[float]) -> tuple[int, str]:
+        return self.set_mode(p[0], p[1], p[2] if math.isfinite(p[2]) else 0.0)
+
+    def _cmd_rtl(self, p: list[float]) -> tuple[int, str]:
+        return self.request_mode(Mode.RTL)
+
+    def _cmd_loiter(self, p: list[float]) -> tuple[int, str]:
+        return self.request_mode(Mode.HOLD if self.flavour == Flavour.PX4 else Mode.LOITER)
+
+    def _cmd_change_speed(self, p: list[float]) -> tuple[int, str]:
+        speed = p[1]
+        if not (math.isfinite(speed) and speed != 0.0):
+            return MAV_RESULT_DENIED, "Change speed denied: bad speed"
+        self.speed_limit_mps = None if speed < 0 else float(speed)
+        return MAV_RESULT_ACCEPTED, ""
 
     def arm(self, arm: bool, force: bool = False) -> tuple[int, str]:
         q = self.quad
@@ -325,7 +321,7 @@ class Autopilot:
         if not self.armed:
             return MAV_RESULT_ACCEPTED, ""
         if not q.landed and not force:
-            text = "Disarming denied: not landed" if self.flavour == "px4" else "PreArm: Disarm denied: flying"
+            text = "Disarming denied: not landed" if self.flavour == Flavour.PX4 else "PreArm: Disarm denied: flying"
             self.say(MAV_SEVERITY_CRITICAL, text)
             return MAV_RESULT_DENIED, ""
         self._disarm("Disarmed by external command")
@@ -342,11 +338,11 @@ class Autopilot:
         refusal = st.arming_refusal(self.now_us, self.mode)
         if refusal is not None:
             return refusal
-        if self.flavour == "px4":
-            if self.mode in ("LAND", "RTL") or self.prearm_failure():
+        if self.flavour == Flavour.PX4:
+            if self.mode in (Mode.LAND, Mode.RTL) or self.prearm_failure():
                 return MAV_RESULT_TEMPORARILY_REJECTED, "Arming denied: Resolve system health failures first\t"
             return None
-        if self.mode in ("LAND", "RTL", "BRAKE"):
+        if self.mode in (Mode.LAND, Mode.RTL, Mode.BRAKE):
             return MAV_RESULT_FAILED, f"Arm: {self.mode} mode not armable"
         reason = self.prearm_failure()
         if reason:
@@ -362,7 +358,7 @@ class Autopilot:
     def prearm_failure(self) -> str:
         """'' when arming is allowed, else the PX4/ArduPilot-style reason."""
         q = self.quad
-        ap = self.flavour == "ardupilot"
+        ap = self.flavour == Flavour.ARDUPILOT
         prefix = "PreArm: " if ap else "Arming denied: "
         if not q.landed:
             return prefix + "vehicle not landed"
@@ -374,12 +370,12 @@ class Autopilot:
         if not np.all(np.isfinite(q.position_ned)):
             return prefix + "no position estimate"
         if not ap:
-            if self.mode == "OFFBOARD" and not self._offboard_fresh():
+            if self.mode == Mode.OFFBOARD and not self._offboard_fresh():
                 return prefix + "offboard signal lost"
-            if self.mode in ("LAND", "RTL"):
+            if self.mode in (Mode.LAND, Mode.RTL):
                 return prefix + f"not allowed in {self.mode.title()} mode"
         else:
-            if self.mode in ("LAND", "RTL", "BRAKE"):
+            if self.mode in (Mode.LAND, Mode.RTL, Mode.BRAKE):
                 return prefix + f"Mode not armable ({self.mode})"
         return ""
 
@@ -389,8 +385,8 @@ class Autopilot:
         z = self.home_ned[2] - max(alt_above_home_m, 0.5)
         self.takeoff_target_ned = np.array([p[0], p[1], min(z, p[2])])
         self.has_flown = True
-        if self.flavour == "px4":
-            self._enter("TAKEOFF")
+        if self.flavour == Flavour.PX4:
+            self._enter(Mode.TAKEOFF)
         else:
             self.guided_takeoff = True
             self.setpoint = None
@@ -400,9 +396,10 @@ class Autopilot:
         """MAV_CMD_NAV_TAKEOFF. PX4: param7 = altitude AMSL (NaN: MIS_TAKEOFF_ALT above home); ArduPilot: param7
         = altitude above home (GUIDED only)."""
         if not self.armed:
-            self.say(MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed" if self.flavour == "px4" else "Takeoff: disarmed")
+            self.say(MAV_SEVERITY_CRITICAL,
+                     "Takeoff denied: disarmed" if self.flavour == Flavour.PX4 else "Takeoff: disarmed")
             return MAV_RESULT_DENIED, ""
-        if self.flavour == "px4":
+        if self.flavour == Flavour.PX4:
             default = self.params.si("takeoff_alt_m")
             alt = default
             if math.isfinite(param7):
@@ -410,7 +407,7 @@ class Autopilot:
                 alt = rel if rel >= 0.5 else default
             self._start_takeoff(alt)
             return MAV_RESULT_ACCEPTED, ""
-        if self.mode != "GUIDED":
+        if self.mode != Mode.GUIDED:
             return MAV_RESULT_FAILED, "Takeoff: only in GUIDED"
         if not self.quad.landed:
             return MAV_RESULT_FAILED, "Takeoff: already flying"
@@ -421,7 +418,7 @@ class Autopilot:
     def land_command(self) -> tuple[int, str]:
         if not self.armed:
             return MAV_RESULT_DENIED, "Land denied: disarmed"
-        self._enter("LAND")
+        self._enter(Mode.LAND)
         self.hold_point = np.array(self.quad.position_ned, dtype=float)
         self.say(MAV_SEVERITY_INFO, "Landing at current position")
         return MAV_RESULT_ACCEPTED, ""
@@ -466,7 +463,7 @@ class Autopilot:
             Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
             V = np.where(np.isnan(V), np.nan, Rz @ np.nan_to_num(V))
             A = np.where(np.isnan(A), np.nan, Rz @ np.nan_to_num(A))
-        if self.flavour == "ardupilot" and self.guided_takeoff:
+        if self.flavour == Flavour.ARDUPILOT and self.guided_takeoff:
             # ArduCopter: any guided target ends NAV_TAKEOFF and is flown from here (on the ground: it stays there)
             self.guided_takeoff = False
             self.hold_point = np.array(self.quad.position_ned, dtype=float)
@@ -475,7 +472,7 @@ class Autopilot:
             accel_only = (float(A[0]), float(A[1]), float(A[2]))
         self.setpoint = Setpoint(self.now_us, int(msg_time_boot_ms), P, V, A, Y, YR, accel_only)
         self.counters.setpoints_accepted += 1
-        if self.mode in ("OFFBOARD", "GUIDED"):
+        if self.mode in (Mode.OFFBOARD, Mode.GUIDED):
             self.guided_stopped = False
             if Y is not None:
                 self.yaw_sp = Y
@@ -574,33 +571,33 @@ class Autopilot:
             a = self._idle() if (q.landed and not self.has_flown) else self._track(self.hold_point)
             if q.landed and self.has_flown:
                 a = self._idle()
-        elif m == "TAKEOFF" or (m == "GUIDED" and self.guided_takeoff):
+        elif m == Mode.TAKEOFF or (m == Mode.GUIDED and self.guided_takeoff):
             tgt = self.takeoff_target_ned
             a = self._track(tgt, vz_up=self.params.si("takeoff_speed_mps"))
             if abs(q.position_ned[2] - tgt[2]) < 0.1 and abs(q.velocity_ned[2]) < 0.3:
-                if m == "TAKEOFF":
-                    self._enter("HOLD")
+                if m == Mode.TAKEOFF:
+                    self._enter(Mode.HOLD)
                     self.hold_point = np.array(tgt, dtype=float)
                 else:
                     self.guided_takeoff = False
                     self.hold_point = np.array(tgt, dtype=float)
                 self.say(MAV_SEVERITY_INFO, "Takeoff complete")
-        elif m == "LAND":
+        elif m == Mode.LAND:
             a = self._idle() if q.landed else self._track(
                 (self.hold_point[0], self.hold_point[1], math.nan),
                 v_ff=(0.0, 0.0, self.params.si("land_speed_mps")), vz_dn=self.params.si("land_speed_mps"))
-        elif m == "RTL":
+        elif m == Mode.RTL:
             a = self._rtl()
-        elif m == "OFFBOARD":
+        elif m == Mode.OFFBOARD:
             a = self._offboard_accel()
-        elif m == "GUIDED":
+        elif m == Mode.GUIDED:
             if q.landed:  # ArduPilot: on the ground GUIDED waits for MAV_CMD_NAV_TAKEOFF (setpoints don't lift off)
                 a = self._idle()
             elif self.setpoint is None or self.guided_stopped:
                 a = self._idle() if q.landed else self._track(self.hold_point)
             else:
                 a = self._offboard_accel()
-        elif m == "ALT_HOLD":
+        elif m == Mode.ALT_HOLD:
             a = self._track((math.nan, math.nan, self.hold_point[2]))
             a[0] = a[1] = 0.0
         else:  # STABILIZE with no pilot throttle: motors at idle
@@ -628,11 +625,11 @@ class Autopilot:
                            vz_dn=self.params.si("land_speed_mps"))
 
     def _failsafes(self) -> None:
-        if self.mode == "OFFBOARD" and not self._offboard_fresh():
+        if self.mode == Mode.OFFBOARD and not self._offboard_fresh():
             self.counters.failsafes += 1
-            self._enter("HOLD")
+            self._enter(Mode.HOLD)
             self.say(MAV_SEVERITY_CRITICAL, "Failsafe: offboard control lost, switching to Hold")
-        if self.mode == "GUIDED" and self.setpoint is not None and not self.guided_stopped:
+        if self.mode == Mode.GUIDED and self.setpoint is not None and not self.guided_stopped:
             sp = self.setpoint
             if sp.kind != "position" and self.now_us - sp.received_us > self.params.si("guided_timeout_s") * 1e6:
                 self.guided_stopped = True
@@ -656,9 +653,9 @@ class Autopilot:
         if since is not None and self.armed_since_us is not None:
             since = max(since, self.armed_since_us)  # on the ground since arming (a take-off that never lifted)
         landed_for = (self.now_us - since) * 1e-6 if since is not None else -1.0
-        if q.landed and self.has_flown and not (self.mode == "TAKEOFF" or self.guided_takeoff):
+        if q.landed and self.has_flown and not (self.mode == Mode.TAKEOFF or self.guided_takeoff):
             delay = self.params.si("disarm_land_s")
-            if self.flavour == "ardupilot" and self.mode in ("LAND", "RTL"):
+            if self.flavour == Flavour.ARDUPILOT and self.mode in (Mode.LAND, Mode.RTL):
                 delay = min(delay, 1.0) if delay > 0 else 1.0
             if delay > 0 and landed_for >= delay:
                 self._disarm("Disarmed by landing")
@@ -671,6 +668,18 @@ class Autopilot:
     def _battery(self, dt_s: float) -> None:
         if self.armed:
             self.battery_remaining = max(0.0, self.battery_remaining - dt_s / 1800.0)  # ~30 min endurance
+
+
+# the flight stack's commands (COMMAND_LONG / COMMAND_INT), one handler each: (autopilot, params) -> (MAV_RESULT, text)
+_COMMANDS = {
+    M.MAV_CMD_COMPONENT_ARM_DISARM: Autopilot._cmd_arm_disarm,
+    M.MAV_CMD_DO_SET_MODE: Autopilot._cmd_set_mode,
+    M.MAV_CMD_NAV_TAKEOFF: lambda ap, p: ap.takeoff_command(p[6]),
+    M.MAV_CMD_NAV_LAND: lambda ap, p: ap.land_command(),
+    M.MAV_CMD_NAV_RETURN_TO_LAUNCH: Autopilot._cmd_rtl,
+    M.MAV_CMD_NAV_LOITER_UNLIM: Autopilot._cmd_loiter,
+    M.MAV_CMD_DO_CHANGE_SPEED: Autopilot._cmd_change_speed,
+}
 
 
 def _absurd(P, V, A, Y, YR) -> str:
