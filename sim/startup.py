@@ -29,13 +29,24 @@ the air) is ready at t = 0. This module only answers questions about time; sim/a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
-STARTUP_MODES = ("realistic", "instant")
-DEFAULT_WARMUP_S = {"px4": 35.0, "ardupilot": 41.6}
+from sim.modes import Flavour, Mode, mavlink
 
-MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_FAILED = 1, 4
-MAV_SEVERITY_CRITICAL, MAV_SEVERITY_INFO = 2, 6
-MAV_STATE_UNINIT, MAV_STATE_BOOT = 0, 1
+
+class StartupKind(StrEnum):
+    """--startup: the real autopilot's warm-up, or ready at t = 0."""
+
+    REALISTIC = "realistic"
+    INSTANT = "instant"
+
+
+STARTUP_MODES = tuple(StartupKind)
+DEFAULT_WARMUP_S = {Flavour.PX4: 35.0, Flavour.ARDUPILOT: 41.6}
+
+MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_FAILED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_FAILED
+MAV_SEVERITY_CRITICAL, MAV_SEVERITY_INFO = mavlink.MAV_SEVERITY_CRITICAL, mavlink.MAV_SEVERITY_INFO
+MAV_STATE_UNINIT, MAV_STATE_BOOT = mavlink.MAV_STATE_UNINIT, mavlink.MAV_STATE_BOOT
 
 PX4_ARMING_DENIED = "Arming denied: Resolve system health failures first\t"
 
@@ -47,7 +58,7 @@ PX4_SYS_STATUS_WARMUP = (0x0220000D, 0x0221000D, 0x2220803F)
 PX4_SYS_STATUS_READY = (0x0220002D, 0x0221002D, 0x3220803F)
 
 # ArduCopter modes that need a position estimate to arm (Mode::requires_GPS)
-AP_GPS_MODES = ("GUIDED", "LOITER", "RTL", "BRAKE", "POSHOLD", "AUTO")
+AP_GPS_MODES = (Mode.GUIDED, Mode.LOITER, Mode.RTL, Mode.BRAKE, "POSHOLD", "AUTO")  # (the last two: not flown here)
 
 # fractions of W (from the recorded flights: PX4 33.4 / 35.0; ArduPilot 3.0, 6.0, 10.0, 20.0 / 41.6)
 _PX4_ATTITUDE = 33.4 / 35.0
@@ -66,19 +77,19 @@ def check_startup(mode: str, warmup_s: float | None) -> None:
 class Startup:
     """When the estimator of a `flavour` autopilot becomes usable, in vehicle microseconds."""
 
-    flavour: str = "px4"
-    mode: str = "realistic"
+    flavour: str = Flavour.PX4
+    mode: str = StartupKind.REALISTIC
     warmup_s: float | None = None
     in_air: bool = False  # a vehicle that starts flying has a converged estimator
 
     def __post_init__(self):
         check_startup(self.mode, self.warmup_s)
         w = DEFAULT_WARMUP_S[self.flavour] if self.warmup_s is None else float(self.warmup_s)
-        if self.mode == "instant" or self.in_air:
+        if self.mode == StartupKind.INSTANT or self.in_air:
             w = 0.0
-        self.realistic = self.mode == "realistic"
+        self.realistic = self.mode == StartupKind.REALISTIC
         self.ready_us = int(round(w * 1e6))
-        if self.flavour == "px4":
+        if self.flavour == Flavour.PX4:
             self.attitude_us = int(round(w * _PX4_ATTITUDE * 1e6))
             self.standby_us = self.ready_us
             self.gps_us = self.origin_us = self.attitude_us
@@ -96,26 +107,26 @@ class Startup:
     # ------------------------------------------------------------ what the estimator offers at t_us
     def local_position_valid(self, t_us: int) -> bool:
         """LOCAL_POSITION_NED (and ODOMETRY) are sent: PX4 always, ArduPilot once its EKF uses GPS."""
-        return self.flavour == "px4" or t_us >= self.ready_us
+        return self.flavour == Flavour.PX4 or t_us >= self.ready_us
 
     def attitude_valid(self, t_us: int) -> bool:
         """ATTITUDE / ATTITUDE_QUATERNION are sent (PX4: once EKF2's attitude is valid)."""
-        return self.flavour != "px4" or t_us >= self.attitude_us
+        return self.flavour != Flavour.PX4 or t_us >= self.attitude_us
 
     def global_position_valid(self, t_us: int) -> bool:
         """PX4: GLOBAL_POSITION_INT is sent at all; ArduPilot: it carries a position (zeros before the GPS fix)."""
-        return t_us >= (self.attitude_us if self.flavour == "px4" else self.gps_us)
+        return t_us >= (self.attitude_us if self.flavour == Flavour.PX4 else self.gps_us)
 
     def origin_set(self, t_us: int) -> bool:
         """ArduPilot: EKF origin and home are set (GPS_GLOBAL_ORIGIN, HOME_POSITION); PX4: home is valid at once."""
-        return self.flavour == "px4" or t_us >= self.origin_us
+        return self.flavour == Flavour.PX4 or t_us >= self.origin_us
 
     def ready(self, t_us: int) -> bool:
         return t_us >= self.ready_us
 
     def system_status(self, t_us: int) -> int | None:
         """The HEARTBEAT system_status while starting up (None: the autopilot's own state applies)."""
-        if self.flavour == "px4":
+        if self.flavour == Flavour.PX4:
             return MAV_STATE_UNINIT if t_us < self.standby_us else None
         return MAV_STATE_BOOT if t_us < self.standby_us else None
 
@@ -134,7 +145,7 @@ class Startup:
     def arming_refusal(self, t_us: int, mode: str) -> tuple[int, str] | None:
         """(MAV_RESULT, STATUSTEXT) the autopilot answers an arm request with before its estimator is ready,
         or None when the estimator does not stand in the way."""
-        if self.flavour == "px4":
+        if self.flavour == Flavour.PX4:
             if t_us < self.ready_us:
                 return MAV_RESULT_TEMPORARILY_REJECTED, PX4_ARMING_DENIED
             return None
@@ -155,7 +166,7 @@ class Startup:
         key "origin" also asks the app to send GPS_GLOBAL_ORIGIN and HOME_POSITION."""
         if not self.realistic:
             return []
-        if self.flavour == "px4":
+        if self.flavour == Flavour.PX4:
             table = ()  # PX4 said nothing at these moments in the recorded flights
         else:
             table = (("standby", self.standby_us, MAV_SEVERITY_INFO, "ArduPilot Ready"),
