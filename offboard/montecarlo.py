@@ -320,14 +320,15 @@ LOCKSTEP_TIMEOUT_S = 10.0  # wall seconds the simulator waits for each setpoint 
 async def udp_run(design, controller: str, seed: int, duration_s: float, out_dir: Path,
                   scenario_path=None, estimate_noise: str = "off", sim_extra=()) -> RunStats:
     """One demo flight (simulator process over UDP, lockstep) and its RunStats."""
-    from offboard.commands.demo import fly_demo
+    from offboard.commands.demo import DemoConfig, fly_demo
 
+    config = DemoConfig(controller=controller, seed=seed, out=out_dir, scenario_path=scenario_path,
+                        duration_s=duration_s, plots=False, estimate_noise=estimate_noise,
+                        # a loaded machine must not break lockstep (the simulator would run on without our
+                        # setpoint: a disturbance of the harness, not of the vehicle)
+                        sim_extra=("--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S), *sim_extra))
     try:
-        s = await fly_demo(controller=controller, seed=seed, out=out_dir, scenario_path=scenario_path,
-                           duration_s=duration_s, design=design, plots=False, estimate_noise=estimate_noise,
-                           # a loaded machine must not break lockstep (the simulator would run on without our
-                           # setpoint: a disturbance of the harness, not of the vehicle)
-                           sim_extra=("--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S), *sim_extra))
+        s = await fly_demo(config, design=design)
     except (RuntimeError, OSError) as exc:
         return RunStats(controller=controller, loop="udp", seed=seed, completed=False, message=str(exc),
                         outcome="error")

@@ -19,3 +19,23 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
 @pytest.fixture
 def udp_port() -> int:
     return free_port()
+
+
+@pytest.fixture
+def sim_process():
+    """A factory of simulator processes (offboard.simproc.SimProcess: `python -m sim` on free loopback ports):
+    `sim = sim_process(autopilot="ardupilot", speedup=4.0, ...)` builds one, not started (`await sim.start()`
+    or `sim.start_sync()`); `sim_process(..., start=True)` also starts it. Every one is stopped at teardown,
+    whatever the test did."""
+    from offboard.simproc import SimProcess
+
+    made = []
+
+    def make(*, start: bool = False, **options) -> SimProcess:
+        sim = SimProcess(**options)
+        made.append(sim)
+        return sim.start_sync() if start else sim
+
+    yield make
+    for sim in made:
+        sim.stop_sync(timeout_s=2.0)

@@ -63,11 +63,9 @@ def check_flight(rc: int, out: str, err: str) -> dict:
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("controller", ["tube", "modified"])
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_bundled_vehicle_boot_to_landing(tmp_path, autopilot, controller):
-    from offboard.commands.demo import SimProcess
-
+def test_bundled_vehicle_boot_to_landing(tmp_path, autopilot, controller, sim_process):
     async def main():
-        sim = SimProcess(autopilot=autopilot, transport="tcp" if autopilot == "ardupilot" else "udp")
+        sim = sim_process(autopilot=autopilot, transport="tcp" if autopilot == "ardupilot" else "udp")
         await sim.start()
         try:
             p = await asyncio.create_subprocess_exec(*fly_cmd(sim.url, controller, tmp_path, ("--hold", "5")),

@@ -9,87 +9,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from offboard.logs import read_tlog
+from helpers import check_summary_against_tlog, tlog_facts, tube_size_m  # noqa: F401 - others import them from here
 
 ROOT = Path(__file__).resolve().parents[1]
 REQUIRED = ["controller", "autopilot", "seed", "duration_s", "reference_ned", "X_ned", "U_ned", "tube_phase",
             "violations", "final_error_m", "in_tube_fraction", "solve_time_ms", "tlog"]
-
-
-def tlog_facts(path, start_ms, end_ms, X_ned, U_ned, reference_ned, dt_ms=100):
-    """Recompute, from the tlog alone, what the summary claims about the tube window."""
-    lpn, sent, heartbeats, commands, echo = [], [], [], [], []
-    for m in read_tlog(path):
-        t, src = m.get_type(), m.get_srcSystem()
-        if t == "LOCAL_POSITION_NED" and src == 1:
-            lpn.append((m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz))
-        elif t == "SET_POSITION_TARGET_LOCAL_NED" and src == 255:
-            sent.append((m.time_boot_ms, m.afx, m.afy, m.afz, m.type_mask, m.coordinate_frame, m.target_system))
-        elif t == "POSITION_TARGET_LOCAL_NED" and src == 1 and m.type_mask & 0x7 == 0x7:
-            echo.append((m.time_boot_ms, m.afx, m.afy, m.afz))  # the vehicle's echo of an acceleration setpoint
-        elif t == "HEARTBEAT" and src == 1:
-            heartbeats.append((m.custom_mode, m.base_mode))
-        elif t == "COMMAND_LONG" and src == 255:
-            commands.append((m.command, m.param1, m.param2, m.param3))
-    win = np.array([r[1:] for r in lpn if start_ms <= r[0] <= end_ms])
-    lo, hi = np.array(X_ned["lower"]), np.array(X_ned["upper"])
-    state_viol = int(np.sum(np.any((win < lo - 1e-4) | (win > hi + 1e-4), axis=1)))
-    ulo, uhi = np.array(U_ned["lower"]), np.array(U_ned["upper"])
-    ew = np.array([r[1:4] for r in echo if start_ms < r[0] <= end_ms]).reshape(-1, 3)  # applied in the window
-    sw = np.array([r[1:4] for r in sent if start_ms <= r[0] < end_ms]).reshape(-1, 3)  # answers in the window
-    uw = ew if len(ew) else sw  # the vehicle's own telemetry when it streams it
-    input_viol = int(np.sum(np.any((uw < ulo - 1e-5) | (uw > uhi + 1e-5), axis=1)))
-    last = [r for r in lpn if start_ms <= r[0] <= end_ms][-1]
-    final_err = float(np.linalg.norm(np.array(last[1:4]) - np.array(reference_ned)))
-    answered = {r[0] for r in sent}
-    boundaries = sorted({r[0] for r in lpn if start_ms <= r[0] <= end_ms and r[0] % dt_ms == 0})
-    return {"state": state_viol, "input": input_viol, "final_error_m": final_err, "lpn": lpn, "sent": sent,
-            "window_states": len(win), "unanswered": [b for b in boundaries if b not in answered],
-            "boundaries": boundaries, "heartbeats": heartbeats, "commands": commands, "echo": echo,
-            "input_samples": len(uw), "input_source": "vehicle" if len(ew) else "sent"}
-
-
-def tube_size_m(design) -> float:
-    """The tube's size: the norm of Z's largest extents on the three position axes."""
-    ext = []
-    for a in design.axes:
-        for k, i in enumerate(a.state_index):
-            if i % 2 == 0:
-                e = np.zeros(len(a.state_index))
-                e[k] = 1.0
-                ext.append(max(a.Z_support(e[None, :])[0], a.Z_support(-e[None, :])[0]))
-    return float(np.linalg.norm(ext))
-
-
-def check_summary_against_tlog(s, design):
-    assert s["outcome"] == "completed", s["message"]
-    w = s["tube_phase"]
-    assert w["end_boot_ms"] - w["start_boot_ms"] == pytest.approx(s["duration_s"] * 1000)
-    f = tlog_facts(s["tlog"], w["start_boot_ms"], w["end_boot_ms"], s["X_ned"], s["U_ned"], s["reference_ned"])
-    assert s["violations"] == {"state": f["state"], "input": f["input"]} == {"state": 0, "input": 0}
-    assert (s["telemetry_samples"]["input"], s["telemetry_samples"]["input_source"]) == \
-        (f["input_samples"], f["input_source"])
-    if f["echo"]:  # the vehicle applied what the agent sent: every echoed acceleration was sent
-        sent_a = {tuple(np.float32(r[1:4])) for r in f["sent"]}
-        assert all(tuple(np.float32(e[1:4])) in sent_a for e in f["echo"]  # (from the first answer's arrival on)
-                   if w["start_boot_ms"] + 100 < e[0] <= w["end_boot_ms"])
-    assert s["final_error_m"] == pytest.approx(f["final_error_m"], abs=1e-6)
-    assert s["final_error_m"] <= tube_size_m(design)
-    assert f["window_states"] >= 10 * s["duration_s"]  # the vehicle's telemetry covered the window
-    if s["mode"] == "lockstep":
-        assert f["unanswered"] == [] and len(f["boundaries"]) >= 10 * s["duration_s"]  # every boundary answered
-    else:  # free-running: a burst may carry two states; the newer one is answered, within the same period
-        stamps = sorted({r[0] for r in f["sent"]})
-        late = [b for b in f["unanswered"] if not any(b < t < b + 100 for t in stamps)]
-        assert late == []
-    # in the tube window accel-only, LOCAL_NED, to system 1 (before it, position setpoints for the autopilot)
-    assert {(r[4], r[5], r[6]) for r in f["sent"] if w["start_boot_ms"] <= r[0] < w["end_boot_ms"]} == {(0x0C3F, 1, 1)}
-    assert {(r[4], r[5], r[6]) for r in f["sent"]} <= {(0x0C3F, 1, 1), (0x0DF8, 1, 1)}
-    assert all(np.isfinite(r[1:4]).all() for r in f["sent"])
-    return f
 
 
 @pytest.fixture(scope="module")

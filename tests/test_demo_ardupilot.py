@@ -5,7 +5,7 @@ import asyncio
 
 import pytest
 
-from test_demo import check_summary_against_tlog
+from helpers import check_summary_against_tlog
 
 
 @pytest.mark.slow

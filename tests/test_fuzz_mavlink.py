@@ -436,7 +436,7 @@ def _agent_flights_under_fuzz(tmp_path, src_systems=(1, 255)) -> dict:
     real-time flights, so side by side they take the wall time of one). Returns {src_system: (returncode, stderr,
     datagrams sent, agent alive right after the fuzz, datagrams the agent sent back to the fuzzing socket)}."""
     async def main(src_system: int):
-        from offboard.commands.demo import SimProcess
+        from offboard.simproc import SimProcess
 
         out = tmp_path / f"src{src_system}"
         out.mkdir()

@@ -114,7 +114,8 @@ def test_demo_summary_carries_tube_and_link_figures_that_match_its_logs(tmp_path
 async def _proxy_flight(tmp_path, design, forward, reverse, hold_s, probe_hz, state_rate_hz=50.0):
     """A real-time flight (speedup 1, instant start-up) with every datagram through a netem UdpProxy."""
     from offboard.agent import Agent, AgentConfig, default_reference_ned
-    from offboard.commands.demo import SimProcess, sim_disturbance_args
+    from offboard.commands.demo import sim_disturbance_args
+    from offboard.simproc import SimProcess
     from offboard.frames import ReferenceFrame
     from offboard.link import Link
     from offboard.logs import StepLog, TlogWriter
@@ -202,7 +203,7 @@ def _frame(report, design):
 
 async def _fly_cli(tmp_path, scenario, *extra, name="fly"):
     """`offboard fly` (its own process) against the simulator (lockstep, instant start-up)."""
-    from offboard.commands.demo import SimProcess
+    from offboard.simproc import SimProcess
 
     sim = SimProcess(lockstep=True, seed=0, startup="instant")
     await sim.start()

@@ -1,7 +1,6 @@
 """`offboard identify --connect`: the excitation flown on the real bundled simulator process (lockstep, its
 truth log on), the scenario written from that flight, the box held, and one-line errors on bad input."""
 
-import asyncio
 import json
 import os
 import tomllib
@@ -12,7 +11,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from offboard.cli import main  # noqa: E402
-from offboard.commands.demo import SimProcess  # noqa: E402
+from offboard.simproc import SimProcess  # noqa: E402
 
 
 def fly_identify(tmp_path, capsys, sim_extra=(), args=(), seed=0, tag="a"):
@@ -20,16 +19,10 @@ def fly_identify(tmp_path, capsys, sim_extra=(), args=(), seed=0, tag="a"):
     run `offboard identify --connect` against it in-process -> (exit code, JSON result, paths)."""
     truth = tmp_path / f"truth-{tag}.csv"
     out = tmp_path / f"s-{tag}.toml"
-    sim = SimProcess(autopilot="px4", seed=seed, startup="instant",
-                     extra=["--estimate-noise", "mocap", "--truth-log", str(truth), *sim_extra])
-    loop = asyncio.new_event_loop()
-    loop.run_until_complete(sim.start())
-    try:
+    with SimProcess(autopilot="px4", seed=seed, startup="instant",
+                    extra=["--estimate-noise", "mocap", "--truth-log", str(truth), *sim_extra]) as sim:
         code = main(["identify", "--connect", sim.url, "--out", str(out), "--truth", str(truth), "--hold", "1",
                      "--json", *args])
-    finally:
-        loop.run_until_complete(sim.stop())
-        loop.close()
     cap = capsys.readouterr()
     res = json.loads(cap.out) if code == 0 else None
     return code, res, out, truth, cap.err

@@ -144,7 +144,7 @@ def _fly_killed(tmp_path):
     """`offboard fly` in real time against `python -m sim` through the relay, SIGKILLed in the tube phase."""
     import threading
 
-    from offboard.commands.demo import SimProcess
+    from offboard.simproc import SimProcess
 
     agent_port = free_port()
     relay = Relay(agent_port)

@@ -18,10 +18,10 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.commands.demo import SimProcess
+from helpers import PX4_HOLD, GcsListener
 from offboard.errors import ConfigError
 from offboard.logs import LogFailures, StepLog, TlogWriter, demo_out_dir, open_log, read_steps
-from test_agent_safety import PX4_HOLD, GcsListener
+from offboard.simproc import SimProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 FULL = "/dev/full"

@@ -15,7 +15,9 @@ import asyncio
 import math
 
 import pytest
-from test_sim_mavlink_support import SimProcess
+from helpers import sim_from_flags
+
+from offboard.simproc import SimProcess
 
 pytest.importorskip("mavsdk")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -32,16 +34,16 @@ async def _session(sim: SimProcess, body) -> None:
 
 
 async def _scenario() -> None:
-    from test_sim_mavsdk import _check_on_ground, _until
+    from helpers import check_on_ground, until
 
-    with SimProcess("--speedup", "2", "--quiet") as sim:
+    with sim_from_flags("--speedup", "2", "--quiet") as sim:
         async def slow_attitude(tel):
-            await _until(tel.attitude_euler, lambda a: math.isfinite(a.roll_deg))
+            await until(tel.attitude_euler, lambda a: math.isfinite(a.roll_deg))
             await tel.set_rate_attitude_euler(0.01)  # the sim keeps this per link (its remote address)
 
         async def fresh_client(tel):
-            await _until(tel.position_velocity_ned, lambda p: math.isfinite(p.position.down_m))
-            await _until(tel.attitude_quaternion, lambda q: math.isfinite(q.w))
+            await until(tel.position_velocity_ned, lambda p: math.isfinite(p.position.down_m))
+            await until(tel.attitude_quaternion, lambda q: math.isfinite(q.w))
             # the cause: a finite position and quaternion, and MAVSDK's attitude_euler still NaN
             assert math.isnan((await tel.attitude_euler()).roll_deg)
 
@@ -51,7 +53,7 @@ async def _scenario() -> None:
 
             task = asyncio.create_task(restore())
             try:
-                await _check_on_ground(tel)  # the flight test's own check: waits for the first ATTITUDE
+                await check_on_ground(tel)  # the flight test's own check: waits for the first ATTITUDE
             finally:
                 await task
             assert math.isfinite((await tel.attitude_euler()).roll_deg)

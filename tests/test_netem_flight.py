@@ -72,11 +72,14 @@ class Gcs:
 
 
 async def fly_through_proxy(tmp_path, design, controller, *, forward, reverse, seed=0, lockstep=False,
-                            hold_s=10.0, during_tube=None, agent_overrides=None):
+                            hold_s=10.0, during_tube=None, agent_overrides=None, startup="instant"):
     """One flight of the agent against the simulator with every datagram through a UdpProxy.
-    forward: sim -> agent impairment; reverse: agent -> sim. Returns (report, proxy, gcs, tlog, csv)."""
+    forward: sim -> agent impairment; reverse: agent -> sim. Returns (report, proxy, gcs, tlog, csv).
+    The vehicle is ready at t = 0 (startup "instant"): these flights are about the link, not the estimator's
+    warm-up (35 s of real time with the realistic start-up)."""
     from offboard.agent import Agent, AgentConfig
-    from offboard.commands.demo import SimProcess, sim_disturbance_args
+    from offboard.commands.demo import sim_disturbance_args
+    from offboard.simproc import SimProcess
     from offboard.frames import ReferenceFrame
     from offboard.link import Link
     from offboard.logs import StepLog, TlogWriter
@@ -94,7 +97,7 @@ async def fly_through_proxy(tmp_path, design, controller, *, forward, reverse, s
     frame = ReferenceFrame(default_reference_ned(design.scenario.x0, cfg.altitude_m))
     sim = SimProcess(agent_port=proxy_port, lockstep=lockstep, speedup=None if lockstep else 1.0, seed=seed,
                      period_s=design.dt, extra=sim_disturbance_args(design.scenario, frame),
-                     gcs_remote_port=gcs.port)
+                     gcs_remote_port=gcs.port, startup=startup)
     tlog_path, csv_path = tmp_path / f"{controller}.tlog", tmp_path / f"{controller}.csv"
     tlog = TlogWriter(tlog_path)
     await sim.start()

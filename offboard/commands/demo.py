@@ -13,19 +13,19 @@ periods. A flight that broke the tube ends "completed, tube NOT held on N steps 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
-import math
-import os
 import signal
-import socket
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from offboard.errors import ConfigError
-from offboard.procs import exit_with_parent as _exit_with_parent  # the simulator child dies with the demo
+from offboard.simproc import SimProcess, _vec
+from offboard.simproc import free_udp_port as _free_udp_port  # noqa: F401 - older callers import it from here
 
 DEFAULT_OUT = "demo-out"
 ESTIMATE_NOISE = ("off", "px4-sih", "mocap")  # the simulator's --estimate-noise presets
@@ -72,16 +72,6 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _vec(v) -> str:
-    return ",".join(f"{float(x) + 0.0:.6g}" for x in v)  # + 0.0: no "-0"
-
-
 def sim_disturbance_args(scenario, frame) -> list[str]:
     """The scenario's [disturbance] (paper axes about the reference) -> the simulator's NED flags."""
     from offboard.frames import paper_plane_to_ned
@@ -95,97 +85,6 @@ def sim_disturbance_args(scenario, frame) -> list[str]:
     if d.random_accel_max_mps2 > 0:
         args += ["--random-accel", f"{d.random_accel_max_mps2:g}", "--random-hold", f"{d.random_hold_s:g}"]
     return args
-
-
-class SimProcess:
-    """`python -m sim` as a child process on free 127.0.0.1 ports; ``url`` is the agent's side."""
-
-    def __init__(self, autopilot="px4", lockstep=True, speedup=None, seed=0, period_s=0.1, extra=(),
-                 start_ned=(0.0, 0.0, 0.0), gcs_remote_port=None, agent_port=None, transport="udp", startup=None):
-        self.agent_port = agent_port or _free_udp_port()
-        self.sim_port = _free_udp_port()
-        self.gcs_listen = _free_udp_port()
-        self.gcs_remote = gcs_remote_port or _free_udp_port()
-        self.url = f"udpin:127.0.0.1:{self.agent_port}"
-        tcp = ["--tcp", "off"] if autopilot == "ardupilot" else []
-        if transport == "tcp":
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                s.bind(("127.0.0.1", 0))
-                self.tcp_port = s.getsockname()[1]
-            tcp = ["--tcp", f"127.0.0.1:{self.tcp_port}"]
-            self.url = f"tcp:127.0.0.1:{self.tcp_port}"
-        self.argv = [sys.executable, "-m", "sim", "--autopilot", autopilot,
-                     "--udp-listen", f"127.0.0.1:{self.sim_port}", "--udp-remote", f"127.0.0.1:{self.agent_port}",
-                     "--gcs-listen", f"127.0.0.1:{self.gcs_listen}", "--gcs-remote", f"127.0.0.1:{self.gcs_remote}",
-                     "--seed", str(seed), f"--start-ned={_vec(start_ned)}", "--quiet", *tcp]
-        if speedup is not None:
-            self.argv += ["--speedup", f"{speedup:g}"]
-        else:
-            # wait-start: the vehicle holds at t = 0 until our first setpoint: reproducible from t = 0
-            self.argv += ["--lockstep", "--lockstep-period", f"{period_s:g}", "--lockstep-wait-start"]
-        if startup is not None:  # "realistic" (the simulator's default) or "instant" (ready at t = 0)
-            self.argv += ["--startup", startup]
-        self.argv += list(extra)
-        self.proc = None
-        self.ready_line = ""
-        self.output: list[str] = []
-        self._drain = None
-
-    async def start(self, timeout_s: float = 30.0) -> "SimProcess":
-        self.proc = await asyncio.create_subprocess_exec(
-            *self.argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT,
-            env={**os.environ, "MAVLINK20": "1"}, start_new_session=True,
-            preexec_fn=_exit_with_parent(os.getpid()))
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                line = await asyncio.wait_for(self.proc.stdout.readline(), max(0.1, deadline - time.monotonic()))
-            except asyncio.TimeoutError:
-                await self.stop()
-                raise RuntimeError(f"the simulator did not say 'sim ready' within {timeout_s:g} s: "
-                                   + " | ".join(self.output[-5:])) from None
-            if not line:
-                await self.stop()
-                raise RuntimeError("the simulator exited before it was ready: " + " | ".join(self.output[-10:]))
-            text = line.decode(errors="replace").rstrip()
-            self.output.append(text)
-            if text.startswith("sim ready"):
-                self.ready_line = text
-                break
-        self._drain = asyncio.create_task(self._drain_output())
-        return self
-
-    async def _drain_output(self):
-        while True:
-            line = await self.proc.stdout.readline()
-            if not line:
-                return
-            self.output.append(line.decode(errors="replace").rstrip())
-            del self.output[:-200]
-
-    async def stop(self, timeout_s: float = 5.0) -> int | None:
-        if self.proc is None:
-            return None
-        if self.proc.returncode is None:
-            try:
-                self.proc.send_signal(signal.SIGINT)
-                await asyncio.wait_for(self.proc.wait(), timeout_s)
-            except (asyncio.TimeoutError, ProcessLookupError):
-                try:
-                    self.proc.kill()
-                except ProcessLookupError:
-                    pass
-                await self.proc.wait()
-        if self._drain is not None:
-            self._drain.cancel()
-            await asyncio.gather(self._drain, return_exceptions=True)
-        return self.proc.returncode
-
-    async def __aenter__(self):
-        return await self.start()
-
-    async def __aexit__(self, *exc):
-        await self.stop()
 
 
 def state_input_boxes_ned(scenario, frame) -> tuple[dict, dict]:
@@ -277,45 +176,103 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
     }
 
 
-async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup=None, seed=0, out=DEFAULT_OUT,
-                   scenario_path=None, duration_s=10.0, altitude_m=2.0, plots=True, log=None, status=None,
-                   agent_overrides=None, design=None, sim_extra=(), start_ned=(0.0, 0.0, 0.0), on_sim=None,
-                   transport="udp", signing_key_path=None, require_log=False, estimate_noise="off") -> dict:
-    """Start the simulator, fly, land, write the logs; returns the summary dict. Free-running (speedup), the
-    agent measures the latency with its own TIMESYNC requests (2 Hz) unless agent_overrides say otherwise."""
+@dataclass(frozen=True)
+class DemoConfig:
+    """What one demo flight is: the controller, the simulator's flavour and timing, the scenario, the outputs.
+
+    ``speedup`` None flies in lockstep (reproducible, as fast as the machine), S free-running at S x real time.
+    ``agent_overrides`` are AgentConfig fields; ``sim_extra`` extra simulator flags (a later flag wins)."""
+
+    controller: str = "tube"
+    autopilot: str = "px4"
+    speedup: float | None = None
+    seed: int = 0
+    out: str | Path = DEFAULT_OUT
+    scenario_path: str | Path | None = None
+    duration_s: float = 10.0
+    altitude_m: float = 2.0
+    plots: bool = True
+    agent_overrides: dict | None = None
+    sim_extra: tuple = ()
+    start_ned: tuple = (0.0, 0.0, 0.0)
+    transport: str = "udp"
+    signing_key_path: str | Path | None = None
+    require_log: bool = False
+    estimate_noise: str = "off"
+
+    @property
+    def lockstep(self) -> bool:
+        return self.speedup is None
+
+    @property
+    def mode(self) -> str:
+        return "lockstep" if self.speedup is None else f"speedup {self.speedup:g}"
+
+    def replace(self, **changes) -> DemoConfig:
+        return dataclasses.replace(self, **changes)
+
+
+_DEMO_FIELDS = frozenset(f.name for f in dataclasses.fields(DemoConfig))
+
+
+def demo_config(config: DemoConfig | None = None, **fields) -> DemoConfig:
+    """``config`` (default DemoConfig()) with ``fields`` replaced; ``lockstep`` is accepted and must agree with
+    ``speedup`` (lockstep is the absence of a speed-up)."""
+    lockstep = fields.pop("lockstep", None)
+    unknown = sorted(set(fields) - _DEMO_FIELDS)
+    if unknown:
+        raise TypeError(f"fly_demo: unknown argument(s) {', '.join(unknown)}")
+    cfg = dataclasses.replace(config or DemoConfig(), **fields)
+    if lockstep is not None and bool(lockstep) != cfg.lockstep:
+        raise TypeError(f"fly_demo: lockstep={lockstep} contradicts speedup={cfg.speedup}")
+    return cfg
+
+
+async def fly_demo(config: DemoConfig | None = None, /, *, design=None, log=None, status=None, on_sim=None,
+                   **fields) -> dict:
+    """Start the simulator, fly, land, write the logs; returns the summary dict. ``config`` says what to fly
+    (DemoConfig fields may also be given as keywords, replacing its values); ``design`` a prebuilt TubeDesign
+    (else built from the scenario), ``log``/``status`` the agent's line and live-status callbacks, ``on_sim``
+    called with (sim, agent) once both exist. Free-running (speedup), the agent measures the latency with its
+    own TIMESYNC requests (2 Hz) unless agent_overrides say otherwise."""
     from offboard import TubeDesign, load_scenario
     from offboard.agent import Agent, AgentConfig, default_reference_ned
     from offboard.frames import ReferenceFrame
     from offboard.link import Link
     from offboard.logs import LogFailures, StepLog, TlogWriter, open_log
 
+    c = demo_config(config, **fields)
     t_wall = time.monotonic()
-    out_dir = Path(out)
+    out_dir = Path(c.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    scenario = load_scenario(scenario_path)
-    if estimate_noise not in ESTIMATE_NOISE:
-        raise ConfigError(f"--estimate-noise: must be one of {', '.join(ESTIMATE_NOISE)}, got {estimate_noise!r}")
-    overrides = {"timesync_probe_hz": 0.0 if speedup is None else 2.0, **(agent_overrides or {})}
-    cfg = AgentConfig(controller=controller, hold_s=duration_s, altitude_m=altitude_m, log=log, status=status,
+    scenario = load_scenario(c.scenario_path)
+    if c.estimate_noise not in ESTIMATE_NOISE:
+        raise ConfigError(f"--estimate-noise: must be one of {', '.join(ESTIMATE_NOISE)}, "
+                          f"got {c.estimate_noise!r}")
+    overrides = {"timesync_probe_hz": 0.0 if c.lockstep else 2.0, **(c.agent_overrides or {})}
+    cfg = AgentConfig(controller=c.controller, hold_s=c.duration_s, altitude_m=c.altitude_m, log=log, status=status,
                       **overrides)
-    frame = ReferenceFrame(cfg.reference_ned or default_reference_ned(scenario.x0, altitude_m))
+    frame = ReferenceFrame(cfg.reference_ned or default_reference_ned(scenario.x0, c.altitude_m))
     if design is None:
-        design = TubeDesign.from_scenario(scenario_path)
-    _preflight(design, cfg, scenario)
-    design.require_invariant_terminal_set()  # X̄_f proved invariant, else refused before the simulator starts
+        design = TubeDesign.from_scenario(c.scenario_path)
+    sim_extra = list(c.sim_extra)
     signing_key = None
-    if signing_key_path is not None:
+    if c.signing_key_path is not None:
         from offboard.signing import load_key
 
-        signing_key = load_key(signing_key_path, "--signing-key")  # ConfigError before any process starts
-        sim_extra = [*sim_extra, "--signing-key", str(Path(signing_key_path).resolve())]
-    if estimate_noise != "off":
-        sim_extra = [*sim_extra, "--estimate-noise", estimate_noise]
-    sim = SimProcess(autopilot=autopilot, lockstep=speedup is None, speedup=speedup, seed=seed,
+        signing_key = load_key(c.signing_key_path, "--signing-key")  # ConfigError before any process starts
+        sim_extra += ["--signing-key", str(Path(c.signing_key_path).resolve())]
+    if c.estimate_noise != "off":
+        sim_extra += ["--estimate-noise", c.estimate_noise]
+    sim = SimProcess(autopilot=c.autopilot, lockstep=c.lockstep, speedup=c.speedup, seed=c.seed,
                      period_s=scenario.dt, extra=[*sim_disturbance_args(scenario, frame), *sim_extra],
-                     start_ned=start_ned, transport=transport)
+                     start_ned=c.start_ned, transport=c.transport)
     tlog_path = out_dir / "flight.tlog"
-    log_failures = LogFailures(log, require=require_log)  # a failing log never raises into control
+    log_failures = LogFailures(log, require=c.require_log)  # a failing log never raises into control
+    # x0 in X_N, references admissible (FlightRefused, a ConfigError): the agent's own check, on an agent that
+    # never flies, before any process is started or any log opened
+    Agent(Link(sim.url), design, cfg).preflight_check()
+    design.require_invariant_terminal_set()  # X̄_f proved invariant, else refused before the simulator starts
     tlog = open_log(TlogWriter, tlog_path, "--out", overwrite=True, on_failure=log_failures)
     steplog = open_log(StepLog, out_dir / "steps.csv", "--out", overwrite=True, on_failure=log_failures)
     await sim.start()
@@ -339,16 +296,16 @@ async def fly_demo(*, controller="tube", autopilot="px4", lockstep=True, speedup
         tlog.close()
         steplog.close()
         await sim.stop()
-    vehicle_signing = await _vehicle_signing_line(sim) if signing_key is not None else None
-    mode = "lockstep" if speedup is None else f"speedup {speedup:g}"
-    summary = summarize(report, scenario, frame, seed=seed, tlog_path=tlog_path, out_dir=out_dir, mode=mode,
+    sim_stats = sim.stats()  # None from a simulator that does not print its exit statistics
+    summary = summarize(report, scenario, frame, seed=c.seed, tlog_path=tlog_path, out_dir=out_dir, mode=c.mode,
                         wall_s=time.monotonic() - t_wall)
     summary["tube_wall_s"] = report.tube_wall_s
-    summary["estimate_noise"] = estimate_noise
-    summary["signing"] = _signing_summary(report, signing_key is not None, vehicle_signing)
+    summary["estimate_noise"] = c.estimate_noise
+    summary["sim_stats"] = sim_stats
+    summary["signing"] = _signing_summary(report, signing_key is not None, sim_stats)
     summary["log_failures"] = log_failures.failures  # the live list: failures after the flight land in it too
-    summary["scenario"] = str(Path(scenario_path).resolve()) if scenario_path else None
-    if plots:
+    summary["scenario"] = str(Path(c.scenario_path).resolve()) if c.scenario_path else None
+    if c.plots:
         from offboard.plots import plot_flight
 
         try:
@@ -368,45 +325,20 @@ def _said_after_flight(log_failures, log, text: str) -> None:
         log(text)
 
 
-async def _vehicle_signing_line(sim) -> str | None:
-    """The simulator's exit line "sim: signing rejected N (...)" (read what is left of its output)."""
-    try:
-        rest = await asyncio.wait_for(sim.proc.stdout.read(), 2.0)
-        sim.output.extend(rest.decode(errors="replace").splitlines())
-    except (asyncio.TimeoutError, ValueError, RuntimeError, AttributeError):
-        pass
-    return next((line for line in reversed(sim.output) if line.startswith("sim: signing rejected")), None)
-
-
-def _signing_summary(report, enabled: bool, vehicle_line: str | None) -> dict:
-    """Signing figures: the vehicle's rejections (its exit line) and the agent's drops (link counters)."""
-    import re
-
+def _signing_summary(report, enabled: bool, sim_stats: dict | None) -> dict:
+    """Signing figures: the vehicle's rejections (its exit statistics) and the agent's drops (link counters).
+    ``vehicle_rejected`` is None (unknown) when the simulator gave no statistics (an older one, or killed)."""
     out = {"enabled": enabled}
     if not enabled:
         return out
-    m = re.match(r"sim: signing rejected (\d+)", vehicle_line or "")
-    out["vehicle_rejected"] = int(m.group(1)) if m else None
-    out["vehicle"] = vehicle_line[len("sim: "):] if vehicle_line else None
+    vehicle = (sim_stats or {}).get("signing")
+    vehicle = vehicle if isinstance(vehicle, dict) else None
+    rejected = vehicle.get("rejected") if vehicle else None
+    out["vehicle_rejected"] = int(rejected) if isinstance(rejected, (int, float)) else None
+    out["vehicle"] = vehicle  # rejected, unsigned, bad, old, accepted (the simulator's counts), or None
     out["agent_dropped"] = {k[len("signing_dropped_"):]: int(report.counters.get(k, 0)) for k in
                             ("signing_dropped_unsigned", "signing_dropped_bad_signature", "signing_dropped_replay")}
     return out
-
-
-def _preflight(design, cfg, scenario) -> None:
-    """x0 in X_N and references admissible, before any process is started (raises ConfigError)."""
-    from offboard.frames import paper_state_relative
-
-    refs = cfg.references or [np.asarray(scenario.reference, dtype=float)]
-    for r in refs:
-        if hasattr(design, "check_reference"):
-            try:
-                design.check_reference(np.asarray(r, dtype=float))
-            except ValueError as exc:
-                raise ConfigError(f"reference {tuple(r)}: {exc}") from None
-    if not design.contains_initial_state(paper_state_relative(scenario.x0, refs[0])):
-        raise ConfigError(f"[initial] x0 = {tuple(float(v) for v in scenario.x0)} is outside X_N, the set the tube "
-                          "MPC can start from: refusing before arming; choose an x0 inside X_N")
 
 
 def format_summary(s: dict) -> str:
@@ -438,7 +370,9 @@ def format_summary(s: dict) -> str:
                  + (", plots" if s.get("plots") else "") + ")")
     sg = s.get("signing") or {}
     if sg.get("enabled"):
-        lines.append(f"  signing: vehicle rejected {sg.get('vehicle_rejected')}, agent dropped "
+        rejected = sg.get("vehicle_rejected")
+        said = "unknown (no simulator statistics)" if rejected is None else rejected
+        lines.append(f"  signing: vehicle rejected {said}, agent dropped "
                      + ", ".join(f"{k} {v}" for k, v in (sg.get("agent_dropped") or {}).items()))
     if s["outcome"] != "completed":
         lines.append(f"  {s['message']}")
@@ -458,11 +392,13 @@ def sim_mqtt_args(args) -> list[str]:
     return out + (["--mqtt-insecure"] if args.mqtt_insecure else [])
 
 
-async def fly_demo_mqtt(mqtt_cfg, args, **kw) -> dict:
+async def fly_demo_mqtt(mqtt_cfg, args, config: DemoConfig | None = None, /, *, log=None, on_sim=None,
+                        **kw) -> dict:
     """fly_demo with the agent's MqttBridge (as `offboard fly --mqtt`) and the simulator's truth on one broker."""
     from offboard.commands.fly import _apply_commands
     from offboard.mqtt import MqttBridge, state_message
 
+    c = demo_config(config, **{k: kw.pop(k) for k in list(kw) if k in _DEMO_FIELDS or k == "lockstep"})
     agent_ref, tasks = {}, []
 
     def validate(cmd):
@@ -470,7 +406,6 @@ async def fly_demo_mqtt(mqtt_cfg, args, **kw) -> dict:
         return "the agent is not flying yet" if agent is None else agent.refuse_reason(cmd.kind, cmd.reference)
 
     bridge = MqttBridge(mqtt_cfg, vehicle=args.mqtt_vehicle, validator=validate, rate_hz=args.mqtt_rate)
-    log = kw.pop("log", None)
     bridge.on_warning = log  # broker unreachable / lost / back: one line each
 
     def log_all(text):
@@ -478,21 +413,20 @@ async def fly_demo_mqtt(mqtt_cfg, args, **kw) -> dict:
             log(text)
         bridge.publish_event("agent", text=text)
 
-    caller_on_sim = kw.pop("on_sim", None)
-    sim_extra = [*kw.pop("sim_extra", ()), *sim_mqtt_args(args)]
-    overrides = {**(kw.pop("agent_overrides", None) or {}),
-                 "telemetry": lambda st: bridge.publish_state(state_message(**st))}
+    c = c.replace(sim_extra=(*c.sim_extra, *sim_mqtt_args(args)),
+                  agent_overrides={**(c.agent_overrides or {}),
+                                   "telemetry": lambda st: bridge.publish_state(state_message(**st))})
 
-    def on_sim(sim, agent):
+    def on_sim_mqtt(sim, agent):
         agent_ref["agent"] = agent
         tasks.append(asyncio.create_task(_apply_commands(bridge, agent), name="mqtt-commands"))
-        if caller_on_sim is not None:
-            caller_on_sim(sim, agent)
+        if on_sim is not None:
+            on_sim(sim, agent)
 
     await bridge.start()
     summary = None
     try:
-        summary = await fly_demo(**kw, log=log_all, on_sim=on_sim, sim_extra=sim_extra, agent_overrides=overrides)
+        summary = await fly_demo(c, **kw, log=log_all, on_sim=on_sim_mqtt)
     finally:
         for t in tasks:
             t.cancel()
@@ -522,14 +456,16 @@ def run(args) -> int:
     from offboard.mqtt import config_from_args as mqtt_config
 
     mqtt_cfg = mqtt_config(args)  # None without --mqtt
-    demo = fly_demo if mqtt_cfg is None else (lambda **kw: fly_demo_mqtt(mqtt_cfg, args, **kw))
-    summary = asyncio.run(demo(
-        controller=args.controller, autopilot=args.autopilot, lockstep=args.speedup is None, speedup=args.speedup,
-        seed=args.seed, out=demo_out_dir(args.out, DEFAULT_OUT, overwrite=args.overwrite),
-        require_log=args.require_log, scenario_path=args.scenario, duration_s=args.duration,
-        altitude_m=args.altitude, plots=not args.no_plots, log=None if quiet else log,
-        status=status if tty else None, signing_key_path=args.signing_key,
-        estimate_noise=getattr(args, "estimate_noise", "off")))
+    config = DemoConfig(
+        controller=args.controller, autopilot=args.autopilot, speedup=args.speedup, seed=args.seed,
+        out=demo_out_dir(args.out, DEFAULT_OUT, overwrite=args.overwrite), require_log=args.require_log,
+        scenario_path=args.scenario, duration_s=args.duration, altitude_m=args.altitude, plots=not args.no_plots,
+        signing_key_path=args.signing_key, estimate_noise=getattr(args, "estimate_noise", "off"))
+    callbacks = {"log": None if quiet else log, "status": status if tty else None}
+    if mqtt_cfg is None:
+        summary = asyncio.run(fly_demo(config, **callbacks))
+    else:
+        summary = asyncio.run(fly_demo_mqtt(mqtt_cfg, args, config, **callbacks))
     if tty:
         print("\r" + " " * 150 + "\r", end="", file=sys.stderr)
     if args.json:
