@@ -3,52 +3,66 @@
 Both are written as one parametric QP
     minimize  1/2 z' H z + (G p)' z    subject to   C z <= d + E p,
 where only p changes from step to step (x̄[k] for P_N, the measured x[k] for P̌_N): H, C, G, d and E are
-built once; a step costs two small matrix-vector products and one warm-started solve.
+built once; a step costs a few small matrix-vector products and one warm-started solve.
 
 Condensed (states eliminated, x̄_i = A^i x̄_0 + sum_j A^(i-1-j) B ū_j): per axis N = 15 gives 15 decision
 variables for P_N and 17 for P̌_N (x̄_0 joins ū). benchmarks/bench_mpc.py compares it to cvxpy.
+
+The solvers are small classes behind one interface (QPBackend: built once on a ParametricQP, solve(p) ->
+Solution), one module per backend: qp_daqp (the default), qp_proxsuite, qp_qpsolvers (any other qpsolvers
+backend). make_solver(qp, name) builds one by name.
 """
 
 from __future__ import annotations
 
-import time
-import warnings
+import importlib
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
+import numpy.typing as npt
 
-INF = 1e20  # proxsuite's "no lower bound" (it treats this as -infinity; -np.inf slows it down)
+Array = npt.NDArray[np.float64]
+
+
+class StepStatus(StrEnum):
+    """How a QP (and a control step) ended; the values are the strings written to logs and JSON."""
+
+    OPTIMAL = "optimal"
+    INFEASIBLE = "infeasible"
+    FAILED = "failed"
+    FALLBACK = "fallback"  # a step only: the state was not finite, no QP was solved
 
 
 @dataclass
 class ParametricQP:
     """min 1/2 z'Hz + (G p)'z  s.t.  C z <= d + E p  (z: decision, p: parameter)."""
 
-    H: np.ndarray
-    G: np.ndarray
-    C: np.ndarray
-    d: np.ndarray
-    E: np.ndarray
+    H: Array
+    G: Array
+    C: Array
+    d: Array
+    E: Array
     n: int  # state dimension of the block
     m: int  # input dimension of the block
     N: int  # horizon
     modified: bool  # True: z = (x̄_0, ū_0..ū_{N-1}), p = x; False: z = ū, p = x̄_0
 
-    def split(self, z: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def split(self, z: Array, p: Array) -> tuple[Array, Array]:
         """(x̄_0, ū (N, m)) from a solution z at parameter p."""
         if self.modified:
             return z[: self.n], z[self.n:].reshape(self.N, self.m)
         return np.asarray(p, float), z.reshape(self.N, self.m)
 
 
-def prediction_matrices(A: np.ndarray, B: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
+def prediction_matrices(A: Array, B: Array, N: int) -> tuple[Array, Array]:
     """Phi ((N+1)n, n), Gamma ((N+1)n, N m) with (x̄_0..x̄_N) = Phi x̄_0 + Gamma ū (eq. 7 stacked)."""
     n, m = B.shape
     Phi = np.zeros(((N + 1) * n, n))
     Gam = np.zeros(((N + 1) * n, N * m))
     Ai = np.eye(n)
     powers = [np.eye(n)]
-    for i in range(1, N + 1):
+    for _ in range(1, N + 1):
         Ai = A @ Ai
         powers.append(Ai)
     for i in range(N + 1):
@@ -58,7 +72,11 @@ def prediction_matrices(A: np.ndarray, B: np.ndarray, N: int) -> tuple[np.ndarra
     return Phi, Gam
 
 
-def build_qp(A, B, Q, P, Q_f, X_bar, U_bar, X_f, N, Z=None) -> ParametricQP:
+HRep = tuple[Array, Array]
+
+
+def build_qp(A: Array, B: Array, Q: Array, P: Array, Q_f: Array, X_bar: HRep, U_bar: HRep, X_f: HRep, N: int,
+             Z: HRep | None = None) -> ParametricQP:
     """The condensed QP of P_N (Z None) or of P̌_N (Z given): sets as (A, b) H-representations.
 
     Constraints: ū_i in Ū, x̄_i in X̄ (i = 0..N-1), x̄_N in X̄_f, and for P̌_N also x in x̄_0 (+) Z, i.e.
@@ -123,137 +141,66 @@ def build_qp(A, B, Q, P, Q_f, X_bar, U_bar, X_f, N, Z=None) -> ParametricQP:
                         modified=Z is not None)
 
 
-SOLVERS = ("daqp", "proxsuite", "clarabel", "osqp", "highs", "scs", "cvxopt")
-DEFAULT_SOLVER = "daqp"
-
-
-@dataclass
+@dataclass(slots=True)
 class Solution:
-    z: np.ndarray | None
-    status: str  # "optimal" | "infeasible" | "failed"
+    z: Array | None
+    status: StepStatus  # OPTIMAL | INFEASIBLE | FAILED
     iterations: int
     solve_time_s: float
 
 
-class QPSolver:
-    """Solves a ParametricQP at a parameter p; warm-started from the previous solution.
+FEAS_TOL = 1e-6  # a backend's solution is accepted only if it satisfies C z <= d + E p to this
 
-    "daqp" (default) keeps one daqp.Model workspace (dual active-set; the working set of the previous
-    step is the warm start; per step only f and the upper bounds change). "proxsuite" keeps one
-    proxsuite.proxqp.dense.QP object (update() + solve(), previous result as the initial guess); on these
-    QPs it sometimes needs hundreds of iterations and can report a feasible problem as primal infeasible,
-    hence not the default (see benchmarks/bench_mpc.py). Any other name goes through qpsolvers.solve_problem
-    with the previous solution as initvals.
-    """
 
-    def __init__(self, qp: ParametricQP, solver: str = DEFAULT_SOLVER, eps: float = 1e-9, max_iter: int = 2000):
-        if solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+class QPBackend:
+    """One QP solver on one ParametricQP: built once, then solve(p) at each step (warm-started by the backend
+    from its previous solve). Subclasses implement _solve(p, g, ub); solve() never raises for a solver
+    failure (it returns status FAILED) and accepts a solution only if it satisfies the constraints to FEAS_TOL."""
+
+    def __init__(self, qp: ParametricQP, eps: float = 1e-9, max_iter: int = 2000, solver: str = ""):
         self.qp = qp
-        self.solver = solver
         self.eps = eps
-        self._z = None
-        self._feas_tol = 1e-6
-        nz, nc = qp.C.shape[1], qp.C.shape[0]
-        # arrays handed to the compiled solvers are kept alive here (proxsuite keeps references to some)
-        self._g0 = np.zeros(nz)
-        self._lower = -INF * np.ones(nc)
-        self._u0 = qp.d.copy()
-        if solver == "daqp":
-            import daqp
+        self.max_iter = max_iter
+        self.solver = solver  # the name it was made under (one of SOLVERS)
 
-            self._dq = daqp.Model()
-            self._dq.setup(qp.H, self._g0, qp.C, self._u0, -1e30 * np.ones(nc))
-            self._dq.settings = {"iter_limit": max_iter, "primal_tol": 1e-9}
-        elif solver == "proxsuite":
-            import proxsuite
+    def solve(self, p: Array) -> Solution:
+        """The optimum at parameter p (status OPTIMAL), or why there is none (INFEASIBLE | FAILED)."""
+        raise NotImplementedError
 
-            dense = proxsuite.proxqp.dense
-            self._px = proxsuite
-            self._qp = dense.QP(nz, 0, nc, False, dense.HessianType.Dense, dense.DenseBackend.PrimalDualLDLT)
-            st = self._qp.settings
-            st.eps_abs = eps
-            st.eps_rel = 0.0
-            st.max_iter = max_iter
-            st.verbose = False
-            st.compute_timings = False
-            st.eps_primal_inf = 1e-12  # the default 1e-4 declares feasible tube QPs infeasible
-            st.eps_dual_inf = 1e-12
-            st.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            self._qp.init(qp.H, self._g0, None, None, qp.C, self._lower, self._u0)
-            self._solved_status = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-            self._infeasible_status = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE
-            self._warm = False
-
-    def solve(self, p: np.ndarray) -> Solution:
-        qp = self.qp
-        t0 = time.perf_counter()
-        g = qp.G @ p
-        ub = qp.d + qp.E @ p
-        if self.solver == "daqp":
-            self._ub = ub  # kept alive for the workspace
-            self._g = g
-            if qp.modified:
-                self._dq.update(bupper=ub)
-            else:
-                self._dq.update(f=g, bupper=ub)
-            z, _, flag, info = self._dq.solve()
-            dt = time.perf_counter() - t0
-            iters = int(info["iterations"])
-            if flag in (1, 2):
-                z = np.asarray(z, float)
-                if np.isfinite(z).all():
-                    return self._checked(z.copy(), ub, iters, dt)
-            return Solution(None, "infeasible" if flag == -1 else "failed", iters, dt)
-        if self.solver == "proxsuite":
-            q = self._qp
-            if not self._warm:
-                q.settings.initial_guess = self._px.proxqp.InitialGuess.NO_INITIAL_GUESS
-            self._ub, self._g = ub, g  # kept alive for the solver
-            q.update(g=g, u=ub)
-            q.solve()
-            res = q.results
-            if not self._warm:
-                q.settings.initial_guess = self._px.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            dt = time.perf_counter() - t0
-            st = res.info.status
-            z = res.x
-            iters = int(res.info.iter)
-            if st == self._solved_status and np.all(np.isfinite(z)):
-                self._warm = True
-                return self._checked(z.copy(), ub, iters, dt)
-            self._warm = False  # restart cold next time: a failed iterate is a poor warm start
-            return Solution(None, "infeasible" if st == self._infeasible_status else "failed", iters, dt)
-        import qpsolvers
-
-        if not hasattr(self, "_sparse"):
-            import scipy.sparse as sp
-
-            sparse = self.solver in ("clarabel", "osqp", "scs", "highs")
-            self._sparse = (sp.csc_matrix(qp.H), sp.csc_matrix(qp.C)) if sparse else (qp.H, qp.C)
-        prob = qpsolvers.Problem(self._sparse[0], g, self._sparse[1], ub)
-        kw = {}
-        if self.solver in ("clarabel",):
-            kw = dict(tol_feas=self.eps, tol_gap_abs=self.eps, tol_gap_rel=self.eps)
-        elif self.solver == "osqp":
-            kw = dict(eps_abs=max(self.eps, 1e-8), eps_rel=1e-8, polishing=True, max_iter=50000)
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                sol = qpsolvers.solve_problem(prob, solver=self.solver, initvals=self._z, **kw)
-        except Exception:  # a solver crash is a failed solve, never an exception in the loop
-            return Solution(None, "failed", 0, time.perf_counter() - t0)
-        dt = time.perf_counter() - t0
-        if sol.found and sol.x is not None and np.all(np.isfinite(sol.x)):
-            self._z = sol.x.copy()
-            return self._checked(sol.x.copy(), ub, 0, dt)
-        self._z = None
-        return Solution(None, "failed", 0, dt)
-
-    def _checked(self, z, ub, iters, dt) -> Solution:
-        """Accept a solution only if it satisfies the constraints to 1e-6 (else: failed)."""
+    def _checked(self, z: Array, ub: Array, iterations: int, dt: float) -> Solution:
+        """Accept a solution only if it satisfies the constraints to FEAS_TOL (else: failed)."""
         viol = float((self.qp.C @ z - ub).max()) if len(ub) else 0.0
-        if viol > self._feas_tol:
-            self._warm = False
-            return Solution(None, "failed", iters, dt)
-        return Solution(z, "optimal", iters, dt)
+        if viol > FEAS_TOL or not np.isfinite(viol):
+            self._reject()
+            return Solution(None, StepStatus.FAILED, iterations, dt)
+        return Solution(z, StepStatus.OPTIMAL, iterations, dt)
+
+    def _reject(self) -> None:
+        """Called when a returned solution was rejected (a backend drops its warm start)."""
+
+
+# name -> (module, class); each module is imported when its backend is first used
+_BACKENDS = {
+    "daqp": ("offboard.control.qp_daqp", "DaqpBackend"),
+    "proxsuite": ("offboard.control.qp_proxsuite", "ProxsuiteBackend"),
+    "clarabel": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
+    "osqp": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
+    "highs": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
+    "scs": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
+    "cvxopt": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
+}
+SOLVERS = tuple(_BACKENDS)
+DEFAULT_SOLVER = "daqp"
+
+
+def make_solver(qp: ParametricQP, solver: str = DEFAULT_SOLVER, eps: float = 1e-9,
+                max_iter: int = 2000) -> QPBackend:
+    """The backend named `solver` (one of SOLVERS) built on qp."""
+    if solver not in _BACKENDS:
+        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    module, cls = _BACKENDS[solver]
+    backend: type[QPBackend] = getattr(importlib.import_module(module), cls)
+    return backend(qp, eps=eps, max_iter=max_iter, solver=solver)
+
+
+QPSolver = make_solver  # the former name
