@@ -36,8 +36,12 @@ def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The sim's options (shared with `offboard sim`, which passes them through unchanged)."""
     from sim.checks import number
+    from sim.modes import Flavour
+    from sim.startup import StartupKind
+
     g = p.add_argument_group("autopilot and links")
-    g.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4", help="flavour (default px4)")
+    g.add_argument("--autopilot", choices=[f.value for f in Flavour], default=Flavour.PX4.value,
+                   help="flavour (default px4)")
     g.add_argument("--instance", type=number(0, 200, "", integer=True), default=0, help="I: offsets ports and system id (sysid 1+I)")
     g.add_argument("--udp-listen", metavar="HOST:PORT", help="offboard link listen (default 127.0.0.1:14580+I)")
     g.add_argument("--udp-remote", metavar="HOST:PORT", help="offboard link remote (default 127.0.0.1:14540+I)")
@@ -59,7 +63,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--seed", type=number(0, 2**32 - 1, "", integer=True), default=0, help="random disturbance and estimate-noise seed (default 0)")
     c.add_argument("--duration", type=number(0.001, 1e7, "s"), default=None, help="exit after S sim seconds")
     r = p.add_argument_group("realism (timing in vehicle time)")
-    r.add_argument("--startup", choices=("realistic", "instant"), default="realistic",
+    r.add_argument("--startup", choices=[k.value for k in StartupKind], default=StartupKind.REALISTIC.value,
                    help="realistic (default): estimator warm-up, arming refused with the autopilot's own reasons until "
                         "ready, mode rules for arming, chunked long STATUSTEXT, ArduPilot waits for a TCP client; "
                         "instant: ready at t = 0")
@@ -90,8 +94,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args):
-    """argparse namespace -> sim.app.SimConfig; ValueError with the option name on bad input."""
-    from sim.app import DEFAULT_HOME, SimConfig
+    """argparse namespace -> sim.config.SimConfig; ValueError with the option name on bad input."""
+    from sim.config import DEFAULT_HOME, SimConfig
     from sim.mavlink_io import parse_hostport
 
     def addr(value, what):

@@ -21,26 +21,17 @@ out in chunks (id, chunk_seq), and the ArduPilot flavour holds its clock at t = 
 --startup instant: ready at t = 0, texts cut to 50 characters. --estimate-noise (sim/estimate_noise.py): noise on
 the published estimate only.
 
-MAVLink 2, system 1 + instance, component 1. Sent (PX4 default rates in Hz, offboard link / GCS link;
-ArduPilot: HEARTBEAT only until REQUEST_DATA_STREAM or SET_MESSAGE_INTERVAL):
-  HEARTBEAT 1/1, SYS_STATUS 5/1, EXTENDED_SYS_STATE 5/1, LOCAL_POSITION_NED 50/10, ATTITUDE_QUATERNION 50/10,
-  ATTITUDE 25/20, ODOMETRY 30/- (LOCAL_NED pose, BODY_FRD velocity), GLOBAL_POSITION_INT 50/5,
-  POSITION_TARGET_LOCAL_NED 10/-, HOME_POSITION 0.5/0.5, BATTERY_STATUS 1/0.5, VFR_HUD 4/4, SYSTEM_TIME 1/1;
-  realistic start-up adds PX4 ESTIMATOR_STATUS 1/- and TIMESYNC requests 10/- (paced clock), ArduPilot TIMESYNC
-  requests every 10 s, EKF_STATUS_REPORT in its EXTRA3 group, GPS_GLOBAL_ORIGIN and HOME_POSITION at its origin;
-  on request: AUTOPILOT_VERSION, HOME_POSITION, MESSAGE_INTERVAL, PARAM_VALUE, TIMESYNC (answers tc1 = 0
-  with tc1 = sim time ns), MISSION_COUNT 0; STATUSTEXT for events and rejections (rate-limited); COMMAND_ACK.
-Handled: COMMAND_LONG / COMMAND_INT (every one addressed to us is acked: ACCEPTED, DENIED, FAILED or
-  UNSUPPORTED; commands for other components are left alone): COMPONENT_ARM_DISARM (pre-arm checks; 21196
-  forces), NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH, NAV_LOITER_UNLIM, DO_SET_MODE, DO_CHANGE_SPEED,
-  DO_REPOSITION (COMMAND_INT), SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL, REQUEST_MESSAGE,
-  REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION; SET_MODE; SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED and
-  BODY_NED; position, velocity, acceleration per axis; NaN in a used field, the FORCE bit, another target or
-  frame: rejected); PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET; REQUEST_DATA_STREAM (ArduPilot);
-  TIMESYNC; MISSION_REQUEST_LIST. Everything else is ignored.
+MAVLink 2, system 1 + instance, component 1. Parts: sim/config.py (SimConfig, timing), sim/streams.py (per-link
+stream rates and schedules), sim/telemetry.py (what is sent: one encoder per message, STATUSTEXT chunks),
+sim/dispatch.py (what is handled: one handler per message id and per command id), sim/autopilot.py (modes,
+arming, setpoints), sim/quadrotor.py (physics), sim/clock.py (pacing, lockstep).
 Signing (--signing-key, sim/signing.py): every link signs all it sends; only frames signed with the key and a
   fresh timestamp reach the handlers above (unsigned HEARTBEAT and RADIO_STATUS excepted); rejections are
   counted and said in one STATUSTEXT per wall second at most ("Signing: N rejected (unsig U bad B old O)").
+At exit (stderr): "sim: stopped at t=... s; loop wall ... s cpu ... s; messages in N out N; lockstep holds N misses
+  N; overruns N; handler errors N", with signing "sim: signing rejected ...", then one machine-readable line
+  "sim: stats {JSON}": t_s (vehicle time), wall_s, cpu_s, overruns, signing (null when off, else rejected,
+  unsigned, bad, old, accepted counts), links (per link name: packets "in" handled, "out" sent) and the counters.
 """
 
 from __future__ import annotations
@@ -61,7 +52,7 @@ from sim.autopilot import MAV_SEVERITY_WARNING, Autopilot
 from sim.clock import Clock, Lockstep, wall_now
 from sim.config import DEFAULT_HOME, MAX_LAG_S, STEP_US, TICK_US, SimConfig
 from sim.estimate_noise import EstimateNoise
-from sim.mavlink_io import TcpServer, UdpLink, statustext_chunks
+from sim.mavlink_io import TcpServer, UdpLink
 from sim.modes import Flavour, Mode
 from sim.params_mavlink import ParamTable
 from sim.quadrotor import Quadrotor
@@ -173,9 +164,11 @@ class Vehicle:
     def ready_line(self) -> str:
         c = self.cfg
         parts = [f"sim ready: {self.flavour} instance {c.instance} sysid {self.system_id} compid 1",
-                 f"offboard udp listen {c.udp_listen[0]}:{self.offboard.link.listen[1]} send {c.udp_remote[0]}:{c.udp_remote[1]}"]
+                 f"offboard udp listen {c.udp_listen[0]}:{self.offboard.link.listen[1]} "
+                 f"send {c.udp_remote[0]}:{c.udp_remote[1]}"]
         if self.gcs:
-            parts.append(f"gcs udp listen {c.gcs_listen[0]}:{self.gcs.link.listen[1]} send {c.gcs_remote[0]}:{c.gcs_remote[1]}")
+            parts.append(f"gcs udp listen {c.gcs_listen[0]}:{self.gcs.link.listen[1]} "
+                         f"send {c.gcs_remote[0]}:{c.gcs_remote[1]}")
         if self.tcp_server:
             parts.append(f"tcp listen {c.tcp[0]}:{self.tcp_server.listen[1]}")
         if c.lockstep:
@@ -313,39 +306,13 @@ class Vehicle:
             self.send(ls, make(ls.link.mav))
 
     def flush_events(self) -> None:
-        """Send the queued STATUSTEXTs on every link. Realistic start-up: a text over 50 characters goes out in
-        chunks (id, chunk_seq) the way the flavour's autopilot sends it (sim.mavlink_io.statustext_chunks);
-        instant: cut to 50 characters, id 0, as before."""
-        ev = self.autopilot.events
-        while ev:
-            e = ev.pop(0)
-            raw = e.text.encode("ascii", "replace")
-            if not self.startup.realistic:
-                text = raw[:50]
-                self.send_all(lambda mav: mav.statustext_encode(e.severity, text))
-            elif self.flavour == Flavour.PX4:
-                for ls in self.links:
-                    for chunk, seq in statustext_chunks(raw, Flavour.PX4):
-                        self.send(ls, ls.link.mav.statustext_encode(e.severity, chunk, ls.text_id, seq))
-                    ls.text_id = ls.text_id % 0xFFFF + 1
-            else:
-                text_id = 0
-                if len(raw) > 50:
-                    self._ap_text_id = self._ap_text_id % 0xFFFF + 1
-                    text_id = self._ap_text_id
-                chunks = statustext_chunks(raw, Flavour.ARDUPILOT)
-                for ls in self.links:
-                    for chunk, seq in chunks:
-                        self.send(ls, ls.link.mav.statustext_encode(e.severity, chunk, text_id, seq))
-            if not self.cfg.quiet:
-                print(f"sim: [{self.clock.t_s:9.3f}] {e.text.rstrip()}", file=sys.stderr)
+        """Send the autopilot's queued STATUSTEXTs on every link (sim/telemetry.py `send_texts`)."""
+        if self.autopilot.events:
+            telemetry.send_texts(self)
 
     # ---------------------------------------------------------------- messages (sim/dispatch.py)
     def handle(self, m, ls: LinkState) -> None:
         dispatch.handle(self, m, ls)
-
-    def _for_me(self, target_system: int, target_component: int) -> bool:
-        return dispatch.for_me(self, target_system, target_component)
 
     # ---------------------------------------------------------------- telemetry (sim/telemetry.py)
     def _state(self):
@@ -360,10 +327,8 @@ class Vehicle:
         return self._snap
 
     def encode(self, name: str, mav):
+        """The message `name` now, with the link codec `mav` (sim/telemetry.py)."""
         return telemetry.encode(self, name, mav)
-
-    def _withheld(self, name: str, t_us: int) -> bool:
-        return telemetry.withheld(self, name, t_us)
 
     def send_due_streams(self) -> None:
         t = self.clock.t_us
@@ -422,7 +387,7 @@ class Vehicle:
         request (tc1 = 0, ts1 = the boundary's sim time in ns) that the client may answer instead of a setpoint."""
         t = self.clock.t_us
         for ls in self._control_links():
-            if self._lpn_sent_at.get(id(ls)) != t and not self._withheld("LOCAL_POSITION_NED", t):
+            if self._lpn_sent_at.get(id(ls)) != t and not telemetry.withheld(self, "LOCAL_POSITION_NED", t):
                 self.send(ls, self.encode("LOCAL_POSITION_NED", ls.link.mav))
                 self._lpn_sent_at[id(ls)] = t
             self.send(ls, ls.link.mav.timesync_encode(0, (t // 1000) * 1_000_000))

@@ -9,6 +9,15 @@ commands (arm, take-off, land, modes, speed) to the autopilot; every one of them
 A message handler is `(vehicle, m, ls)`; a command handler `(vehicle, p, ls, is_int, frame) -> (result, follow)`
 with p = param1..param7 (COMMAND_INT: x, y as degrees, NaN when unset) and follow None or `mav -> message` to send
 after the ack. Handlers raise freely: the vehicle counts the error and goes on.
+
+Handled: COMMAND_LONG / COMMAND_INT (every one addressed to us is acked: ACCEPTED, DENIED, FAILED or
+  UNSUPPORTED; commands for other components are left alone): COMPONENT_ARM_DISARM (pre-arm checks; 21196
+  forces), NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH, NAV_LOITER_UNLIM, DO_SET_MODE, DO_CHANGE_SPEED,
+  DO_REPOSITION (COMMAND_INT), SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL, REQUEST_MESSAGE,
+  REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION; SET_MODE; SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED and
+  BODY_NED; position, velocity, acceleration per axis; NaN in a used field, the FORCE bit, another target or
+  frame: rejected); PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET; REQUEST_DATA_STREAM (ArduPilot);
+  TIMESYNC; MISSION_REQUEST_LIST. Everything else is ignored.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""MAVLink 2 I/O for the vehicle: UDP and TCP endpoints with pymavlink's codec, and the telemetry encoders.
+"""MAVLink 2 I/O for the vehicle: UDP and TCP endpoints with pymavlink's codec, STATUSTEXT chunking, geodesy.
 
-Links (each with its own codec, so its own sequence numbers, and its own stream rates in sim/app.py):
+Links (each with its own codec, so its own sequence numbers, and its own stream rates in sim/streams.py):
   UdpLink   binds `listen` and sends every packet to the configured `remote` (as PX4 SITL does: it does
             NOT reply to whatever address a packet came from; the peers seen are recorded in `peers`).
   TcpServer listens (ArduPilot SITL's 5760 style) and makes a TcpLink per accepted client.

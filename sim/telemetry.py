@@ -6,15 +6,26 @@ sim/startup.py) or ever (another flavour's message). Frames: NED positions and v
 start point's ground), body FRD rates, geodetic positions from the configured home; time_boot_ms = t_us // 1000.
 With --estimate-noise the published estimate (LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT) carries the
 noise's error; everything else is the truth.
+
+Sent (PX4 default rates in Hz, offboard link / GCS link;
+ArduPilot: HEARTBEAT only until REQUEST_DATA_STREAM or SET_MESSAGE_INTERVAL):
+  HEARTBEAT 1/1, SYS_STATUS 5/1, EXTENDED_SYS_STATE 5/1, LOCAL_POSITION_NED 50/10, ATTITUDE_QUATERNION 50/10,
+  ATTITUDE 25/20, ODOMETRY 30/- (LOCAL_NED pose, BODY_FRD velocity), GLOBAL_POSITION_INT 50/5,
+  POSITION_TARGET_LOCAL_NED 10/-, HOME_POSITION 0.5/0.5, BATTERY_STATUS 1/0.5, VFR_HUD 4/4, SYSTEM_TIME 1/1;
+  realistic start-up adds PX4 ESTIMATOR_STATUS 1/- and TIMESYNC requests 10/- (paced clock), ArduPilot TIMESYNC
+  requests every 10 s, EKF_STATUS_REPORT in its EXTRA3 group, GPS_GLOBAL_ORIGIN and HOME_POSITION at its origin;
+  on request: AUTOPILOT_VERSION, HOME_POSITION, MESSAGE_INTERVAL, PARAM_VALUE, TIMESYNC (answers tc1 = 0
+  with tc1 = sim time ns), MISSION_COUNT 0; STATUSTEXT for events and rejections (rate-limited); COMMAND_ACK.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 
-from sim.mavlink_io import mavlink as M, ned_to_geodetic
+from sim.mavlink_io import mavlink as M, ned_to_geodetic, statustext_chunks
 from sim.modes import Flavour
 from sim.streams import FLAVOUR_ONLY
 
@@ -54,6 +65,36 @@ def withheld(v, name: str, t_us: int) -> bool:
         return not st.origin_set(t_us)
     only = FLAVOUR_ONLY.get(name)
     return only is not None and only != v.flavour
+
+
+def send_texts(v) -> None:
+    """Send the autopilot's queued STATUSTEXTs on every link. Realistic start-up: a text over 50 characters goes out
+    in chunks (id, chunk_seq) the way the flavour's autopilot sends it (sim.mavlink_io.statustext_chunks; PX4: a
+    per-link id that every text increments, ArduPilot: one id for all long texts); instant: cut to 50 characters,
+    id 0. Each text is also logged on stderr unless --quiet."""
+    ev = v.autopilot.events
+    while ev:
+        e = ev.pop(0)
+        raw = e.text.encode("ascii", "replace")
+        if not v.startup.realistic:
+            text = raw[:50]
+            v.send_all(lambda mav: mav.statustext_encode(e.severity, text))
+        elif v.flavour == Flavour.PX4:
+            for ls in v.links:
+                for chunk, seq in statustext_chunks(raw, Flavour.PX4):
+                    v.send(ls, ls.link.mav.statustext_encode(e.severity, chunk, ls.text_id, seq))
+                ls.text_id = ls.text_id % 0xFFFF + 1
+        else:
+            text_id = 0
+            if len(raw) > 50:
+                v._ap_text_id = v._ap_text_id % 0xFFFF + 1
+                text_id = v._ap_text_id
+            chunks = statustext_chunks(raw, Flavour.ARDUPILOT)
+            for ls in v.links:
+                for chunk, seq in chunks:
+                    v.send(ls, ls.link.mav.statustext_encode(e.severity, chunk, text_id, seq))
+        if not v.cfg.quiet:
+            print(f"sim: [{v.clock.t_s:9.3f}] {e.text.rstrip()}", file=sys.stderr)
 
 
 def _estimate(v):
