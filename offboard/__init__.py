@@ -1,10 +1,23 @@
 """tubeflight offboard: tube MPC design and controllers, the asyncio MAVLink agent, and the command line.
 
-The controllers and the design are importable from here (``from offboard import TubeDesign``); they are
-loaded lazily so that importing ``offboard`` for the link or the CLI does not pay for the QP stack.
+The controllers and the design are importable from here (``from offboard import TubeDesign``). They are
+loaded on first use (a module ``__getattr__``), so that importing ``offboard`` for the link or the CLI does not
+pay for the QP stack (~0.1 s); the imports under ``TYPE_CHECKING`` below tell type checkers and IDEs what each
+name is. ``__version__`` (the installed distribution's, "0+unknown" when not installed) is looked up on first
+use too (importlib.metadata alone costs ~0.1 s).
 """
 
-from offboard.errors import ConfigError
+from __future__ import annotations
+
+from offboard.errors import ConfigError, FlightRefused, TubeflightError
+
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing; type checkers read the block below
+if TYPE_CHECKING:
+    from offboard.control.design import TubeDesign
+    from offboard.control.mpc import ModifiedTubeMPC, StepResult, TubeMPC
+    from offboard.control.scenario import Scenario, load_scenario
+
+    __version__: str
 
 _LAZY = {
     "TubeDesign": "offboard.control.design",
@@ -15,12 +28,31 @@ _LAZY = {
     "load_scenario": "offboard.control.scenario",
 }
 
-__all__ = ["ConfigError", *_LAZY]
+__all__ = ["ConfigError", "FlightRefused", "ModifiedTubeMPC", "Scenario", "StepResult", "TubeDesign", "TubeMPC",
+           "TubeflightError", "__version__", "load_scenario"]
 
 
-def __getattr__(name):
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("tubeflight")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def __getattr__(name: str):
     if name in _LAZY:
         import importlib
 
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'offboard' has no attribute {name!r}")
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+    elif name == "__version__":
+        value = _version()
+    else:
+        raise AttributeError(f"module 'offboard' has no attribute {name!r}")
+    globals()[name] = value  # looked up once
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -1,7 +1,7 @@
 """The project's error kinds, all under one root, ``TubeflightError``:
 
   ConfigError       bad configuration or arguments (also a ValueError); the CLI prints one line and exits 2
-  FlightRefused     (offboard.agent) a ConfigError raised before arming: the flight cannot start safely
+  FlightRefused     a ConfigError raised before arming: the flight cannot start safely (offboard.agent)
   LinkError         (offboard.link) the MAVLink link or the vehicle did not do what was asked
   CommandError      (offboard.mqtt) a bad MQTT command (also a ValueError); answered, never raised into the flight
   ExcitationFailed  (offboard.identify.excite) the excitation flight of `offboard identify --connect` did not complete
@@ -16,3 +16,7 @@ class TubeflightError(Exception):
 
 class ConfigError(TubeflightError, ValueError):
     """Bad configuration or arguments: one clear line naming the field and the fix; the CLI exits 2."""
+
+
+class FlightRefused(ConfigError):
+    """The flight cannot start safely (e.g. x0 outside X_N, a start point too far away); raised before arming."""

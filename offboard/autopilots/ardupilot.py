@@ -13,6 +13,7 @@ from __future__ import annotations
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.autopilots.base import REPORT_WAIT_S, AutopilotSequence, Deadline, estimate_flags_ok, flags_text
+from offboard.vocab import Phase
 
 MODE_TIMEOUT_S = 10.0
 
@@ -47,7 +48,7 @@ class ArduPilotSequence(AutopilotSequence):
 
     async def take_off(self, height_m: float, target_d: float) -> None:
         ctx = self.ctx
-        ctx.phase = "takeoff"
+        ctx.phase = Phase.TAKEOFF
         ctx.stream_silent()  # any setpoint now would end ArduPilot's take-off
         await self.retry_command("take-off", mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, height_m,
                                  deadline=Deadline(ctx, MODE_TIMEOUT_S))
@@ -56,12 +57,12 @@ class ArduPilotSequence(AutopilotSequence):
 
     async def enter_offboard(self) -> None:
         ctx = self.ctx
-        ctx.phase = "offboard"
+        ctx.phase = Phase.OFFBOARD
         if not self.link.in_mode("GUIDED"):
             await self.set_mode("GUIDED", Deadline(ctx, MODE_TIMEOUT_S))
         ctx.stream_hold()  # the take-off is over: from now on position setpoints (GUIDED follows the newest)
 
     async def land(self) -> None:
-        self.ctx.phase = "land"  # from now on the autopilot has the vehicle (leaving GUIDED is expected)
+        self.ctx.phase = Phase.LAND  # from now on the autopilot has the vehicle (leaving GUIDED is expected)
         self.ctx.stream_hold()  # until ArduPilot takes the command: hold here, not at an older point
         await self.set_mode("LAND", Deadline(self.ctx, MODE_TIMEOUT_S))

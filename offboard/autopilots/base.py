@@ -3,7 +3,7 @@
 backstop (so that retries are paced the same at 1x real time and against a fast lockstep vehicle).
 
 The context (the agent, offboard.agent.Agent) gives a sequence:
-  link, cfg, state, phase (settable), report
+  link, cfg, state, phase (settable, an offboard.vocab.Phase), report, ground_d, home_amsl_m
   has_state()                          a LOCAL_POSITION_NED (or ODOMETRY) stream exists
   state_age_s()                        vehicle seconds since the first state (0 without one)
   set_awaiting(text)                   what the live status line says is awaited ("" when nothing)
@@ -23,6 +23,7 @@ import time
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.link import CommandRejected, LinkError
+from offboard.vocab import Autopilot, Phase
 
 RETRY_RESULTS = (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_FAILED)
 RETRY_EVERY_S = 1.0  # vehicle seconds between tries of a refused command
@@ -188,7 +189,7 @@ class AutopilotSequence:
             await self.set_mode(mode, deadline)
 
     async def arm(self, deadline: Deadline) -> int:
-        self.ctx.phase = "arm"
+        self.ctx.phase = Phase.ARM
         tries = await self.retry_command("arming", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, deadline=deadline,
                                          until=lambda: self.vehicle.armed, count_arming=True)
         return tries
@@ -232,7 +233,7 @@ def sequence_for(autopilot: str, ctx) -> AutopilotSequence:
     from offboard.autopilots.ardupilot import ArduPilotSequence
     from offboard.autopilots.px4 import Px4Sequence
 
-    return ArduPilotSequence(ctx) if autopilot == "ardupilot" else Px4Sequence(ctx)
+    return ArduPilotSequence(ctx) if autopilot == Autopilot.ARDUPILOT else Px4Sequence(ctx)
 
 
 def finite(x) -> bool:

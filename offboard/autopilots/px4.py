@@ -15,6 +15,7 @@ import math
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.autopilots.base import REPORT_WAIT_S, AutopilotSequence, Deadline, estimate_flags_ok, flags_text
+from offboard.vocab import Phase
 
 PREARM_BIT = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 NO_ARMING_MODES = ("LAND", "RTL")          # PX4 refuses to arm in AUTO.LAND / AUTO.RTL
@@ -47,7 +48,7 @@ class Px4Sequence(AutopilotSequence):
 
     async def take_off(self, height_m: float, target_d: float) -> None:
         ctx = self.ctx
-        ctx.phase = "takeoff"
+        ctx.phase = Phase.TAKEOFF
         home = ctx.home_amsl_m
         alt = (home + height_m) if home is not None else math.nan
         await self.retry_command("take-off", mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
@@ -59,12 +60,12 @@ class Px4Sequence(AutopilotSequence):
         ctx = self.ctx
         ctx.stream_hold()  # hold the point reached, with PX4's own position control, then switch
         await ctx.vehicle_sleep(ctx.cfg.pre_offboard_stream_s)
-        ctx.phase = "offboard"
+        ctx.phase = Phase.OFFBOARD
         await self.set_mode("OFFBOARD", Deadline(ctx, MODE_TIMEOUT_S))
 
     async def land(self) -> None:
         ctx = self.ctx
-        ctx.phase = "land"  # from now on the autopilot has the vehicle (leaving OFFBOARD is expected)
+        ctx.phase = Phase.LAND  # from now on the autopilot has the vehicle (leaving OFFBOARD is expected)
         ctx.stream_hold()  # until PX4 takes the command: hold here, not at an older point
         await self.retry_command("landing", mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan,
                                  math.nan, deadline=Deadline(ctx, MODE_TIMEOUT_S))

@@ -100,6 +100,7 @@ async def fly(args) -> int:
     from offboard.agent import Agent, AgentConfig
     from offboard.link import Link, LinkError
     from offboard.logs import LogFailures, StepLog, TlogWriter, open_log
+    from offboard.vocab import Outcome
 
     if args.rate < 10:
         raise ConfigError("--rate: must be >= 10 Hz (PX4 needs a steady setpoint stream)")
@@ -194,7 +195,7 @@ async def fly(args) -> int:
         link.tlog.close()
     if tty:
         print(file=sys.stderr)
-    if report.outcome == "refused":  # before arming (e.g. a start point too far away): one line, exit 2
+    if report.outcome == Outcome.REFUSED:  # before arming (e.g. a start point too far away): one line, exit 2
         raise ConfigError(report.message)
     summary = flight_summary(report, design, agent.frame)
     print(f"offboard fly: {summary['outcome_line']}: {report.message}", file=sys.stderr)
@@ -204,7 +205,7 @@ async def fly(args) -> int:
         import json
 
         print(json.dumps(summary))
-    code = {"completed": 0, "interrupted": 130, "hold": 0}.get(report.outcome, 3)
+    code = {Outcome.COMPLETED: 0, Outcome.INTERRUPTED: 130, Outcome.HOLD: 0}.get(report.outcome, 3)
     if code == 0 and getattr(args, "strict", False) and not summary["tube"]["tube_held"]:
         print(f"offboard fly: --strict: {summary['outcome_line']}", file=sys.stderr)
         return 1

@@ -14,8 +14,9 @@ The box: at every control period of a doublet the estimate (x̂, relative to H) 
 (double integrator, the planned commands) and the braking the autopilot would need if the doublet stopped now
 (0.3 s of reaction at the current speed, then 1 m/s^2); when either leaves ±--box on any axis, the doublet
 is cut at once and the position hold at H takes over. Cut doublets are counted and named in the report.
-Everything goes over the agent's own tasks (offboard.agent.Agent: reader, control, streamer, supervisor), so
-lockstep vehicles, TIMESYNC, stale-state and Ctrl-C safety behave as in `offboard fly`.
+Everything goes over the agent's own tasks (offboard.agent.Agent: reader, control, streamer, supervisor), with
+the excitation as the agent's mission (ExcitationMission, an offboard.agent_types.Mission), so lockstep
+vehicles, TIMESYNC, stale-state and Ctrl-C safety behave as in `offboard fly`.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import numpy as np
 from offboard.agent import Agent, AgentConfig
 from offboard.errors import ConfigError, TubeflightError
 from offboard.frames import ned_vector_to_paper, paper_vector_to_ned
+from offboard.vocab import Outcome, Phase
 
 SIGNS = (1.0, -1.0, -1.0, 1.0)
 LEVELS = (1.0, 0.5)
@@ -87,10 +89,14 @@ def plan_from_args(args, scenario) -> Plan:
 
 
 class _NoDesign:
-    """What the agent needs of a design when no tube is flown: the scenario, and no start-point limits."""
+    """What the agent needs of a design (offboard.agent_types.Design) when no tube is flown: the scenario, and
+    no limits on the references or the start point."""
 
     def __init__(self, scenario):
         self.scenario = scenario
+        self.dt = scenario.dt
+        self.N = scenario.N
+        self.reference = np.asarray(scenario.reference, dtype=float).reshape(3)
 
     def check_reference(self, r) -> None:
         return None
@@ -98,16 +104,20 @@ class _NoDesign:
     def contains_initial_state(self, x) -> bool:
         return True
 
+    def with_reference(self, r) -> "_NoDesign":
+        return self
 
-class ExcitationAgent(Agent):
-    """The agent with the excitation as its mission: its control task answers each boundary with the doublet's
-    acceleration while one is flown (phase "tube", the agent's acceleration path), else a position hold."""
+    def z_gauge(self, x, x_bar) -> float:
+        return math.nan
 
-    def __init__(self, link, scenario, plan: Plan, cfg: AgentConfig):
-        super().__init__(link, _NoDesign(scenario), cfg)
+
+class ExcitationMission:
+    """The excitation as the agent's mission: the agent's control task answers each boundary with the doublet's
+    acceleration (``step``) while one is flown (phase "tube", the agent's acceleration path), else with the
+    position hold."""
+
+    def __init__(self, plan: Plan):
         self.plan = plan
-        self.u_lo = np.minimum(self.u_lo, -plan.amplitude)  # the commands are the plan's, clipped to it
-        self.u_hi = np.maximum(self.u_hi, plan.amplitude)
         self.hold_ned = None
         self._doublet = None  # (axis, signed amplitude, start ms) while one is flown
         self._doublet_done = None
@@ -117,7 +127,7 @@ class ExcitationAgent(Agent):
         self.doublet_windows: list = []  # (axis, amplitude, t0 ms, t1 ms, cut)
 
     # ---------------------------------------------------------------- the boundary answer in phase "tube"
-    def _mpc_step(self, st, tb, *args, **kwargs):
+    def step(self, agent: Agent, st, tb: int):
         axis, a, t0 = self._doublet
         p_rel = ned_vector_to_paper(np.asarray(st.pos, float) - self.hold_ned)
         v = ned_vector_to_paper(np.asarray(st.vel, float))
@@ -131,14 +141,14 @@ class ExcitationAgent(Agent):
                 self.cut.append(f"doublet {self.flown + 1} on {'xyz'[axis]} ({a:+g} m/s²) cut at {t:.2f} s: {why}")
             self.doublet_windows.append((axis, a, t0, tb, why is not None))
             self._doublet = None
-            self.phase = "offboard"
-            self.stream_hold(self.hold_ned)
+            agent.phase = Phase.OFFBOARD
+            agent.stream_hold(self.hold_ned)
             if self._doublet_done is not None and not self._doublet_done.done():
                 self._doublet_done.set_result(why is None)
-            return self._safe_accel(np.zeros(3)), None  # this boundary: zero; the hold from the next one
+            return agent.safe_accel(np.zeros(3)), None  # this boundary: zero; the hold from the next one
         u = np.zeros(3)
         u[axis] = u_now
-        return self._safe_accel(u), None
+        return agent.safe_accel(u), None
 
     def _leaves_box(self, p, v, axis, a, t) -> str | None:
         """Why continuing the doublet would leave the box (None: it stays inside)."""
@@ -164,76 +174,78 @@ class ExcitationAgent(Agent):
         return None
 
     # ---------------------------------------------------------------- the mission
-    async def _mission(self) -> None:
-        link, cfg, plan = self.link, self.cfg, self.plan
-        seq, deadline = await self.start_up()
+    async def fly(self, agent: Agent) -> None:
+        link, cfg, plan = agent.link, agent.cfg, self.plan
+        agent.u_lo = np.minimum(agent.u_lo, -plan.amplitude)  # the commands are the plan's, clipped to it
+        agent.u_hi = np.maximum(agent.u_hi, plan.amplitude)
+        seq, deadline = await agent.start_up()
         v = link.vehicle
         if v.landed_state == 0:
-            await self.wait_until(lambda: v.landed_state != 0, 1.0, 2.0)
-        if self.is_airborne():
-            self._event(f"vehicle already armed and in the air ({v.mode}): picking it up")
-            self._mark_ready()
+            await agent.wait_until(lambda: v.landed_state != 0, 1.0, 2.0)
+        if agent.is_airborne():
+            agent.event(f"vehicle already armed and in the air ({v.mode}): picking it up")
+            agent.mark_ready()
             await seq.pick_up()
         else:
-            ground = float(self.state.pos[2])
+            ground = float(agent.state.pos[2])
             await seq.prepare_arming(deadline)
             tries = await seq.arm(deadline)
-            self.report.arming_tries = tries
-            self._mark_ready()
-            self._event(f"armed ({tries} {'try' if tries == 1 else 'tries'})")
+            agent.report.arming_tries = tries
+            agent.mark_ready()
+            agent.event(f"armed ({tries} {'try' if tries == 1 else 'tries'})")
             await seq.take_off(plan.altitude_m, ground - plan.altitude_m)
             await seq.enter_offboard()
-        if not await self.wait_state(lambda s: link.vehicle.is_offboard(), 3.0, "mode switch"):
+        if not await agent.wait_state(lambda s: link.vehicle.is_offboard(), 3.0, "mode switch"):
             raise ExcitationFailed(f"the vehicle did not enter {seq.offboard_mode} (mode {v.mode})")
-        self.phase = "offboard"
-        self.hold_ned = np.array(self.state.pos, float)
-        self.stream_hold(self.hold_ned)
-        self._event(f"{v.mode}: holding at NED {tuple(round(float(c), 2) for c in self.hold_ned)}; doublets within "
+        agent.phase = Phase.OFFBOARD
+        self.hold_ned = np.array(agent.state.pos, float)
+        agent.stream_hold(self.hold_ned)
+        agent.event(f"{v.mode}: holding at NED {tuple(round(float(c), 2) for c in self.hold_ned)}; doublets within "
                     f"±{plan.box_m:g} m of it")
-        await self.vehicle_sleep(plan.hold_s)
+        await agent.vehicle_sleep(plan.hold_s)
         for k in range(plan.doublets):
             for axis in range(3):
-                await self._one_doublet(k, axis)
-        self.stream_hold(self.hold_ned)
-        await self.vehicle_sleep(plan.hold_s)
-        self._releasing = True
+                await self._one_doublet(agent, k, axis)
+        agent.stream_hold(self.hold_ned)
+        await agent.vehicle_sleep(plan.hold_s)
+        agent.release_control()
         await seq.land()
-        self.phase = "land"
-        self._event("landing")
-        ground = self.ground_d if self.ground_d is not None else 0.0
-        ok = await self.wait_state(
+        agent.phase = Phase.LAND
+        agent.event("landing")
+        ground = agent.ground_d if agent.ground_d is not None else 0.0
+        ok = await agent.wait_state(
             lambda s: (not link.vehicle.armed) or link.vehicle.landed_state == 1  # MAV_LANDED_STATE_ON_GROUND
             or (s.pos[2] > ground - 0.05 and abs(s.vel[2]) < 0.05), cfg.land_timeout_s, "landing")
         if not ok:
             raise ExcitationFailed(f"not landed within {cfg.land_timeout_s:g} s")
-        self.phase = "landed"
+        agent.phase = Phase.LANDED
         await seq.release()
-        self._event("landed")
-        self.report.outcome = "completed"
-        self.report.message = f"excitation flown: {self.flown} doublets, {len(self.cut)} cut short"
+        agent.event("landed")
+        agent.report.outcome = Outcome.COMPLETED
+        agent.report.message = f"excitation flown: {self.flown} doublets, {len(self.cut)} cut short"
 
-    async def _one_doublet(self, k: int, axis: int) -> None:
+    async def _one_doublet(self, agent: Agent, k: int, axis: int) -> None:
         plan = self.plan
         a, half = plan.doublet(k, axis)
         e = np.zeros(3)
         e[axis] = -math.copysign(half, a)  # the start: the sweep then covers H ± half
         start = self.hold_ned + paper_vector_to_ned(e)
-        self.stream_hold(start)
+        agent.stream_hold(start)
         box = plan.box_m
 
         def settled(s):
             d = ned_vector_to_paper(np.asarray(s.pos, float) - start)
             return float(np.max(np.abs(d))) < SETTLE_M * box and float(np.max(np.abs(s.vel))) < SETTLE_MPS
 
-        await self.wait_state(settled, 3 * plan.hold_s + 10.0, "pre-position before a doublet")
-        await self.vehicle_sleep(plan.hold_s)
+        await agent.wait_state(settled, 3 * plan.hold_s + 10.0, "pre-position before a doublet")
+        await agent.vehicle_sleep(plan.hold_s)
         self._doublet_done = asyncio.get_running_loop().create_future()
-        t0 = (self.state.time_boot_ms // self.dt_ms + 1) * self.dt_ms  # the next boundary
+        t0 = (agent.state.time_boot_ms // agent.dt_ms + 1) * agent.dt_ms  # the next boundary
         self._doublet = (axis, a, t0)
-        self.phase = "tube"  # the agent's acceleration path: _mpc_step above answers each boundary
-        await self.wait_state(lambda s: self._doublet_done.done(), 4 * plan.pulse_s + 5.0, "doublet")
+        agent.phase = Phase.TUBE  # the agent's acceleration path: step above answers each boundary
+        await agent.wait_state(lambda s: self._doublet_done.done(), 4 * plan.pulse_s + 5.0, "doublet")
         self.flown += 1
-        self.stream_hold(self.hold_ned)
+        agent.stream_hold(self.hold_ned)
 
 
 def fly_excitation(url: str, plan: Plan, tlog_path: str, args) -> dict:
@@ -242,12 +254,12 @@ def fly_excitation(url: str, plan: Plan, tlog_path: str, args) -> dict:
 
 
 async def _fly(url: str, plan: Plan, tlog_path: str, args) -> dict:
+    import tomllib
+
     from offboard.control.scenario import parse_scenario
     from offboard.identify.report import base_text
     from offboard.link import Link, LinkError
     from offboard.logs import LogFailures, TlogWriter, open_log
-
-    import tomllib
 
     text, name = base_text(args.base)
     scenario = parse_scenario(tomllib.loads(text), name)
@@ -265,7 +277,8 @@ async def _fly(url: str, plan: Plan, tlog_path: str, args) -> dict:
     failures = LogFailures(log)
     tlog = open_log(TlogWriter, tlog_path, "--tlog", overwrite=False, on_failure=failures)
     link = Link(url, tlog=tlog)
-    agent = ExcitationAgent(link, scenario, plan, cfg)
+    mission = ExcitationMission(plan)
+    agent = Agent(link, _NoDesign(scenario), cfg, mission=mission)
     link.connect_wait_s = min(plan.ready_timeout_s, 30.0)
     try:
         await link.open()
@@ -284,12 +297,12 @@ async def _fly(url: str, plan: Plan, tlog_path: str, args) -> dict:
         tlog.close()
     if tty:
         print(file=sys.stderr)
-    if report.outcome != "completed":
-        if report.outcome == "refused":
+    if report.outcome != Outcome.COMPLETED:
+        if report.outcome == Outcome.REFUSED:
             raise ConfigError(report.message)
         raise ExcitationFailed(f"{report.outcome}: {report.message} (the tlog {tlog_path} keeps what was flown)")
-    return {"url": url, "autopilot": report.autopilot, "tlog": str(tlog_path), "doublets_flown": agent.flown,
-            "doublets_cut": len(agent.cut), "cut": list(agent.cut), "box_m": plan.box_m,
-            "max_excursion_m": agent.excursion_m, "amplitude_mps2": plan.amplitude.tolist(),
-            "pulse_s": plan.pulse_s, "hold_ned": agent.hold_ned.tolist(),
-            "windows": [(int(ax), float(a), int(t0), int(t1), bool(c)) for ax, a, t0, t1, c in agent.doublet_windows]}
+    return {"url": url, "autopilot": report.autopilot, "tlog": str(tlog_path), "doublets_flown": mission.flown,
+            "doublets_cut": len(mission.cut), "cut": list(mission.cut), "box_m": plan.box_m,
+            "max_excursion_m": mission.excursion_m, "amplitude_mps2": plan.amplitude.tolist(),
+            "pulse_s": plan.pulse_s, "hold_ned": mission.hold_ned.tolist(),
+            "windows": [(int(ax), float(a), int(t0), int(t1), bool(c)) for ax, a, t0, t1, c in mission.doublet_windows]}

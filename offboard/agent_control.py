@@ -1,0 +1,160 @@
+"""The agent's control task: one answer to every boundary state (each dt of vehicle time).
+
+The answer depends on the phase: nothing at all while the autopilot's sequence wants silence (ArduPilot until
+its take-off has reached the height), a position setpoint for the autopilot's own position control (the hold,
+and in the transit a carrot that moves from the vehicle toward the start point x0 and on to the first reference
+at no more than transit_speed_mps), and in the tube phases the mission's acceleration (the tube MPC's, see
+offboard.agent_tube). The transit ends as soon as the measured state lies in the controller's feasible set
+around the first reference (X̄_N for TubeMPC, X_N for ModifiedTubeMPC); a noisy estimate never blocks it.
+Every acceleration sent is finite and inside U. Commands deferred to a boundary go out just before its answer.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from offboard.agent_reader import State
+from offboard.frames import paper_accel_to_ned, paper_state_relative
+from offboard.vocab import MPC_PHASES, Phase, SetpointMode
+
+
+class ControlMixin:
+    """The control task of offboard.agent.Agent, the setpoint modes the autopilot sequences ask for
+    (stream_silent, stream_hold) and the transit to the start point."""
+
+    def _init_control(self) -> None:
+        self.sp_mode = SetpointMode.SILENT  # what the control task answers outside the transit and the tube
+        self.sp_pos = None                  # NED hold point (None: the next state's position)
+        self._carrot = None                 # NED carrot point of the transit
+        self._carrot_path: list = []        # NED points still ahead of the carrot
+        self._carrot_tb = None
+        self._first_answer_ms = None
+        self._last_hb_vehicle_ms = 0
+
+    def stream_silent(self) -> None:
+        """No setpoint at all from the next boundary on (the streamer stops re-sending too)."""
+        self.sp_mode = SetpointMode.SILENT
+        self.streamer.silence()
+
+    def stream_hold(self, pos_ned=None) -> None:
+        """A position setpoint: ``pos_ned``, or where the vehicle is at the next boundary."""
+        self.sp_pos = None if pos_ned is None else np.asarray(pos_ned, dtype=float).reshape(3)
+        self.sp_mode = SetpointMode.HOLD
+
+    async def _control(self) -> None:
+        ev = self._boundary
+        dt_ms = self.dt_ms
+        while True:
+            await ev.wait()
+            ev.clear()
+            try:
+                self._answer_boundary(dt_ms)
+            finally:
+                self._flush_timesync()  # right after the setpoint (or the deliberate silence): see the docstring
+
+    def _answer_boundary(self, dt_ms: int) -> None:
+        st = self.state
+        tb = st.time_boot_ms
+        if tb < self._next_boundary_ms:
+            return
+        self._next_boundary_ms = (tb // dt_ms + 1) * dt_ms
+        if not self.streamer.enabled:
+            return
+        phase = self.phase
+        accel = pos = log = None
+        if phase in MPC_PHASES or (phase == Phase.TRANSIT and self._takeover(st, tb)):
+            accel, log = self.mission.step(self, st, tb)
+        elif phase == Phase.TRANSIT:
+            pos = self._advance_carrot(st, tb)
+        elif self.sp_mode == SetpointMode.HOLD:
+            if self.sp_pos is None:
+                self.sp_pos = np.array(st.pos, dtype=float)
+            pos = self.sp_pos
+        if self.link.has_deferred():
+            self.link.flush_deferred()  # commands first: a lockstep vehicle takes them at this boundary
+        if accel is not None:
+            self.streamer.publish(tb, accel)
+        elif pos is not None:
+            self.streamer.publish_position(tb, pos)
+        else:
+            self.streamer.silence()  # deliberately nothing (e.g. ArduPilot's take-off): TIMESYNC answers
+        # --- after the setpoint left: bookkeeping off the latency path
+        if accel is not None or pos is not None:
+            self.report.latency_ns.append((phase, self.link.last_tx_ns - st.rx_ns))
+        if accel is not None:
+            self.report.sent.append((tb, accel[0], accel[1], accel[2]))
+        if self._first_answer_ms is None:
+            self._first_answer_ms = tb
+            self.report.first_answer = (tb, time.monotonic())
+        if tb - self._last_hb_vehicle_ms >= 1000:  # also 1 Hz in vehicle time (lockstep runs fast)
+            self._last_hb_vehicle_ms = tb
+            self._hb_vehicle_ms = tb
+            self.link.send_heartbeat()
+        if log is not None:
+            self._log_step(tb, *log, accel)
+            if self.cfg.telemetry is not None:
+                self._telemetry(tb, st, log, accel)
+
+    def safe_accel(self, u) -> tuple:
+        """u (paper axes) -> NED acceleration, finite and inside U (a non-finite u becomes zero)."""
+        u = np.asarray(u, dtype=float)
+        if not np.all(np.isfinite(u)):
+            self.report.counters["nonfinite_u"] = self.report.counters.get("nonfinite_u", 0) + 1
+            u = np.zeros(3)
+        a = paper_accel_to_ned(np.minimum(np.maximum(u, self.u_lo), self.u_hi))
+        return (float(a[0]), float(a[1]), float(a[2]))
+
+    _safe_accel = safe_accel  # the former name
+
+    def _start_transit(self) -> float:
+        """The carrot starts where the vehicle is and runs to x0, then on to the first reference (a point inside
+        every feasible set), at transit_speed_mps. Returns the path length (m)."""
+        start = np.array(self.state.pos, dtype=float)
+        ref_ned = self.frame.paper_position_to_ned(self.references[0])
+        self._carrot = start
+        self._carrot_path = [np.array(self.x0_ned, dtype=float), np.array(ref_ned, dtype=float)]
+        self._carrot_tb = None
+        pts = [start, *self._carrot_path]
+        return float(sum(np.linalg.norm(b - a) for a, b in zip(pts, pts[1:])))
+
+    def _advance_carrot(self, st: State, tb: int):
+        """The transit's position setpoint at vehicle time tb: the carrot moved on by at most
+        transit_speed_mps * (tb - last tb) along its path (a gap in the states does not make it jump)."""
+        if self._carrot is None:
+            self._start_transit()
+        dt = self.dt_ms / 1000.0 if self._carrot_tb is None else min(max(tb - self._carrot_tb, 0) / 1000.0,
+                                                                      2.0 * self.dt_ms / 1000.0)
+        self._carrot_tb = tb
+        step = self.cfg.transit_speed_mps * dt
+        c = self._carrot
+        while step > 0 and self._carrot_path:
+            d = self._carrot_path[0] - c
+            n = float(np.linalg.norm(d))
+            if n <= step:
+                c, step = self._carrot_path.pop(0), step - n
+            else:
+                c, step = c + d * (step / n), 0.0
+        self._carrot = c
+        return c
+
+    def _feasible_start(self, x_rel) -> bool:
+        """x_rel in the controller's feasible set: X̄_N (TubeMPC, x̄_0 = x) or X_N (ModifiedTubeMPC)."""
+        x_rel = np.asarray(x_rel, dtype=float)
+        if not np.all(np.isfinite(x_rel)):
+            return False
+        if self.cfg.controller == "tube":
+            ctrl = self._prebuilt if self._prebuilt is not None else self._make_controller(x_rel)
+            self._prebuilt = ctrl
+            return bool(ctrl._nominal_feasible(x_rel))
+        return bool(self.design0.contains_initial_state(x_rel))
+
+    def _takeover(self, st: State, tb: int) -> bool:
+        """In the controller's feasible set around the first reference: start the tube phase now."""
+        x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), self.references[0])
+        if not self._feasible_start(x_rel):
+            return False
+        self._start_tube(x_rel, tb)
+        return True
+

@@ -1,0 +1,190 @@
+"""The tube phase of the agent: the controller (TubeMPC / ModifiedTubeMPC), the schedule of references (each
+held for hold_s of vehicle time; one more may be asked at run time), one MPC step per boundary and its record.
+
+Timing: each MPC step gets the state's vehicle time (t_s = time_boot_ms / 1000) and its age (age_s: the
+vehicle's clock now minus t_s, plus the uplink latency RTT / 2, both from the link's TIMESYNC round trips; 0
+while unknown, e.g. without `timesync_probe_hz`) for the controller's delay compensation.
+
+Honest reporting (FlightReport.tube_figures): per MPC step of the tube window the in-tube flag, the Z gauge of
+x - x̄_0 and whether the controller's one-step residual lay in W; a control period whose boundary state never
+came is a stale period. An infeasible QP uses the controller's safe fallback and says so (once per episode).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from offboard.agent_reader import State
+from offboard.frames import paper_state_relative
+from offboard.vocab import Phase
+
+if TYPE_CHECKING:
+    from offboard.agent_types import Controller
+
+
+class TubeMixin:
+    """The tube MPC part of offboard.agent.Agent."""
+
+    def _init_tube(self) -> None:
+        self.ctrl: Controller | None = None  # the controller in command (from the start of the tube phase)
+        self._prebuilt = None                 # built before the transit, off the control path
+        self._tube_done = None                # a future: the last reference's hold is over
+        self._tube_wall0 = 0.0
+        self._ref_index = 0
+        self._ref_end_ms = 0
+        self._hold_ms = int(round(self.cfg.hold_s * 1000))
+        self._pending_reference = None        # request_reference: applied at the next boundary
+        self._land_requested = False          # request_land: the tube phase ends at the next boundary
+        self._last_step = None                # (time_boot_ms, x_rel, StepResult) of the last MPC step
+        self._fallback_said = False
+        self._prev_step_ms = None             # the previous MPC step of the tube window (stale periods)
+        self._age_s = 0.0                     # the age_s given to the controller at the last step
+        self._gauge_failed = False
+
+    def _make_controller(self, x_rel):
+        from offboard.control.mpc import ModifiedTubeMPC, TubeMPC
+
+        if self.cfg.controller == "modified":
+            return ModifiedTubeMPC(self.design0)
+        return TubeMPC(self.design0, x_rel)
+
+    def _start_tube(self, x_rel, tb: int) -> None:
+        ctrl = self._prebuilt
+        self._prebuilt = None
+        if ctrl is not None and self.cfg.controller == "tube":
+            # TubeMPC: the nominal starts at the measured x (or, when x is in X_N but not in X̄_N, at the
+            # modified problem's x̄₀ so that the tube holds from the first step)
+            ctrl.reset(np.array(x_rel, dtype=float))
+        elif ctrl is None:
+            ctrl = self._make_controller(x_rel)
+        self.ctrl = ctrl
+        self._ref_index = 0
+        self.phase = Phase.TUBE
+        self.report.tube_start_ms = tb
+        self._tube_wall0 = time.monotonic()
+        self._ref_end_ms = tb + self._hold_ms
+        self._event(f"tube phase: {self.cfg.controller} MPC in command at t_boot = {tb / 1000:.2f} s")
+
+    def _mpc_step(self, st: State, tb: int):
+        if self.phase == Phase.TUBE and self._pending_reference is not None:
+            r, self._pending_reference = self._pending_reference, None
+            self.references = self.references[:self._ref_index + 1] + [r]
+            self.report.references_ned.append(tuple(self.frame.paper_position_to_ned(r)))
+            self._ref_end_ms = tb  # switch now (below), then hold it for hold_s
+        if self.phase == Phase.TUBE and (tb >= self._ref_end_ms or self._land_requested):
+            if self._ref_index + 1 < len(self.references) and not self._land_requested:
+                self._ref_index += 1
+                r = self.references[self._ref_index]
+                t_ref = time.perf_counter()
+                self.ctrl.set_reference(r)  # rebuilds the QPs for the shifted constraints
+                self.report.counters["set_reference_ms_max"] = max(
+                    self.report.counters.get("set_reference_ms_max", 0.0), (time.perf_counter() - t_ref) * 1e3)
+                self._ref_end_ms += self._hold_ms
+                self._event(f"reference {self._ref_index + 1}/{len(self.references)}: {tuple(float(v) for v in r)}")
+            else:
+                self.phase = Phase.TUBE_DONE
+                self.report.tube_end_ms = tb
+                self.report.tube_wall_s = time.monotonic() - self._tube_wall0
+                if self._tube_done is not None and not self._tube_done.done():
+                    self._tube_done.set_result(tb)
+        ref = self.references[self._ref_index]
+        x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), ref)
+        self._age_s = self._state_age_s(tb)
+        res = self._ctrl_step(x_rel, tb, self._age_s)
+        accel = self.safe_accel(res.u)
+        if res.status != "optimal" and not self._fallback_said:
+            self._fallback_said = True
+            self._event(f"QP {res.status} at t_boot = {tb / 1000:.2f} s: using the controller's safe fallback")
+        elif res.status == "optimal":
+            self._fallback_said = False
+        return accel, (x_rel, res, ref)
+
+    def _state_age_s(self, tb: int) -> float:
+        """The controller's age_s: from the measurement (vehicle time tb) to when this command takes effect on
+        the vehicle = (the vehicle's clock now - tb) + the uplink latency (RTT / 2), from the link's TIMESYNC
+        round trips. 0 while either is unknown, or when the estimate is negative or beyond max_age_s."""
+        stats = self.link.stats
+        now = stats.vehicle_time_s()
+        up = stats.one_way_s()
+        if now is None or up is None:
+            return 0.0
+        age = now - tb / 1000.0 + up * (stats.clock_rate() or 1.0)
+        if -stats.CLOCK_TOLERANCE_S <= age < 0.0:  # within the clock map's own error of "no age"
+            return 0.0
+        if not (0.0 <= age <= self.cfg.max_age_s):
+            self.report.counters["age_untrusted"] = self.report.counters.get("age_untrusted", 0) + 1
+            return 0.0
+        return float(age)
+
+    def _ctrl_step(self, x_rel, tb: int, age_s: float):
+        """controller.step with the measurement's vehicle time (s) and age (s)."""
+        return self.ctrl.step(x_rel, t_s=tb / 1000.0, age_s=age_s)
+
+    def _gauge(self, res, x_rel) -> float:
+        """The Minkowski gauge of x - x̄_0 in Z: the controller's own (StepResult.z_gauge; inf for a non-finite
+        x), else, for a controller that gives none, from its design's Z; nan when that fails too."""
+        g = res.z_gauge
+        if g is not None:
+            self.report.z_gauge_source = "controller"
+            g = float(g)
+            return g if not math.isnan(g) else math.inf
+        if self._gauge_failed:
+            return math.nan
+        try:
+            x, x_bar = np.asarray(x_rel, dtype=float), np.asarray(res.x_bar, dtype=float)
+            if not np.all(np.isfinite(x - x_bar)):
+                return math.inf
+            g = float(self.ctrl.design.z_gauge(x, x_bar))
+            self.report.z_gauge_source = self.report.z_gauge_source or "agent"
+            return g
+        except Exception:  # noqa: BLE001 - a design whose Z the agent cannot gauge
+            self._gauge_failed = True
+            return math.nan
+
+    def _log_step(self, tb, x_rel, res, ref, accel) -> None:
+        rep = self.report
+        in_window = self.phase == Phase.TUBE  # the answer to the state at tube_end_ms is not the tube phase's
+        if in_window:
+            rep.steps += 1
+            rep.statuses[res.status] += 1
+            rep.solve_times_s.append(res.solve_time_s)
+            rep.in_tube.append(bool(res.in_tube))
+            rep.z_gauge.append(self._gauge(res, x_rel))
+            inw = res.residual_in_W
+            rep.residual_in_W.append(-1 if inw is None else int(bool(inw)))
+            rep.ages_s.append(self._age_s)
+            if self._prev_step_ms is not None and tb - self._prev_step_ms > self.dt_ms:
+                rep.stale_periods += (tb - self._prev_step_ms + self.dt_ms // 2) // self.dt_ms - 1
+            self._prev_step_ms = tb
+        self._last_step = (tb, x_rel, res)
+        if self.steplog is not None and not self.report.counters.get("steplog_failed"):
+            try:
+                self._write_step(tb, in_window, res, x_rel, ref, accel)
+            except OSError as exc:  # a full disk must not stop the control loop
+                self.report.counters["steplog_failed"] = 1
+                self._event(f"steps.csv: write failed ({exc}); no more step rows")
+
+    def _write_step(self, tb, in_window, res, x_rel, ref, accel) -> None:
+        self.steplog.write(tb, self.phase, res.status, res.in_tube,
+                           res.tube_distance, res.solve_time_s, x_rel, res.x_bar, res.u, res.u_bar, ref, accel)
+
+    def _telemetry(self, tb, st, log, accel) -> None:
+        """Hand one step to the telemetry callback (MQTT); its failure never stops the control loop."""
+        v = self.link.vehicle
+        x_rel, res, ref = log
+        try:
+            self.cfg.telemetry({"time_s": tb / 1000.0, "x": x_rel, "x_bar": res.x_bar, "u": res.u,
+                                "u_bar": res.u_bar, "tube_distance": res.tube_distance, "mode": v.mode,
+                                "armed": v.armed, "solve_time_s": res.solve_time_s,
+                                "status": res.status, "phase": self.phase, "reference": ref,
+                                "position_ned": st.pos, "accel_ned": accel})
+        except Exception as exc:  # noqa: BLE001 - telemetry is best effort
+            n = self.report.counters.get("telemetry_errors", 0)
+            self.report.counters["telemetry_errors"] = n + 1
+            if n == 0:
+                self._event(f"telemetry callback failed (ignored from now on): {exc!r}")
+
