@@ -1,4 +1,4 @@
-"""`offboard design`: the table, --json (the issue's schema), --plot, pole overrides; design-level checks."""
+"""`offboard design`: the table, --json (its documented schema), --plot, pole overrides; design-level checks."""
 
 import json
 import subprocess

@@ -1,4 +1,4 @@
-"""Paper axes (x, y, z up) about the reference <-> local NED (CONTRACTS.md E)."""
+"""Paper axes (x, y, z up) about the reference <-> local NED (offboard.frames)."""
 
 import numpy as np
 import pytest

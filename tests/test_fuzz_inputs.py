@@ -116,7 +116,7 @@ def test_hostile_values_are_one_line_exit_2(command, flag):
         assert_one_line_exit_2(code, err, flag)
 
 
-# the issue's cases with the physical range each flag must at least enforce: (lowest allowed, highest allowed)
+# the flags' cases with the physical range each flag must at least enforce: (lowest allowed, highest allowed)
 # (a vanishing hold or speed-up is as bad as zero: the flight ends at once, or the vehicle's clock never moves;
 # the simulator alone may run unpaced, up to 1e9 x real time, as bench_sim_udp.py does)
 ENVELOPE = {

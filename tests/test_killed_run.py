@@ -1,4 +1,4 @@
-"""A killed run keeps its logs (issue 6: "Logs and CSVs are flushed as they are written, so a killed run keeps
+"""A killed run keeps its logs ("Logs and CSVs are flushed as they are written, so a killed run keeps
 everything up to the kill").
 
 `offboard fly` (against a simulator behind a recording UDP relay) and `offboard demo` are SIGKILLed mid-flight,

@@ -1,4 +1,4 @@
-"""Bad scenario files (issue 6, "Bad input"): each invalid field gives ONE clear line on stderr naming the field
+"""Bad scenario files: each invalid field gives ONE clear line on stderr naming the field
 and the fix, exit code 2, no traceback. The bad files are the paper's scenario with one field broken.
 
 Run through `offboard design --scenario BAD.toml` (when the design command exists) and through

@@ -1,4 +1,4 @@
-"""MAVLink 2 message signing end to end (issue 6, Security), against the real simulator process over 127.0.0.1.
+"""MAVLink 2 message signing end to end, against the real simulator process over 127.0.0.1.
 
 The peer in these tests is stock pymavlink (mavutil's `setup_signing`, the way MAVProxy signs), so the
 vehicle's signing is checked against an independent implementation of the same spec, not against itself.

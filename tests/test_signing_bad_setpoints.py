@@ -1,4 +1,4 @@
-"""Untrusted setpoint values (issue 6): the vehicle refuses NaN/inf and absurd magnitudes (rate-limited
+"""Untrusted setpoint values: the vehicle refuses NaN/inf and absurd magnitudes (rate-limited
 STATUSTEXT, the last good setpoint stays in force); the agent never sends a non-finite or out-of-U command.
 
 Bounds (sim/autopilot.py): |a| <= 100 m/s^2, |v| <= 100 m/s, each |position| <= 10 km, |yaw| <= 4 pi,

@@ -138,7 +138,7 @@ def kill_quietly(proc):
 
 
 def wall_pull_ned(p, point, normal, a_max, decay):
-    """The wall model of CONTRACTS.md C, written out here independently: -n a_max exp(-d / decay)."""
+    """The simulator's wall pull (--wall-*), written out here independently: -n a_max exp(-d / decay)."""
     d = max(0.0, sum((pi - wi) * ni for pi, wi, ni in zip(p, point, normal)))
     a = a_max * math.exp(-d / decay)
     return [-a * ni for ni in normal]

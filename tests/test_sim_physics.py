@@ -101,7 +101,7 @@ def per_period_tracking_error(q: Quadrotor, accel_of_t, periods: int, dt: float 
 
 
 def test_tracking_error_within_the_tube_allowance_for_moderate_inputs():
-    """CONTRACTS B: W allows 0.2 m/s^2 of attitude-loop tracking error per period (x500 defaults).
+    """The paper's W allows 0.2 m/s^2 of attitude-loop tracking error per period (x500 defaults).
 
     Holds for a 0.5 m/s^2 step in a period and for a smooth (0.5 Hz) input held per period; a full
     1 m/s^2 step exceeds it (about 0.45 m/s^2: the loop's lag k_omega / k_R over dt = 0.1 s).
