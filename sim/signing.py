@@ -1,32 +1,28 @@
-"""MAVLink 2 message signing for the vehicle: the key file, and a guard that checks every signed frame.
+"""MAVLink 2 message signing for the vehicle: the key file, and the policy on top of pymavlink's signing.
 
-Key file (`--signing-key FILE`): exactly 32 bytes are the raw secret key (unless they are a line of text
-ending in a newline); anything else is a passphrase (surrounding whitespace and the trailing newline stripped)
-and the key is SHA-256(passphrase), as MAVProxy's `signing setup` and QGroundControl make it. A file that its group or others may read (mode & 0o077) is
-refused: the key is the only thing that tells our frames from anyone's.
+Key file (`--signing-key FILE`, mode 600: a file its group or others may read or write is refused): exactly 32
+bytes are the raw secret key (unless they are a line of text ending in a newline); anything else is a passphrase
+(surrounding whitespace stripped) and the key is SHA-256(passphrase), as MAVProxy's `signing setup` makes it.
 
-Frames (mavlink.io "Message Signing"): a signed frame carries link id (8 bits), timestamp (48 bits, 10 us
-units since 2015-01-01 GMT) and the first 48 bits of SHA-256(key + frame up to the timestamp). The guard
-accepts a signed frame when
-  the signature matches our key (checked FIRST: a forged frame never moves any stream's timestamp), and
-  its timestamp is newer than the last accepted one of its stream (link id, system, component): a replay,
-  or a frame re-ordered behind a newer one, is rejected; a stream not seen before is accepted when its
-  timestamp is at most 1 minute behind our own clock.
-The stream table is shared by all of the vehicle's links, so a frame captured on one link and replayed on
-another is a replay too. Unsigned frames are accepted only for HEARTBEAT and RADIO_STATUS (the signing spec
-lets a system accept RADIO_STATUS unsigned: radios cannot sign; a heartbeat commands nothing). Everything
-else unsigned (setpoints, commands, parameter reads and writes, stream requests, TIMESYNC, ...) and every
-frame with a bad signature (of any type) is dropped and counted.
-
-Sending: all frames are signed; the outgoing timestamp follows the wall clock (never below it, +1 per frame
-as pymavlink does), so a peer that starts listening later never sees us "more than a minute behind".
-This module imports nothing of offboard (offboard/signing.py is the agent's twin, with the same format).
+pymavlink does the signing (mavlink.io "Message Signing"): it signs every frame sent (link id, 48-bit timestamp in
+10 us units since 2015-01-01 GMT, the first 48 bits of SHA-256(key + frame)), and on receipt checks the signature
+and the timestamp of the frame's stream (link id, system, component): a replay, or a frame re-ordered behind a
+newer one, is refused, and so is a new stream more than a minute behind our clock. On top, this module
+- undoes what pymavlink's check leaves behind for a refused frame: it stores the timestamp before it checks the
+  signature, so a forged frame stamped in the future would lock out the real sender's stream;
+- keeps the outgoing timestamp on the wall clock (pymavlink only adds 1 per frame sent), so a peer that starts
+  listening later never sees us "more than a minute behind";
+- shares one stream table among all the vehicle's links (a frame captured on one link and replayed on another is
+  a replay too);
+- lets only HEARTBEAT and RADIO_STATUS come unsigned (the signing spec allows RADIO_STATUS: radios cannot sign; a
+  heartbeat commands nothing); everything else unsigned, and every frame with a bad signature or a stale
+  timestamp, is dropped, counted, and said in a STATUSTEXT at most once a wall second.
+This module imports nothing of offboard (both ends read the same key file format).
 """
 
 from __future__ import annotations
 
 import hashlib
-import hmac
 import os
 import stat
 import time
@@ -34,78 +30,52 @@ import time
 from pymavlink.dialects.v20 import ardupilotmega as _mavlink
 
 MAVLINK_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z
-NEW_STREAM_MAX_BEHIND = 60 * 100_000  # 1 minute in 10 us units
 KEY_FILE_MAX_BYTES = 4096
 ALLOW_UNSIGNED_IDS = frozenset({_mavlink.MAVLINK_MSG_ID_HEARTBEAT, _mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
 REPORT_EVERY_S = 1.0  # at most one STATUSTEXT about rejections per wall second
-
-
-def signing_timestamp(unix_s: float | None = None) -> int:
-    """Wall time -> MAVLink signing timestamp (10 us units since 2015-01-01 GMT)."""
-    t = time.time() if unix_s is None else unix_s
-    return int((t - MAVLINK_EPOCH_UNIX_S) * 100_000)
-
-
-def _is_text_line(data: bytes) -> bool:
-    """A passphrase line: UTF-8 text ending in a newline, no control characters but whitespace."""
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError:
-        return False
-    return text.endswith("\n") and all(ch.isprintable() or ch in " \t\r\n" for ch in text)
-
-
-def key_from_bytes(data: bytes) -> bytes:
-    """The key file's content -> the 32-byte secret: 32 bytes as they are, else SHA-256 of the passphrase."""
-    if len(data) == 32 and not _is_text_line(data):
-        return bytes(data)
-    phrase = data.strip()
-    if not phrase:
-        raise ValueError("is empty; put 32 raw bytes or a passphrase in it")
-    return hashlib.sha256(phrase).digest()
 
 
 def load_key(path: str, what: str = "--signing-key") -> bytes:
     """Read a key file (see the module docstring); ValueError naming `what` and the fix when it is unusable."""
     try:
         st = os.stat(path)
-    except OSError as exc:
-        raise ValueError(f"{what}: cannot read {path!r}: {exc.strerror}; give a key file (32 bytes or a passphrase)") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError(f"{what}: {path!r} is not a regular file")
-    if st.st_mode & 0o077:
-        raise ValueError(f"{what}: {path!r} is readable or writable by group/others (mode {stat.S_IMODE(st.st_mode):04o}); "
-                         f"run chmod 600 {path}")
-    if st.st_size > KEY_FILE_MAX_BYTES:
-        raise ValueError(f"{what}: {path!r} is {st.st_size} bytes; a key file holds 32 bytes or a short passphrase")
-    try:
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"{what}: {path!r} is not a regular file")
+        if st.st_mode & 0o077:
+            raise ValueError(f"{what}: {path!r} is readable or writable by group/others (mode "
+                             f"{stat.S_IMODE(st.st_mode):04o}); run chmod 600 {path}")
+        if st.st_size > KEY_FILE_MAX_BYTES:
+            raise ValueError(f"{what}: {path!r} is {st.st_size} bytes; a key file holds 32 bytes or a short passphrase")
         with open(path, "rb") as f:
             data = f.read(KEY_FILE_MAX_BYTES + 1)
     except OSError as exc:
-        raise ValueError(f"{what}: cannot read {path!r}: {exc.strerror}") from None
+        raise ValueError(f"{what}: cannot read {path!r}: {exc.strerror}; give a key file (32 bytes or a passphrase)"
+                         ) from None
     try:
-        return key_from_bytes(data)
-    except ValueError as exc:
-        raise ValueError(f"{what}: {path!r} {exc}") from None
+        line = data.decode("utf-8")  # a line of text ending in a newline is a passphrase, whatever its length
+        raw = not (line.endswith("\n") and all(ch.isprintable() or ch in " \t\r\n" for ch in line))
+    except UnicodeDecodeError:
+        raw = True
+    if len(data) == 32 and raw:
+        return data
+    if not data.strip():
+        raise ValueError(f"{what}: {path!r} is empty; put 32 raw bytes or a passphrase in it")
+    return hashlib.sha256(data.strip()).digest()
 
 
 class ClockedSigning(_mavlink.MAVLinkSigning):
-    """pymavlink's signing state whose outgoing `timestamp` never falls behind the wall clock."""
+    """pymavlink's signing state; its outgoing `timestamp` never falls behind the wall clock."""
 
-    def __init__(self) -> None:
-        self._ts = 0
-        super().__init__()
+    _ts = 0
 
     @property
     def timestamp(self) -> int:
-        now = signing_timestamp()
-        if now > self._ts:
-            self._ts = now
-        return self._ts
+        now = int((time.time() - MAVLINK_EPOCH_UNIX_S) * 100_000)
+        return now if now > self._ts else self._ts
 
     @timestamp.setter
     def timestamp(self, value: int) -> None:
-        self._ts = int(value)
+        self._ts = value
 
 
 class SigningGuard:
@@ -116,7 +86,7 @@ class SigningGuard:
             raise ValueError("signing key must be 32 bytes")
         self.key = bytes(key)
         self.allow_unsigned_ids = frozenset(allow_unsigned_ids)
-        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
+        self.stream_timestamps: dict[tuple[int, int, int], int] = {}  # every link's signing state shares it
         self.accepted = 0            # signed frames with our key and a fresh timestamp
         self.unsigned_allowed = 0    # unsigned HEARTBEAT / RADIO_STATUS
         self.rejected_unsigned = 0
@@ -132,36 +102,32 @@ class SigningGuard:
 
     def attach(self, mav, link_id: int) -> None:
         """Sign everything `mav` (a pymavlink MAVLink codec) sends and check everything it parses."""
-        s = ClockedSigning()
-        s.secret_key = self.key
-        s.link_id = int(link_id) & 0xFF
-        s.sign_outgoing = True
-        s.allow_unsigned_callback = self._allow_unsigned
-        mav.signing = s
-        mav.check_signature = lambda msgbuf, src_system, src_component: self._check(mav, msgbuf, src_system, src_component)
+        mav.signing = s = ClockedSigning()
+        s.secret_key, s.link_id, s.sign_outgoing = self.key, int(link_id) & 0xFF, True
+        s.allow_unsigned_callback, s.stream_timestamps = self._allow_unsigned, self.stream_timestamps
+        verify, streams = type(mav).check_signature, self.stream_timestamps  # pymavlink's own check, one table
 
-    def _check(self, mav, msgbuf, src_system: int, src_component: int) -> bool:
-        """Signature first, then the stream's timestamp (pymavlink's own order lets a forgery move it)."""
-        sig = hashlib.sha256(self.key + bytes(msgbuf[:-6])).digest()[:6]
-        if not hmac.compare_digest(sig, bytes(msgbuf[-6:])):
-            self._failed = "bad_signature"
+        def check(buf, src_system: int, src_component: int) -> bool:
+            stream = (buf[-13], src_system, src_component)
+            before = streams.get(stream)
+            if verify(mav, buf, src_system, src_component):
+                self.accepted += 1
+                return True
+            self._failed = self._refused(buf, stream, before)
             return False
-        link_id = msgbuf[-13]
-        ts = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
-        key = (link_id, src_system, src_component)
-        last = self.stream_timestamps.get(key)
-        if last is not None:
-            if ts <= last:
-                self._failed = "replay"
-                return False
-        elif ts + NEW_STREAM_MAX_BEHIND < mav.signing.timestamp:
-            self._failed = "replay"
-            return False
-        self.stream_timestamps[key] = ts
-        if ts > mav.signing.timestamp:
-            mav.signing.timestamp = ts
-        self.accepted += 1
-        return True
+
+        mav.check_signature = check
+
+    def _refused(self, buf, stream: tuple, before: int | None) -> str:
+        """Why pymavlink refused a signed frame ("replay" | "bad_signature"); the stream is left as it was."""
+        if self.stream_timestamps.get(stream) == before:  # refused for its timestamp, before the signature
+            mine = hashlib.sha256(self.key + bytes(buf[:-6])).digest()[:6] == bytes(buf[-6:])
+            return "replay" if mine else "bad_signature"
+        if before is None:  # a fresh timestamp but a bad signature: pymavlink stored the timestamp, undo that
+            del self.stream_timestamps[stream]
+        else:
+            self.stream_timestamps[stream] = before
+        return "bad_signature"
 
     def _allow_unsigned(self, mav, msg_id: int) -> bool:
         """pymavlink asks this for unsigned frames and for signed frames that failed `_check`."""
