@@ -76,7 +76,7 @@ class Agent(ReaderMixin, ControlMixin, TubeMixin):
         refs = self.cfg.references if self.cfg.references else [np.asarray(sc.reference, dtype=float)]
         self.references = [np.asarray(r, dtype=float).reshape(3) for r in refs]
         ref_ned = self.cfg.reference_ned or default_reference_ned(self.x0, self.cfg.altitude_m)
-        self.frame = ReferenceFrame(tuple(float(v) for v in ref_ned))
+        self.frame = ReferenceFrame((float(ref_ned[0]), float(ref_ned[1]), float(ref_ned[2])))
         self.x0_ned = self.frame.paper_position_to_ned(self.x0[0::2])  # the start point's position, NED
         self.u_lo = np.asarray(sc.u_lower, dtype=float)
         self.u_hi = np.asarray(sc.u_upper, dtype=float)

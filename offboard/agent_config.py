@@ -4,6 +4,7 @@ default scenario origin in NED."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,10 +35,10 @@ class AgentConfig:
     land: bool = True
     heartbeat_timeout_s: float | None = None  # None: ready_timeout_s
     quiet_streams: bool = True               # ask the vehicle to stop high-rate streams the agent does not read
-    status: object = None                    # callable(str) for the live one-line status, or None
-    log: object = None                       # callable(str) for events, or None (print to stderr)
+    status: Callable[[str], None] | None = None  # the live one-line status, or None
+    log: Callable[[str], None] | None = None     # events, or None
     commands_at_boundaries: bool = True     # send COMMAND_LONGs just before a boundary answer (<= 0.2 s late)
-    telemetry: object = None                 # callable(dict) after each MPC step (e.g. MQTT), never blocking
+    telemetry: Callable[[dict], None] | None = None  # after each MPC step (e.g. MQTT), never blocking
     timesync_probe_hz: float = 0.0           # our own TIMESYNC requests (latency, clock map, state age); 0: none
     max_age_s: float = 0.5                   # a state age estimated beyond this is not trusted (0 is given)
 

@@ -15,22 +15,23 @@ import time
 
 import numpy as np
 
+from offboard.agent_base import AgentBase
 from offboard.agent_reader import State
 from offboard.frames import paper_accel_to_ned, paper_state_relative
 from offboard.vocab import MPC_PHASES, Phase, SetpointMode
 
 
-class ControlMixin:
+class ControlMixin(AgentBase):
     """The control task of offboard.agent.Agent, the setpoint modes the autopilot sequences ask for
     (stream_silent, stream_hold) and the transit to the start point."""
 
     def _init_control(self) -> None:
         self.sp_mode = SetpointMode.SILENT  # what the control task answers outside the transit and the tube
-        self.sp_pos = None                  # NED hold point (None: the next state's position)
-        self._carrot = None                 # NED carrot point of the transit
+        self.sp_pos: np.ndarray | None = None  # NED hold point (None: the next state's position)
+        self._carrot: np.ndarray | None = None  # NED carrot point of the transit
         self._carrot_path: list = []        # NED points still ahead of the carrot
-        self._carrot_tb = None
-        self._first_answer_ms = None
+        self._carrot_tb: int | None = None
+        self._first_answer_ms: int | None = None
         self._last_hb_vehicle_ms = 0
 
     def stream_silent(self) -> None:
@@ -65,7 +66,7 @@ class ControlMixin:
         phase = self.phase
         accel = pos = log = None
         if phase in MPC_PHASES or (phase == Phase.TRANSIT and self._takeover(st, tb)):
-            accel, log = self.mission.step(self, st, tb)
+            accel, log = self.mission.step(self, st, tb)  # type: ignore[arg-type]  # self is the Agent
         elif phase == Phase.TRANSIT:
             pos = self._advance_carrot(st, tb)
         elif self.sp_mode == SetpointMode.HOLD:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from offboard.agent_base import AgentBase
 from offboard.frames import body_frd_to_ned
 from offboard.link import LinkError
 from offboard.vocab import COMMANDING_PHASES, Outcome
@@ -33,7 +34,7 @@ class State:
     rx_ns: int = 0
 
 
-class ReaderMixin:
+class ReaderMixin(AgentBase):
     """The reader task of offboard.agent.Agent and the waits on its state: wait_state (a predicate on each new
     state), wait_until / vehicle_sleep (on each message, in vehicle time with a wall-time backstop)."""
 
@@ -42,7 +43,7 @@ class ReaderMixin:
         self.stale_drops = 0                # duplicate or older states dropped
         self._odometry = self.cfg.state_source == "odometry"
         self._odometry_seen = False         # until the first ODOMETRY, LOCAL_POSITION_NED stands in
-        self._first_state_ms = None
+        self._first_state_ms: int | None = None
         self._boundary = asyncio.Event()    # a state crossed the next dt boundary: the control task answers
         self._next_boundary_ms = 0
         self._waiters: list = []            # wait_state: (pred, deadline_ms, future)

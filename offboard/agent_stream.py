@@ -17,9 +17,9 @@ class SetpointStreamer:
     def __init__(self, link: Link, rate_hz: float):
         self.link = link
         self.period = 1.0 / rate_hz
-        self.time_boot_ms = None
+        self.time_boot_ms: int | None = None
         self.accel_ned = (0.0, 0.0, 0.0)
-        self.position_ned = None  # set: the last setpoint was a position
+        self.position_ned: tuple | None = None  # set: the last setpoint was a position
         self.enabled = True
         self._last = 0.0
         self.resent = 0

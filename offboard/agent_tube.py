@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from offboard.agent_base import AgentBase
 from offboard.agent_reader import State
 from offboard.frames import paper_state_relative
 from offboard.vocab import Phase
@@ -26,7 +27,7 @@ if TYPE_CHECKING:
     from offboard.agent_types import Controller
 
 
-class TubeMixin:
+class TubeMixin(AgentBase):
     """The tube MPC part of offboard.agent.Agent."""
 
     def _init_tube(self) -> None:
@@ -37,11 +38,11 @@ class TubeMixin:
         self._ref_index = 0
         self._ref_end_ms = 0
         self._hold_ms = int(round(self.cfg.hold_s * 1000))
-        self._pending_reference = None        # request_reference: applied at the next boundary
+        self._pending_reference: np.ndarray | None = None  # request_reference: applied at the next boundary
         self._land_requested = False          # request_land: the tube phase ends at the next boundary
         self._last_step = None                # (time_boot_ms, x_rel, StepResult) of the last MPC step
         self._fallback_said = False
-        self._prev_step_ms = None             # the previous MPC step of the tube window (stale periods)
+        self._prev_step_ms: int | None = None  # the previous MPC step of the tube window (stale periods)
         self._age_s = 0.0                     # the age_s given to the controller at the last step
         self._gauge_failed = False
 

@@ -118,9 +118,9 @@ class ExcitationMission:
 
     def __init__(self, plan: Plan):
         self.plan = plan
-        self.hold_ned = None
-        self._doublet = None  # (axis, signed amplitude, start ms) while one is flown
-        self._doublet_done = None
+        self.hold_ned: np.ndarray | None = None
+        self._doublet: tuple[int, float, int] | None = None  # (axis, signed amplitude, start ms) while flown
+        self._doublet_done: asyncio.Future | None = None
         self.excursion_m = 0.0
         self.cut: list[str] = []
         self.flown = 0
