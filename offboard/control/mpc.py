@@ -29,6 +29,8 @@ prediction is two small matrix-vector products. The default QP backend reuses th
 
 from __future__ import annotations
 
+import math
+import time
 from bisect import bisect_left, bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -40,6 +42,7 @@ import scipy.linalg  # type: ignore[import-not-found, import-untyped, unused-ign
 from offboard.control.design import AxisDesign, TubeDesign, _hrep
 from offboard.control.model import axis_model
 from offboard.control.qp import (
+    CHECK_TOL,
     DEFAULT_SOLVER,
     SOLVERS,
     Array,
@@ -58,6 +61,7 @@ SCHEDULE_LEN = 64  # commands kept for the prediction (the newest first)
 MAX_MAPS = 512  # prediction maps (and ZOH segments) cached per controller
 _PV9 = np.array([0, 1, 3, 4, 6, 7])  # the (p, v) entries of a lag model's full state (n_full = 9)
 _A9 = np.array([2, 5, 8])  # its lag states a
+_ONE = np.ones(1)
 
 
 @dataclass(slots=True)
@@ -83,11 +87,11 @@ class StepResult:
 
 
 class _Block:
-    """One QP block (an axis, or the coupled 6-D model) with its solver and last plan."""
+    """One QP block (an axis, or the coupled 6-D model) with its solver."""
 
     def __init__(self, a: AxisDesign, N: int, modified: bool, solver: str, eps: float):
         self.a = a
-        # the blocks are contiguous in the full state and in u: slices index fastest
+        # the blocks are contiguous in the full state and in u, in order: slices index fastest
         fi = a.full_index or a.state_index
         self.sx = slice(fi[0], fi[-1] + 1)
         self.su = slice(a.input_index[0], a.input_index[-1] + 1)
@@ -97,21 +101,38 @@ class _Block:
                            Z=_hrep(a.Z) if modified else None)
         self.solver: QPBackend = make_solver(self.qp, solver=solver, eps=eps)
         self.N = N
-        self.Ak: Array = a.A + a.B @ a.K_f
-        self.plan_x: Array | None = None  # (N+1, n)
-        self.plan_u: Array | None = None  # (N, m)
+        self.nz = self.qp.C.shape[1]
 
-    def candidate(self) -> tuple[Array, Array]:
-        """Shifted previous plan (x̄_0 = x̄_1(prev), ū with K_f x̄_N appended); the origin when there is none."""
-        if self.plan_x is None or self.plan_u is None:
-            return np.zeros(self.n), np.zeros((self.N, self.m))
-        us = np.vstack([self.plan_u[1:], (self.a.K_f @ self.plan_x[-1])[None]])
-        return self.plan_x[1].copy(), us
 
-    def shift(self, dx: Array) -> None:
-        """Re-express the stored plan after a reference change (x_new = x_old + dx)."""
-        if self.plan_x is not None:
-            self.plan_x = self.plan_x + dx[None]
+class _Batch:
+    """The step when every block's last active set still holds: the blocks' active-set maps (z, checks) =
+    M p + c (block diagonal) composed with the post-processing, one product Q v with v = (x, 1) (ModifiedTubeMPC,
+    p = x) or (x, 1, x̄_0) (TubeMPC, p = x̄_0): its first n_checks rows are the checks (all >= -CHECK_TOL: the
+    maps hold), the rest is out = P (x, 1, [x̄_0,] z) of the post-processing."""
+
+    def __init__(self, ctrl: _TubeController, maps: list[tuple[Array, Array]]):
+        blocks, nf = ctrl.blocks, ctrl.n_full
+        nzt = sum(b.nz for b in blocks)
+        nck = sum(len(m[1]) - b.nz for b, m in zip(blocks, maps, strict=True))
+        Mz, cz = np.zeros((nzt, nf)), np.zeros(nzt)
+        Mc, cc = np.zeros((nck, nf)), np.zeros(nck)
+        rz, rc = 0, 0
+        for b, (Mb, cb) in zip(blocks, maps, strict=True):
+            k = len(cb) - b.nz
+            Mz[rz:rz + b.nz, b.sx], cz[rz:rz + b.nz] = Mb[:b.nz], cb[:b.nz]
+            Mc[rc:rc + k, b.sx], cc[rc:rc + k] = Mb[b.nz:], cb[b.nz:]
+            rz, rc = rz + b.nz, rc + k
+        P = ctrl._P
+        Pz, P1 = P[:, -nzt:], P[:, nf]
+        if ctrl.modified:  # v = (x, 1)
+            top = np.hstack([Mc, cc[:, None]])
+            post = np.hstack([P[:, :nf] + Pz @ Mz, (P1 + Pz @ cz)[:, None]])
+        else:  # v = (x, 1, x̄_0)
+            top = np.hstack([np.zeros((nck, nf)), cc[:, None], Mc])
+            post = np.hstack([P[:, :nf], (P1 + Pz @ cz)[:, None], P[:, nf + 1:2 * nf + 1] + Pz @ Mz])
+        self.Q: Array = np.ascontiguousarray(np.vstack([top, post]))
+        self.n_checks = nck
+        self.maps = maps
 
 
 class _TubeController:
@@ -124,7 +145,8 @@ class _TubeController:
         self.eps = eps
         self.x_nominal: Array = np.zeros(design.n_full)
         self._zoh_cache: dict[tuple[float, int], tuple[Array, Array]] = {}
-        self._maps: dict[tuple[Any, ...], tuple[Array, Array, Array]] = {}
+        self._maps: dict[tuple[Any, ...], tuple[Array, Array]] = {}
+        self._plan: tuple[Array, Array] | None = None  # the last step's (x̄_0..x̄_N (N+1, n_full), ū (N, 3))
         self._clear_history()
         self._setup(design)
 
@@ -133,36 +155,22 @@ class _TubeController:
         self.N = N = design.N
         self.reference: Array = design.reference.copy()
         self.blocks = [_Block(a, N, self.modified, self.solver_name, self.eps) for a in design.axes]
+        self._batch: _Batch | None = None
         self.n_full = nf = design.n_full
         A6 = scipy.linalg.block_diag(*[a.A for a in design.axes])
         B6 = scipy.linalg.block_diag(*[a.B for a in design.axes])
         self.K: Array = scipy.linalg.block_diag(*[a.K for a in design.axes])  # (3, n_full)
         self.u_lower: Array = design.scenario.u_lower.copy()
         self.u_upper: Array = design.scenario.u_upper.copy()
-        # where each block's solution sits in the concatenated z = (z_x, z_y, z_z) (or z_coupled), so that
-        # the post-processing is a handful of full-state matrix products for all blocks at once
-        nz = [b.qp.C.shape[1] for b in self.blocks]
-        self._zoff = np.concatenate([[0], np.cumsum(nz)]).astype(int)
-        self._ix0 = np.zeros(nf, dtype=int)  # z[ix0] = x̄_0 (modified controller)
-        self._iu = np.zeros((N, 3), dtype=int)  # z[iu] = ū (N, 3)
-        for k, b in enumerate(self.blocks):
-            off = int(self._zoff[k])
-            if self.modified:
-                self._ix0[b.sx] = off + np.arange(b.n)
-                off += b.n
-            for i in range(N):
-                self._iu[i, b.su] = off + i * b.m + np.arange(b.m)
-        Phi, Gam = prediction_matrices(A6, B6, N)
-        self._M: Array = np.hstack([Phi, Gam])  # (x̄_0..x̄_N) = M (x̄_0, ū), eq. (7) stacked
-        self._ZA: Array = scipy.linalg.block_diag(*[b.a._ZA for b in self.blocks])  # unit-normal facets of Z
-        self._Zb: Array = np.concatenate([b.a._Zb for b in self.blocks])
+        self._lag = design.n_axis == 3
+        self._post_setup(design)
         sc = design.scenario
         self._kind = sc.axis_model
         self._tau: Array = np.broadcast_to(np.asarray(sc.tau_s, float), (3,)).copy()  # per axis (s)
         self.delay_s: Array = np.broadcast_to(np.asarray(sc.delay_s, float), (3,)).copy()  # per axis (s)
-        self._delays = [float(d) for d in self.delay_s]
+        self._delays = sorted({float(d) for d in self.delay_s})  # the distinct delays
+        self._group = [self._delays.index(float(d)) for d in self.delay_s]  # axis -> its delay's index
         self._any_delay = bool(np.any(self.delay_s > 0))
-        self._lag = design.n_axis == 3
         self._zoh_cache.clear()
         self._maps.clear()
         # W on (p, v) of every block as one H-representation of the 6-vector residual (unit rows, 1e-9 tolerance)
@@ -176,13 +184,78 @@ class _TubeController:
             WA, Wb = np.vstack([WA, rows]), np.concatenate([Wb, bn + 1e-9])
         self._WA: Array = WA
         self._Wb: Array = Wb
+        self._o_w = nf + (3 if self._lag else 0)  # where w starts in the prediction's output
+        self._w_out: Array | None = None
+        del A6, B6
+
+    def _post_setup(self, design: TubeDesign) -> None:
+        """The post-processing of a step as one product: with v = (x, 1, z) (ModifiedTubeMPC: x̄_0 is part of
+        z) or v = (x, 1, x̄_0, z) (TubeMPC), out = P v holds the nominal trajectory x̄_0..x̄_N (full and (p, v)),
+        ū (N, 3), the unclipped u = ū_0 + K(x - x̄_0), and per facet of Z its margin A_Z (x - x̄_0) - b_Z and
+        gauge A_Z (x - x̄_0) / b_Z."""
+        N, nf = self.N, design.n_full
+        nzt = sum(b.nz for b in self.blocks)
+        zoff = np.concatenate([[0], np.cumsum([b.nz for b in self.blocks])]).astype(int)
+        Sx0 = np.zeros((nf, nzt))  # x̄_0 = Sx0 z = z[ix0] (ModifiedTubeMPC)
+        self._ix0 = np.zeros(nf, dtype=int)
+        Su = np.zeros((3 * N, nzt))  # ū (N, 3) flattened = Su z
+        for k, b in enumerate(self.blocks):
+            off = int(zoff[k])
+            if self.modified:
+                Sx0[b.sx, off:off + b.n] = np.eye(b.n)
+                self._ix0[b.sx] = off + np.arange(b.n)
+                off += b.n
+            for i in range(N):
+                for j in range(b.m):
+                    Su[3 * i + b.su.start + j, off + i * b.m + j] = 1.0
+        A6 = scipy.linalg.block_diag(*[a.A for a in design.axes])
+        B6 = scipy.linalg.block_diag(*[a.B for a in design.axes])
+        Phi, Gam = prediction_matrices(A6, B6, N)  # (x̄_0..x̄_N) = Phi x̄_0 + Gam ū, eq. (7) stacked
+        ZA = scipy.linalg.block_diag(*[b.a._ZA for b in self.blocks])  # unit-normal facets of Z
+        self._Zb: Array = np.concatenate([b.a._Zb for b in self.blocks])
+        K = self.K
+        # columns: x, (x̄_0 for TubeMPC), z; x̄_0 = X0 (x̄_0 or z)
+        nc = 2 * nf + 1 + nzt - (nf if self.modified else 0)  # columns: x, 1, (x̄_0 for TubeMPC), z
+        X0m = np.zeros((nf, nc))  # x̄_0 = X0m v
+        if self.modified:
+            X0m[:, nf + 1:] = Sx0
+        else:
+            X0m[:, nf + 1:2 * nf + 1] = np.eye(nf)
+        Um = np.zeros((3 * N, nc))
+        Um[:, nc - nzt:] = Su
+        Xm = np.zeros((nf, nc))
+        Xm[:, :nf] = np.eye(nf)
+        one = np.zeros(nc)
+        one[nf] = 1.0
+        xs = Phi @ X0m + Gam @ Um
+        rows = [xs]
+        if self._lag:
+            rows.append(xs.reshape(N + 1, nf, -1)[:, _PV9].reshape((N + 1) * 6, -1))
+        u = Um[:3] + K @ (Xm - X0m)
+        ze = ZA @ (Xm - X0m)
+        rows += [Um, u, ze - self._Zb[:, None] * one, ze / self._Zb[:, None]]  # margins to Z, gauges
+        self._P: Array = np.ascontiguousarray(np.vstack(rows))
+        r = 0
+        self._o_xs = slice(r, r + (N + 1) * nf)
+        r += (N + 1) * nf
+        if self._lag:
+            self._o_pv = slice(r, r + (N + 1) * 6)
+            r += (N + 1) * 6
+        else:
+            self._o_pv = self._o_xs
+        self._o_ub = slice(r, r + 3 * N)
+        self._o_u = slice(r + 3 * N, r + 3 * N + 3)
+        nZ = len(self._Zb)
+        self._o_margin = slice(r + 3 * N + 3, r + 3 * N + 3 + nZ)
+        self._o_gauge = slice(r + 3 * N + 3 + nZ, r + 3 * N + 3 + 2 * nZ)
+        self._nzt = nzt
 
     # ----------------------------------------------------------------------------------- time and prediction
     def _clear_history(self) -> None:
         """Forget the command schedule and the lag states (a reset: the vehicle's acceleration is taken as 0)."""
         self._times: list[float] = []  # base times (measurement time + age, s) of the commands sent, in order
-        self._uh: Array = np.zeros((SCHEDULE_LEN, 3))  # their commands, the newest first; axis i meets u
-        #                                                 delay_s[i] after its base time
+        self._uh: Array = np.zeros(3 * SCHEDULE_LEN)  # their commands (3 each), the newest first; axis i meets
+        #                                              u delay_s[i] after its base time
         self._sorted = True  # the base times never went backwards (then the schedule is searched by bisection)
         self._a: Array = np.zeros(3)  # lag states at the last measurement time
         self._t_last: float | None = None  # last measurement time (s)
@@ -195,8 +268,8 @@ class _TubeController:
         self._times.append(t_base)
         if len(self._times) > SCHEDULE_LEN:
             del self._times[0]
-        self._uh[1:] = self._uh[:-1]
-        self._uh[0] = u
+        self._uh[3:] = self._uh[:-3]
+        self._uh[:3] = u
 
     def _zoh(self, h: float, i: int) -> tuple[Array, Array]:
         """(A, B) of axis i's model over a segment of h seconds (cached)."""
@@ -229,41 +302,36 @@ class _TubeController:
             inside = times[bisect_right(times, b0):bisect_left(times, b1)]
         else:
             inside = [te for te in times if b0 < te < b1]
-        if not inside:
-            return ((round(b1 - b0, 9), b1 - b0, self._at(b0)),) if b1 - b0 > 1e-12 else ()
         cuts = [b0, *inside, b1]
         return tuple((round(b - a, 9), b - a, self._at(a)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)
                      if b - a > 1e-12)
 
-    def _evolve(self, x: Array, windows: Sequence[tuple[float, float] | None]) -> Array:
-        """The full state x evolved on axis i over its window of base times (b0, b1) (None: left as it is),
-        each segment under the command in effect at its start (exact zero-order hold)."""
-        segs = tuple(None if w is None else self._segments(*w) for w in windows)
-        key = tuple(None if s is None else tuple((h, j) for h, _, j in s) for s in segs)
-        m = self._maps.get(key)
-        if m is None:
-            m = self._map(segs)
-            if len(self._maps) < MAX_MAPS:
-                self._maps[key] = m
-        Mx, Mu, cols = m
-        out = Mx @ x
-        if len(cols):
-            out += Mu @ self._uh.ravel()[cols]
-        return out
+    def _sig(self, b0: float, b1: float) -> tuple[tuple[float, int], ...]:
+        """_segments without the exact lengths (the cache key); the common single segment without a list."""
+        times = self._times
+        if self._sorted:
+            lo = bisect_right(times, b0)
+            if lo == bisect_left(times, b1):
+                if b1 - b0 <= 1e-12:
+                    return ()
+                j = bisect_right(times, b0 + 1e-9) - 1
+                return ((round(b1 - b0, 9), len(times) - 1 - j if j >= 0 else -1),)
+        return tuple((h, j) for h, _, j in self._segments(b0, b1))
 
-    def _map(self, segs: Sequence[tuple[tuple[float, float, int], ...] | None]) -> tuple[Array, Array, Array]:
-        """(Mx, Mu, cols): x(b1) = Mx x(b0) + Mu uh.ravel()[cols] for the segments of each axis."""
+    def _evolution(self, windows: Sequence[tuple[float, float] | None]) -> tuple[Array, dict[int, Array]]:
+        """(Phi, {command column: its effect}) of the full state evolved on axis i over its window of base
+        times (b0, b1) (None: left as it is), each segment under the command in effect at its start (exact
+        zero-order hold): x(b1) = Phi x(b0) + sum of effect * uh[column]."""
         n, nf = self.design.n_axis, self.n_full
         Mx = np.eye(nf)
-        cols: list[int] = []
-        gam: list[Array] = []
-        for i, s in enumerate(segs):
-            if not s:
+        gam: dict[int, Array] = {}
+        for i, w in enumerate(windows):
+            if w is None:
                 continue
             sl = slice(n * i, n * i + n)
             Phi = np.eye(n)
             parts: list[tuple[int, Array]] = []
-            for _, h, j in s:
+            for _, h, j in self._segments(*w):
                 Ah, Bh = self._zoh(h, i)
                 Phi = Ah @ Phi
                 parts = [(c, Ah @ g) for c, g in parts]
@@ -271,12 +339,9 @@ class _TubeController:
                     parts.append((3 * j + i, Bh[:, 0].copy()))
             Mx[sl, sl] = Phi
             for c, g in parts:
-                col = np.zeros(nf)
-                col[sl] = g
-                cols.append(c)
-                gam.append(col)
-        Mu = np.array(gam).T if gam else np.zeros((nf, 0))
-        return Mx, np.ascontiguousarray(Mu), np.array(cols, dtype=int)
+                col = gam.setdefault(c, np.zeros(nf))
+                col[sl] += g
+        return Mx, gam
 
     def _full(self, x6: Array, a: Array) -> Array:
         if not self._lag:
@@ -290,41 +355,112 @@ class _TubeController:
         return xf if not self._lag else xf[..., _PV9]
 
     def _prepare(self, x6: Array, t_s: float | None, age_s: float) -> tuple[Array, float, Array | None]:
-        """(full state when the command takes effect on each axis, its base time, last period's residual)."""
+        """(full state when the command takes effect on each axis, its base time, last period's residual).
+
+        Three evolutions, each exact zero-order-hold segments under the commands sent: the lag states from the
+        last measurement time to this one (axis i's window [t_last - delay_i, t - delay_i] in base times); the
+        state to the time the next command takes effect on axis i, t + age + delay_i; and the last step's state
+        over the period, for the residual. All three are one affine map of (x, a, last state, commands),
+        cached by the pattern of segments."""
         t = float(t_s) if t_s is not None else self._k * self.design.dt
-        age = max(0.0, float(age_s)) if np.isfinite(age_s) else 0.0
-        d = self._delays
-        if self._lag and self._t_last is not None and t > self._t_last:
-            # the lag states at the measurement time: their evolution from the last one (base times shifted back
-            # by each axis's delay, so the window is [t_last - delay_i, t - delay_i] in effect time)
-            t0 = self._t_last
-            win = [(t0 - d[i], t - d[i]) if t > t0 + 1e-12 else None for i in range(3)]
-            a_full = np.zeros(9)
-            a_full[_A9] = self._a
-            self._a = self._evolve(a_full, win)[_A9]
-        xf = self._full(x6, self._a)
-        if age > 0 or self._any_delay:  # to the time the next command takes effect on axis i: t + age + delay_i
-            win = [(t - d[i], (t + age + d[i]) - d[i]) if t + age + d[i] > t + 1e-12 else None for i in range(3)]
-            xf = self._evolve(xf, win)
+        age = max(0.0, float(age_s)) if math.isfinite(age_s) else 0.0
+        t0 = self._t_last
+        lag = self._lag and t0 is not None and t > t0 + 1e-12
+        lead = age > 0 or self._any_delay
         t_base = t + age
-        w = None
-        if self._prev is not None:
-            xp, tp = self._prev
-            if abs(t_base - tp - self.design.dt) <= 0.25 * self.design.dt:
-                pred = self._evolve(xp, [(tp, t_base)] * 3) if t_base > tp + 1e-12 else xp
-                w = self._pv(xf - pred)
+        prev = self._prev
+        res = prev is not None and abs(t_base - prev[1] - self.design.dt) <= 0.25 * self.design.dt
+        delays = self._delays
+        key = (
+            tuple(self._sig(t0 - d, t - d) for d in delays) if lag and t0 is not None else None,
+            tuple(self._sig(t - d, (t + age + d) - d) if t + age + d > t + 1e-12 else None for d in delays)
+            if lead else None,
+            (self._sig(prev[1], t_base) if t_base > prev[1] + 1e-12 else None) if res and prev is not None
+            else False,
+        )
+        m = self._maps.get(key)
+        if m is None:
+            m = self._prepare_map(key, t, age)
+            if len(self._maps) < MAX_MAPS:
+                self._maps[key] = m
+        P, cols = m
+        parts = [x6, self._a] if self._lag else [x6]
+        if prev is not None and res:
+            parts.append(prev[0])
+        if len(cols):
+            parts.append(self._uh[cols])
+        parts.append(_ONE)
+        out = P @ np.concatenate(parts)
+        nf = self.n_full
+        if self._lag:
+            self._a = out[nf:nf + 3]
+        self._w_out = out[self._o_w:] if res else None  # (w (6), A_W w - b_W)
         self._t_last = t
         self._k += 1
-        return xf, t_base, w
+        return out[:nf], t_base, out[self._o_w:self._o_w + 6] if res else None
 
-    def _commit(self, res: StepResult, xf: Array, t_base: float, w: Array | None) -> StepResult:
+    def _prepare_map(self, key: tuple[Any, ...], t: float, age: float) -> tuple[Array, Array]:
+        """(P, cols): (x_f, [a], [w, A_W w - b_W]) = P (x6, [a], [x_prev], uh[cols], 1) for this step's
+        pattern."""
+        nf, lag = self.n_full, self._lag
+        lagk, leadk, resk = key
+        t0, prev = self._t_last, self._prev
+        g = self._group
+        d = [float(x) for x in self.delay_s]
+        evo: list[tuple[Array, dict[int, Array]]] = []
+        if lagk is not None and t0 is not None:
+            evo.append(self._evolution([(t0 - d[i], t - d[i]) for i in range(3)]))
+        if leadk is not None:
+            evo.append(self._evolution([(t - d[i], (t + age + d[i]) - d[i]) if leadk[g[i]] is not None else None
+                                        for i in range(3)]))
+        if resk is not False and prev is not None:
+            evo.append(self._evolution([(prev[1], t + age)] * 3) if resk is not None else (np.eye(nf), {}))
+        cols = sorted({c for _, gm in evo for c in gm})
+        na = 3 if lag else 0
+        nv = 6 + na + (nf if resk is not False else 0) + len(cols) + 1  # the last: a constant 1
+        cu = {c: 6 + na + (nf if resk is not False else 0) + k for k, c in enumerate(cols)}
+
+        def apply(e: tuple[Array, dict[int, Array]], X: Array) -> Array:
+            out = e[0] @ X
+            for c, v in e[1].items():
+                out[:, cu[c]] += v
+            return out
+
+        ev = iter(evo)
+        A_in = np.zeros((3, nv))  # a at the last measurement time
+        if lag:
+            A_in[:, 6:9] = np.eye(3)
+        if lagk is not None:
+            afull = np.zeros((nf, nv))
+            afull[_A9] = A_in
+            A_in = apply(next(ev), afull)[_A9]
+        X = np.zeros((nf, nv))  # full(x6, a)
+        if lag:
+            X[_PV9, :6] = np.eye(6)
+            X[_A9] = A_in
+        else:
+            X[:, :6] = np.eye(6)
+        if leadk is not None:
+            X = apply(next(ev), X)
+        rows = [X] + ([A_in] if lag else [])
+        if resk is not False:
+            Xp = np.zeros((nf, nv))
+            Xp[:, 6 + na:6 + na + nf] = np.eye(nf)
+            W = X - apply(next(ev), Xp)
+            W = W[_PV9] if lag else W
+            WAb = self._WA @ W
+            WAb[:, -1] -= self._Wb
+            rows += [W, WAb]  # w, and A_W w - b_W (<= 0 inside W)
+        return np.ascontiguousarray(np.vstack(rows)), np.array(cols, dtype=int)
+
+    def _commit(self, res: StepResult, xf: Array, t_base: float, w: Array | None, finite: bool) -> StepResult:
         """Record the command sent (for the lag states and the prediction) and fill the residual fields."""
-        if np.isfinite(xf).all():
+        if finite:
             self._schedule(t_base, res.u)
             self._prev = (xf, t_base)
         if w is not None:
             res.residual = w
-            res.residual_in_W = bool((self._WA @ w <= self._Wb).all())
+            res.residual_in_W = bool(self._w_out[6:].max() <= 0.0) if self._w_out is not None else None
         return res
 
     def set_reference(self, r: Any) -> None:
@@ -335,22 +471,26 @@ class _TubeController:
         new = self.design.with_reference(r)  # raises ConfigError
         dx = np.zeros(self.n_full)
         dx[[0, 3, 6] if self.n_full == 9 else [0, 2, 4]] = self.reference - r
-        plans = [(b.plan_x, b.plan_u) for b in self.blocks]
         self._prev = None  # the residual of the period across a reference change is not counted
         self._setup(new)
-        for b, (px, pu) in zip(self.blocks, plans, strict=True):
-            b.plan_x, b.plan_u = px, pu
-            b.shift(dx[b.sx])
+        if self._plan is not None:
+            self._plan = (self._plan[0] + dx[None], self._plan[1])
         self._on_reference_shift(dx)
 
     def _on_reference_shift(self, dx: Array) -> None:
         pass
 
-    def _param(self, b: _Block, xb: Array) -> Array:
+    def _param(self, x: Array) -> Array:
+        """The QPs' parameter, all blocks (the full state, block by block)."""
         raise NotImplementedError
 
-    def _advance(self, b: _Block, xs: Array, us: Array) -> None:
-        b.plan_x, b.plan_u = xs, us
+    def _candidate(self, b: _Block) -> tuple[Array, Array]:
+        """Block b's shifted previous plan (x̄_0 = x̄_1(prev), ū with K_f x̄_N appended); the origin if none."""
+        if self._plan is None:
+            return np.zeros(b.n), np.zeros((self.N, b.m))
+        xs, ub = self._plan
+        us = np.vstack([ub[1:, b.su], (b.a.K_f @ xs[-1, b.sx])[None]])
+        return xs[1, b.sx].copy(), us
 
     # ------------------------------------------------------------------------------------------------ the step
     def step(self, x: Any, *, t_s: float | None = None, age_s: float = 0.0) -> StepResult:
@@ -364,54 +504,78 @@ class _TubeController:
         return self._step(xf, t_eff, w)
 
     def _step(self, x: Array, t_eff: float, w: Array | None) -> StepResult:
-        return self._commit(self._solve_step(x), x, t_eff, w)
+        finite = bool(np.isfinite(x).all())
+        return self._commit(self._solve_step(x, finite), x, t_eff, w, finite)
 
-    def _solve_step(self, x: Array) -> StepResult:
+    def _reused(self, x: Array) -> Array | None:
+        """The post-processing's out (see _post_setup) at x when every block's last active set still holds,
+        from one product (None: a block has no map or its active set changed)."""
+        bt = self._batch
+        if bt is None:
+            maps = [b.solver.active_map for b in self.blocks]
+            if any(m is None for m in maps):
+                return None
+            bt = self._batch = _Batch(self, [m for m in maps if m is not None])
+        out = bt.Q @ (np.concatenate([x, _ONE]) if self.modified else np.concatenate([x, _ONE, self.x_nominal]))
+        if out[:bt.n_checks].min() >= -CHECK_TOL:
+            return out[bt.n_checks:]
+        return None
+
+    def _solve_step(self, x: Array, finite: bool = True) -> StepResult:
         """Solve every block's QP at x (a full state) and post-process: the blocks whose QP has no solution
         (and all blocks when x is not finite) use their fallback candidate, in the same path."""
-        finite = bool(np.isfinite(x).all())
-        sols: list[Solution | None] = [b.solver.solve(self._param(b, x[b.sx])) for b in self.blocks] if finite \
-            else [None] * len(self.blocks)
-        zs: list[Array] = []
-        cands: list[tuple[int, Array]] = []
-        reasons: list[str] = []
         status = StepStatus.OPTIMAL
         t_solve, iters = 0.0, 0
-        for k, (b, sol) in enumerate(zip(self.blocks, sols, strict=True)):
-            if sol is not None:
-                t_solve += sol.solve_time_s
-                iters += sol.iterations
-                if sol.z is not None:
-                    zs.append(sol.z)
-                    continue
-            st = sol.status if sol is not None else StepStatus.FALLBACK
-            status = _worse(status, st)
-            reasons.append(f"{b.a.name}: {st if sol is not None else 'non-finite state'}")
-            xb0, ub = b.candidate()
-            zs.append(np.concatenate([xb0, ub.ravel()]) if self.modified else ub.ravel())
-            cands.append((k, xb0))
-        z = np.concatenate(zs) if len(zs) > 1 else zs[0]
-        xb0 = z[self._ix0] if self.modified else self.x_nominal.copy()
-        if not self.modified:
-            for k, c in cands:
-                xb0[self.blocks[k].sx] = c
-        ub = z[self._iu]
-        xs = (self._M @ np.concatenate([xb0, ub.ravel()])).reshape(self.N + 1, self.n_full)
+        reasons: list[str] = []
+        pnom = None if self.modified else self.x_nominal
+        out = None
+        p = self._param(x)
         if finite:
-            e = x - xb0
-            u = ub[0] + self.K @ e
-            ze = self._ZA @ e
-            margin = float((ze - self._Zb).max())
-            gauge = max(0.0, float((ze / self._Zb).max()))
+            t0 = time.perf_counter()
+            out = self._reused(x)
+            t_solve = time.perf_counter() - t0
+        if out is None:
+            self._batch = None  # the blocks' active sets are solved for again
+            zs: list[Array] = []
+            for b in self.blocks:
+                sol: Solution | None = b.solver.solve(p[b.sx]) if finite else None
+                if sol is not None:
+                    t_solve += sol.solve_time_s
+                    iters += sol.iterations
+                    if sol.z is not None:
+                        zs.append(sol.z)
+                        continue
+                st = sol.status if sol is not None else StepStatus.FALLBACK
+                status = _worse(status, st)
+                reasons.append(f"{b.a.name}: {st if sol is not None else 'non-finite state'}")
+                xb0, ub = self._candidate(b)
+                zs.append(np.concatenate([xb0, ub.ravel()]) if self.modified else ub.ravel())
+                if pnom is not None:
+                    pnom = pnom.copy() if pnom is self.x_nominal else pnom
+                    pnom[b.sx] = xb0
+            z = np.concatenate(zs) if len(zs) > 1 else zs[0]
+            if not finite:  # no feedback: u = ū_0 (x taken at x̄_0)
+                x = pnom if pnom is not None else z[self._ix0]
+            out = self._P @ (np.concatenate([x, _ONE, z]) if pnom is None else np.concatenate([x, _ONE, pnom, z]))
+        N, nf = self.N, self.n_full
+        xs = out[self._o_xs].reshape(N + 1, nf)
+        ub = out[self._o_ub].reshape(N, 3)
+        pv = out[self._o_pv].reshape(N + 1, 6)
+        u = out[self._o_u]
+        if finite:
+            margin = float(out[self._o_margin].max())
+            gauge = max(0.0, float(out[self._o_gauge].max()))
         else:
-            u = ub[0].copy()
             margin = gauge = np.inf
-        for b in self.blocks:
-            self._advance(b, xs[:, b.sx], ub[:, b.su])
+        self._plan = (xs, ub)
+        self._advance(xs)
         uc = np.minimum(np.maximum(u, self.u_lower), self.u_upper)
-        return StepResult(u=uc, u_bar=ub[0].copy(), x_bar=self._pv(xb0), x_bar_traj=self._pv(xs), u_bar_traj=ub,
+        return StepResult(u=uc, u_bar=ub[0], x_bar=pv[0], x_bar_traj=pv, u_bar_traj=ub,
                           status=status, solve_time_s=t_solve, tube_distance=margin, in_tube=margin <= IN_TUBE_TOL,
-                          iterations=iters, fallback="; ".join(reasons), z_gauge=gauge, x_bar_full=xb0)
+                          iterations=iters, fallback="; ".join(reasons), z_gauge=gauge, x_bar_full=xs[0])
+
+    def _advance(self, xs: Array) -> None:
+        pass
 
 
 _SEVERITY = {StepStatus.OPTIMAL: 0, StepStatus.FALLBACK: 1, StepStatus.FAILED: 2, StepStatus.INFEASIBLE: 3}
@@ -450,8 +614,7 @@ class TubeMPC(_TubeController):
 
     def _anchor(self, x0: Array) -> None:
         self.x_nominal = x0.copy()  # x̄[k], full state
-        for b in self.blocks:
-            b.plan_x = b.plan_u = None
+        self._plan = None
         if not self._nominal_feasible(x0) and self.design.contains_initial_state(x0):
             m = ModifiedTubeMPC(self.design, solver=self.solver_name, eps=self.eps)
             r = m._solve_step(x0)
@@ -483,12 +646,11 @@ class TubeMPC(_TubeController):
                     return False
         return True
 
-    def _param(self, b: _Block, xb: Array) -> Array:
-        return self.x_nominal[b.sx]
+    def _param(self, x: Array) -> Array:
+        return self.x_nominal
 
-    def _advance(self, b: _Block, xs: Array, us: Array) -> None:
-        b.plan_x, b.plan_u = xs, us
-        self.x_nominal[b.sx] = xs[1]
+    def _advance(self, xs: Array) -> None:
+        self.x_nominal = xs[1].copy()
 
     def _on_reference_shift(self, dx: Array) -> None:
         self.x_nominal = self.x_nominal + dx
@@ -500,5 +662,5 @@ class ModifiedTubeMPC(_TubeController):
 
     modified = True
 
-    def _param(self, b: _Block, xb: Array) -> Array:
-        return xb
+    def _param(self, x: Array) -> Array:
+        return x

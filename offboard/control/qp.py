@@ -150,6 +150,7 @@ class Solution:
 
 
 FEAS_TOL = 1e-6  # a backend's solution is accepted only if it satisfies C z <= d + E p to this
+CHECK_TOL = 1e-9  # slack and multiplier tolerance of an active set's affine map (daqp's primal_tol)
 
 
 class QPBackend:
@@ -162,6 +163,9 @@ class QPBackend:
         self.eps = eps
         self.max_iter = max_iter
         self.solver = solver  # the name it was made under (one of SOLVERS)
+        # (M, c) with (z, checks) = M p + c near the last solution, valid where every check is >= -CHECK_TOL
+        # (a backend that knows its active set sets it; see qp_daqp); None: none
+        self.active_map: tuple[Array, Array] | None = None
 
     def solve(self, p: Array) -> Solution:
         """The optimum at parameter p (status OPTIMAL), or why there is none (INFEASIBLE | FAILED)."""

@@ -8,7 +8,7 @@ always is) the KKT conditions are linear in p:
 so z, λ_A and the slacks d + E p - C z are one affine map of p, built once per active set. solve(p) first
 evaluates the map of the last optimal active set; when every slack and multiplier is >= -ACTIVE_SET_TOL the
 point satisfies the KKT conditions of the QP at p, so it is the (unique: H is positive definite) optimum,
-and no solver call is needed. Otherwise daqp solves the QP (its own working set warm-started from the last
+and no solver call is needed (the controller evaluates the maps of all its blocks in one product). Otherwise daqp solves the QP (its own working set warm-started from the last
 solve) and its active set (the constraints with a positive multiplier) becomes the one to reuse.
 """
 
@@ -19,9 +19,8 @@ import time
 import daqp  # type: ignore[import-not-found, import-untyped, unused-ignore]
 import numpy as np
 
-from offboard.control.qp import Array, ParametricQP, QPBackend, Solution, StepStatus
+from offboard.control.qp import CHECK_TOL, Array, ParametricQP, QPBackend, Solution, StepStatus
 
-ACTIVE_SET_TOL = 1e-9  # slack and multiplier tolerance of an accepted reused active set (daqp's primal_tol)
 MAX_MAPS = 256  # affine maps kept per QP (one per active set seen)
 
 
@@ -41,16 +40,15 @@ class DaqpBackend(QPBackend):
         self._Hinv = np.linalg.inv(qp.H)
         self._nz = nz
         self._maps: dict[bytes, tuple[Array, Array] | None] = {}
-        self._map: tuple[Array, Array] | None = None  # (M, c): (z, slacks, λ_A) = M p + c of the last active set
         self.reused = 0  # steps solved by the reused active set
         self.solved = 0  # steps that called daqp
 
     def solve(self, p: Array) -> Solution:
         t0 = time.perf_counter()
-        m = self._map
+        m = self.active_map  # (M, c): (z, slacks, λ_A) = M p + c of the last active set
         if m is not None:
             r = m[0] @ p + m[1]
-            if r[self._nz:].min() >= -ACTIVE_SET_TOL:
+            if r[self._nz:].min() >= -CHECK_TOL:
                 self.reused += 1
                 return Solution(r[:self._nz], StepStatus.OPTIMAL, 0, time.perf_counter() - t0)
         qp = self.qp
@@ -70,13 +68,13 @@ class DaqpBackend(QPBackend):
             if np.isfinite(z).all():
                 sol = self._checked(z, ub, iters, dt)
                 if sol.z is not None:
-                    self._map = self._affine_map(np.flatnonzero(np.asarray(info["lam"]) > 0))
+                    self.active_map = self._affine_map(np.flatnonzero(np.asarray(info["lam"]) > 0))
                 return sol
-        self._map = None
+        self.active_map = None
         return Solution(None, StepStatus.INFEASIBLE if flag == -1 else StepStatus.FAILED, iters, dt)
 
     def _reject(self) -> None:
-        self._map = None
+        self.active_map = None
 
     def _affine_map(self, active: np.ndarray) -> tuple[Array, Array] | None:
         """(M, c) with (z, slacks, λ_A) = M p + c for active set `active` (None if its rows are dependent)."""
@@ -88,9 +86,11 @@ class DaqpBackend(QPBackend):
         if len(active):
             S = CA @ Hi @ CA.T
             try:
-                if np.linalg.cond(S) > 1e12:
+                L = np.linalg.cholesky(S)
+                if np.diag(L).min() ** 2 < 1e-12 * np.diag(S).max():
                     raise np.linalg.LinAlgError("dependent active rows")
-                Si = np.linalg.inv(S)
+                Li = np.linalg.inv(L)
+                Si = Li.T @ Li
             except np.linalg.LinAlgError:
                 out = None
                 if len(self._maps) < MAX_MAPS:
