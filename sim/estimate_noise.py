@@ -1,36 +1,52 @@
 """Noise on the published state estimate (`--estimate-noise off|px4-sih|mocap`), NED, SI units.
 
 The vehicle flies on its true state; only what it publishes as its estimate (LOCAL_POSITION_NED, ODOMETRY,
-GLOBAL_POSITION_INT) carries the error, as an EKF's estimate does. Each of the six components (position N, E, D,
-velocity N, E, D) is an independent first-order Gauss-Markov process (time-correlated like an EKF's error),
-stepped on the autopilot's 10 ms tick in vehicle time with the exact discretisation
-    e(t + dt) = a e(t) + sigma sqrt(1 - a^2) w,   a = exp(-dt / tau),   w ~ N(0, 1),
-so the statistics do not depend on the stream rates or on lockstep. Seeded by --seed (its own stream).
+GLOBAL_POSITION_INT) carries the error, as an EKF's estimate does.
 
-Presets (sigma, tau per component, N/E/D):
-  px4-sih  position 0.08 / 0.08 / 0.018 m (tau 0.8 s), velocity 0.08 / 0.08 / 0.03 m/s (tau 0.4 s / 0.3 s):
-           the PX4 v1.15 SIH estimate in a position hold (recorded: position std 0.067, 0.088, 0.016 m,
-           velocity 0.077, 0.074, 0.030 m/s; correlation times 0.8 s and 0.3-0.4 s)
-  mocap    position 0.001 m, velocity 0.01 m/s (tau 0.02 s): a motion-capture system
+The error is SMOOTH, as a Kalman filter's output error is: each of the six components (position N, E, D,
+velocity N, E, D) is an independent second-order Gauss-Markov process, white noise through two equal first-order
+stages of time constant tau,
+    ds = -s / tau dt + q dW,    de = (s - e) / tau dt,
+whose autocorrelation is rho(t) = (1 + t / tau) exp(-t / tau) and whose standard deviation is sigma. A first-order
+process (rho = exp(-t / tau)) is far rougher at a control period: it would put most of the error into the one-step
+change that the tube's W must bound, which an EKF's estimate does not do. It is stepped on the autopilot's 10 ms tick
+in vehicle time with the exact discretisation (stationary covariance P = sigma^2 [[2, 1], [1, 1]] of (s, e), step
+noise covariance P - Phi P Phi^T), so its statistics depend neither on the stream rates nor on lockstep. Seeded by
+--seed (its own stream), started from the stationary distribution.
+
+Presets (sigma; tau per component, N/E/D):
+  px4-sih  position 0.08 / 0.08 / 0.018 m (tau 1.15 / 1.45 / 3.0 s), velocity 0.08 / 0.08 / 0.03 m/s
+           (tau 0.82 / 1.3 / 1.5 s): the PX4 v1.15 SIH estimate. Recorded against its ground truth (the ULog's
+           vehicle_local_position_groundtruth): position std 0.067, 0.088, 0.016 m and velocity 0.077, 0.074,
+           0.030 m/s in a hold; during doublets the autocorrelation at 0.1 / 0.3 / 1 / 2 s is 0.997 / 0.972 /
+           0.783 / 0.497 (position N) and 0.992 / 0.950 / 0.657 / 0.290 (velocity N), which the second-order
+           process with these tau gives to within 0.02 (a first-order process cannot match both ends: matched at
+           1 s it gives 0.976 at 0.1 s, eight times the recorded one-step variance)
+  mocap    position 0.01 m, velocity 0.02 m/s, tau 1.0 s on every component: an EKF fusing motion capture (the
+           recorded EKF's smooth shape and correlation time, at motion-capture accuracy)
   off      no noise (default)
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-PRESETS = {
+PRESETS: dict[str, dict[str, tuple[float, ...]] | None] = {
     "off": None,
-    "px4-sih": {"sigma": (0.08, 0.08, 0.018, 0.08, 0.08, 0.03), "tau": (0.8, 0.8, 0.8, 0.4, 0.4, 0.3)},
-    "mocap": {"sigma": (0.001, 0.001, 0.001, 0.01, 0.01, 0.01), "tau": (0.02,) * 6},
+    "px4-sih": {"sigma": (0.08, 0.08, 0.018, 0.08, 0.08, 0.03), "tau": (1.15, 1.45, 3.0, 0.82, 1.3, 1.5)},
+    "mocap": {"sigma": (0.01, 0.01, 0.01, 0.02, 0.02, 0.02), "tau": (1.0,) * 6},
 }
 
 
 def check_preset(name: str) -> None:
     if name not in PRESETS:
         raise ValueError(f"--estimate-noise: {name!r} is not one of {', '.join(PRESETS)}")
+
+
+def autocorrelation(t_s: float, tau_s: float) -> float:
+    """rho(t) of the second-order process with time constant tau: (1 + t / tau) exp(-t / tau)."""
+    x = abs(t_s) / tau_s
+    return float((1.0 + x) * np.exp(-x))
 
 
 class EstimateNoise:
@@ -41,29 +57,45 @@ class EstimateNoise:
         self.preset = preset
         spec = PRESETS[preset]
         self.enabled = spec is not None
-        self._e = [0.0] * 6
-        if self.enabled:
-            self._sigma = [float(s) for s in spec["sigma"]]
-            self._tau = [float(t) for t in spec["tau"]]
+        self._e = np.zeros(6)
+        if spec is not None:
+            self._sigma = np.asarray(spec["sigma"], float)
+            self._tau = np.asarray(spec["tau"], float)
             self._rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x5E57])
-            self._e = [s * float(w) for s, w in zip(self._sigma, self._rng.standard_normal(6))]  # stationary start
-            self._dt = None
-            self._a = self._b = None
+            # stationary start: (s, e) ~ N(0, sigma^2 [[2, 1], [1, 1]]) per component
+            w = self._rng.standard_normal((2, 6))
+            self._s = self._sigma * (np.sqrt(2.0) * w[0])
+            self._e = self._sigma * (w[0] / np.sqrt(2.0) + w[1] / np.sqrt(2.0))
+            self._dt: float | None = None
+
+    def _discretise(self, dt_s: float) -> None:
+        a = np.exp(-dt_s / self._tau)
+        c = a * dt_s / self._tau  # Phi = [[a, 0], [c, a]]
+        s2 = self._sigma ** 2
+        # Q = P - Phi P Phi^T with P = s2 [[2, 1], [1, 1]]
+        q11 = s2 * (2.0 - 2.0 * a * a)
+        q21 = s2 * (1.0 - (2.0 * a * c + a * a))
+        q22 = s2 * (1.0 - (2.0 * c * c + 2.0 * a * c + a * a))
+        l11 = np.sqrt(q11)
+        l21 = q21 / l11
+        l22 = np.sqrt(np.maximum(q22 - l21 * l21, 0.0))
+        self._dt, self._a, self._c, self._l = dt_s, a, c, (l11, l21, l22)
 
     def step(self, dt_s: float) -> None:
         if not self.enabled:
             return
         if dt_s != self._dt:
-            self._dt = dt_s
-            self._a = [math.exp(-dt_s / t) for t in self._tau]
-            self._b = [s * math.sqrt(1.0 - a * a) for s, a in zip(self._sigma, self._a)]
-        w = self._rng.standard_normal(6)
-        self._e = [a * e + b * float(x) for a, e, b, x in zip(self._a, self._e, self._b, w)]
+            self._discretise(dt_s)
+        w = self._rng.standard_normal((2, 6))
+        l11, l21, l22 = self._l
+        s = self._s
+        self._s = self._a * s + l11 * w[0]
+        self._e = self._c * s + self._a * self._e + l21 * w[0] + l22 * w[1]
 
     @property
     def position(self) -> list[float]:
-        return self._e[:3]
+        return [float(v) for v in self._e[:3]]
 
     @property
     def velocity(self) -> list[float]:
-        return self._e[3:]
+        return [float(v) for v in self._e[3:]]

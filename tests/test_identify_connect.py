@@ -39,11 +39,21 @@ def test_connect_flies_the_excitation_and_writes_model_w_and_e(tmp_path, capsys)
     w_lo, w_hi = np.array(data["disturbance"]["w_lower"]), np.array(data["disturbance"]["w_upper"])
     assert w_lo.shape == (6,) and np.all(w_lo < 0) and np.all(w_hi > 0)
     e_lo, e_hi = np.array(data["estimation"]["e_lower"]), np.array(data["estimation"]["e_upper"])
-    # the mocap preset is sigma 1 mm / 1 cm/s per component: E's box holds a few sigma, not a blanket
+    # the mocap preset is sigma 1 cm / 2 cm/s per component: E's box is its median +- 5 sigma (the default
+    # --sigmas with truth), measured from the flight: 5 sigma within a factor 2, not a blanket
     for i in range(3):
         ep, ev = max(-e_lo[2 * i], e_hi[2 * i]), max(-e_lo[2 * i + 1], e_hi[2 * i + 1])
-        assert 0.0015 < ep < 0.01, (i, ep)
-        assert 0.015 < ev < 0.1, (i, ev)
+        assert 0.025 < ep < 0.1, (i, ep)
+        assert 0.05 < ev < 0.2, (i, ev)
+    # W is the model's part on truth plus the estimator's one-step change at 5 sigma, which the flight measures
+    split = res["W_split"]
+    assert split["sigmas"] == 5.0
+    for ax in "xyz":
+        model, w = res["W"]["model_on_truth"][ax], res["W"]["scenario"][ax]
+        st = split["estimation"][ax]
+        assert 0.0 < st["sigma"][0] < 0.01 and 0.0 < st["sigma"][1] < 0.01 and st["n"] > 1000, st
+        assert np.allclose(w["upper"], np.maximum(np.add(model["upper"], st["upper"]), 1e-9))
+        assert np.allclose(w["lower"], np.minimum(np.add(model["lower"], st["lower"]), -1e-9))
     ex = res["excitation"]
     assert ex["doublets_flown"] == 6 and ex["doublets_cut"] == 0
     assert ex["max_excursion_m"] <= 1.0

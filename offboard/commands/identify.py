@@ -36,6 +36,10 @@ def add_parser(subparsers) -> None:
                    default=0.995, metavar="Q", help="share of residuals W must hold (default 0.995)")
     p.add_argument("--margin", type=finite_float(0.0, 10.0, what="a fraction"), default=0.1, metavar="F",
                    help="widen each facet by F times the set's half-width (default 0.1)")
+    p.add_argument("--sigmas", type=finite_float(0.0, 20.0, what="a number of standard deviations"), default=5.0,
+                   metavar="K", help="with truth for every flight: W = the model's residual set on truth ⊕ the "
+                   "estimator's one-step change at ±K standard deviations (default 5); 0: the empirical set of the "
+                   "estimate's residuals (always so without truth)")
     p.add_argument("--holdout", choices=("halves", "last-flight"), default="halves",
                    help="held-out data: each segment's second half (default), or the last LOG")
     p.add_argument("--window", type=seconds(0.0, 10.0, lo_open=True), default=None, metavar="S",
@@ -231,6 +235,21 @@ def run(args) -> int:
     w_est, r_est = fit.residuals(est, np.asarray(chosen["tau_s"]), np.asarray(chosen["delay_s"]))
     W_scn = _split_sets(w_est, r_est, args.coverage, args.margin)
     W = {"scenario": W_scn, "scenario_polytope": _split_sets(w_est, r_est, args.coverage, args.margin, n_facets=8)}
+    split = None
+    if args.sigmas > 0 and all_truth:  # W = the model's part (on truth) ⊕ the estimator's one-step change
+        from offboard.identify.split_w import estimation_steps, gaussian_tail, summed_box
+
+        steps = estimation_steps(flights, dt, args.sigmas)
+        if steps is not None:
+            w_m, r_m = fit.residuals(data, np.asarray(chosen["tau_s"]), np.asarray(chosen["delay_s"]))
+            W_model = _split_sets(w_m, r_m, args.coverage, args.margin)
+            W["estimate_empirical"] = W_scn
+            W["model_on_truth"] = W_model
+            W_scn = {ax: summed_box(W_model[ax], steps[ax], w_est[r_est == "held", i], args.coverage, args.margin)
+                     for i, ax in enumerate(("x", "y", "z"))}
+            W["scenario"] = W_scn
+            split = {"sigmas": args.sigmas, "tail_per_component": gaussian_tail(args.sigmas),
+                     "estimation": {ax: st.to_dict() for ax, st in steps.items()}}
     if chosen["kind"] != "double_integrator" or np.any(np.asarray(chosen["delay_s"]) > 0):
         w_di, r_di = fit.residuals(est, 0.0, 0.0)
         W["estimate_di"] = _split_sets(w_di, r_di, args.coverage, args.margin)
@@ -256,19 +275,34 @@ def run(args) -> int:
     if parts_f:
         ef = np.concatenate(parts_f)
         eh = np.concatenate(parts_h) if parts_h else None
-        E = {ax: fit_set(ef[:, i], None if eh is None else eh[:, i], args.coverage, args.margin)
-             for i, ax in enumerate(("x", "y", "z"))}
+        if split is not None:  # the error's spread, not one flight's extremes (see offboard/identify/split_w.py)
+            from offboard.identify.split_w import error_box
+
+            E = {ax: error_box(ef[:, i], None if eh is None else eh[:, i], args.sigmas, args.coverage, args.margin)
+                 for i, ax in enumerate(("x", "y", "z"))}
+        else:
+            E = {ax: fit_set(ef[:, i], None if eh is None else eh[:, i], args.coverage, args.margin)
+                 for i, ax in enumerate(("x", "y", "z"))}
 
     lo = np.concatenate([W_scn[ax].lower for ax in ("x", "y", "z")])
     hi = np.concatenate([W_scn[ax].upper for ax in ("x", "y", "z")])
     names = ", ".join(f"{f.name} ({f.kind})" for f in flights)
     held = ", ".join(f"{ax} {100 * (s.held_share or 0):.2f} %" for ax, s in W_scn.items())
     model_name = _model_name(chosen)
-    comments = [
-        f"Identified by `offboard identify` from {names}; dt {dt} s; base {base_name}.",
+    w_text = (
         f"W: one-step residuals of the state estimate (the state the controller acts on) under [model] ({model_name};"
         " a lag state is the model's own, from u), box symmetric about their median at "
-        f"{100 * args.coverage:.2f} % coverage + {args.margin:g} of its half-width; held-out share inside: {held}.",
+        f"{100 * args.coverage:.2f} % coverage + {args.margin:g} of its half-width; held-out share inside: {held}."
+    ) if split is None else (
+        f"W = W_model + W_estimation (a box sum): W_model, the residuals of the TRUE state under [model] ({model_name};"
+        f" a lag state is the model's own, from u), box symmetric about their median at {100 * args.coverage:.2f} % "
+        f"coverage + {args.margin:g} of its half-width; W_estimation, the estimator's one-step change "
+        f"(e+ - A e, over every airborne sample) at its median ± {args.sigmas:g} standard deviations "
+        f"({split['tail_per_component']:.2g} of a Gaussian's steps outside, per component); held-out share of the "
+        f"estimate's residuals inside: {held}.")
+    comments = [
+        f"Identified by `offboard identify` from {names}; dt {dt} s; base {base_name}.",
+        w_text,
         "This W replaces the base's [disturbance] model (wall, random, tracking): a log holds "
         "whatever the flight met.",
     ]
@@ -290,7 +324,9 @@ def run(args) -> int:
         e_box = (np.minimum(e_lo, 0.0), np.maximum(e_hi, 0.0))
         e_held = ", ".join(f"{ax} {100 * (s.held_share or 0):.2f} %" for ax, s in E.items())
         e_comments = [f"E: estimate minus truth while airborne, box at {100 * args.coverage:.2f} % coverage + "
-                      f"{args.margin:g} of its half-width; held-out share inside: {e_held}."]
+                      f"{args.margin:g} of its half-width; held-out share inside: {e_held}."] if split is None else [
+            f"E: estimate minus truth while airborne, box at its median ± {args.sigmas:g} standard deviations; "
+            f"held-out share inside: {e_held}."]
     else:
         comments.append("No truth in these logs: no [estimation] section (E = {0}, the estimate taken as exact).")
     name = "identified-" + Path(logs[0]).name.split(".")[0]
@@ -322,6 +358,7 @@ def run(args) -> int:
                             "excitation_mps2": m.excitation, "warning": _warning(m, fit)} for m in models},
         "scenario_model": chosen,
         "W": {k: {ax: s.to_dict() for ax, s in v.items()} for k, v in W.items()},
+        "W_split": split,
         "E": None if E is None else {ax: s.to_dict() for ax, s in E.items()},
         "E_holdout": "last-flight" if by_flight else "halves",
         "design": design,

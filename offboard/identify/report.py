@@ -351,7 +351,18 @@ def report_text(res: dict) -> str:
                  f"{sm['one_model']['from']})")
     L.append(f"W, one-step residual set, coverage target {100 * res['coverage']:.2f} % "
              f"(margin {res['margin']:g} of its half-width):")
+    sp = res.get("W_split")
+    if sp:
+        L.append(f"  written W = W_model ⊕ W_estimation: the model's residuals on truth (below) plus the estimator's "
+                 f"one-step change e+ - A e at ±{sp['sigmas']:g} sigma ({sp['tail_per_component']:.2g} of a Gaussian's"
+                 " steps outside, per component):")
+        for ax, st in sp["estimation"].items():
+            L.append(f"    {ax}: d_p sigma {st['sigma'][0]:.3g} m, d_v sigma {st['sigma'][1]:.3g} m/s over {st['n']} "
+                     f"airborne steps; box p [{st['lower'][0]:.4g}, {st['upper'][0]:.4g}], v [{st['lower'][1]:.4g}, "
+                     f"{st['upper'][1]:.4g}]")
     for key, title in (("scenario", "written ([model] above, on the estimate: the state the controller acts on)"),
+                       ("model_on_truth", "W_model: [model] on the true state"),
+                       ("estimate_empirical", "the estimate's own residuals as an empirical set (--sigmas 0)"),
                        ("estimate_di", "double integrator on the estimate (what the paper's model would need)"),
                        ("truth_di", "double integrator, on truth where the log has it (else the estimate)"),
                        ("chosen", "chosen model, on the fit source")):
