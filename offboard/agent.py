@@ -309,7 +309,7 @@ class Agent(ReaderMixin, ControlMixin, TubeMixin):
                 await self.link.hold()
                 self._event(f"vehicle commanded to {target}")
                 deadline = time.monotonic() + 2.0  # confirm from the vehicle's heartbeat (1 Hz)
-                while v.mode != target and time.monotonic() < deadline:
+                while v.mode != target and time.monotonic() < deadline:  # noqa: ASYNC110 - polled for <= 2 s
                     await asyncio.sleep(0.02)
                 self._event(f"vehicle in {target}" if v.mode == target else
                             f"{target} accepted but not yet shown in the heartbeat (mode {v.mode})")

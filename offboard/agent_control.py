@@ -11,6 +11,7 @@ Every acceleration sent is finite and inside U. Commands deferred to a boundary 
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import numpy as np
@@ -118,7 +119,7 @@ class ControlMixin(AgentBase):
         self._carrot_path = [np.array(self.x0_ned, dtype=float), np.array(ref_ned, dtype=float)]
         self._carrot_tb = None
         pts = [start, *self._carrot_path]
-        return float(sum(np.linalg.norm(b - a) for a, b in zip(pts, pts[1:])))
+        return float(sum(np.linalg.norm(b - a) for a, b in itertools.pairwise(pts)))
 
     def _advance_carrot(self, st: State, tb: int):
         """The transit's position setpoint at vehicle time tb: the carrot moved on by at most

@@ -10,12 +10,11 @@ import socket
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from test_demo import check_summary_against_tlog, tlog_facts
 
 from offboard.commands.demo import SimProcess, fly_demo
-from test_demo import check_summary_against_tlog, tlog_facts
 
 ROOT = Path(__file__).resolve().parents[1]
 PX4_HOLD = (4 << 16) | (3 << 24)
@@ -56,7 +55,7 @@ class GcsListener:
         while loop.time() < deadline:
             try:
                 data = await asyncio.wait_for(loop.sock_recv(self.sock, 4096), deadline - loop.time())
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 break
             for m in self.mav.parse_buffer(data) or []:
                 if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:

@@ -9,7 +9,6 @@ import asyncio
 import contextlib
 import os
 
-import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -21,7 +20,7 @@ from offboard.autopilots import NotReady  # noqa: E402
 from offboard.autopilots.base import Deadline  # noqa: E402
 from offboard.commands.demo import SimProcess  # noqa: E402
 from offboard.link import Link  # noqa: E402
-from offboard.logs import read_tlog, TlogWriter  # noqa: E402
+from offboard.logs import TlogWriter, read_tlog  # noqa: E402
 
 TAKEOFF_D = -2.5  # NED down of the take-off height (2.5 m above the ground at d = 0)
 

@@ -6,8 +6,6 @@ import argparse
 import asyncio
 import contextlib
 import json
-import math
-import os
 import signal
 import subprocess
 import sys
@@ -16,12 +14,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from mqtt_broker import Broker, available_kinds, default_kind, make_test_tls, mosquitto_path
 
 from offboard.errors import ConfigError
-from offboard.mqtt import (Command, CommandError, MqttBridge, MqttConfig, add_mqtt_arguments,
-                           config_from_args, encode, parse_command, state_message)
+from offboard.mqtt import (
+    Command,
+    CommandError,
+    MqttBridge,
+    MqttConfig,
+    add_mqtt_arguments,
+    config_from_args,
+    encode,
+    parse_command,
+    state_message,
+)
 
 aiomqtt = pytest.importorskip("aiomqtt")
 
@@ -369,8 +375,9 @@ def test_dead_or_hung_broker_never_slows_the_control_loop_and_bridge_reconnects(
 @pytest.mark.timeout(30)
 def test_stop_is_bounded_when_the_broker_never_answers():
     async def main():
-        from conftest import free_port
         import socket
+
+        from conftest import free_port
         port = free_port(socket.SOCK_STREAM)  # nothing listens here
         bridge = MqttBridge(MqttConfig.from_url(f"mqtt://127.0.0.1:{port}"), "uav1",
                             reconnect_min_s=0.05, reconnect_max_s=0.2)

@@ -104,7 +104,7 @@ class _NoDesign:
     def contains_initial_state(self, x) -> bool:
         return True
 
-    def with_reference(self, r) -> "_NoDesign":
+    def with_reference(self, r) -> _NoDesign:
         return self
 
     def z_gauge(self, x, x_bar) -> float:
