@@ -38,29 +38,31 @@ import os
 import time
 from dataclasses import dataclass, field
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
+os.environ.setdefault("MAVLINK20", "1")  # mavutil's connections frame MAVLink 2; before mavutil is imported
 
-from offboard.errors import ConfigError
-from offboard.statustext import StatusTextAssembler
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from offboard.errors import ConfigError, TubeflightError  # noqa: E402
+from offboard.statustext import StatusTextAssembler  # noqa: E402
 
 TYPE_MASK_ACCEL = 0x0C3F  # ignore position, velocity, yaw, yaw rate: acceleration-only setpoint
 TYPE_MASK_POSITION = 0x0DF8  # ignore velocity, acceleration, yaw, yaw rate: position-only setpoint
 
-# PX4 custom_mode = (main_mode << 16) | (sub_mode << 24)
-PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
-PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
-PX4_MODES = {  # agent-facing name -> (main, sub)
-    "OFFBOARD": (6, 0), "HOLD": (4, 3), "TAKEOFF": (4, 2), "LAND": (4, 6), "RTL": (4, 5),
-    "MISSION": (4, 4), "POSCTL": (3, 0), "ALTCTL": (2, 0), "MANUAL": (1, 0), "STABILIZED": (7, 0),
-}
-ARDUCOPTER_MODES = {
-    "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "CIRCLE": 7,
-    "LAND": 9, "DRIFT": 11, "SPORT": 13, "FLIP": 14, "AUTOTUNE": 15, "POSHOLD": 16, "BRAKE": 17,
-}
-_ARDU_NAMES = {v: k for k, v in ARDUCOPTER_MODES.items()}
+# Flight modes are pymavlink's: PX4 name -> (base_mode, main, sub) in mavutil.px4_map and the reverse in
+# mavutil.interpret_px4_mode (custom_mode = main << 16 | sub << 24); ArduCopter custom_mode -> name in
+# mavutil.mode_mapping_acm. PX4's AUTO.LOITER is called HOLD here, as PX4 and QGroundControl show it.
+PX4_HOLD = "LOITER"
+ARDUCOPTER_MODES = {name: number for number, name in mavutil.mode_mapping_acm.items()}  # name -> custom_mode
 
 
-class LinkError(RuntimeError):
+def px4_mode(name: str) -> tuple[int, int] | None:
+    """(main, sub) of a PX4 mode name (HOLD for AUTO.LOITER), None when pymavlink does not know it."""
+    m = mavutil.px4_map.get(PX4_HOLD if name == "HOLD" else name)
+    return None if m is None else (m[1], m[2])
+
+
+class LinkError(TubeflightError, RuntimeError):
     """The link could not do what was asked (no heartbeat, command rejected or unanswered)."""
 
 
@@ -72,13 +74,12 @@ class CommandRejected(LinkError):
         self.command, self.result = command, result
 
 
-def px4_mode_name(custom_mode: int) -> str:
-    main = (custom_mode >> 16) & 0xFF
-    sub = (custom_mode >> 24) & 0xFF
-    for name, (m, s) in PX4_MODES.items():
-        if m == main and (s == sub or (s == 0 and main != 4)):
-            return name
-    return f"PX4({main},{sub})"
+def px4_mode_name(custom_mode: int, base_mode: int = 0) -> str:
+    """A PX4 heartbeat's mode name (pymavlink's, HOLD for AUTO.LOITER); "PX4(main,sub)" when unknown."""
+    name = mavutil.interpret_px4_mode(base_mode, custom_mode)
+    if name == "UNKNOWN":
+        return f"PX4({(custom_mode >> 16) & 0xFF},{(custom_mode >> 24) & 0xFF})"
+    return "HOLD" if name == PX4_HOLD else name
 
 
 @dataclass
@@ -111,7 +112,7 @@ class VehicleStatus:
         """PX4: OFFBOARD main mode; ArduPilot: GUIDED."""
         if self.autopilot == "ardupilot":
             return self.custom_mode == ARDUCOPTER_MODES["GUIDED"]
-        return ((self.custom_mode >> 16) & 0xFF) == PX4_MAIN["OFFBOARD"]
+        return ((self.custom_mode >> 16) & 0xFF) == mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
@@ -553,8 +554,8 @@ class Link:
                 v.custom_mode = m.custom_mode
                 v.base_mode = m.base_mode
                 v.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                v.mode = (_ARDU_NAMES.get(m.custom_mode, f"MODE{m.custom_mode}") if v.autopilot == "ardupilot"
-                          else px4_mode_name(m.custom_mode))
+                v.mode = (mavutil.mode_mapping_acm.get(m.custom_mode, f"MODE{m.custom_mode}")
+                          if v.autopilot == "ardupilot" else px4_mode_name(m.custom_mode, m.base_mode))
                 v.system_status = m.system_status
                 v.heartbeat_wall_s = time.monotonic()
                 self._heartbeat_seen.set()
@@ -618,7 +619,7 @@ class Link:
         for k, n in self.signing.counters().items():
             if k.startswith("signing_dropped"):
                 self.counters[k] = n
-        if len(frame) < 10 or frame[0] != 253:
+        if len(frame) < 10 or frame[0] != mavlink.PROTOCOL_MARKER_V2:
             return
         msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
         src, comp = frame[5], frame[6]
@@ -789,20 +790,23 @@ class Link:
             if name not in ARDUCOPTER_MODES:
                 raise ValueError(f"unknown ArduCopter mode {name!r}")
             return mavlink.MAV_CMD_DO_SET_MODE, (flag, ARDUCOPTER_MODES[name])
-        if name not in PX4_MODES:
+        main_sub = px4_mode(name)
+        if main_sub is None:
             raise ValueError(f"unknown PX4 mode {name!r}")
-        main, sub = PX4_MODES[name]
-        return mavlink.MAV_CMD_DO_SET_MODE, (flag, main, sub)
+        return mavlink.MAV_CMD_DO_SET_MODE, (flag, *main_sub)
 
     def in_mode(self, name: str) -> bool:
-        """The last heartbeat shows mode ``name`` (PX4 names as in PX4_MODES, ArduCopter as in ARDUCOPTER_MODES)."""
+        """The last heartbeat shows mode ``name`` (PX4 names as in mavutil.px4_map and HOLD, ArduCopter as in
+        mavutil.mode_mapping_acm)."""
         v = self.vehicle
         if v.autopilot == "ardupilot":
             return v.custom_mode == ARDUCOPTER_MODES.get(name, -2)
-        if name not in PX4_MODES:
+        main_sub = px4_mode(name)
+        if main_sub is None:
             return False
-        main, sub = PX4_MODES[name]
-        return ((v.custom_mode >> 16) & 0xFF) == main and (main != 4 or ((v.custom_mode >> 24) & 0xFF) == sub)
+        main, sub = main_sub
+        return ((v.custom_mode >> 16) & 0xFF) == main and (main != mavutil.PX4_CUSTOM_MAIN_MODE_AUTO
+                                                           or ((v.custom_mode >> 24) & 0xFF) == sub)
 
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL; False (not an exception) when the vehicle refuses."""
@@ -815,16 +819,8 @@ class Link:
 
     async def set_mode(self, name: str) -> None:
         """Switch flight mode by name: PX4 (OFFBOARD, HOLD, LAND, ...) or ArduCopter (GUIDED, BRAKE, LAND, ...)."""
-        flag = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.vehicle.autopilot == "ardupilot":
-            if name not in ARDUCOPTER_MODES:
-                raise ValueError(f"unknown ArduCopter mode {name!r}")
-            await self.command(mavlink.MAV_CMD_DO_SET_MODE, flag, ARDUCOPTER_MODES[name])
-        else:
-            if name not in PX4_MODES:
-                raise ValueError(f"unknown PX4 mode {name!r}")
-            main, sub = PX4_MODES[name]
-            await self.command(mavlink.MAV_CMD_DO_SET_MODE, flag, main, sub)
+        command, params = self.mode_command(name)
+        await self.command(command, *params)
 
     async def arm(self, arm: bool = True) -> None:
         await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
