@@ -81,9 +81,12 @@ def test_lockstep_flights(tmp_path, design, controller, seed, references, state)
 
     from offboard.commands.demo import fly_demo
 
-    hold = 10.0 if references is None else 4.0
+    hold = 5.0 if references is None else 4.0
+    # ready at t = 0 (startup "instant"): these flights are about the tube phase; the start-up is flown by the
+    # CLI test above and by tests/test_conformance.py
     s = asyncio.run(fly_demo(controller=controller, seed=seed, out=tmp_path, design=design, plots=False,
-                             duration_s=hold, agent_overrides={"references": references, "state_source": state}))
+                             duration_s=hold, agent_overrides={"references": references, "state_source": state},
+                             sim_extra=("--startup", "instant")))
     assert s["controller"] == controller and s["seed"] == seed and s["mode"] == "lockstep"
     f = check_summary_against_tlog(s, design)
     if references:
@@ -106,7 +109,8 @@ def test_lockstep_is_reproducible(tmp_path, design):
 
     runs = []
     for k in range(2):
-        s = asyncio.run(fly_demo(controller="modified", seed=0, out=tmp_path / str(k), design=design, plots=False))
+        s = asyncio.run(fly_demo(controller="modified", seed=0, out=tmp_path / str(k), design=design, plots=False,
+                                 sim_extra=("--startup", "instant")))  # not about the start-up
         check_summary_against_tlog(s, design)
         with open(tmp_path / str(k) / "steps.csv", newline="") as f:
             rows = [{c: v for c, v in r.items() if c != "solve_time_ms"} for r in csv.DictReader(f)]

@@ -18,7 +18,7 @@ def test_ardupilot_lockstep_flight(tmp_path, controller):
 
     design = TubeDesign.from_scenario(None)
     s = asyncio.run(fly_demo(controller=controller, autopilot="ardupilot", seed=2, out=tmp_path, design=design,
-                             plots=False))
+                             plots=False, sim_extra=("--startup", "instant")))  # not about the start-up
     assert s["autopilot"] == "ardupilot"
     f = check_summary_against_tlog(s, design)
     modes = {c[2] for c in f["commands"] if c[0] == mavlink.MAV_CMD_DO_SET_MODE}
@@ -46,7 +46,7 @@ def test_ardupilot_interrupt_brakes(tmp_path):
             asyncio.get_running_loop().call_later(0.05, held["agent"].interrupt)
 
     s = asyncio.run(fly_demo(autopilot="ardupilot", out=tmp_path, design=TubeDesign.from_scenario(None),
-                             plots=False, on_sim=on_sim, log=log))
+                             plots=False, on_sim=on_sim, log=log, sim_extra=("--startup", "instant")))
     assert s["outcome"] == "interrupted" and "BRAKE" in s["message"]
     msgs = list(read_tlog(s["tlog"]))
     brake = [m for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_DO_SET_MODE

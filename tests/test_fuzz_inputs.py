@@ -32,6 +32,8 @@ from offboard.control.scenario import load_scenario, parse_scenario
 from offboard.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
+# random examples per property test: modest in the suite; FUZZ_INPUTS_EXAMPLES=1000 for a long search
+EXAMPLES = int(os.environ.get("FUZZ_INPUTS_EXAMPLES", "100"))
 CODE = Path(offboard.__file__).resolve().parents[1]  # the tree under test (its subprocesses run the same code)
 
 HOSTILE = ["nan", "NaN", "inf", "-inf", "+inf", "1e308", "-1e308", "1e309", "", " ", "abc", "1,2", "0x10", "1e",
@@ -151,7 +153,7 @@ NUMBERS = st.one_of(
 )
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(case=st.sampled_from(list(_flag_cases())), text=NUMBERS)
 def test_random_values_are_refused_or_finite_and_in_range(case, text):
     command, flag = case
@@ -296,7 +298,7 @@ def test_every_scenario_key_refuses_hostile_values_or_designs_cleanly():
     assert designed > 0
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=EXAMPLES, deadline=None)
 @given(case=st.sampled_from(KEY_CASES), value=st.one_of(
     st.floats(allow_nan=True, allow_infinity=True), st.integers(), st.integers(min_value=10**300),
     st.text(max_size=20), st.booleans(), st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=7)))

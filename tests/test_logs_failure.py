@@ -112,6 +112,19 @@ def _fly_in_process(tmp_path, capsys, monkeypatch, *extra):
     return subprocess.CompletedProcess([], code, out.out, out.err)
 
 
+def _demo_in_process(tmp_path, capsys, monkeypatch, *argv):
+    """`offboard demo ARGV` through the entry point in this process (the refusals below come before any
+    process starts, so an interpreter start would only add its imports; the CLI's exit code and one line are
+    what is checked, as for a real process)."""
+    from offboard.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    code = main(["demo", *argv])
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess([], code, out.out, out.err)
+
+
 def _one_line(r, *words):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
@@ -184,12 +197,11 @@ def test_demo_out_dir_convention(tmp_path):
 
 
 @pytest.mark.timeout(60)
-def test_demo_refuses_an_explicit_out_holding_a_previous_run(tmp_path):
+def test_demo_refuses_an_explicit_out_holding_a_previous_run(tmp_path, capsys, monkeypatch):
     out = tmp_path / "d"
     out.mkdir()
     (out / "flight.tlog").write_bytes(b"old")
-    r = subprocess.run([sys.executable, "-m", "offboard", "demo", "--out", str(out), "--no-plots"],
-                       capture_output=True, text=True, timeout=50, cwd=ROOT)
+    r = _demo_in_process(tmp_path, capsys, monkeypatch, "--out", str(out), "--no-plots")
     _one_line(r, "--out", "previous run", "flight.tlog", "--overwrite")
     assert (out / "flight.tlog").read_bytes() == b"old"
 
@@ -273,10 +285,8 @@ def test_demo_on_a_full_disk_flies_or_stops_and_says_so(tmp_path, require):
 
 
 @pytest.mark.timeout(60)
-def test_demo_out_that_cannot_be_written_is_one_line_exit_2(tmp_path):
+def test_demo_out_that_cannot_be_written_is_one_line_exit_2(tmp_path, capsys, monkeypatch):
     if not os.path.isdir("/sys"):
         pytest.skip("no /sys")
-    r = subprocess.run([sys.executable, "-m", "offboard", "demo", "--out", "/sys/tubeflight-demo-out", "--no-plots"],
-                       capture_output=True, text=True, timeout=50, cwd=tmp_path,
-                       env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", str(ROOT))})
+    r = _demo_in_process(tmp_path, capsys, monkeypatch, "--out", "/sys/tubeflight-demo-out", "--no-plots")
     _one_line(r, "--out", "cannot write", "/sys/tubeflight-demo-out")

@@ -20,6 +20,9 @@ from conftest import free_port
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "offboard" / "scenarios"
 ENV = {**os.environ, "MAVLINK20": "1", "TUBEFLIGHT_NO_PROGRESS": "1"}
+# the udp loop's flights: 3 s of tube phase (the steps and figures are compared, not their number), the vehicle
+# ready at t = 0 (these tests are about where the flights run, not about the estimator's warm-up)
+UDP = ("--loop", "udp", "--runs", "2", "--seed", "4", "--duration", "3", "--startup", "instant")
 
 
 def _cli(*args, timeout=300):
@@ -139,7 +142,7 @@ def test_linear_table_same_on_a_dask_cluster(linear_sequential, dask_cluster):
 @pytest.fixture(scope="module")
 def udp_sequential(tmp_path_factory):
     out = tmp_path_factory.mktemp("udp-seq")
-    p = _cli("--loop", "udp", "--runs", "2", "--seed", "4", "--json", "--out", str(out), timeout=400)
+    p = _cli(*UDP, "--json", "--out", str(out), timeout=400)
     assert p.returncode == 0, p.stderr[-3000:]
     return json.loads(p.stdout)
 
@@ -149,14 +152,14 @@ def _udp_same(a: dict, b: dict) -> None:
     for name in ("tube", "modified"):
         runs = a["controllers"][name]["runs_detail"]
         assert [r["seed"] for r in runs] == [4, 5] and all(r["outcome"] == "completed" for r in runs)
-        assert all(r["steps"] >= 100 for r in runs)
+        assert all(r["steps"] >= 30 for r in runs)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_udp_table_same_with_two_workers(udp_sequential, tmp_path):
     """Each flight with its own simulator process on its own ports inside a worker: the same figures."""
-    p = _cli("--loop", "udp", "--runs", "2", "--seed", "4", "--json", "--workers", "2", "--out", str(tmp_path),
+    p = _cli(*UDP, "--json", "--workers", "2", "--out", str(tmp_path),
              timeout=400)
     assert p.returncode == 0, p.stderr[-3000:]
     _udp_same(json.loads(p.stdout), udp_sequential)
@@ -170,7 +173,7 @@ def test_udp_table_same_with_two_workers(udp_sequential, tmp_path):
 @pytest.mark.timeout(600)
 def test_udp_table_same_on_a_dask_cluster(udp_sequential, dask_cluster):
     """The flights in dask worker threads (not the main thread: the flight's SIGINT handler is kept aside)."""
-    p = _cli("--loop", "udp", "--runs", "2", "--seed", "4", "--json", "--scheduler", dask_cluster, timeout=400)
+    p = _cli(*UDP, "--json", "--scheduler", dask_cluster, timeout=400)
     assert p.returncode == 0, p.stderr[-3000:]
     _udp_same(json.loads(p.stdout), udp_sequential)
 

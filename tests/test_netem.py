@@ -352,13 +352,16 @@ def test_cli_runs_bounded_and_prints_counters():
     run(main())
 
 
-def test_cli_refuses_remote_target_with_one_line():
-    r = subprocess.run([sys.executable, "-m", "offboard", "netem", "--listen", "127.0.0.1:0",
-                        "--target", "192.0.2.1:14540", "--duration", "1"],
-                       cwd=REPO, capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "--allow-remote" in lines[0] and "Traceback" not in r.stderr
+def test_cli_refuses_remote_target_with_one_line(capsys):
+    """In-process through the entry point: the refusal comes before any socket is opened (the next test runs
+    the real `python -m offboard netem`)."""
+    from offboard.cli import main
+
+    code = main(["netem", "--listen", "127.0.0.1:0", "--target", "192.0.2.1:14540", "--duration", "1"])
+    err = capsys.readouterr().err
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "--allow-remote" in lines[0] and "Traceback" not in err
 
 
 @pytest.mark.timeout(30)

@@ -63,6 +63,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--estimate-noise", choices=("off", "px4-sih", "mocap"), default="off",
                    help="udp loop: noise on the simulator's published estimate (python -m sim --estimate-noise): "
                         "off (default), px4-sih or mocap")
+    p.add_argument("--startup", choices=("realistic", "instant"), default="realistic",
+                   help="udp loop: the simulator's start-up (python -m sim --startup): realistic (the estimator's "
+                        "warm-up before arming, default) or instant (ready at t = 0: the runs fly only what the "
+                        "table measures, the tube phase, with its take-off and landing)")
     p.set_defaults(func=run)
 
 
@@ -70,6 +74,7 @@ def _scenario_object(args, path, summaries) -> dict:
     return {"scenario": path, "loop": args.loop, "seed": args.seed, "runs": args.runs,
             "duration_s": args.duration, "x0": args.x0, "disturbance": args.disturbance,
             "estimate_noise": getattr(args, "estimate_noise", "off"),
+            "startup": getattr(args, "startup", "realistic"),
             "tube_held": all(s.tube_held for s in summaries),
             "controllers": {s.controller: s.as_dict() for s in summaries}}
 
@@ -82,6 +87,8 @@ def run(args) -> int:
         raise ConfigError(f"--runs: must be in 1..1000000, got {args.runs}; e.g. --runs 1000")
     if not 0 <= args.seed < 2**31:
         raise ConfigError(f"--seed: must be in 0..2147483647, got {args.seed}")
+    if args.loop != "udp" and getattr(args, "startup", "realistic") != "realistic":
+        raise ConfigError("--startup: applies to --loop udp only (the simulator's start-up); drop it or add --loop udp")
     controllers = ("tube", "modified") if args.controller == "both" else (args.controller,)
     paths = args.scenario if isinstance(args.scenario, list) else [args.scenario]
     csv_path = getattr(args, "csv", None)
@@ -95,6 +102,7 @@ def run(args) -> int:
     results = run_grid(grid, controllers, runs=args.runs, loop=args.loop, seed=args.seed,
                        disturbance=args.disturbance, duration_s=args.duration, x0=args.x0, out_dir=args.out,
                        estimate_noise=getattr(args, "estimate_noise", "off"),
+                       sim_extra=("--startup", getattr(args, "startup", "realistic")),
                        workers=getattr(args, "workers", None), scheduler=getattr(args, "scheduler", None))
     if csv_path is not None:
         try:

@@ -158,6 +158,14 @@ def describe_W(sc, ai: int) -> str:
 
 
 def run(args) -> int:
+    if args.steps < 1:  # the cheap refusals first: before matplotlib and the design stack are imported
+        raise ConfigError("--steps: must be >= 1")
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot create {out} ({exc.strerror}); give a writable directory") from None
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -170,13 +178,6 @@ def run(args) -> int:
     from offboard.control.scenario import load_scenario
     from sets import rpi_sequence
 
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out: cannot create {out} ({exc.strerror}); give a writable directory") from None
-    if args.steps < 1:
-        raise ConfigError("--steps: must be >= 1")
     t_start = time.perf_counter()
     sc = load_scenario(args.scenario or TABLE_SCENARIO)
     vsc = load_scenario(args.vehicle_scenario)  # None: the flight scenario shipped with the package
