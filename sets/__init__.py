@@ -5,10 +5,19 @@ Public API:
     is_rpi, is_invariant, template_rpi, default_template  (+ result types ChebyshevBall, MRPIResult, MPIResult,
     FeasibleSetResult, TemplateRPIResult).
 """
-from .invariance import (FeasibleSetResult, MPIResult, MRPIResult, feasible_set, is_invariant, is_rpi,
-                         max_positive_invariant, mrpi_outer, rpi_sequence)
-from .template import TemplateRPIResult, default_template, template_rpi
+from .invariance import (
+                         FeasibleSetResult,
+                         MPIResult,
+                         MRPIResult,
+                         feasible_set,
+                         is_invariant,
+                         is_rpi,
+                         max_positive_invariant,
+                         mrpi_outer,
+                         rpi_sequence,
+)
 from .polytope import CONTAINS_TOL, REL_TOL, ChebyshevBall, Polytope, distance_to_polytope, hausdorff_distance
+from .template import TemplateRPIResult, default_template, template_rpi
 
 __all__ = [
     "Polytope", "hausdorff_distance", "distance_to_polytope", "rpi_sequence", "mrpi_outer",

@@ -6,6 +6,7 @@ Tolerance: facets whose (unit normal, offset) agree within ``REL_TOL * scale`` a
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator
 
 import cdd
 import numpy as np
@@ -20,7 +21,7 @@ switches them off, for the tests and the benchmark that compare both."""
 
 
 @contextlib.contextmanager
-def reference_path():
+def reference_path() -> Iterator[None]:
     """Run the block with the reference (loop and one-LP-per-row) n-D algorithms instead of the fast ones."""
     global FAST
     old, FAST = FAST, False
@@ -44,7 +45,8 @@ def close_pairs(M: np.ndarray, tol: float, p: float = 2.0) -> np.ndarray:
     slack = 8.0 * M.shape[1] * np.finfo(float).eps * float(np.abs(u).sum()) * float(np.abs(M).max())
     if np.all(np.diff(proj) > lip * tol + slack):
         return np.zeros((0, 2), dtype=int)
-    return cKDTree(M).query_pairs(tol, p=p, output_type="ndarray")
+    pairs: np.ndarray = cKDTree(M).query_pairs(tol, p=p, output_type="ndarray")
+    return pairs
 
 
 _PROBE = np.array([1.0, 0.6180339887498949, 0.41421356237309515, 0.7320508075688772, 0.2360679774997898,
@@ -62,7 +64,7 @@ def unique_rows(M: np.ndarray, tol: float) -> np.ndarray:
         starts = np.flatnonzero(np.r_[True, pairs[1:, 0] != pairs[:-1, 0]])
         ends = np.r_[starts[1:], len(pairs)]
         removed = np.zeros(m, dtype=bool)
-        for s0, e0 in zip(starts, ends):  # greedy in row order, as the loop below
+        for s0, e0 in zip(starts, ends, strict=True):  # greedy in row order, as the loop below
             if not removed[pairs[s0, 0]]:
                 removed[pairs[s0:e0, 1]] = True
         return np.flatnonzero(~removed)
@@ -93,10 +95,11 @@ def merge_close_points(V: np.ndarray) -> np.ndarray:
         ncomp, label = connected_components(g, directed=False)
         first = np.full(ncomp, m)
         np.minimum.at(first, label, np.arange(m))
-        return V[np.sort(first)]
+        merged: np.ndarray = V[np.sort(first)]
+        return merged
     parent = np.arange(len(V))
 
-    def find(i):
+    def find(i: int) -> int:
         while parent[i] != i:
             parent[i] = parent[parent[i]]
             i = parent[i]
@@ -107,7 +110,8 @@ def merge_close_points(V: np.ndarray) -> np.ndarray:
         if ri != rj:
             parent[max(ri, rj)] = min(ri, rj)
     roots = np.array([find(i) for i in range(len(V))])
-    return V[np.unique(roots)]
+    kept: np.ndarray = V[np.unique(roots)]
+    return kept
 
 
 def normalize_rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -123,7 +127,7 @@ def normalize_rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def cdd_h_to_v(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
     """Vertices of {x : A x <= b} by cdd; returns (vertices, bounded). Empty -> (0, n) and True."""
     n = A.shape[1]
-    mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]), rep_type=cdd.RepType.INEQUALITY)
+    mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]).tolist(), rep_type=cdd.RepType.INEQUALITY)
     poly = cdd.polyhedron_from_matrix(mat)
     g = cdd.copy_generators(poly)
     arr = np.array(g.array, dtype=float).reshape(-1, n + 1)
@@ -164,7 +168,7 @@ def h_to_v(A: np.ndarray, b: np.ndarray, bounded: bool | None = None) -> tuple[n
     status, r, sol = lp_max(c, Aext, np.r_[b, 0.0])
     if status == "infeasible":
         return np.zeros((0, n)), True
-    if status == "optimal" and sol[n] > 1e-7 * s:
+    if status == "optimal" and sol is not None and sol[n] > 1e-7 * s:
         try:
             return _halfspace_vertices(A, b, sol[:n], s), True
         except (QhullError, ValueError):
@@ -231,7 +235,7 @@ def refine_vertices(V: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
 def cdd_v_to_h(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Minimal H-representation of conv(V) by cdd (equalities become inequality pairs)."""
     n = V.shape[1]
-    mat = cdd.matrix_from_array(np.hstack([np.ones((len(V), 1)), V]), rep_type=cdd.RepType.GENERATOR)
+    mat = cdd.matrix_from_array(np.hstack([np.ones((len(V), 1)), V]).tolist(), rep_type=cdd.RepType.GENERATOR)
     poly = cdd.polyhedron_from_matrix(mat)
     h = cdd.copy_inequalities(poly)
     cdd.matrix_canonicalize(h)
@@ -248,7 +252,7 @@ def cdd_v_to_h(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def cdd_minimal_h(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Redundancy-free H-representation of {x : A x <= b} (any polyhedron) by cdd canonicalize."""
-    mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]), rep_type=cdd.RepType.INEQUALITY)
+    mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]).tolist(), rep_type=cdd.RepType.INEQUALITY)
     cdd.matrix_canonicalize(mat)
     arr = np.array(mat.array, dtype=float).reshape(-1, A.shape[1] + 1)
     lin = sorted(mat.lin_set)
@@ -351,8 +355,8 @@ def extreme_points(V: np.ndarray, A: np.ndarray, b: np.ndarray, ftol: float | No
         sel = np.nonzero(ok)[0]
         if len(sel) == 0:
             return V[sel]
-        keys = np.ascontiguousarray(np.packbits(T[sel], axis=1))
-        keys = keys.view(np.dtype((np.void, keys.shape[1]))).ravel()
+        packed = np.ascontiguousarray(np.packbits(T[sel], axis=1))
+        keys = packed.view(np.dtype((np.void, packed.shape[1]))).ravel()
         _, first = np.unique(keys, return_index=True)  # first point of each tight set, as the loop below
         return V[sel[np.sort(first)]]
     if ok.any():
@@ -360,9 +364,9 @@ def extreme_points(V: np.ndarray, A: np.ndarray, b: np.ndarray, ftol: float | No
         idx = np.nonzero(ok)[0]
         mT = int(cnt[idx].max())
         stack = np.zeros((len(idx), mT, n))
-        for r, i in enumerate(idx):
+        for j, i in enumerate(idx):
             rows = A[T[i]]
-            stack[r, :len(rows)] = rows
+            stack[j, :len(rows)] = rows
         sv = np.linalg.svd(stack, compute_uv=False)
         ok[idx] = sv[:, n - 1] > 1e-9
     keep, seen = [], set()
@@ -422,7 +426,7 @@ def lp_bounded(A: np.ndarray) -> bool:
     if FAST and _has_box_rows(A):
         return True
     res = linprog(np.zeros(m), A_eq=A.T, b_eq=np.zeros(n), bounds=[(1.0, None)] * m, method="highs")
-    return res.status == 0
+    return bool(res.status == 0)
 
 
 def _has_box_rows(A: np.ndarray) -> bool:
@@ -433,8 +437,8 @@ def _has_box_rows(A: np.ndarray) -> bool:
     lead = A[np.arange(len(A)), k]
     off = np.abs(A).sum(axis=1) - np.abs(lead)
     axis = (np.abs(lead) >= 1.0 - 1e-12) & (off <= 1e-12)
-    signed = set(zip(k[axis].tolist(), (lead[axis] > 0).tolist()))
-    return len(signed) == 2 * n
+    signed = set(zip(k[axis].tolist(), (lead[axis] > 0).tolist(), strict=True))
+    return bool(len(signed) == 2 * n)
 
 
 def lp_minimal(A: np.ndarray, b: np.ndarray, tol: float = 1e-9) -> np.ndarray:

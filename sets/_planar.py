@@ -9,6 +9,7 @@ chord), so the polygon changes by at most tol in Hausdorff distance per merged v
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -46,7 +47,8 @@ def _seg_dist(q: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
     t = np.where(pos, t / np.where(pos, L2, 1.0), 0.0)
     t = np.minimum(np.maximum(t, 0.0), 1.0)
     d = q - (p + t[:, None] * e)
-    return np.sqrt(np.einsum("ij,ij->i", d, d))
+    dist: np.ndarray = np.sqrt(np.einsum("ij,ij->i", d, d))
+    return dist
 
 
 def clean_loop(V: np.ndarray, tol: float | None = None) -> np.ndarray:
@@ -93,8 +95,8 @@ def hull(points: np.ndarray) -> np.ndarray:
         return clean_loop(P, tol)
     pts = [tuple(p) for p in P]
 
-    def half(seq):
-        out = []
+    def half(seq: Iterable[tuple[float, ...]]) -> list[tuple[float, ...]]:
+        out: list[tuple[float, ...]] = []
         for p in seq:
             while len(out) >= 2:
                 o, a = out[-2], out[-1]
@@ -171,7 +173,7 @@ def linear_map(M: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Image M V of a CCW loop under a 2x2 matrix, kept CCW (hull if M is near singular)."""
     if len(V) == 0:
         return V
-    W = V @ M.T
+    W: np.ndarray = V @ M.T
     det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
     nrm = float(np.abs(M).max())
     if nrm == 0.0:
@@ -249,7 +251,8 @@ def distance_to(points: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Euclidean distance of points (k, 2) to the convex polygon with CCW loop V (0 inside)."""
     k = len(points)
     if len(V) == 1:
-        return np.linalg.norm(points - V[0], axis=1)
+        d1: np.ndarray = np.linalg.norm(points - V[0], axis=1)
+        return d1
     Vn = _next(V)
     # distance to every edge segment, (k, nv)
     e = Vn - V
@@ -262,4 +265,5 @@ def distance_to(points: np.ndarray, V: np.ndarray) -> np.ndarray:
         A, b = loop_to_hrep(V)
         inside = np.all(points @ A.T <= b + 1e-12 * scale_of(V), axis=1)
         dist = np.where(inside, 0.0, dist)
-    return dist.reshape(k)
+    out: np.ndarray = dist.reshape(k)
+    return out

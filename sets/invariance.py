@@ -7,13 +7,14 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from . import _nd, _planar
+from . import _nd
 from .polytope import CONTAINS_TOL, Polytope, hausdorff_distance
 
 
 # ---------------------------------------------------------------------------- checks
-def _square(M, name: str) -> np.ndarray:
+def _square(M: ArrayLike, name: str) -> np.ndarray:
     M = np.asarray(M, dtype=float)
     if M.ndim != 2 or M.shape[0] != M.shape[1]:
         raise ValueError(f"{name} must be a square matrix, got shape {M.shape}")
@@ -22,7 +23,7 @@ def _square(M, name: str) -> np.ndarray:
     return M
 
 
-def _bounded_nonempty(P, name: str, n: int) -> Polytope:
+def _bounded_nonempty(P: object, name: str, n: int) -> Polytope:
     if not isinstance(P, Polytope):
         raise TypeError(f"{name} must be a Polytope, got {type(P).__name__}")
     if P.dim != n:
@@ -48,17 +49,17 @@ def _slack(g: np.ndarray, tol: float) -> float:
     return tol * max(float(np.abs(g).max(initial=0.0)), 1e-300)
 
 
-def is_rpi(Z: Polytope, A_K, W: Polytope, tol: float = CONTAINS_TOL) -> bool:
+def is_rpi(Z: Polytope, A_K: ArrayLike, W: Polytope, tol: float = CONTAINS_TOL) -> bool:
     """Definition 1: A_K Z ⊕ W ⊆ Z, checked facet-wise h_Z(A_K^T a) + h_W(a) <= b + tol * max|b|."""
     A_K = _square(A_K, "A_K")
     n = A_K.shape[0]
     _bounded_nonempty(Z, "Z", n)
     _bounded_nonempty(W, "W", n)
-    F, g = Z._hrep()
+    F, g = Z.hrep()
     return bool(np.all(Z.support(F @ A_K) + W.support(F) <= g + _slack(g, tol)))
 
 
-def is_invariant(S: Polytope, A_cl, tol: float = CONTAINS_TOL) -> bool:
+def is_invariant(S: Polytope, A_cl: ArrayLike, tol: float = CONTAINS_TOL) -> bool:
     """Positive invariance A_cl S ⊆ S (Proposition 2 condition (13)): h_S(A_cl^T a) <= b + tol * max|b|."""
     A_cl = _square(A_cl, "A_cl")
     n = A_cl.shape[0]
@@ -69,12 +70,12 @@ def is_invariant(S: Polytope, A_cl, tol: float = CONTAINS_TOL) -> bool:
     if _nd.FAST and n <= 4 and S.is_bounded:
         # vertices first: their hull gives the facets without one LP per row, and h_S(A_cl^T a_i) is
         # the largest a_i . A_cl v over the vertices v
-        V = S._need_vertices("is_invariant")
+        V = S.vertices
         if len(V) == 0:
             return True
-        F, g = S._hrep()
+        F, g = S.hrep()
         return bool(np.all((F @ A_cl @ V.T).max(axis=1) <= g + _slack(g, tol)))
-    F, g = S._hrep()
+    F, g = S.hrep()
     return bool(np.all(S.support(F @ A_cl) <= g + _slack(g, tol)))
 
 
@@ -83,10 +84,11 @@ def _modal_z0(A_K: np.ndarray, W: Polytope) -> Polytope:
     """Z_0 = {x : |V^-1 x| <= (I - |Λ|)^-1 max_w |V^-1 w|} with real Jordan blocks for complex λ."""
     n = A_K.shape[0]
     lam, Vc = np.linalg.eig(A_K)
-    WV = W._need_vertices("W")
+    WV = W.vertices
     if np.linalg.cond(Vc) > 1e10:
         return _schur_z0(A_K, W, lam)
-    cols, blocks = [], []  # blocks: ("real", |λ|) or ("complex", |λ|)
+    cols: list[np.ndarray] = []
+    blocks: list[tuple[str, float]] = []  # ("real", |λ|) or ("complex", |λ|)
     used = np.zeros(n, dtype=bool)
     for i in range(n):
         if used[i]:
@@ -107,7 +109,8 @@ def _modal_z0(A_K: np.ndarray, W: Polytope) -> Polytope:
         return _schur_z0(A_K, W, lam)
     Tinv = np.linalg.inv(T)
     Zw = WV @ Tinv.T  # disturbance vertices in modal coordinates
-    rows, rhs = [], []
+    rows: list[np.ndarray] = []
+    rhs: list[float] = []
     k = 0
     for kind, mod in blocks:
         if kind == "real":
@@ -137,14 +140,10 @@ def _modal_z0(A_K: np.ndarray, W: Polytope) -> Polytope:
     if n == 2 and all(kind == "real" for kind, _ in blocks):
         c1, c2 = h[0], h[2]
         V = np.array([[c1, -c2], [c1, c2], [-c1, c2], [-c1, -c2]]) @ T.T  # CCW box corners, mapped
-        if np.linalg.det(T) < 0:
-            V = V[::-1]
-        if min(c1, c2) <= 0:
-            return Polytope.from_vertices(V)
-        return Polytope._from_loop(_planar.clean_loop(V))
+        return Polytope.from_vertices(V)
     if all(kind == "real" for kind, _ in blocks) and n <= 10 and np.all(h > 0):
-        c = h[::2]  # box in modal coordinates: its 2^n corners mapped by T are the vertices
-        corners = np.array(list(itertools.product(*[(-cj, cj) for cj in c])))
+        half = h[::2]  # box in modal coordinates: its 2^n corners mapped by T are the vertices
+        corners = np.array(list(itertools.product(*[(-cj, cj) for cj in half])))
         return Polytope.from_vertices(corners @ T.T)
     return Polytope(G @ Tinv, h)
 
@@ -172,13 +171,13 @@ def _schur_z0(A_K: np.ndarray, W: Polytope, lam: np.ndarray) -> Polytope:
         raise ValueError("could not build an initial RPI set for this A_K; check that it is Schur")
     M = Q * D[None, :]
     Minv = np.linalg.inv(M)
-    beta = float(np.max(np.abs(W._need_vertices("W") @ Minv.T)))
+    beta = float(np.max(np.abs(W.vertices @ Minv.T)))
     c = beta / (1.0 - gamma)
     G = np.vstack([Minv, -Minv])
     return Polytope(G, np.full(2 * n, c))
 
 
-def rpi_sequence(A_K, W: Polytope, k: int) -> list[Polytope]:
+def rpi_sequence(A_K: ArrayLike, W: Polytope, k: int) -> list[Polytope]:
     """Nested RPI sets Z_0 ⊇ ... ⊇ Z_k with Z_{i+1} = A_K Z_i ⊕ W (Olaru et al. 2010; Figure 2).
 
     Z_0 = {x : |V^-1 x| <= (I - |Λ|)^-1 max_{w∈W} |V^-1 w|} for A_K = V Λ V^-1 (complex pairs: real
@@ -195,13 +194,6 @@ def rpi_sequence(A_K, W: Polytope, k: int) -> list[Polytope]:
         raise ValueError(f"k must be a nonnegative integer, got {k}")
     _spectral_radius_check(A_K)
     Z = [_modal_z0(A_K, W)]
-    if n == 2:  # straight on the CCW loops (same operations as A_K @ Z + W, without the wrappers)
-        WV = W._need_vertices("W")
-        V = Z[0]._need_vertices("Z_0")
-        for _ in range(int(k)):
-            V = _planar.minkowski_sum(_planar.linear_map(A_K, V), WV)
-            Z.append(Polytope._from_loop(V))
-        return Z
     for _ in range(int(k)):
         Z.append(A_K @ Z[-1] + W)
     return Z
@@ -219,7 +211,8 @@ class MRPIResult:
     norm: str
 
 
-def mrpi_outer(A_K, W: Polytope, eps: float = 1e-3, norm: str = "inf", s_max: int = 10000) -> MRPIResult:
+def mrpi_outer(A_K: ArrayLike, W: Polytope, eps: float = 1e-3, norm: str = "inf",
+               s_max: int = 10000) -> MRPIResult:
     """ε-outer RPI approximation of Z* = ⊕ A_K^i W (section 5.1), Raković et al. 2005 α/s/M(s) test.
 
     norm="inf": Raković's M(s) = max_j max(Σ h_W(±A_K^i^T e_j)), so Z ⊆ F_∞ ⊕ ε B_∞ (as in the paper).
@@ -236,15 +229,15 @@ def mrpi_outer(A_K, W: Polytope, eps: float = 1e-3, norm: str = "inf", s_max: in
     if norm not in ("inf", "2"):
         raise ValueError("norm must be 'inf' or '2'")
     _spectral_radius_check(A_K)
-    F, g = W._hrep()
+    F, g = W.hrep()
     if np.any(g <= 1e-12 * max(1.0, float(np.abs(g).max()))):
         raise ValueError("W must contain the origin in its interior (needed by the α/s criterion)")
-    WV = W._need_vertices("W")
+    WV = W.vertices
     Ai = np.eye(n)  # A_K^i
     sum_pos = np.zeros(n)
     sum_neg = np.zeros(n)
     sum2 = 0.0
-    for s in range(1, s_max + 1):
+    for s in range(1, s_max + 1):  # noqa: B007 - s (the terms taken) is the result
         # add term i = s-1 to M(s)
         P = WV @ Ai.T  # vertices of A^i W
         sum_pos += P.max(axis=0)
@@ -258,19 +251,13 @@ def mrpi_outer(A_K, W: Polytope, eps: float = 1e-3, norm: str = "inf", s_max: in
             break
     else:
         raise ValueError(f"mrpi_outer: no s <= {s_max} met the α/s criterion; increase s_max or eps")
-    # F_s = ⊕_{i<s} A_K^i W
-    if n == 2:  # one edge merge of all s polygons
-        loops, Ai = [], np.eye(n)
-        for _ in range(s):
-            loops.append(_planar.linear_map(Ai, WV))
-            Ai = A_K @ Ai
-        Fs = Polytope._from_loop(_planar.minkowski_sum_many(loops))
-    else:
-        Fs = W
-        Ai = np.eye(n)
-        for _ in range(1, s):
-            Ai = A_K @ Ai
-            Fs = Fs + Ai @ W
+    # F_s = ⊕_{i<s} A_K^i W (in 2-D one edge merge of all s polygons)
+    terms = [W] if n != 2 else [np.eye(n) @ W]
+    Ai = np.eye(n)
+    for _ in range(1, s):
+        Ai = A_K @ Ai
+        terms.append(Ai @ W)
+    Fs = Polytope.minkowski_sum(terms)
     Z = (1.0 / (1.0 - alpha)) * Fs
     return MRPIResult(Z=Z, s=s, alpha=alpha, eps=float(eps), norm=norm)
 
@@ -284,15 +271,15 @@ class MPIResult:
     iterations: int
     stopped_by: str  # "exact" | "hausdorff" | "max_iter" | "empty"
     invariant: bool
-    distances: list = field(default_factory=list)  # relative Hausdorff distance per iteration
+    distances: list[float] = field(default_factory=list)  # relative Hausdorff distance per iteration
 
 
 def _size(P: Polytope) -> float:
-    V = P._need_vertices("size")
+    V = P.vertices
     return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) if len(V) else 0.0
 
 
-def max_positive_invariant(A_cl, X: Polytope, rule: str = "exact", tol: float = 1e-4,
+def max_positive_invariant(A_cl: ArrayLike, X: Polytope, rule: str = "exact", tol: float = 1e-4,
                            max_iter: int = 500) -> MPIResult:
     """Maximal positively invariant Ω ⊆ X of x+ = A_cl x: Ω_{i+1} = Ω_i ∩ A_cl^-1 Ω_i (section 6.2).
 
@@ -317,10 +304,7 @@ def max_positive_invariant(A_cl, X: Polytope, rule: str = "exact", tol: float = 
             return MPIResult(omega, it, "exact", True, dists)
         if it == max_iter:
             break
-        F, g = omega._hrep()
-        new = Polytope(np.vstack([F, F @ A_cl]), np.concatenate([g, g]))
-        if _nd.FAST and new._bounded is None and omega._bounded is True:
-            new._bounded = True  # a subset of the bounded Ω_i (saves the boundedness LP)
+        new = omega & omega.inverse_image(A_cl)  # inside the bounded Ω_i: no boundedness LP
         if rule == "hausdorff":
             if new.is_empty:
                 return MPIResult(new, it + 1, "empty", True, dists)
@@ -339,19 +323,20 @@ class FeasibleSetResult:
     """X̄_N of section 5.2 and the whole sequence [X̄_1, ..., X̄_N]."""
 
     X_N: Polytope
-    sequence: list
+    sequence: list[Polytope]
 
 
-def _pre(A: np.ndarray, B: np.ndarray, X: Polytope, U: Polytope, S: Polytope, Ainv) -> Polytope:
+def _pre(A: np.ndarray, B: np.ndarray, X: Polytope, U: Polytope, S: Polytope, Ainv: np.ndarray | None) -> Polytope:
     """One-step set {x ∈ X : ∃u ∈ U, A x + B u ∈ S}."""
     n, m = B.shape
     if S.is_empty:
         return Polytope.empty(n)
     if Ainv is not None:
-        return (Ainv @ (S + (-B) @ U)) & X
-    FX, gX = X._any_hrep()
-    FU, gU = U._any_hrep()
-    FS, gS = S._hrep()
+        image: Polytope = Ainv @ (S + (-B) @ U)
+        return image & X
+    FX, gX = X.hrep(minimal=False)
+    FU, gU = U.hrep(minimal=False)
+    FS, gS = S.hrep()
     H = np.vstack([np.hstack([FX, np.zeros((len(FX), m))]),
                    np.hstack([np.zeros((len(FU), n)), FU]),
                    np.hstack([FS @ A, FS @ B])])
@@ -359,7 +344,7 @@ def _pre(A: np.ndarray, B: np.ndarray, X: Polytope, U: Polytope, S: Polytope, Ai
     return lifted.project(list(range(n)))
 
 
-def feasible_set(A, B, X: Polytope, U: Polytope, X_f: Polytope, N: int,
+def feasible_set(A: ArrayLike, B: ArrayLike, X: Polytope, U: Polytope, X_f: Polytope, N: int,
                  method: str = "auto") -> FeasibleSetResult:
     """X̄_1 = {x̄ ∈ X̄ | ∃ū ∈ Ū: A x̄ + B ū ∈ X̄_f}, X̄_{i+1} likewise from X̄_i (section 5.2).
 
@@ -389,6 +374,6 @@ def feasible_set(A, B, X: Polytope, U: Polytope, X_f: Polytope, N: int,
     S = X_f
     for _ in range(int(N)):
         S = _pre(A, B, X, U, S, Ainv)
-        S._need_vertices("X_i")
+        S.vertices  # noqa: B018 - computed now (what the next step and the caller use)
         seq.append(S)
     return FeasibleSetResult(X_N=seq[-1], sequence=seq)

@@ -8,9 +8,11 @@ an absolute slack of ``CONTAINS_TOL``.
 from __future__ import annotations
 
 import itertools
-from typing import NamedTuple
+from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import _nd, _planar
 
@@ -26,7 +28,7 @@ class ChebyshevBall(NamedTuple):
     radius: float
 
 
-def _as_matrix(M, name: str) -> np.ndarray:
+def _as_matrix(M: ArrayLike, name: str) -> np.ndarray:
     M = np.asarray(M, dtype=float)
     if M.ndim == 0:
         M = M.reshape(1, 1)
@@ -44,8 +46,17 @@ class Polytope:
 
     __array_ufunc__ = None  # so that numpy_matrix @ P calls P.__rmatmul__
 
+    _n: int
+    _Araw: np.ndarray | None  # the given rows (unit norm), None for a set built from points
+    _braw: np.ndarray | None
+    _V: np.ndarray | None  # extreme points; CCW loop in 2-D
+    _Amin: np.ndarray | None  # minimal H-representation, once known
+    _bmin: np.ndarray | None
+    _bounded: bool | None
+    _feasible: bool  # an LP found a point
+
     # ------------------------------------------------------------------ construction
-    def __init__(self, A, b):
+    def __init__(self, A: ArrayLike, b: ArrayLike) -> None:
         """P = {x : A x <= b}; A (m, n), b (m,), finite."""
         A = _as_matrix(A, "A")
         b = np.asarray(b, dtype=float).reshape(-1)
@@ -58,23 +69,25 @@ class Polytope:
         self._n = A.shape[1]
         A, b, infeasible = _nd.normalize_rows(A, b)
         self._Araw, self._braw = A, b
-        self._V: np.ndarray | None = None  # extreme points; CCW loop in 2-D
-        self._Amin: np.ndarray | None = None
-        self._bmin: np.ndarray | None = None
-        self._bounded: bool | None = None
+        self._V = None
+        self._Amin = None
+        self._bmin = None
+        self._bounded = None
+        self._feasible = False
         if infeasible:
             self._set_empty()
         elif len(A) == 0:
             self._bounded = False
 
     @classmethod
-    def _from_points(cls, V: np.ndarray, n: int | None = None) -> "Polytope":
+    def _from_points(cls, V: np.ndarray, n: int | None = None) -> Polytope:
         """conv(V), with V already validated; hull computed now."""
         self = object.__new__(cls)
         self._n = V.shape[1] if n is None else n
         self._Araw = self._braw = None
         self._Amin = self._bmin = None
         self._bounded = True
+        self._feasible = False
         if len(V) == 0:
             self._set_empty()
             return self
@@ -88,19 +101,20 @@ class Polytope:
         return self
 
     @classmethod
-    def _from_loop(cls, V: np.ndarray) -> "Polytope":
+    def _from_loop(cls, V: np.ndarray) -> Polytope:
         """2-D polygon from a CCW vertex loop already cleaned by _planar."""
         self = object.__new__(cls)
         self._n = 2
         self._Araw = self._braw = None
         self._Amin = self._bmin = None
         self._bounded = True
+        self._feasible = False
         self._V = V
         if len(V) == 0:
             self._set_empty()
         return self
 
-    def _set_empty(self):
+    def _set_empty(self) -> None:
         n = self._n
         self._V = np.zeros((0, n))
         A = np.zeros((2, n))
@@ -111,7 +125,7 @@ class Polytope:
         self._bounded = True
 
     @classmethod
-    def from_vertices(cls, V) -> "Polytope":
+    def from_vertices(cls, V: ArrayLike) -> Polytope:
         """Convex hull conv{v_1..v_k} of the rows of V (k, n)."""
         V = np.asarray(V, dtype=float)
         if V.ndim == 1:
@@ -123,7 +137,7 @@ class Polytope:
         return cls._from_points(V)
 
     @classmethod
-    def box(cls, lower, upper) -> "Polytope":
+    def box(cls, lower: ArrayLike, upper: ArrayLike) -> Polytope:
         """Axis-aligned box {x : lower <= x <= upper}."""
         lo = np.asarray(lower, dtype=float).reshape(-1)
         hi = np.asarray(upper, dtype=float).reshape(-1)
@@ -135,14 +149,48 @@ class Polytope:
             raise ValueError(f"box needs lower <= upper, got lower={lo} upper={hi}")
         n = lo.size
         if n <= 12:
-            V = np.array(list(itertools.product(*zip(lo, hi))), dtype=float)
+            V = np.array(list(itertools.product(*zip(lo, hi, strict=True))), dtype=float)
             return cls._from_points(V)
         return cls(np.vstack([np.eye(n), -np.eye(n)]), np.concatenate([hi, -lo]))
 
     @classmethod
-    def empty(cls, n: int) -> "Polytope":
+    def empty(cls, n: int) -> Polytope:
         """The empty set in R^n."""
         return cls._from_points(np.zeros((0, n)), n)
+
+    @classmethod
+    def product(cls, parts: Sequence[Polytope]) -> Polytope:
+        """P_1 × ... × P_k from the parts' minimal H-representations (block-diagonal rows; no vertices
+        are enumerated: for the 6-D Z and W of the coupled model). See cartesian_product for two sets."""
+        if not parts or not all(isinstance(p, Polytope) for p in parts):
+            raise TypeError("product needs a nonempty sequence of Polytopes")
+        reps = [p.hrep() for p in parts]
+        n = sum(p.dim for p in parts)
+        A = np.zeros((sum(len(a) for a, _ in reps), n))
+        r = c = 0
+        for (Ap, _), p in zip(reps, parts, strict=True):
+            A[r:r + len(Ap), c:c + p.dim] = Ap
+            r, c = r + len(Ap), c + p.dim
+        return cls(A, np.concatenate([b for _, b in reps]))
+
+    @classmethod
+    def minkowski_sum(cls, parts: Sequence[Polytope]) -> Polytope:
+        """P_1 ⊕ ... ⊕ P_k (e.g. F_s = ⊕_{i<s} A_K^i W of mrpi_outer); in 2-D one edge merge of all the
+        polygons, which is cheaper than k - 1 pairwise sums."""
+        if not parts or not all(isinstance(p, Polytope) for p in parts):
+            raise TypeError("minkowski_sum needs a nonempty sequence of Polytopes")
+        first = parts[0]
+        for p in parts[1:]:
+            first._check_same_dim(p, "Minkowski sum")
+        if first.dim == 2:
+            loops = [p._need_vertices("Minkowski sum") for p in parts]
+            if any(len(V) == 0 for V in loops):
+                return cls.empty(2)
+            return cls._from_loop(_planar.minkowski_sum_many(loops))
+        out = first
+        for p in parts[1:]:
+            out = out + p
+        return out
 
     # ------------------------------------------------------------------ representations
     @property
@@ -150,8 +198,8 @@ class Polytope:
         """Dimension n of the ambient space R^n."""
         return self._n
 
-    def _compute_vertices(self):
-        A, b = self._Araw, self._braw
+    def _compute_vertices(self) -> None:
+        A, b = self._raw()
         n = self._n
         if n == 2 and _planar.normals_bounded(A) and len(A) <= 150:  # pairwise O(m^3) path, else qhull
             self._V = _planar.hrep_to_loop(A, b)
@@ -206,12 +254,13 @@ class Polytope:
     def is_bounded(self) -> bool:
         """True if P is bounded (the empty set counts as bounded)."""
         if self._bounded is None:
-            if self._n == 2 and _planar.normals_bounded(self._Araw):
+            A, b = self._raw()
+            if self._n == 2 and _planar.normals_bounded(A):
                 self._bounded = True
             elif self._n >= 3:
-                if _nd.lp_bounded(self._Araw):
+                if _nd.lp_bounded(A):
                     self._bounded = True
-                elif not _nd.is_feasible(self._Araw, self._braw):
+                elif not _nd.is_feasible(A, b):
                     self._set_empty()
                 else:
                     self._bounded = False
@@ -226,20 +275,19 @@ class Polytope:
         if self._V is not None:
             return len(self._V) == 0
         if self.is_bounded and self._n <= 2:
-            self._need_vertices("is_empty")
-            return len(self._V) == 0
+            return len(self._need_vertices("is_empty")) == 0
         if self._V is not None:
             return len(self._V) == 0
-        if getattr(self, "_feasible", False) and _nd.FAST:  # an earlier LP found a point
+        if self._feasible and _nd.FAST:  # an earlier LP found a point
             return False
-        empty = not _nd.is_feasible(self._Araw, self._braw)
+        empty = not _nd.is_feasible(*self._raw())
         if empty:
             self._set_empty()
         else:
             self._feasible = True
         return empty
 
-    def _compute_minimal_h(self):
+    def _compute_minimal_h(self) -> None:
         if self._V is not None:
             V = self._V
             if len(V) == 0:
@@ -256,27 +304,41 @@ class Polytope:
             self._set_empty()
             return
         if self._n >= 3:  # LP redundancy removal: no vertex enumeration (cheap for 6-D products)
-            keep = _nd.lp_minimal(self._Araw, self._braw)
-            self._Amin, self._bmin = self._Araw[keep], self._braw[keep]
+            A, b = self._raw()
+            keep = _nd.lp_minimal(A, b)
+            self._Amin, self._bmin = A[keep], b[keep]
             return
         if self.is_bounded:
             self._need_vertices("A")
             self._compute_minimal_h()
             return
-        self._Amin, self._bmin = _nd.cdd_minimal_h(self._Araw, self._braw)
+        self._Amin, self._bmin = _nd.cdd_minimal_h(*self._raw())
+
+    def _raw(self) -> tuple[np.ndarray, np.ndarray]:
+        """The rows P was built from (only a set built from points has none, and it has its vertices)."""
+        assert self._Araw is not None and self._braw is not None
+        return self._Araw, self._braw
 
     def _hrep(self) -> tuple[np.ndarray, np.ndarray]:
         if self._Amin is None:
             self._compute_minimal_h()
+        assert self._Amin is not None and self._bmin is not None
         return self._Amin, self._bmin
 
     def _any_hrep(self) -> tuple[np.ndarray, np.ndarray]:
         """An H-representation, minimal if already known (cheapest available)."""
-        if self._Amin is not None:
+        if self._Amin is not None and self._bmin is not None:
             return self._Amin, self._bmin
-        if self._Araw is not None:
+        if self._Araw is not None and self._braw is not None:
             return self._Araw, self._braw
         return self._hrep()
+
+    def hrep(self, minimal: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(A, b) with unit-norm rows, P = {x : A x <= b} (copies): the minimal (redundancy-free)
+        representation, or with minimal=False the cheapest one at hand (the minimal one if known, else the
+        rows P was built from: exact, possibly redundant, and free for intersections and preimages)."""
+        A, b = self._hrep() if minimal else self._any_hrep()
+        return A.copy(), b.copy()
 
     @property
     def A(self) -> np.ndarray:
@@ -304,13 +366,13 @@ class Polytope:
         return f"Polytope(dim={self._n}, inequalities={len(self._any_hrep()[0])})"
 
     # ------------------------------------------------------------------ helpers
-    def _check_same_dim(self, other: "Polytope", op: str):
+    def _check_same_dim(self, other: Polytope, op: str) -> None:
         if not isinstance(other, Polytope):
             raise TypeError(f"{op} needs a Polytope, got {type(other).__name__}")
         if other._n != self._n:
             raise ValueError(f"{op}: dimension mismatch ({self._n}-D and {other._n}-D polytopes)")
 
-    def _vector(self, x, what: str) -> np.ndarray:
+    def _vector(self, x: ArrayLike, what: str) -> np.ndarray:
         x = np.asarray(x, dtype=float).reshape(-1)
         if x.shape[0] != self._n:
             raise ValueError(f"{what}: vector has {x.shape[0]} entries, the polytope is {self._n}-D")
@@ -319,7 +381,7 @@ class Polytope:
         return x
 
     # ------------------------------------------------------------------ algebra
-    def translate(self, t) -> "Polytope":
+    def translate(self, t: ArrayLike) -> Polytope:
         """{x + t : x in P}."""
         t = self._vector(t, "translate")
         if self._V is not None and len(self._V) == 0:
@@ -328,13 +390,14 @@ class Polytope:
         out._n = self._n
         out._bounded = self._bounded
         out._V = None if self._V is None else self._V + t
+        out._feasible = self._feasible
         out._Araw = self._Araw
-        out._braw = None if self._Araw is None else self._braw + self._Araw @ t
+        out._braw = None if self._Araw is None or self._braw is None else self._braw + self._Araw @ t
         out._Amin = self._Amin
-        out._bmin = None if self._Amin is None else self._bmin + self._Amin @ t
+        out._bmin = None if self._Amin is None or self._bmin is None else self._bmin + self._Amin @ t
         return out
 
-    def __add__(self, other) -> "Polytope":
+    def __add__(self, other: Polytope | ArrayLike) -> Polytope:
         """Minkowski sum P ⊕ Q (paper eq. (9) tube {x̄} ⊕ Z); a vector is a translation."""
         if not isinstance(other, Polytope):
             return self.translate(other)
@@ -348,10 +411,10 @@ class Polytope:
         S = (V1[:, None, :] + V2[None, :, :]).reshape(-1, self._n)
         return Polytope._from_points(S, self._n)
 
-    def __radd__(self, other) -> "Polytope":
+    def __radd__(self, other: Polytope | ArrayLike) -> Polytope:
         return self.__add__(other)
 
-    def __sub__(self, other) -> "Polytope":
+    def __sub__(self, other: Polytope | ArrayLike) -> Polytope:
         """Pontryagin difference P ⊖ Q = {x : x + Q ⊆ P} (paper eqs. (10), (11)); a vector translates."""
         if not isinstance(other, Polytope):
             return self.translate(-self._vector(other, "translate"))
@@ -365,21 +428,21 @@ class Polytope:
         A, b = self._any_hrep()  # any H-representation of P gives P ⊖ Q exactly
         return Polytope(A, b - other.support(A))
 
-    def __neg__(self) -> "Polytope":
+    def __neg__(self) -> Polytope:
         return (-np.eye(self._n)) @ self
 
-    def __mul__(self, s) -> "Polytope":
+    def __mul__(self, s: float) -> Polytope:
         """Scaling s P for a real scalar s."""
         if not np.isscalar(s):
             return NotImplemented
-        s = float(s)
+        s = float(s)  # type: ignore[arg-type]  # a numpy scalar or a number (np.isscalar)
         if not np.isfinite(s):
             raise ValueError("scale factor must be finite")
         return (s * np.eye(self._n)) @ self
 
     __rmul__ = __mul__
 
-    def __rmatmul__(self, M) -> "Polytope":
+    def __rmatmul__(self, M: ArrayLike) -> Polytope:
         """Linear image M P = {M x : x in P} (e.g. A_K Z, K Z of eq. (11))."""
         M = _as_matrix(M, "M")
         if M.shape[1] != self._n:
@@ -397,10 +460,10 @@ class Polytope:
             return Polytope(A @ np.linalg.inv(M), b)
         raise ValueError("M @ P for an unbounded P needs an invertible square M")
 
-    def __matmul__(self, other):
+    def __matmul__(self, other: object) -> Any:
         return NotImplemented
 
-    def inverse_image(self, M) -> "Polytope":
+    def inverse_image(self, M: ArrayLike) -> Polytope:
         """Preimage {x : M x in P} (the Ω iteration's A(Ω) A_cl x <= b(Ω), section 6.2)."""
         M = _as_matrix(M, "M")
         if M.shape[0] != self._n:
@@ -408,7 +471,7 @@ class Polytope:
         A, b = self._any_hrep()
         return Polytope(A @ M, b)
 
-    def __and__(self, other: "Polytope") -> "Polytope":
+    def __and__(self, other: Polytope) -> Polytope:
         """Intersection P ∩ Q."""
         self._check_same_dim(other, "intersection")
         A1, b1 = self._any_hrep()
@@ -418,7 +481,7 @@ class Polytope:
             out._bounded = True  # inside a bounded set (what lp_bounded would find, without its LP)
         return out
 
-    def cartesian_product(self, other: "Polytope") -> "Polytope":
+    def cartesian_product(self, other: Polytope) -> Polytope:
         """P × Q = {(x, y) : x in P, y in Q} (e.g. the 6-D Z from three 2-D axis sets), no hull needed."""
         if not isinstance(other, Polytope):
             raise TypeError("cartesian_product needs a Polytope")
@@ -430,14 +493,14 @@ class Polytope:
         A = np.block([[A1, np.zeros((len(A1), n2))], [np.zeros((len(A2), n1)), A2]])
         out = Polytope(A, np.concatenate([b1, b2]))
         if self.is_bounded and other.is_bounded:
-            V1, V2 = self._V, other._V
+            V1, V2 = self._need_vertices("cartesian_product"), other._need_vertices("cartesian_product")
             out._V = np.hstack([np.repeat(V1, len(V2), axis=0), np.tile(V2, (len(V1), 1))])
             out._Amin, out._bmin = out._Araw, out._braw
             out._bounded = True
         return out
 
     # ------------------------------------------------------------------ queries
-    def support(self, d) -> np.ndarray | float:
+    def support(self, d: ArrayLike) -> Any:
         """Support function h_P(d) = max_{x in P} d^T x for d (n,) or a batch (m, n); -inf if empty."""
         D = np.asarray(d, dtype=float)
         single = D.ndim == 1
@@ -460,7 +523,7 @@ class Polytope:
             h = np.array([_nd.lp_max(di, A, b)[1] for di in D])
         return float(h[0]) if single else h
 
-    def contains(self, x, tol: float = CONTAINS_TOL):
+    def contains(self, x: Polytope | ArrayLike, tol: float = CONTAINS_TOL) -> Any:
         """x ∈ P for a point (n,) -> bool, a batch (m, n) -> bool array, or Q ⊆ P for a Polytope Q."""
         A, b = self._any_hrep() if self._V is None else self._hrep()
         if isinstance(x, Polytope):
@@ -495,11 +558,11 @@ class Polytope:
         status, val, sol = _nd.lp_max(c, Aext, bext)
         if status == "infeasible":
             raise ValueError("chebyshev_center of an empty polytope; check the constraints")
-        if status == "unbounded":
+        if status == "unbounded" or sol is None:
             raise ValueError("chebyshev_center: P contains arbitrarily large balls (unbounded)")
         return ChebyshevBall(sol[:n], float(max(sol[n], 0.0)))
 
-    def project(self, dims) -> "Polytope":
+    def project(self, dims: ArrayLike) -> Polytope:
         """Projection onto the coordinates dims (e.g. (2, 3) for (p_y, v_y) of the 6-D state)."""
         dims = [int(i) for i in np.atleast_1d(dims)]
         if not dims or len(set(dims)) != len(dims) or any(i < 0 or i >= self._n for i in dims):
@@ -513,7 +576,7 @@ class Polytope:
 
         A, b = self._any_hrep()
         elim = [i + 1 for i in range(self._n) if i not in dims]
-        mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]), rep_type=cdd.RepType.INEQUALITY)
+        mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]).tolist(), rep_type=cdd.RepType.INEQUALITY)
         out = cdd.block_elimination(mat, set(elim))  # Fourier-Motzkin; drops the eliminated columns
         kept = sorted(set(dims))
         arr = np.array(out.array, dtype=float).reshape(-1, len(kept) + 1)
@@ -526,7 +589,7 @@ class Polytope:
             Ap, bp = np.vstack([Ap, -Ap[lin]]), np.concatenate([bp, -bp[lin]])
         return Polytope(Ap, bp)
 
-    def equals(self, other: "Polytope", tol: float = 1e-7) -> bool:
+    def equals(self, other: Polytope, tol: float = 1e-7) -> bool:
         """P = Q up to Hausdorff distance tol (unbounded sets: mutual inclusion with slack tol)."""
         self._check_same_dim(other, "equals")
         if self.is_empty or other.is_empty:
@@ -535,9 +598,9 @@ class Polytope:
             return hausdorff_distance(self, other) <= tol
         if self.is_bounded != other.is_bounded:
             return False
-        return self.contains(other, tol=tol) and other.contains(self, tol=tol)  # unbounded: both inclusions
+        return bool(self.contains(other, tol=tol) and other.contains(self, tol=tol))  # unbounded: both inclusions
 
-    def plot(self, ax=None, **kwargs):
+    def plot(self, ax: Any = None, **kwargs: Any) -> Any:
         """Draw a 2-D polytope (filled) or a 1-D interval on a matplotlib axis; returns the artist."""
         if self._n not in (1, 2):
             raise ValueError(f"plot draws 1-D or 2-D polytopes; project this {self._n}-D one first")
@@ -559,7 +622,7 @@ class Polytope:
         return patch
 
 
-def distance_to_polytope(points, P: Polytope) -> np.ndarray:
+def distance_to_polytope(points: ArrayLike, P: Polytope) -> np.ndarray:
     """Euclidean distance of each point (m, n) to the bounded polytope P (0 inside); QP in n-D."""
     X = np.atleast_2d(np.asarray(points, dtype=float))
     V = P._need_vertices("distance")
@@ -570,9 +633,10 @@ def distance_to_polytope(points, P: Polytope) -> np.ndarray:
     if P.dim == 1:
         lo, hi = V.min(), V.max()
         x = X[:, 0]
-        return np.maximum(0.0, np.maximum(lo - x, x - hi))
+        out1: np.ndarray = np.maximum(0.0, np.maximum(lo - x, x - hi))
+        return out1
     A, b = P._hrep()
-    inside = np.all(X @ A.T <= b + 1e-12 * _nd.scale_of(V), axis=1)
+    inside = np.all(X @ A.T <= b + 1e-12 * _planar.scale_of(V), axis=1)
     out = np.zeros(len(X))
     for k in np.nonzero(~inside)[0]:
         d = _wolfe_distance(X[k], V)
@@ -599,7 +663,8 @@ def _wolfe_nearest(x: np.ndarray, V: np.ndarray, max_iter: int = 500) -> np.ndar
     for _ in range(max_iter):
         j = int(np.argmin(P @ y))
         if y @ y - P[j] @ y <= eps or j in S:
-            return x + y
+            nearest: np.ndarray = x + y
+            return nearest
         S.append(j)
         lam = np.append(lam, 0.0)
         for _inner in range(len(S) + 5):

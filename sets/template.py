@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .polytope import Polytope
 
@@ -28,7 +29,7 @@ class TemplateRPIResult:
     slack: float  # min_j (t_j - h_{A_K Z}(c_j) - h_W(c_j)) (>= -tol when rpi)
 
 
-def default_template(A_K: np.ndarray, K: np.ndarray | None = None, powers: int = 3, normals=None,
+def default_template(A_K: ArrayLike, K: ArrayLike | None = None, powers: int = 3, normals: ArrayLike | None = None,
                      normal_powers: int = 2) -> np.ndarray:
     """Unit rows: the coordinate axes, their pairwise sums and differences, (with K) the input directions
     K A_K^j, j = 0..powers (so that the bound on K z is tight), and (with normals, e.g. W's facet normals) those
@@ -66,15 +67,17 @@ def _vertices(C: np.ndarray, t: np.ndarray) -> np.ndarray:
     if C.shape[1] == 1:
         return np.array([[np.min(t[C[:, 0] > 0] / C[C[:, 0] > 0, 0])], [np.max(t[C[:, 0] < 0] / C[C[:, 0] < 0, 0])]])
     hs = HalfspaceIntersection(np.hstack([C, -t[:, None]]), np.zeros(C.shape[1]))
-    return hs.intersections
+    V: np.ndarray = hs.intersections
+    return V
 
 
 def _support_by_vertices(V: np.ndarray, D: np.ndarray) -> np.ndarray:
-    return np.max(D @ V.T, axis=1)
+    h: np.ndarray = np.max(D @ V.T, axis=1)
+    return h
 
 
-def template_rpi(A_K, W: Polytope, C=None, K=None, max_iter: int = 500, tol: float = 1e-10,
-                 series_terms: int = 400) -> TemplateRPIResult:
+def template_rpi(A_K: ArrayLike, W: Polytope, C: ArrayLike | None = None, K: ArrayLike | None = None,
+                 max_iter: int = 500, tol: float = 1e-10, series_terms: int = 400) -> TemplateRPIResult:
     """The least RPI set of template C containing the minimal RPI set of (A_K, W); see the module docstring.
     C None: default_template(A_K, K, normals = W's facet normals)."""
     A_K = np.asarray(A_K, float)
@@ -96,7 +99,7 @@ def template_rpi(A_K, W: Polytope, C=None, K=None, max_iter: int = 500, tol: flo
     hW = _support_by_vertices(Vw, C)
     CA = C @ A_K
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 - it (iterations done) is reported
         need = hW + _support_by_vertices(_vertices(C, t), CA)
         if np.all(need <= t + tol * max(1.0, float(np.max(np.abs(t))))):
             break

@@ -3,8 +3,16 @@ import numpy as np
 import pytest
 from scipy.signal import place_poles
 
-from sets import (Polytope, feasible_set, hausdorff_distance, is_invariant, is_rpi, max_positive_invariant,
-                  mrpi_outer, rpi_sequence)
+from sets import (
+    Polytope,
+    feasible_set,
+    hausdorff_distance,
+    is_invariant,
+    is_rpi,
+    max_positive_invariant,
+    mrpi_outer,
+    rpi_sequence,
+)
 
 DT = 0.1
 A = np.array([[1.0, DT], [0.0, 1.0]])
@@ -168,7 +176,7 @@ def test_feasible_set_both_methods_agree():
     r2 = feasible_set(A, B, Xbar, Ubar, Xf, 6, method="projection")
     assert len(r1.sequence) == 6 and r1.X_N is r1.sequence[-1]
     prev = Xf
-    for s1, s2 in zip(r1.sequence, r2.sequence):
+    for s1, s2 in zip(r1.sequence, r2.sequence, strict=True):
         assert hausdorff_distance(s1, s2) < 1e-8
         assert s1.contains(prev)  # X_f is control invariant -> the sets grow
         assert Xbar.contains(s1)
@@ -196,7 +204,9 @@ def test_rpi_sequence_special_spectra(A_K):
 
 
 def test_rpi_sequence_4d_complex_blocks():
-    rot = lambda r, t: r * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    def rot(r: float, t: float) -> np.ndarray:
+        return r * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+
     T = np.random.default_rng(0).normal(size=(4, 4)) + 3 * np.eye(4)
     J = np.zeros((4, 4))
     J[:2, :2], J[2:, 2:] = rot(0.8, 0.5), rot(0.5, 1.2)

@@ -6,8 +6,7 @@ import pytest
 from scipy.optimize import linprog
 from scipy.spatial import cKDTree
 
-from sets import Polytope, is_invariant, max_positive_invariant, rpi_sequence
-from sets import _nd
+from sets import Polytope, _nd, is_invariant, max_positive_invariant, rpi_sequence
 
 SEEDS = range(12)
 
@@ -219,7 +218,7 @@ def test_rpi_sequence_3d_thin_w_matches_reference(seed):
     Zf = rpi_sequence(A_K, W, 4)
     with _nd.reference_path():
         Zr = rpi_sequence(A_K, Polytope.box(-hi, hi), 4)
-    for zf, zr in zip(Zf, Zr):
+    for zf, zr in zip(Zf, Zr, strict=True):
         s = _nd.scale_of(zr.vertices)
         assert same_points(zf.vertices, zr.vertices, 1e-12 * s)
         assert same_facets(zf.A, zf.b, zr.A, zr.b, 1e-12 * max(1.0, s))

@@ -2,8 +2,7 @@
 import numpy as np
 import pytest
 
-from sets import Polytope, hausdorff_distance
-from sets import _nd, _planar
+from sets import Polytope, _nd, _planar, hausdorff_distance
 
 
 def square(r=1.0):
@@ -64,9 +63,9 @@ def test_empty_and_unbounded():
     assert U.support([1, 1]) == pytest.approx(2.0)
     assert U.support([-1, 0]) == np.inf
     with pytest.raises(ValueError, match="bounded"):
-        U.vertices
+        _ = U.vertices
     with pytest.raises(ValueError, match="bounded"):
-        U.volume
+        _ = U.volume
     E3 = Polytope(np.vstack([np.eye(3), -np.eye(3)]), [1, 1, 1, -2, 1, 1])
     assert E3.is_empty
 
@@ -133,9 +132,45 @@ def test_inverse_image_and_intersection():
     M = np.array([[2.0, 0.0], [0.0, 0.5]])
     P = square().inverse_image(M)
     assert P.equals(Polytope.box([-0.5, -2], [0.5, 2]))
-    I = square() & Polytope.box([0, 0], [3, 3])
-    assert I.equals(Polytope.box([0, 0], [1, 1]))
+    inter = square() & Polytope.box([0, 0], [3, 3])
+    assert inter.equals(Polytope.box([0, 0], [1, 1]))
     assert (square() & Polytope.box([2, 2], [3, 3])).is_empty
+
+
+def test_hrep_minimal_and_cheapest():
+    P = Polytope(np.vstack([np.eye(2), -np.eye(2), [[1.0, 1.0]]]), [1, 1, 1, 1, 5])  # last row redundant
+    A, b = P.hrep(minimal=False)
+    assert A.shape == (5, 2) and np.allclose(np.linalg.norm(A, axis=1), 1.0)
+    A, b = P.hrep()
+    assert A.shape == (4, 2) and np.allclose(np.linalg.norm(A, axis=1), 1.0)
+    assert np.allclose(A, P.A) and np.allclose(b, P.b)
+    A[:] = 0.0  # a copy: the polytope is unchanged
+    assert P.contains([0.5, 0.5]) and np.allclose(np.abs(P.A).sum(axis=1), 1.0)
+
+
+def test_product_of_many_is_the_pairwise_cartesian_product():
+    parts = [Polytope.box([-1, -2], [1, 2]), Polytope.from_vertices([[0, 0], [1, 0], [0, 1]]),
+             Polytope.box([3], [4])]
+    P = Polytope.product(parts)
+    Q = parts[0].cartesian_product(parts[1]).cartesian_product(parts[2])
+    assert P.dim == 5 and P.equals(Q)
+    assert P.volume == pytest.approx(4 * 2 * 0.5 * 1)
+    with pytest.raises(TypeError):
+        Polytope.product([])
+
+
+def test_minkowski_sum_of_many_is_the_pairwise_sum():
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3):
+        parts = [Polytope.from_vertices(rng.normal(size=(6, n))) for _ in range(4)]
+        S = Polytope.minkowski_sum(parts)
+        T = parts[0] + parts[1] + parts[2] + parts[3]
+        assert S.equals(T, tol=1e-9)
+    one = Polytope.box([0, 0], [1, 2])
+    assert Polytope.minkowski_sum([one]).equals(one)
+    assert Polytope.minkowski_sum([one, Polytope.empty(2)]).is_empty
+    with pytest.raises(ValueError, match="dimension"):
+        Polytope.minkowski_sum([one, Polytope.box([0], [1])])
 
 
 def test_support_batch_and_single():
@@ -248,7 +283,7 @@ def test_qhull_vs_cdd_facets_nd():
         Ac, bc = _nd.cdd_v_to_h(V)
         assert len(Aq) == len(Ac)
         # same facets: each qhull row matches a cdd row
-        for a, bb in zip(Aq, bq):
+        for a, bb in zip(Aq, bq, strict=True):
             assert np.min(np.abs(Ac - a).max(axis=1) + np.abs(bc - bb)) < 1e-8
         Vc, _ = _nd.cdd_h_to_v(Ac, bc)
         assert len(Vc) == len(Vq)

@@ -8,12 +8,21 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 
-from sets import (Polytope, hausdorff_distance, is_invariant, is_rpi, max_positive_invariant, mrpi_outer,
-                  rpi_sequence)
-from sets import _nd, _planar
+from sets import (
+    Polytope,
+    _nd,
+    _planar,
+    hausdorff_distance,
+    is_invariant,
+    is_rpi,
+    max_positive_invariant,
+    mrpi_outer,
+    rpi_sequence,
+)
 
 # modest by default (suite < 60 s); SETS_HYPOTHESIS_EXAMPLES=500 for a long search
-SETTINGS = settings(max_examples=int(os.environ.get("SETS_HYPOTHESIS_EXAMPLES", "25")), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(max_examples=int(os.environ.get("SETS_HYPOTHESIS_EXAMPLES", "25")), deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
 
 
 def points(n, k_min=None, k_max=None):
@@ -159,7 +168,7 @@ def test_planar_hull_vs_qhull_and_cdd():
         A1, b1 = _planar.loop_to_hrep(L)
         A2, b2 = _nd.cdd_v_to_h(V)
         assert len(A1) == len(A2)
-        for a, bb in zip(A1, b1):
+        for a, bb in zip(A1, b1, strict=True):
             assert np.min(np.abs(A2 - a).max(axis=1) + np.abs(b2 - bb)) < 1e-9
 
 
@@ -205,13 +214,13 @@ def test_hausdorff_support_formula_3d_qp():
 @given(seed=seeds, n=st.sampled_from([2, 3]))
 def test_intersection_pointwise(seed, n):
     P, Q = rand_poly(seed, n), rand_poly(seed + 1, n, center=0.5)
-    I = P & Q
+    inter = P & Q
     X = np.random.default_rng(seed).normal(size=(500, n)) * 2
-    inI = I.contains(X, tol=1e-9)
+    inI = inter.contains(X, tol=1e-9)
     both = P.contains(X, tol=1e-9) & Q.contains(X, tol=1e-9)
     assert np.array_equal(inI, both)
-    if not I.is_empty:
-        assert P.contains(I, tol=1e-8) and Q.contains(I, tol=1e-8)
+    if not inter.is_empty:
+        assert P.contains(inter, tol=1e-8) and Q.contains(inter, tol=1e-8)
 
 
 # ------------------------------------------------------------------------ invariant sets
@@ -277,7 +286,7 @@ def test_mpi_is_finitely_determined_intersection(seed):
         stays &= X.contains(Y, tol=1e-9)
         Y = Y @ A_cl.T
     margin = np.array([hausdorff_distance(Polytope.from_vertices(p[None]), res.set) > 1e-6
-                       if not i else 1.0 for p, i in zip(pts, inside)]) > 0
+                       if not i else 1.0 for p, i in zip(pts, inside, strict=True)]) > 0
     assert np.array_equal(inside[margin], stays[margin])
 
 
@@ -343,7 +352,7 @@ def test_feasible_set_minkowski_path_vs_lifted_projection(seed):
     Xf = Polytope.box(-rng.uniform(0.05, 0.3, 2), rng.uniform(0.05, 0.3, 2))
     r1 = feasible_set(A, B, X, U, Xf, 3)
     r2 = feasible_set(A, B, X, U, Xf, 3, method="projection")
-    for s1, s2 in zip(r1.sequence, r2.sequence):
+    for s1, s2 in zip(r1.sequence, r2.sequence, strict=True):
         assert s1.is_empty == s2.is_empty
         if not s1.is_empty:
             assert hausdorff_distance(s1, s2) < 1e-8
