@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
@@ -66,6 +67,15 @@ _MANUAL_INPUT = frozenset((Mode.POSCTL, Mode.ALT_HOLD, Mode.LOITER, Mode.STABILI
 _GUIDED = frozenset((Mode.POSCTL, Mode.HOLD, Mode.TAKEOFF, Mode.RTL, Mode.LAND, Mode.OFFBOARD, Mode.GUIDED,
                      Mode.LOITER, Mode.BRAKE))
 _AUTO = frozenset((Mode.HOLD, Mode.TAKEOFF, Mode.RTL, Mode.LAND, Mode.OFFBOARD))
+
+
+class RtlPhase(StrEnum):
+    """Return to launch: climb to the return altitude, fly home at it, land there."""
+
+    NONE = ""
+    CLIMB = "climb"
+    RETURN = "return"
+    LAND = "land"
 
 
 @dataclass
@@ -129,7 +139,7 @@ class Autopilot:
         self.takeoff_target_ned: np.ndarray | None = None
         self.guided_takeoff = False
         self.guided_stopped = False
-        self.rtl_phase = ""
+        self.rtl_phase = RtlPhase.NONE
         self.battery_remaining = 1.0
         self.armed_since_us: int | None = None
         self.landed_since_us: int | None = 0
@@ -173,7 +183,7 @@ class Autopilot:
             return M.MAV_LANDED_STATE_ON_GROUND
         if self.mode == Mode.TAKEOFF or self.guided_takeoff:
             return M.MAV_LANDED_STATE_TAKEOFF
-        if self.mode == Mode.LAND or (self.mode == Mode.RTL and self.rtl_phase == "land"):
+        if self.mode == Mode.LAND or (self.mode == Mode.RTL and self.rtl_phase == RtlPhase.LAND):
             return M.MAV_LANDED_STATE_LANDING
         return M.MAV_LANDED_STATE_IN_AIR
 
@@ -206,7 +216,7 @@ class Autopilot:
             if q.landed:
                 self.hold_point = p.copy()
         if mode == Mode.RTL:
-            self.rtl_phase = "climb"
+            self.rtl_phase = RtlPhase.CLIMB
         self.guided_takeoff = False if mode != Mode.GUIDED else self.guided_takeoff
         self.guided_stopped = False
         if mode != self.mode:
@@ -609,14 +619,14 @@ class Autopilot:
     def _rtl(self) -> list[float]:
         q = self.quad
         p = np.asarray(q.position_ned, dtype=float)
-        rtl_z = min(self.home_ned[2] - self.params.si("rtl_alt_m"), p[2]) if self.rtl_phase == "climb" else None
-        if self.rtl_phase == "climb":
+        rtl_z = min(self.home_ned[2] - self.params.si("rtl_alt_m"), p[2]) if self.rtl_phase == RtlPhase.CLIMB else None
+        if self.rtl_phase == RtlPhase.CLIMB:
             self.rtl_z = rtl_z
-            self.rtl_phase = "return"
-        if self.rtl_phase == "return":
+            self.rtl_phase = RtlPhase.RETURN
+        if self.rtl_phase == RtlPhase.RETURN:
             tgt = np.array([self.home_ned[0], self.home_ned[1], self.rtl_z])
             if np.linalg.norm(p - tgt) < 0.5 and np.linalg.norm(q.velocity_ned) < 0.5:
-                self.rtl_phase = "land"
+                self.rtl_phase = RtlPhase.LAND
             return self._track(tgt)
         if q.landed:
             return self._idle()

@@ -15,6 +15,8 @@ import math
 import struct
 from dataclasses import dataclass
 
+from sim.modes import Flavour
+
 # MAV_PARAM_TYPE
 UINT8, INT8, UINT16, INT16, UINT32, INT32, REAL32 = 1, 2, 3, 4, 5, 6, 9
 _INT_RANGES = {
@@ -105,11 +107,11 @@ class ParamTable:
     """Ordered parameters of one vehicle; values kept in the parameter's own units and type."""
 
     def __init__(self, flavour: str = "px4", system_id: int = 1):
-        if flavour not in ("px4", "ardupilot"):
+        if flavour not in tuple(Flavour):
             raise ValueError(f"flavour must be 'px4' or 'ardupilot', not {flavour!r}")
-        self.flavour = flavour
-        self.bytewise = flavour == "px4"
-        self._params = _px4_defaults(system_id) if flavour == "px4" else _ardupilot_defaults(system_id)
+        self.flavour = Flavour(flavour)
+        self.bytewise = self.flavour == Flavour.PX4  # PX4 sends integers bytewise, ArduPilot as a C cast to float
+        self._params = _px4_defaults(system_id) if self.bytewise else _ardupilot_defaults(system_id)
         self._by_name = {p.name: p for p in self._params}
         self._by_key = {p.si_key: p for p in self._params if p.si_key}
 
