@@ -11,10 +11,8 @@ import asyncio
 import os
 import random
 import re
-import signal
 import socket
 import struct
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,7 +22,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from conftest import free_port  # noqa: E402
+from offboard.simproc import SimProcess  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ABSURD_FLOATS = [float("nan"), float("inf"), float("-inf"), 1e38, -1e38, 3.4e38, -0.0, 0.0, 1e-45, 12345.678]
@@ -168,44 +166,33 @@ def flood(n: int, seed: int) -> list[bytes]:
 
 
 # ------------------------------------------------------------------------------------------ the vehicle
-class SimUnderTest:
-    """`python -m sim` in real time on free loopback ports, NOT quiet (its stderr names handler errors)."""
+class SimUnderTest(SimProcess):
+    """The simulator (offboard.simproc.SimProcess) in real time on free loopback ports, NOT quiet (its stderr
+    names handler errors), with the offboard peer's socket ``rx`` bound where the vehicle sends, before it starts.
+    ``listen``/``remote``/``tcp``: the vehicle's UDP port, the peer's, the ArduPilot flavour's TCP server."""
 
     def __init__(self, tmp_path: Path, autopilot: str = "px4"):
-        self.listen, self.remote = free_port(), free_port()
-        self.gcs_listen, self.gcs_remote = free_port(), free_port()
-        self.tcp = free_port(socket.SOCK_STREAM) if autopilot == "ardupilot" else None
-        self.err_path = tmp_path / f"sim-{autopilot}.stderr"
+        super().__init__(autopilot=autopilot, lockstep=False, seed=1, start_ned=None, quiet=False, startup="instant",
+                         transport="tcp" if autopilot == "ardupilot" else "udp", cwd=ROOT)
+        self.listen, self.remote, self.tcp = self.sim_port, self.agent_port, self.tcp_port
         self.rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the offboard peer's port: our stream
         self.rx.bind(("127.0.0.1", self.remote))
         self.rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        argv = [sys.executable, "-m", "sim", "--autopilot", autopilot, "--udp-listen", f"127.0.0.1:{self.listen}",
-                "--udp-remote", f"127.0.0.1:{self.remote}", "--gcs-listen", f"127.0.0.1:{self.gcs_listen}",
-                "--gcs-remote", f"127.0.0.1:{self.gcs_remote}",
-                "--tcp", f"127.0.0.1:{self.tcp}" if self.tcp else "off", "--seed", "1", "--startup", "instant"]
-        self.err = open(self.err_path, "w")
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self.err, text=True, cwd=ROOT,
-                                     env={**os.environ, "MAVLINK20": "1"})
-        line = self.proc.stdout.readline()
-        assert line.startswith("sim ready"), line
+        try:
+            self.start_sync()
+        except BaseException:
+            self.rx.close()
+            raise
 
     def stderr_text(self) -> str:
-        self.err.flush()
-        return self.err_path.read_text()
+        return self.stderr()
 
     def handler_errors(self) -> list[str]:
         return [ln for ln in self.stderr_text().splitlines() if "handler error" in ln or "Traceback" in ln]
 
     def close(self):
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        self.stop_sync()
         self.rx.close()
-        self.err.close()
 
 
 def drain(sock: socket.socket) -> None:
@@ -436,8 +423,6 @@ def _agent_flights_under_fuzz(tmp_path, src_systems=(1, 255)) -> dict:
     real-time flights, so side by side they take the wall time of one). Returns {src_system: (returncode, stderr,
     datagrams sent, agent alive right after the fuzz, datagrams the agent sent back to the fuzzing socket)}."""
     async def main(src_system: int):
-        from offboard.simproc import SimProcess
-
         out = tmp_path / f"src{src_system}"
         out.mkdir()
 
@@ -569,15 +554,12 @@ def _lockstep_probe(tmp_path):
     over 1 s of wall time in which that client does not answer: {"none": nobody else speaks, "future": one setpoint
     for system 99 stamped 0xFFFFFFFF arrived just before, "wrong_target": a third socket answers every boundary
     state, but addressed to system 99}."""
-    lst, remote = free_port(), free_port()
+    sim = SimProcess(lockstep=False, seed=None, start_ned=None, gcs=False, startup="instant", cwd=ROOT,
+                     extra=["--lockstep", "--lockstep-period", "0.1", "--lockstep-timeout", "5"])
+    lst, remote = sim.sim_port, sim.agent_port
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", remote))
     spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    proc = subprocess.Popen([sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{lst}", "--udp-remote",
-                             f"127.0.0.1:{remote}", "--gcs-listen", "off", "--lockstep", "--lockstep-period", "0.1",
-                             "--lockstep-timeout", "5", "--startup", "instant", "--quiet"], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL,
-                            text=True, cwd=ROOT, env={**os.environ, "MAVLINK20": "1"})
     mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
@@ -613,16 +595,11 @@ def _lockstep_probe(tmp_path):
         return adv
 
     try:
-        assert proc.stdout.readline().startswith("sim ready")
+        sim.start_sync()
         pump(1.0, answer=True)
         return {kind: silent_advance(kind) for kind in ("none", "future", "wrong_target")}
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        sim.stop_sync()
         rx.close()
         spoof.close()
 
