@@ -17,6 +17,7 @@ import os
 import re
 import socket
 import subprocess
+import signal
 import sys
 import tomllib
 from importlib import resources
@@ -30,6 +31,7 @@ import offboard
 from offboard.cli import build_parser, main as offboard_main
 from offboard.control.scenario import load_scenario, parse_scenario
 from offboard.errors import ConfigError
+from offboard.simproc import SimProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 # random examples per property test: modest in the suite; FUZZ_INPUTS_EXAMPLES=1000 for a long search
@@ -470,7 +472,7 @@ def test_end_to_end_one_line_exit_2_and_the_real_vehicle_never_arms(tmp_path):
         "sim": ([sys.executable, "-m", "sim", "--lockstep-period", "1e308"], ["--lockstep-period", "s"]),
         "offboard_sim": ([sys.executable, "-m", "offboard", "sim", "--random-hold", "nan"], ["--random-hold"]),
     }
-    agent_port, sim_port, gcs_listen, gcs_remote = (_free_udp_port() for _ in range(4))
+    agent_port, gcs_remote = _free_udp_port(), _free_udp_port()
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", gcs_remote))
     gcs.setblocking(False)
@@ -498,22 +500,16 @@ def test_end_to_end_one_line_exit_2_and_the_real_vehicle_never_arms(tmp_path):
         return out
 
     async def go():
-        sim = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{sim_port}", "--udp-remote",
-            f"127.0.0.1:{agent_port}", "--gcs-listen", f"127.0.0.1:{gcs_listen}", "--gcs-remote",
-            f"127.0.0.1:{gcs_remote}", "--tcp", "off", "--startup", "instant", "--quiet",
-            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
-            env={**os.environ, "MAVLINK20": "1", "PYTHONPATH": str(ROOT)})
+        sim = SimProcess(agent_port=agent_port, gcs_remote_port=gcs_remote, lockstep=False, seed=None,
+                         start_ned=None, startup="instant", extra=["--tcp", "off"], cwd=ROOT)
+        await sim.start(timeout_s=60)
         try:
-            ready = await asyncio.wait_for(sim.stdout.readline(), 60)
-            assert ready.startswith(b"sim ready"), ready
             results = await asyncio.gather(flights(), *(_run(argv, tmp_path) for argv, _ in others.values()))
             await asyncio.sleep(1.2)  # one more heartbeat after the last run
             drain()
             return results
         finally:
-            sim.terminate()
-            await sim.wait()
+            await sim.stop(sig=signal.SIGTERM)
 
     try:
         fly_results, *other_results = asyncio.run(go())
