@@ -215,23 +215,27 @@ def test_coupled_slanted_wall_scenario():
 
 
 @pytest.mark.parametrize("cls", [TubeMPC, ModifiedTubeMPC])
-def test_vectorized_step_equals_per_axis_path(design, cls):
-    """The vectorized post-processing of all axes gives the same steps as the per-axis path."""
+def test_reused_active_sets_step_equals_a_solve_of_every_block(design, cls):
+    """The step from the blocks' reused active sets (one product for all axes) gives the same steps as daqp
+    solving every block's QP at every step."""
     args = (design, design.scenario.x0) if cls is TubeMPC else (design,)
     fast, slow = cls(*args), cls(*args)
-    slow.vectorized = False
+    slow._reused = lambda x: None
     A, B = coupled_model(design.dt)
     from offboard.control.closed_loop import DisturbanceModel
 
     dm = DisturbanceModel(design, seed=4, kind="extreme")
     x = design.scenario.x0.copy()
     for _ in range(30):
+        for b in slow.blocks:
+            b.solver.active_map = None
         rf, rs = fast.step(x), slow.step(x)
         assert rf.status == rs.status == "optimal"
         for f in ("u", "u_bar", "x_bar", "x_bar_traj", "u_bar_traj"):
             assert np.allclose(getattr(rf, f), getattr(rs, f), atol=1e-8), f
         assert rf.tube_distance == pytest.approx(rs.tube_distance, abs=1e-9)
         x = A @ x + B @ rf.u + dm.sample(x)
+    assert sum(b.solver.reused for b in fast.blocks) > 0 and sum(b.solver.calls for b in slow.blocks) == 30 * 3
 
 
 def test_closed_loop_with_actuator_lag(design):

@@ -44,6 +44,7 @@ from offboard.control.model import axis_model
 from offboard.control.qp import (
     CHECK_TOL,
     DEFAULT_SOLVER,
+    AffineMap,
     SOLVERS,
     Array,
     QPBackend,
@@ -106,33 +107,47 @@ class _Block:
 
 class _Batch:
     """The step when every block's last active set still holds: the blocks' active-set maps (z, checks) =
-    M p + c (block diagonal) composed with the post-processing, one product Q v with v = (x, 1) (ModifiedTubeMPC,
-    p = x) or (x, 1, x̄_0) (TubeMPC, p = x̄_0): its first n_checks rows are the checks (all >= -CHECK_TOL: the
-    maps hold), the rest is out = P (x, 1, [x̄_0,] z) of the post-processing."""
+    M p + c composed with the post-processing, one product Q v with v = (x, 1) (ModifiedTubeMPC, p = x) or
+    (x, 1, x̄_0) (TubeMPC, p = x̄_0): it holds the checks (all >= -CHECK_TOL: the maps hold) and
+    out = P (x, 1, [x̄_0,] z) of the post-processing. Each map's product with its block's
+    columns of P is kept with the map, so a batch is assembled from parts."""
 
-    def __init__(self, ctrl: _TubeController, maps: list[tuple[Array, Array]]):
-        blocks, nf = ctrl.blocks, ctrl.n_full
+    def __init__(self, ctrl: _TubeController, maps: list[AffineMap]):
+        blocks, nf, P = ctrl.blocks, ctrl.n_full, ctrl._P
         nzt = sum(b.nz for b in blocks)
-        nck = sum(len(m[1]) - b.nz for b, m in zip(blocks, maps, strict=True))
-        Mz, cz = np.zeros((nzt, nf)), np.zeros(nzt)
-        Mc, cc = np.zeros((nck, nf)), np.zeros(nck)
-        rz, rc = 0, 0
-        for b, (Mb, cb) in zip(blocks, maps, strict=True):
-            k = len(cb) - b.nz
-            Mz[rz:rz + b.nz, b.sx], cz[rz:rz + b.nz] = Mb[:b.nz], cb[:b.nz]
-            Mc[rc:rc + k, b.sx], cc[rc:rc + k] = Mb[b.nz:], cb[b.nz:]
-            rz, rc = rz + b.nz, rc + k
-        P = ctrl._P
-        Pz, P1 = P[:, -nzt:], P[:, nf]
-        if ctrl.modified:  # v = (x, 1)
-            top = np.hstack([Mc, cc[:, None]])
-            post = np.hstack([P[:, :nf] + Pz @ Mz, (P1 + Pz @ cz)[:, None]])
-        else:  # v = (x, 1, x̄_0)
-            top = np.hstack([np.zeros((nck, nf)), cc[:, None], Mc])
-            post = np.hstack([P[:, :nf], (P1 + Pz @ cz)[:, None], P[:, nf + 1:2 * nf + 1] + Pz @ Mz])
-        self.Q: Array = np.ascontiguousarray(np.vstack([top, post]))
-        self.n_checks = nck
-        self.maps = maps
+        nck = sum(len(m.c) - m.nz for m in maps)
+        ncol = nf + 1 if ctrl.modified else 2 * nf + 1
+        top = np.zeros((nck, ncol))
+        post = np.zeros((P.shape[0], ncol))
+        post[:, :nf + 1] = P[:, :nf + 1]
+        if not ctrl.modified:
+            post[:, nf + 1:] = P[:, nf + 1:2 * nf + 1]
+        zc = P.shape[1] - nzt  # where z starts in P's columns
+        pc = 0 if ctrl.modified else nf + 1  # where p starts in v
+        rc = 0
+        for b, m in zip(blocks, maps, strict=True):
+            comp = m.cache.get("post")
+            if comp is None:
+                Pb = P[:, zc:zc + b.nz]
+                comp = m.cache["post"] = (Pb @ m.M[:m.nz], Pb @ m.c[:m.nz])
+            sl = slice(pc + b.sx.start, pc + b.sx.stop)
+            post[:, sl] += comp[0]
+            post[:, nf] += comp[1]
+            k = len(m.c) - m.nz
+            top[rc:rc + k, sl] = m.M[m.nz:]
+            top[rc:rc + k, nf] = m.c[m.nz:]
+            rc += k
+            zc += b.nz
+        # one reduction for the checks, the margins and the gauges: k rows of L = len(b_Z) values, the first
+        # k - 2 the negated checks (padded with a constant -1e300), then the margins, then the gauges
+        L = len(ctrl._Zb)
+        kc = -(-nck // L)
+        Q = np.zeros((kc * L + post.shape[0], ncol))
+        Q[nck:kc * L, nf] = -1e300
+        Q[:nck] = -top
+        Q[kc * L:] = post
+        self.Q: Array = Q
+        self.L, self.k = L, kc + 2
 
 
 class _TubeController:
@@ -156,6 +171,7 @@ class _TubeController:
         self.reference: Array = design.reference.copy()
         self.blocks = [_Block(a, N, self.modified, self.solver_name, self.eps) for a in design.axes]
         self._batch: _Batch | None = None
+        self._steady = False  # the last step solved every block from its last active set (no solver call)
         self.n_full = nf = design.n_full
         A6 = scipy.linalg.block_diag(*[a.A for a in design.axes])
         B6 = scipy.linalg.block_diag(*[a.B for a in design.axes])
@@ -233,9 +249,9 @@ class _TubeController:
             rows.append(xs.reshape(N + 1, nf, -1)[:, _PV9].reshape((N + 1) * 6, -1))
         u = Um[:3] + K @ (Xm - X0m)
         ze = ZA @ (Xm - X0m)
-        rows += [Um, u, ze - self._Zb[:, None] * one, ze / self._Zb[:, None]]  # margins to Z, gauges
+        rows = [ze - self._Zb[:, None] * one, ze / self._Zb[:, None]] + rows + [Um, u]  # margins to Z, gauges
         self._P: Array = np.ascontiguousarray(np.vstack(rows))
-        r = 0
+        r = 0  # (the offsets after the margins and gauges)
         self._o_xs = slice(r, r + (N + 1) * nf)
         r += (N + 1) * nf
         if self._lag:
@@ -245,9 +261,7 @@ class _TubeController:
             self._o_pv = self._o_xs
         self._o_ub = slice(r, r + 3 * N)
         self._o_u = slice(r + 3 * N, r + 3 * N + 3)
-        nZ = len(self._Zb)
-        self._o_margin = slice(r + 3 * N + 3, r + 3 * N + 3 + nZ)
-        self._o_gauge = slice(r + 3 * N + 3 + nZ, r + 3 * N + 3 + 2 * nZ)
+        self._nZ = len(self._Zb)
         self._nzt = nzt
 
     # ----------------------------------------------------------------------------------- time and prediction
@@ -498,27 +512,30 @@ class _TubeController:
         at vehicle time t_s (s; None: regular periods), taking effect age_s seconds after the measurement plus
         the model's delay_s; see the module docstring."""
         x6 = np.asarray(x, dtype=float).reshape(6)
-        if not np.isfinite(x6).all():
+        if not all(map(math.isfinite, x6.tolist())):
             return self._step(self._full(x6, self._a), np.inf, None)
         xf, t_eff, w = self._prepare(x6, t_s, age_s)
         return self._step(xf, t_eff, w)
 
     def _step(self, x: Array, t_eff: float, w: Array | None) -> StepResult:
-        finite = bool(np.isfinite(x).all())
+        finite = all(map(math.isfinite, x.tolist()))
         return self._commit(self._solve_step(x, finite), x, t_eff, w, finite)
 
-    def _reused(self, x: Array) -> Array | None:
-        """The post-processing's out (see _post_setup) at x when every block's last active set still holds,
-        from one product (None: a block has no map or its active set changed)."""
+    def _reused(self, x: Array) -> tuple[Array, float, float] | None:
+        """(out, margin, gauge) of the post-processing (see _post_setup; out without the margins and gauges)
+        at x when every block's last active set still holds, from one product (None: a block has no map or its
+        active set changed)."""
         bt = self._batch
         if bt is None:
             maps = [b.solver.active_map for b in self.blocks]
-            if any(m is None for m in maps):
+            if not self._steady or any(m is None for m in maps):
                 return None
             bt = self._batch = _Batch(self, [m for m in maps if m is not None])
         out = bt.Q @ (np.concatenate([x, _ONE]) if self.modified else np.concatenate([x, _ONE, self.x_nominal]))
-        if out[:bt.n_checks].min() >= -CHECK_TOL:
-            return out[bt.n_checks:]
+        L, k = bt.L, bt.k
+        red = out[:k * L].reshape(k, L).max(axis=1).tolist()
+        if max(red[:-2]) <= CHECK_TOL:
+            return out[k * L:], red[-2], red[-1]
         return None
 
     def _solve_step(self, x: Array, finite: bool = True) -> StepResult:
@@ -528,14 +545,18 @@ class _TubeController:
         t_solve, iters = 0.0, 0
         reasons: list[str] = []
         pnom = None if self.modified else self.x_nominal
-        out = None
+        reused = None
         p = self._param(x)
         if finite:
             t0 = time.perf_counter()
-            out = self._reused(x)
+            reused = self._reused(x)
             t_solve = time.perf_counter() - t0
-        if out is None:
-            self._batch = None  # the blocks' active sets are solved for again
+        if reused is not None:
+            out, margin, gauge = reused
+        else:
+            # the blocks' active sets are solved for again; the next step batches them only if none changed here
+            self._batch = None
+            calls = sum(b.solver.calls for b in self.blocks)
             zs: list[Array] = []
             for b in self.blocks:
                 sol: Solution | None = b.solver.solve(p[b.sx]) if finite else None
@@ -554,19 +575,19 @@ class _TubeController:
                     pnom = pnom.copy() if pnom is self.x_nominal else pnom
                     pnom[b.sx] = xb0
             z = np.concatenate(zs) if len(zs) > 1 else zs[0]
+            self._steady = calls == sum(b.solver.calls for b in self.blocks)
             if not finite:  # no feedback: u = ū_0 (x taken at x̄_0)
                 x = pnom if pnom is not None else z[self._ix0]
             out = self._P @ (np.concatenate([x, _ONE, z]) if pnom is None else np.concatenate([x, _ONE, pnom, z]))
+            nZ = self._nZ
+            margin, gauge = out[:2 * nZ].reshape(2, nZ).max(axis=1).tolist() if finite else (np.inf, np.inf)
+            out = out[2 * nZ:]
         N, nf = self.N, self.n_full
         xs = out[self._o_xs].reshape(N + 1, nf)
         ub = out[self._o_ub].reshape(N, 3)
         pv = out[self._o_pv].reshape(N + 1, 6)
         u = out[self._o_u]
-        if finite:
-            margin = float(out[self._o_margin].max())
-            gauge = max(0.0, float(out[self._o_gauge].max()))
-        else:
-            margin = gauge = np.inf
+        gauge = max(0.0, gauge)
         self._plan = (xs, ub)
         self._advance(xs)
         uc = np.minimum(np.maximum(u, self.u_lower), self.u_upper)

@@ -16,8 +16,9 @@ backend). make_solver(qp, name) builds one by name.
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -141,6 +142,17 @@ def build_qp(A: Array, B: Array, Q: Array, P: Array, Q_f: Array, X_bar: HRep, U_
                         modified=Z is not None)
 
 
+@dataclass(slots=True, eq=False)
+class AffineMap:
+    """(z, checks) = M p + c: a QP's solution near a parameter where it is affine (a fixed active set), valid
+    while every check is >= -CHECK_TOL. cache: what a user derived from it (kept with the map)."""
+
+    M: Array
+    c: Array
+    nz: int  # the first nz rows are z
+    cache: dict[str, Any] = field(default_factory=dict)
+
+
 @dataclass(slots=True)
 class Solution:
     z: Array | None
@@ -165,7 +177,8 @@ class QPBackend:
         self.solver = solver  # the name it was made under (one of SOLVERS)
         # (M, c) with (z, checks) = M p + c near the last solution, valid where every check is >= -CHECK_TOL
         # (a backend that knows its active set sets it; see qp_daqp); None: none
-        self.active_map: tuple[Array, Array] | None = None
+        self.active_map: AffineMap | None = None
+        self.calls = 0  # solves that called the solver (not answered by active_map)
 
     def solve(self, p: Array) -> Solution:
         """The optimum at parameter p (status OPTIMAL), or why there is none (INFEASIBLE | FAILED)."""

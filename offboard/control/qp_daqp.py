@@ -14,12 +14,13 @@ solve) and its active set (the constraints with a positive multiplier) becomes t
 
 from __future__ import annotations
 
+import math
 import time
 
 import daqp  # type: ignore[import-not-found, import-untyped, unused-ignore]
 import numpy as np
 
-from offboard.control.qp import CHECK_TOL, Array, ParametricQP, QPBackend, Solution, StepStatus
+from offboard.control.qp import CHECK_TOL, AffineMap, Array, ParametricQP, QPBackend, Solution, StepStatus
 
 MAX_MAPS = 256  # affine maps kept per QP (one per active set seen)
 
@@ -37,22 +38,27 @@ class DaqpBackend(QPBackend):
         self._lb = -1e30 * np.ones(nc)
         self._dq.setup(qp.H, self._g, qp.C, self._ub, self._lb)
         self._dq.settings = {"iter_limit": max_iter, "primal_tol": 1e-9}
-        self._Hinv = np.linalg.inv(qp.H)
+        Hi = np.linalg.inv(qp.H)
+        # for the maps: with R = (λ_A | 1) = -S_AA⁻¹ F1_A, z = -HiG1 - HiCt_A R and slacks = F1 + S_A R, where
+        # S = C H⁻¹ Cᵀ, F1 = (E + C H⁻¹ G | d), HiG1 = (H⁻¹ G | 0), HiCt = H⁻¹ Cᵀ
+        self._HiCt = Hi @ qp.C.T
+        self._S = qp.C @ self._HiCt
+        self._F1 = np.hstack([qp.E + qp.C @ Hi @ qp.G, qp.d[:, None]])
+        self._HiG1 = np.hstack([Hi @ qp.G, np.zeros((len(qp.H), 1))])
         self._nz = nz
-        self._maps: dict[bytes, tuple[Array, Array] | None] = {}
-        self.reused = 0  # steps solved by the reused active set
-        self.solved = 0  # steps that called daqp
+        self._maps: dict[bytes, AffineMap | None] = {}
+        self.reused = 0  # solves answered by the reused active set
 
     def solve(self, p: Array) -> Solution:
         t0 = time.perf_counter()
         m = self.active_map  # (M, c): (z, slacks, λ_A) = M p + c of the last active set
         if m is not None:
-            r = m[0] @ p + m[1]
+            r = m.M @ p + m.c
             if r[self._nz:].min() >= -CHECK_TOL:
                 self.reused += 1
                 return Solution(r[:self._nz], StepStatus.OPTIMAL, 0, time.perf_counter() - t0)
         qp = self.qp
-        self.solved += 1
+        self.calls += 1
         ub = qp.d + qp.E @ p
         self._ub = ub
         if qp.modified:  # G = 0: the linear cost does not change
@@ -65,10 +71,10 @@ class DaqpBackend(QPBackend):
         iters = int(info["iterations"])
         if flag in (1, 2):
             z = np.array(z, float)
-            if np.isfinite(z).all():
+            if all(map(math.isfinite, z.tolist())):
                 sol = self._checked(z, ub, iters, dt)
                 if sol.z is not None:
-                    self.active_map = self._affine_map(np.flatnonzero(np.asarray(info["lam"]) > 0))
+                    self.active_map = self._affine_map(np.flatnonzero(np.asarray(info["lam"]) > 0), p, z)
                 return sol
         self.active_map = None
         return Solution(None, StepStatus.INFEASIBLE if flag == -1 else StepStatus.FAILED, iters, dt)
@@ -76,35 +82,26 @@ class DaqpBackend(QPBackend):
     def _reject(self) -> None:
         self.active_map = None
 
-    def _affine_map(self, active: np.ndarray) -> tuple[Array, Array] | None:
-        """(M, c) with (z, slacks, λ_A) = M p + c for active set `active` (None if its rows are dependent)."""
-        key = active.astype(np.int32).tobytes()
+    def _affine_map(self, active: np.ndarray, p: Array, z: Array) -> AffineMap | None:
+        """The map of active set `active` (see the module docstring; None if its rows are dependent), checked
+        against daqp's solution z at p."""
+        key = active.tobytes()
         if key in self._maps:
             return self._maps[key]
-        qp, Hi = self.qp, self._Hinv
-        CA = qp.C[active]
+        qp = self.qp
         if len(active):
-            S = CA @ Hi @ CA.T
             try:
-                L = np.linalg.cholesky(S)
-                if np.diag(L).min() ** 2 < 1e-12 * np.diag(S).max():
-                    raise np.linalg.LinAlgError("dependent active rows")
-                Li = np.linalg.inv(L)
-                Si = Li.T @ Li
+                R = -np.linalg.solve(self._S[np.ix_(active, active)], self._F1[active])  # (λ_A | 1) rows
             except np.linalg.LinAlgError:
-                out = None
-                if len(self._maps) < MAX_MAPS:
-                    self._maps[key] = out
-                return out
-            Lp = -Si @ (CA @ Hi @ qp.G + qp.E[active])
-            l0 = -Si @ qp.d[active]
+                R = None
         else:
-            Lp = np.zeros((0, qp.G.shape[1]))
-            l0 = np.zeros(0)
-        Zp = -Hi @ (qp.G + CA.T @ Lp)
-        z0 = -Hi @ (CA.T @ l0)
-        M = np.ascontiguousarray(np.vstack([Zp, qp.E - qp.C @ Zp, Lp]))
-        c = np.concatenate([z0, qp.d - qp.C @ z0, l0])
+            R = np.zeros((0, self._F1.shape[1]))
+        out = None
+        if R is not None:
+            full = np.vstack([-self._HiG1 - self._HiCt[:, active] @ R, self._F1 + self._S[:, active] @ R, R])
+            m = AffineMap(np.ascontiguousarray(full[:, :-1]), full[:, -1].copy(), self._nz)
+            if np.all(np.isfinite(full)) and np.abs(m.M[:self._nz] @ p + m.c[:self._nz] - z).max() <= 1e-7:
+                out = m
         if len(self._maps) < MAX_MAPS:
-            self._maps[key] = (M, c)
-        return M, c
+            self._maps[key] = out
+        return out

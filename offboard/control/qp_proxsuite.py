@@ -40,6 +40,7 @@ class ProxsuiteBackend(QPBackend):
 
     def solve(self, p: Array) -> Solution:
         qp = self.qp
+        self.calls += 1
         t0 = time.perf_counter()
         self._g = qp.G @ p
         self._ub = qp.d + qp.E @ p

@@ -31,6 +31,7 @@ class QpsolversBackend(QPBackend):
 
     def solve(self, p: Array) -> Solution:
         qp = self.qp
+        self.calls += 1
         t0 = time.perf_counter()
         g = qp.G @ p
         ub = qp.d + qp.E @ p
