@@ -167,7 +167,8 @@ def test_cli_udp_ctrl_c_stops_the_loop_and_its_simulator(tmp_path):
     import time
 
     p = subprocess.Popen([sys.executable, "-m", "offboard", "montecarlo", "--loop", "udp", "--runs", "3",
-                          "--controller", "tube", "--out", str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE,
+                          "--controller", "tube", "--startup", "instant", "--out", str(tmp_path)],
+                         cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env={**os.environ, "MAVLINK20": "1"})
     sims = []
     try:

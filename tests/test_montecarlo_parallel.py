@@ -184,7 +184,8 @@ def test_ctrl_c_with_two_workers_leaves_no_simulator(tmp_path):
     """SIGINT while two flights run in two workers: exit 130 with one line, no queued flight starts, and no
     simulator (nor worker) process is left."""
     p = subprocess.Popen([sys.executable, "-m", "offboard", "montecarlo", "--loop", "udp", "--runs", "3",
-                          "--controller", "tube", "--workers", "2", "--out", str(tmp_path)], cwd=ROOT,
+                          "--controller", "tube", "--workers", "2", "--startup", "instant", "--out", str(tmp_path)],
+                         cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
     sims, others, cmd = set(), set(), {}
 
