@@ -31,13 +31,16 @@ from pymavlink.dialects.v20 import ardupilotmega as _mavlink
 from offboard.errors import ConfigError
 
 MAVLINK_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z
+MAVLINK_EPOCH_10US = MAVLINK_EPOCH_UNIX_S * 100_000
 KEY_FILE_MAX_BYTES = 4096
 REQUIRED_ALLOW_UNSIGNED_IDS = frozenset({_mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
 
 
 def signing_timestamp(unix_s: float | None = None) -> int:
-    """Wall time -> MAVLink signing timestamp (10 us units since 2015-01-01 GMT)."""
-    return int(((time.time() if unix_s is None else unix_s) - MAVLINK_EPOCH_UNIX_S) * 100_000)
+    """Wall time (default now) -> MAVLink signing timestamp (10 us units since 2015-01-01 GMT)."""
+    if unix_s is None:
+        return time.time_ns() // 10_000 - MAVLINK_EPOCH_10US
+    return int((unix_s - MAVLINK_EPOCH_UNIX_S) * 100_000)
 
 
 def load_key(path: str, what: str = "--signing-key") -> bytes:
@@ -76,7 +79,7 @@ class ClockedSigning(_mavlink.MAVLinkSigning):
 
     @property
     def timestamp(self) -> int:
-        now = signing_timestamp()
+        now = time.time_ns() // 10_000 - MAVLINK_EPOCH_10US  # signing_timestamp(), inline: read every frame
         return now if now > self._ts else self._ts
 
     @timestamp.setter

@@ -29,7 +29,7 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as _mavlink
 
-MAVLINK_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z
+MAVLINK_EPOCH_10US = 1420070400 * 100_000  # 2015-01-01T00:00:00Z in 10 us units since 1970
 KEY_FILE_MAX_BYTES = 4096
 ALLOW_UNSIGNED_IDS = frozenset({_mavlink.MAVLINK_MSG_ID_HEARTBEAT, _mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
 REPORT_EVERY_S = 1.0  # at most one STATUSTEXT about rejections per wall second
@@ -70,7 +70,7 @@ class ClockedSigning(_mavlink.MAVLinkSigning):
 
     @property
     def timestamp(self) -> int:
-        now = int((time.time() - MAVLINK_EPOCH_UNIX_S) * 100_000)
+        now = time.time_ns() // 10_000 - MAVLINK_EPOCH_10US  # integer arithmetic: read for every frame
         return now if now > self._ts else self._ts
 
     @timestamp.setter
