@@ -7,8 +7,6 @@ import lzma
 import os
 import shutil
 import struct
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
@@ -152,13 +150,14 @@ def test_ardupilot_tlog_gives_scenario(tmp_path, capsys):
 
 @pytest.mark.slow
 @needs_flights
-def test_report_text_and_design_verdict(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "offboard", "identify", str(AP / "doublets.tlog"), "--out",
-                          str(tmp_path / "s.toml")], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
+def test_report_text_and_design_verdict(tmp_path, capsys):
+    """In-process, through the entry point (the report is the subject, not the interpreter's start)."""
+    code = main(["identify", str(AP / "doublets.tlog"), "--out", str(tmp_path / "s.toml")])
+    out = capsys.readouterr()
+    assert code == 0, out.err
     for word in ("model per axis", "held-out", "W, one-step residual set", "design:", "tightest X"):
-        assert word in out.stdout
-    assert "KZ ⊄ U" in out.stdout or "design: ACCEPTED" in out.stdout
+        assert word in out.out
+    assert "KZ ⊄ U" in out.out or "design: ACCEPTED" in out.out
     text = (tmp_path / "s.toml").read_text()
     assert "w_lower" in text and "[feedback]" in text and "Identified by" in text
     tomllib.loads(text)
