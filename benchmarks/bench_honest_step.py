@@ -55,7 +55,8 @@ def run(design: TubeDesign, kind: str, seeds: int, steps: int, timed: bool,
     """Per step: wall and thread-CPU seconds, the count of non-optimal steps, and the commands u (steps, 3)."""
     import scipy.linalg
 
-    As, Bs = zip(*[axis_model(design.dt, design.scenario.axis_model, float(t)) for t in design.scenario.tau_s])
+    As, Bs = zip(*[axis_model(design.dt, design.scenario.axis_model, float(t)) for t in design.scenario.tau_s],
+                 strict=True)
     A, B = scipy.linalg.block_diag(*As), scipy.linalg.block_diag(*Bs)
     tube, modified = IMPLEMENTATIONS[impl]
     wall, cpu, bad, us = [], [], 0, []

@@ -22,7 +22,8 @@ from offboard.control.closed_loop import DisturbanceModel
 from offboard.control.design import TubeDesign
 from offboard.control.model import axis_model
 from offboard.control.mpc import ModifiedTubeMPC, StepStatus, TubeMPC
-from offboard.control.qp import SOLVERS, StepStatus as QPStatus, make_solver
+from offboard.control.qp import SOLVERS, make_solver
+from offboard.control.qp import StepStatus as QPStatus
 from offboard.control.scenario import parse_scenario
 
 BASELINE = Path(__file__).resolve().parents[1] / "benchmarks" / "baseline_step.py"

@@ -44,8 +44,8 @@ from offboard.control.model import axis_model
 from offboard.control.qp import (
     CHECK_TOL,
     DEFAULT_SOLVER,
-    AffineMap,
     SOLVERS,
+    AffineMap,
     Array,
     QPBackend,
     Solution,

@@ -6,10 +6,12 @@ always is) the KKT conditions are linear in p:
     λ_A = -S⁻¹ (C_A H⁻¹ G + E_A) p - S⁻¹ d_A,   S = C_A H⁻¹ C_Aᵀ,
     z   = -H⁻¹ (G p + C_Aᵀ λ_A),
 so z, λ_A and the slacks d + E p - C z are one affine map of p, built once per active set. solve(p) first
-evaluates the map of the last optimal active set; when every slack and multiplier is >= -ACTIVE_SET_TOL the
+evaluates the map of the last optimal active set; when every slack and multiplier is >= -CHECK_TOL the
 point satisfies the KKT conditions of the QP at p, so it is the (unique: H is positive definite) optimum,
-and no solver call is needed (the controller evaluates the maps of all its blocks in one product). Otherwise daqp solves the QP (its own working set warm-started from the last
-solve) and its active set (the constraints with a positive multiplier) becomes the one to reuse.
+and no solver call is needed (the controller evaluates the maps of all its blocks in one product). Otherwise
+daqp solves the QP (its own working set warm-started from the last solve) and its active set (the
+constraints with a positive multiplier) becomes the one to reuse; a new map is accepted only if it
+reproduces daqp's solution to 1e-7.
 """
 
 from __future__ import annotations
@@ -88,7 +90,6 @@ class DaqpBackend(QPBackend):
         key = active.tobytes()
         if key in self._maps:
             return self._maps[key]
-        qp = self.qp
         if len(active):
             try:
                 R = -np.linalg.solve(self._S[np.ix_(active, active)], self._F1[active])  # (λ_A | 1) rows
