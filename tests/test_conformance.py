@@ -61,8 +61,9 @@ def check_flight(rc: int, out: str, err: str) -> dict:
 
 @pytest.mark.slow
 @pytest.mark.timeout(240)
-@pytest.mark.parametrize("controller", ["tube", "modified"])
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+# each flavour's boot-to-landing sequence once, each controller once (the controllers' flights against both
+# flavours are tests/test_demo.py's and tests/test_demo_ardupilot.py's)
+@pytest.mark.parametrize("autopilot,controller", [("px4", "tube"), ("ardupilot", "modified")])
 def test_bundled_vehicle_boot_to_landing(tmp_path, autopilot, controller, sim_process):
     async def main():
         sim = sim_process(autopilot=autopilot, transport="tcp" if autopilot == "ardupilot" else "udp")
