@@ -6,10 +6,10 @@ metrics of both controllers (TubeMPC = controller 1 of 4.1, ModifiedTubeMPC = co
 seeded disturbance runs of the sampled model (eq. 6) from the scenario's x0 (6.3).
 
 Pure computation: no CLI, no files. `run_sweep(spec)` evaluates the tasks serially, on local processes
-or on a dask.distributed cluster (offboard.runner, shared with `offboard montecarlo`), with the same rows whatever the backend or worker
-count: each run's disturbance seed comes from numpy's SeedSequence(seed, spawn_key=(combination, run)) and
-the aggregation is in run order. Columns whose name contains "_time_" hold wall-clock timings (they differ
-from run to run; `TIMING_COLUMNS`); every other column is deterministic for a seed.
+or on a dask.distributed cluster (offboard.runner, shared with `offboard montecarlo`), with the same rows whatever
+the backend or worker count: each run's disturbance seed comes from numpy's SeedSequence(seed,
+spawn_key=(combination, run)) and the aggregation is in run order. Columns whose name contains "_time_" hold
+wall-clock timings (they differ from run to run; `TIMING_COLUMNS`); every other column is deterministic for a seed.
 
 Closed-loop metrics are over the whole vehicle (all three axes, the 6-D state relative to the reference);
 set metrics are per axis (suffix _x, _y, _z). An infeasible combination (Z ⊄ X, Ū empty, X̄_f empty,
@@ -21,8 +21,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import Any
 
 import numpy as np
 
@@ -129,7 +130,7 @@ class SweepResult:
     rows: list  # one dict per combination (keys COLUMNS), in combination order
     pareto: list  # indices of the Pareto-best rows
     plot_data: list  # per combination: {"Z": V, "X_f": V, "X_N": V} vertex arrays on spec.axis (or None)
-    spec: SweepSpec = field(repr=False, default=None)
+    spec: SweepSpec | None = field(repr=False, default=None)
 
 
 def grid(k_poles: list, kf_poles: list, z_iterations: list | None = None, z_eps: list | None = None,
@@ -148,7 +149,7 @@ def grid(k_poles: list, kf_poles: list, z_iterations: list | None = None, z_eps:
         zs = [("rpi_sequence", int(i), base.tube_eps if base else 0.01) for i in z_iterations]
     else:
         zs = [(base.tube_method, base.tube_iterations, base.tube_eps) if base else ("rpi_sequence", 6, 0.01)]
-    out = []
+    out: list[Combination] = []
     for k in ks:
         for kf in kfs:
             for method, it, eps in zs:
@@ -214,36 +215,25 @@ def run_sweep(spec: SweepSpec, workers: int | None = None, scheduler: str | None
 
 # --------------------------------------------------------------------------------------------- one task
 def axis_tube(scenario: Scenario, axis: int) -> dict:
-    """K, Z (Z_i of rpi_sequence or mrpi_outer), KZ and Ū of one axis, and whether Z ⊂ X and Ū ≠ ∅ (11).
-
-    The same computation as TubeDesign's, repeated here so that a combination the design rejects still
-    reports its Z metrics (and which condition failed on which axis)."""
-    from offboard.control import model
-    from offboard.control.disturbance import axis_W
-    from sets import mrpi_outer, rpi_sequence
+    """K, Z, KZ and Ū of one axis (offboard.control.design.axis_tube, TubeDesign's own computation), and whether
+    Z ⊂ X and Ū ≠ ∅ (11): a combination the design rejects still reports its Z metrics (and which condition
+    failed on which axis)."""
+    from offboard.control.design import axis_tube as design_axis_tube
 
     sc = scenario
     i = axis
-    A, B = model.double_integrator(sc.dt)
+    t = design_axis_tube(sc, i)
+    Z, K = t.Z, t.K
+    kz_lo, kz_hi = float(t.kz_lo[0]), float(t.kz_hi[0])
+    ub_lo, ub_hi = float(t.u_bar_lo[0]), float(t.u_bar_hi[0])
     sx = [2 * i, 2 * i + 1]
-    if sc.k_poles:
-        K = model.place_poles(A, B, sc.k_poles)
-    else:
-        K = model.lqr_gain(A, B, sc.Q[np.ix_(sx, sx)], sc.P[i:i + 1, i:i + 1])
-    W = axis_W(sc, i)
-    AK = A + B @ K
-    if sc.tube_method == "rpi_sequence":
-        Z = rpi_sequence(AK, W, sc.tube_iterations)[-1]
-    else:
-        Z = mrpi_outer(AK, W, sc.tube_eps).Z
-    kz_hi, kz_lo = float(Z.support(K[0])), -float(Z.support(-K[0]))
-    ub_lo, ub_hi = sc.u_lower[i] - kz_lo, sc.u_upper[i] - kz_hi
     r = np.zeros(2)
     r[0] = sc.reference[i]
     upper = sc.x_upper[sx] - r
     lower = sc.x_lower[sx] - r
-    z_hi = np.array([Z.support(e) for e in np.eye(2)])
-    z_lo = -np.array([Z.support(-e) for e in np.eye(2)])
+    pv = np.eye(Z.dim)[:2]  # the (p, v) directions (a lag axis' Z has a third state, a)
+    z_hi = np.array([Z.support(e) for e in pv])
+    z_lo = -np.array([Z.support(-e) for e in pv])
     return {"Z": Z, "K": K, "u_bar_bound": float(min(-ub_lo, ub_hi)), "u_bar_empty": not (ub_lo < 0 < ub_hi),
             "z_in_x": bool(np.all(z_hi < upper - 1e-9) and np.all(z_lo > lower + 1e-9)),
             "kz": (kz_lo, kz_hi), "z_box": (z_lo, z_hi), "x_box": (lower, upper)}
@@ -252,7 +242,7 @@ def axis_tube(scenario: Scenario, axis: int) -> dict:
 def _infeasibility(tubes: list) -> tuple[str, str]:
     """(reason, detail) from the per-axis tube checks; ("", "") when Z ⊂ X and Ū ≠ ∅ on every axis."""
     reasons, details = [], []
-    for a, t in zip(AXES, tubes):
+    for a, t in zip(AXES, tubes, strict=True):
         if t["u_bar_empty"]:
             reasons.append(f"U_bar_empty({a})")
             details.append(f"{a}: K Z spans [{t['kz'][0]:.3f}, {t['kz'][1]:.3f}] m/s^2, wider than U")
@@ -270,15 +260,18 @@ def evaluate_task(task: Task) -> dict:
     from offboard.control.design import TubeDesign
 
     comb = task.combination
-    out = {"index": comb.index, "run_start": task.run_start, "status": "ok", "reason": "", "detail": "",
+    out: dict[str, Any] = {"index": comb.index, "run_start": task.run_start, "status": "ok", "reason": "", "detail": "",
            "sets": {}, "design_time_s": float("nan"), "x0_in_XN": None, "x0_in_XN_bar": None,
            "runs": {c: [] for c in CONTROLLERS}, "plot": None}
     try:
         sc = comb.scenario(task.scenario)
     except ConfigError as exc:
         return {**out, "status": "infeasible", "reason": "bad_poles", "detail": str(exc)}
-    tubes = [axis_tube(sc, i) for i in range(3)]
-    for a, t in zip(AXES, tubes):
+    try:
+        tubes = [axis_tube(sc, i) for i in range(3)]
+    except ConfigError as exc:  # e.g. a template set that is not RPI
+        return {**out, "status": "infeasible", "reason": "design_failed", "detail": str(exc).splitlines()[0]}
+    for a, t in zip(AXES, tubes, strict=True):
         out["sets"][f"Z_area_{a}"] = float(t["Z"].volume)
         out["sets"][f"Z_vertices_{a}"] = int(len(t["Z"].vertices))
         out["sets"][f"u_bar_bound_{a}"] = t["u_bar_bound"]
@@ -297,7 +290,11 @@ def evaluate_task(task: Task) -> dict:
         detail = msg.splitlines()[0] if msg else type(exc).__name__
         return {**out, "status": "infeasible", "reason": code, "detail": detail}
     out["design_time_s"] = time.perf_counter() - t0
+    XN = []  # X̄_N of every axis (run_sweep refuses the coupled model, which has none)
     for ax in design.axes:
+        assert ax.X_N is not None
+        XN.append(ax.X_N)
+    for ax, X_N in zip(design.axes, XN, strict=True):
         a = ax.name
         out["sets"][f"Z_area_{a}"] = float(ax.Z.volume)
         out["sets"][f"Z_vertices_{a}"] = int(len(ax.Z.vertices))
@@ -305,13 +302,14 @@ def evaluate_task(task: Task) -> dict:
         out["sets"][f"Xf_facets_{a}"] = int(len(ax.X_f.b))
         out["sets"][f"Xf_area_{a}"] = float(ax.X_f.volume)
         out["sets"][f"Xf_iterations_{a}"] = int(ax.mpi_iterations)
-        out["sets"][f"XN_area_{a}"] = float(ax.X_N.volume)
+        out["sets"][f"XN_area_{a}"] = float(X_N.volume)
     pa = design.axes[ai]
-    out["plot"] = {"Z": pa.Z.vertices, "X_f": pa.X_f.vertices, "X_N": pa.X_N.vertices}
+    out["plot"] = {"Z": pa.Z.vertices, "X_f": pa.X_f.vertices, "X_N": XN[ai].vertices}
     x0 = np.asarray(sc.x0, float)
     out["x0_in_XN"] = bool(design.contains_initial_state(x0))  # controller 2 feasible (4.2)
     # controller 1 starts its nominal system at x̄[0] = x0: feasible when x0 ∈ X̄_N (else it falls back)
-    out["x0_in_XN_bar"] = all(bool(ax.X_N.contains(x0[list(ax.state_index)], tol=1e-9)) for ax in design.axes)
+    out["x0_in_XN_bar"] = all(bool(X.contains(x0[list(ax.state_index)], tol=1e-9))
+                              for ax, X in zip(design.axes, XN, strict=True))
     if not out["x0_in_XN"]:
         return {**out, "status": "infeasible", "reason": "x0_not_in_XN",
                 "detail": f"x0 = {x0.tolist()} is outside X_N = X̄_N ⊕ Z (4.2); use slower K_f poles or a longer "
@@ -394,7 +392,7 @@ def assemble(spec: SweepSpec, results: list) -> SweepResult:
         if not parts:
             raise RuntimeError(f"combination {comb.index} has no result (a task was lost)")
         first = parts[0]
-        row = {c: None for c in COLUMNS}
+        row: dict[str, Any] = {c: None for c in COLUMNS}
         row.update({
             "combination": comb.index, "k_poles": _poles_text(comb.k_poles, spec.scenario.k_poles),
             "kf_poles": _poles_text(comb.kf_poles, spec.scenario.kf_poles), "tube_method": comb.tube_method,
@@ -455,7 +453,7 @@ def pareto_best(rows: list, axis: str, with_cost: bool = True) -> list:
         return []
     pts = np.array([[rows[i][c] if s == "min" else -rows[i][c] for c, s in obj] for i in cand])
     mask = non_dominated(pts)
-    return [i for i, k in zip(cand, mask) if k]
+    return [i for i, k in zip(cand, mask, strict=True) if k]
 
 
 # --------------------------------------------------------------------------------------------- text
@@ -524,8 +522,8 @@ def parse_iterations(text: str) -> list:
     s = str(text).strip()
     try:
         if ".." in s:
-            a, b = s.split("..", 1)
-            a, b = int(a), int(b)
+            a_text, b_text = s.split("..", 1)
+            a, b = int(a_text), int(b_text)
             if not (0 <= a <= 50 and 0 <= b <= 50):  # before building the range (0..10**12 would not fit)
                 raise ConfigError(f"--z-iterations: {text!r}: iterations must be in 0..50; write 6, 0..8 or 2,4,6")
             vals = list(range(a, b + 1))

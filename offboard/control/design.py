@@ -26,22 +26,28 @@ error x̂ - x. Then x̂ - x̄ ∈ Z, and the true x ∈ x̄ ⊕ Z ⊕ (-E), so t
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 import scipy.linalg
+from numpy.typing import ArrayLike
 from scipy.optimize import linprog
 
 from offboard.control import model
 from offboard.control.disturbance import axis_W
 from offboard.control.model import AXES, AXIS_STATES
-
-W_A_THICKNESS = 1e-6  # m/s^2: half-width of the lag models' W along a (keeps Z full-dimensional)
-Q_A_WEIGHT = 1e-3  # weight on the lag state a in the axis Q (keeps Q positive definite; a is not a goal)
 from offboard.control.scenario import Scenario, load_scenario
 from offboard.errors import ConfigError
 from sets import Polytope, feasible_set, max_positive_invariant, mrpi_outer, rpi_sequence, template_rpi
+
+W_A_THICKNESS = 1e-6  # m/s^2: half-width of the lag models' W along a (keeps Z full-dimensional)
+Q_A_WEIGHT = 1e-3  # weight on the lag state a in the axis Q (keeps Q positive definite; a is not a goal)
+
+SupportFn = Callable[[np.ndarray], np.ndarray]  # directions (k, n) -> support values (k,)
+T = TypeVar("T")
 
 
 @dataclass
@@ -49,8 +55,8 @@ class AxisDesign:
     """The design of one block: an axis "x" | "y" | "z" (2-D) or "coupled" (6-D)."""
 
     name: str
-    state_index: tuple  # indices of this block's states in the 6-vector (p_x, v_x, p_y, v_y, p_z, v_z)
-    input_index: tuple  # indices of its inputs in (u_x, u_y, u_z)
+    state_index: tuple[int, ...]  # indices of this block's states in the 6-vector (p_x, v_x, p_y, v_y, p_z, v_z)
+    input_index: tuple[int, ...]  # indices of its inputs in (u_x, u_y, u_z)
     A: np.ndarray
     B: np.ndarray
     K: np.ndarray
@@ -71,13 +77,13 @@ class AxisDesign:
     kz_upper: np.ndarray
     u_bar_lower: np.ndarray  # Ū box
     u_bar_upper: np.ndarray
-    Z_support: object  # callable: directions (k, n) -> support of Z (cheap, also for the 6-D product)
+    Z_support: SupportFn  # directions (k, n) -> support of Z (cheap, also for the 6-D product)
     mpi_iterations: int = 0
     mpi_stopped_by: str = ""
     X_f_invariant: bool = True  # False only if the Hausdorff rule stopped the MPI iteration early
-    timings: dict = field(default_factory=dict)
-    Z_parts: list = field(default_factory=list)  # per-axis Z of the coupled model's product
-    full_index: tuple = ()  # indices of this block's states in the full state vector (n per axis, axis by axis)
+    timings: dict[str, float] = field(default_factory=dict)
+    Z_parts: list[Polytope] = field(default_factory=list)  # per-axis Z of the coupled model's product
+    full_index: tuple[int, ...] = ()  # indices of this block's states in the full state vector (n per axis, in order)
     E_lower: np.ndarray | None = None  # estimation error box in (p, v) of this block ((2,) or (6,)); None: {0}
     E_upper: np.ndarray | None = None
     W_pv: Polytope | None = None  # W in (w_p, w_v) (for the lag model W is this times a thin interval in a)
@@ -85,7 +91,7 @@ class AxisDesign:
     @property
     def n(self) -> int:
         """States of the block's model: 2 (p, v), 3 (p, v, a) or 6 (coupled)."""
-        return self.A.shape[0]
+        return int(self.A.shape[0])
 
     @property
     def pv_index(self) -> list[int]:
@@ -102,9 +108,10 @@ class AxisDesign:
         """Z projected on (p, v) (the tube a plot or a (p, v) measurement sees)."""
         if self.n != 3:
             return self.Z
-        if getattr(self, "_Z_pv", None) is None:
-            self._Z_pv = self.Z.project([0, 1])
-        return self._Z_pv
+        Zpv: Polytope | None = getattr(self, "_Z_pv", None)
+        if Zpv is None:
+            Zpv = self._Z_pv = self.Z.project([0, 1])
+        return Zpv
 
     def z_gauge(self, z: np.ndarray) -> float:
         """min lambda >= 0 with z in lambda Z (Z contains 0 in its interior): <= 1 iff z in Z."""
@@ -113,18 +120,18 @@ class AxisDesign:
     @property
     def u_bar_bound(self) -> np.ndarray:
         """The symmetric bound |ū| <= b of the paper (6.1): min(-Ū lower, Ū upper) per input."""
-        return np.minimum(-self.u_bar_lower, self.u_bar_upper)
+        bound: np.ndarray = np.minimum(-self.u_bar_lower, self.u_bar_upper)
+        return bound
 
     def tube_margin(self, z: np.ndarray) -> float:
         """max_i (a_i.z - b_i) over Z's unit-normal facets: <= 0 iff z in Z (a distance for one facet)."""
         return float(np.max(self._ZA @ z - self._Zb))
 
-    def __post_init__(self):
-        A, b = _hrep(self.Z)
-        self._ZA, self._Zb = A, b
+    def __post_init__(self) -> None:
+        self._ZA, self._Zb = self.Z.hrep()
 
 
-def _poles(poles, extra: list) -> tuple:
+def _poles(poles: tuple[float, ...], extra: list[float]) -> tuple[float, ...]:
     """The scenario's two poles of A + BK, plus the lag's own pole for a 3-state axis."""
     return tuple(poles) + tuple(extra)
 
@@ -135,23 +142,14 @@ def _pad(v: np.ndarray, n: int) -> np.ndarray:
 
 
 def _hrep(P: Polytope) -> tuple[np.ndarray, np.ndarray]:
-    """(A, b) with unit-norm rows (minimal when sets can afford it)."""
-    A, b = P.A, P.b
-    nrm = np.linalg.norm(A, axis=1)
-    return A / nrm[:, None], b / nrm
-
-
-def _product(parts: list[Polytope]) -> Polytope:
-    """Cartesian product of polytopes from their H-representations (no vertex enumeration)."""
-    A = scipy.linalg.block_diag(*[p.A for p in parts])
-    b = np.concatenate([p.b for p in parts])
-    return Polytope(A, b)
+    """P.hrep(): (A, b), unit-norm rows, minimal (offboard.control.mpc imports this name)."""
+    return P.hrep()
 
 
 def _lp_redundant(A: np.ndarray, b: np.ndarray, j: int, keep: list[int]) -> bool:
     others = [k for k in keep if k != j]
     r = linprog(-A[j], A_ub=A[others], b_ub=b[others], bounds=[(None, None)] * A.shape[1], method="highs")
-    return r.status == 0 and -r.fun <= b[j] + 1e-9
+    return bool(r.status == 0 and -r.fun <= b[j] + 1e-9)
 
 
 def _mpi_lp(A_cl: np.ndarray, F: np.ndarray, g: np.ndarray, max_iter: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -177,11 +175,68 @@ def _mpi_lp(A_cl: np.ndarray, F: np.ndarray, g: np.ndarray, max_iter: int) -> tu
     return keep_A, keep_b, max_iter
 
 
-def _timed(timings: dict, key: str, fn):
+def _timed(timings: dict[str, float], key: str, fn: Callable[[], T]) -> T:
     t0 = time.perf_counter()
     out = fn()
     timings[key] = time.perf_counter() - t0
     return out
+
+
+@dataclass(frozen=True)
+class AxisTube:
+    """The reference-independent tube of one paper axis (sections 3 and 6.1): the axis model (A, B), its cost
+    (Q, P), K, W, Z, the box [kz_lo, kz_hi] of KZ and the box of Ū = U ⊖ KZ (11), which is empty unless
+    u_bar_lo < 0 < u_bar_hi. Nothing is checked here: TubeDesign refuses an empty Ū, the tuning sweep reports it."""
+
+    A: np.ndarray
+    B: np.ndarray
+    Q: np.ndarray
+    P: np.ndarray
+    K: np.ndarray
+    W_pv: Polytope  # W in (w_p, w_v)
+    W: Polytope  # W_pv, times a thin interval in a for the lag model
+    Z: Polytope
+    kz_lo: np.ndarray  # (1,)
+    kz_hi: np.ndarray
+    u_bar_lo: np.ndarray  # (1,): U's bounds less KZ's
+    u_bar_hi: np.ndarray
+    timings: dict[str, float]
+
+
+def axis_tube(sc: Scenario, i: int) -> AxisTube:
+    """K, W, Z (the scenario's [tube] method) and the KZ and Ū boxes of paper axis i (0, 1, 2).
+
+    Raises ConfigError when the template method's set is not RPI."""
+    ax = AXES[i]
+    A2, B2 = model.axis_model(sc.dt, sc.axis_model, float(sc.tau_s[i]))
+    n = A2.shape[0]
+    lag_pole = [float(A2[2, 2])] if n == 3 else []  # the lag's own mode is kept by K and K_f
+    tm: dict[str, float] = {}
+    sx = AXIS_STATES[ax]
+    Q = sc.Q[np.ix_(sx, sx)]
+    if n == 3:
+        Q = scipy.linalg.block_diag(Q, [[Q_A_WEIGHT * float(np.min(np.diag(Q)))]])
+    P = sc.P[i:i + 1, i:i + 1]
+    K = _timed(tm, "K", lambda: model.place_poles(A2, B2, _poles(sc.k_poles, lag_pole)) if sc.k_poles else
+               model.lqr_gain(A2, B2, Q, P))
+    W_pv = axis_W(sc, i)
+    W = W_pv if n == 2 else W_pv.cartesian_product(Polytope.box([-W_A_THICKNESS], [W_A_THICKNESS]))
+    AK = A2 + B2 @ K
+    if sc.tube_method == "template":
+        res = _timed(tm, "Z", lambda: template_rpi(AK, W, K=K))
+        if not res.rpi:
+            raise ConfigError(f"scenario {sc.source}: [tube] method = \"template\": the template set is not "
+                              f"RPI on axis {ax} (slack {res.slack:.3g}); use method = \"rpi_sequence\"")
+        Z = res.Z
+    elif sc.tube_method == "rpi_sequence":
+        Z = _timed(tm, "Z", lambda: rpi_sequence(AK, W, sc.tube_iterations)[-1])
+    else:
+        Z = _timed(tm, "Z", lambda: mrpi_outer(AK, W, sc.tube_eps).Z)
+    kz_hi = np.array([Z.support(K[0])])
+    kz_lo = np.array([-Z.support(-K[0])])
+    ul, uu = sc.u_lower[i:i + 1], sc.u_upper[i:i + 1]
+    return AxisTube(A=A2, B=B2, Q=Q, P=P, K=K, W_pv=W_pv, W=W, Z=Z, kz_lo=kz_lo, kz_hi=kz_hi, u_bar_lo=ul - kz_lo,
+                    u_bar_hi=uu - kz_hi, timings=tm)
 
 
 @dataclass
@@ -189,8 +244,8 @@ class _Static:
     """Reference-independent part of a block: model, gains, W, Z, KZ, Ū."""
 
     name: str
-    sx: tuple
-    su: tuple
+    sx: tuple[int, ...]
+    su: tuple[int, ...]
     A: np.ndarray
     B: np.ndarray
     K: np.ndarray
@@ -200,14 +255,14 @@ class _Static:
     Q_f: np.ndarray
     W: Polytope
     Z: Polytope
-    Z_support: object
+    Z_support: SupportFn
     kz_lo: np.ndarray
     kz_hi: np.ndarray
     U: Polytope
     ul: np.ndarray
     uu: np.ndarray
-    timings: dict
-    Z_parts: list
+    timings: dict[str, float]
+    Z_parts: list[Polytope]
     E_lower: np.ndarray | None = None  # (p, v) box of E for this block
     E_upper: np.ndarray | None = None
     W_pv: Polytope | None = None
@@ -216,15 +271,17 @@ class _Static:
         """Support of -E along the rows of D (k, n): max over e in E of -d.e (0 when E = {0}); a lag state
         has no estimation error (it is the controller's own)."""
         D = np.atleast_2d(D)
-        if self.E_lower is None:
+        if self.E_lower is None or self.E_upper is None:
             return np.zeros(len(D))
         pv = [k for k in range(D.shape[1]) if not (D.shape[1] == 3 and k == 2)]
         Dp = D[:, pv]
-        return np.sum(np.maximum(-Dp * self.E_lower[None], -Dp * self.E_upper[None]), axis=1)
+        h: np.ndarray = np.sum(np.maximum(-Dp * self.E_lower[None], -Dp * self.E_upper[None]), axis=1)
+        return h
 
     def tight_support(self, D: np.ndarray) -> np.ndarray:
         """Support of Z ⊕ (-E): the amount X ⊖ (Z ⊕ (-E)) takes off each constraint row."""
-        return self.Z_support(D) + self.E_support(D)
+        h: np.ndarray = self.Z_support(D) + self.E_support(D)
+        return h
 
 
 class TubeDesign:
@@ -233,7 +290,8 @@ class TubeDesign:
     design.axes: list of AxisDesign ("x", "y", "z"), or one "coupled" AxisDesign for the 6-D model.
     """
 
-    def __init__(self, scenario: Scenario, reference=None, _static=None):
+    def __init__(self, scenario: Scenario, reference: ArrayLike | None = None,
+                 _static: list[_Static] | None = None) -> None:
         self.scenario = scenario
         self.dt = scenario.dt
         self.N = scenario.N
@@ -247,12 +305,13 @@ class TubeDesign:
 
     # ----------------------------------------------------------------------------------- construction
     @classmethod
-    def from_scenario(cls, path: str | Path | None = None, *, k_poles=None, kf_poles=None) -> "TubeDesign":
+    def from_scenario(cls, path: str | Path | None = None, *, k_poles: tuple[float, ...] | None = None,
+                      kf_poles: tuple[float, ...] | None = None) -> TubeDesign:
         """Design from a scenario file (None: the paper's scenario), optionally with other pole sets."""
         sc = load_scenario(path).with_poles(k_poles, kf_poles)
         return cls(sc)
 
-    def with_reference(self, r) -> "TubeDesign":
+    def with_reference(self, r: ArrayLike) -> TubeDesign:
         """The same design regulating to another reference r (3,) (paper axes about the reference point):
         K, W, Z and Ū are kept; X, X̄, X̄_f and X̄_N are shifted and recomputed. Raises ConfigError if
         the shifted constraints exclude r."""
@@ -262,48 +321,26 @@ class TubeDesign:
         sc = self.scenario
         per_axis = []
         for i, ax in enumerate(AXES):
-            A2, B2 = model.axis_model(sc.dt, sc.axis_model, float(sc.tau_s[i]))
-            n = A2.shape[0]
-            lag_pole = [float(A2[2, 2])] if n == 3 else []  # the lag's own mode is kept by K and K_f
-            tm = {}
-            sx = AXIS_STATES[ax]
-            Q = sc.Q[np.ix_(sx, sx)]
-            if n == 3:
-                Q = scipy.linalg.block_diag(Q, [[Q_A_WEIGHT * float(np.min(np.diag(Q)))]])
-            P = sc.P[i:i + 1, i:i + 1]
-            K = _timed(tm, "K", lambda: model.place_poles(A2, B2, _poles(sc.k_poles, lag_pole)) if sc.k_poles else
-                       model.lqr_gain(A2, B2, Q, P))
+            t = axis_tube(sc, i)
+            A2, B2, Q, P, Z = t.A, t.B, t.Q, t.P, t.Z
+            lag_pole = [float(A2[2, 2])] if A2.shape[0] == 3 else []  # the lag's own mode is kept by K_f
             K_f = (model.place_poles(A2, B2, _poles(sc.kf_poles, lag_pole)) if sc.kf_poles else
                    model.lqr_gain(A2, B2, Q, P))
-            W_pv = axis_W(sc, i)
-            W = W_pv if n == 2 else W_pv.cartesian_product(Polytope.box([-W_A_THICKNESS], [W_A_THICKNESS]))
-            AK = A2 + B2 @ K
-            if sc.tube_method == "template":
-                res = _timed(tm, "Z", lambda: template_rpi(AK, W, K=K))
-                if not res.rpi:
-                    raise ConfigError(f"scenario {sc.source}: [tube] method = \"template\": the template set is not "
-                                      f"RPI on axis {ax} (slack {res.slack:.3g}); use method = \"rpi_sequence\"")
-                Z = res.Z
-            elif sc.tube_method == "rpi_sequence":
-                Z = _timed(tm, "Z", lambda: rpi_sequence(AK, W, sc.tube_iterations)[-1])
-            else:
-                Z = _timed(tm, "Z", lambda: mrpi_outer(AK, W, sc.tube_eps).Z)
-            kz_hi = np.array([Z.support(K[0])])
-            kz_lo = np.array([-Z.support(-K[0])])
             ul, uu = sc.u_lower[i:i + 1], sc.u_upper[i:i + 1]
-            if not (ul[0] - kz_lo[0] < 0 < uu[0] - kz_hi[0]):
+            if not (t.u_bar_lo[0] < 0 < t.u_bar_hi[0]):
                 raise ConfigError(
-                    f"scenario {sc.source}: KZ ⊄ U on axis {ax}: K(x - x̄) spans [{kz_lo[0]:.3f}, {kz_hi[0]:.3f}] "
+                    f"scenario {sc.source}: KZ ⊄ U on axis {ax}: K(x - x̄) spans [{t.kz_lo[0]:.3f}, {t.kz_hi[0]:.3f}] "
                     f"m/s^2 but U is [{ul[0]}, {uu[0]}]; use slower [feedback] k_poles, a larger U or a smaller "
                     "[disturbance]")
             Q_f = model.terminal_cost(A2, B2, K_f, Q, P)
+            sx = AXIS_STATES[ax]
             el = eu = None
-            if sc.e_lower is not None:
+            if sc.e_lower is not None and sc.e_upper is not None:
                 el, eu = sc.e_lower[list(sx)], sc.e_upper[list(sx)]
             per_axis.append(_Static(
-                name=ax, sx=sx, su=(i,), A=A2, B=B2, K=K, K_f=K_f, Q=Q, P=P, Q_f=Q_f, W=W, Z=Z,
-                Z_support=Z.support, kz_lo=kz_lo, kz_hi=kz_hi, U=Polytope.box(ul, uu), ul=ul - kz_lo,
-                uu=uu - kz_hi, timings=tm, Z_parts=[Z], E_lower=el, E_upper=eu, W_pv=W_pv))
+                name=ax, sx=sx, su=(i,), A=A2, B=B2, K=t.K, K_f=K_f, Q=Q, P=P, Q_f=Q_f, W=t.W, Z=Z,
+                Z_support=Z.support, kz_lo=t.kz_lo, kz_hi=t.kz_hi, U=Polytope.box(ul, uu), ul=t.u_bar_lo,
+                uu=t.u_bar_hi, timings=dict(t.timings), Z_parts=[Z], E_lower=el, E_upper=eu, W_pv=t.W_pv))
         if not self.coupled:
             return per_axis
         # coupled 6-D model (double integrator only: the scenario refuses the lag with it)
@@ -318,13 +355,14 @@ class TubeDesign:
             Kf6 = scipy.linalg.block_diag(*[s.K_f for s in per_axis])
         else:
             Kf6 = model.lqr_gain(A6, B6, sc.Q, sc.P)
-        Z6 = _product([s.Z for s in per_axis])
-        W6 = _product([s.W for s in per_axis])
+        Z6 = Polytope.product([s.Z for s in per_axis])
+        W6 = Polytope.product([s.W for s in per_axis])
         supports = [s.Z_support for s in per_axis]
 
-        def z6_support(D):
+        def z6_support(D: np.ndarray) -> np.ndarray:
             D = np.atleast_2d(D)
-            return sum(supports[k](D[:, 2 * k:2 * k + 2]) for k in range(3))
+            h: np.ndarray = supports[0](D[:, 0:2]) + supports[1](D[:, 2:4]) + supports[2](D[:, 4:6])
+            return h
 
         Q_f6 = model.terminal_cost(A6, B6, Kf6, sc.Q, sc.P)
         kz_lo = np.concatenate([s.kz_lo for s in per_axis])
@@ -335,7 +373,7 @@ class TubeDesign:
             U=Polytope.box(sc.u_lower, sc.u_upper), ul=sc.u_lower - kz_lo, uu=sc.u_upper - kz_hi, timings=tm,
             Z_parts=[s.Z for s in per_axis], E_lower=sc.e_lower, E_upper=sc.e_upper, W_pv=W6)]
 
-    def _state_constraints(self, st: _Static, reference) -> tuple[np.ndarray, np.ndarray]:
+    def _state_constraints(self, st: _Static, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """H-rep (A, b) of X for this block, relative to the reference (x - r)."""
         sc = self.scenario
         r6 = np.zeros(6)
@@ -400,7 +438,7 @@ class TubeDesign:
             Z_parts=st.Z_parts, full_index=self._full_index(st), E_lower=st.E_lower, E_upper=st.E_upper,
             W_pv=st.W_pv)
 
-    def _full_index(self, st: _Static) -> tuple:
+    def _full_index(self, st: _Static) -> tuple[int, ...]:
         if st.name == "coupled":
             return tuple(range(6))
         n = st.A.shape[0]
@@ -418,7 +456,7 @@ class TubeDesign:
         """Length of the full state vector: 6, or 9 for the lag model ((p, v, a) per axis, axis by axis)."""
         return 3 * self.n_axis
 
-    def full_state(self, x, a=None) -> np.ndarray:
+    def full_state(self, x: ArrayLike, a: ArrayLike | None = None) -> np.ndarray:
         """The full state from a (p, v) 6-vector and the lag states a (3,) (None: 0); x of length n_full passes."""
         x = np.asarray(x, float).reshape(-1)
         if self.n_axis == 2 or len(x) == self.n_full:
@@ -429,14 +467,14 @@ class TubeDesign:
             out[[2, 5, 8]] = np.asarray(a, float).reshape(3)
         return out
 
-    def pv_part(self, x_full) -> np.ndarray:
+    def pv_part(self, x_full: ArrayLike) -> np.ndarray:
         """The (p, v) 6-vector of a full state (or of an (k, n_full) array of them)."""
         x_full = np.asarray(x_full, float)
         if self.n_axis == 2:
             return x_full.copy()
         return x_full[..., [0, 1, 3, 4, 6, 7]]
 
-    def W_contains(self, w6, tol: float = 1e-9) -> bool:
+    def W_contains(self, w6: ArrayLike, tol: float = 1e-9) -> bool:
         """The one-step residual w (6,) = (w_p, w_v) per axis lies in W."""
         w6 = np.asarray(w6, float).reshape(6)
         for a in self.axes:
@@ -445,7 +483,7 @@ class TubeDesign:
                 return False
         return True
 
-    def z_gauge(self, x, x_bar) -> float:
+    def z_gauge(self, x: ArrayLike, x_bar: ArrayLike) -> float:
         """min lambda with x - x̄ in lambda Z over the blocks (<= 1 iff x is in the tube); full states or 6-vectors
         (a = 0)."""
         z = self.full_state(x) - self.full_state(x_bar)
@@ -500,7 +538,7 @@ class TubeDesign:
             raise ConfigError(f"scenario {sc.source}: Z ⊄ X on {st.name}: {what}; enlarge X, or shrink Z with "
                               "faster [feedback] k_poles or a smaller [disturbance]")
 
-    def check_reference(self, r) -> None:
+    def check_reference(self, r: ArrayLike) -> None:
         """Raise ConfigError unless the state r_s = (r_x, 0, r_y, 0, r_z, 0) lies inside X ⊖ Z (the shifted
         constraints must contain the reference with the whole tube around it)."""
         r = np.asarray(r, float).reshape(-1)
@@ -521,7 +559,7 @@ class TubeDesign:
                                   f"constraints shrunk by the tube (X ⊖ Z) on {st.name}: {what}; choose a "
                                   "reference inside")
 
-    def _axis_range_text(self, st: _Static, A, b) -> str:
+    def _axis_range_text(self, st: _Static, A: np.ndarray, b: np.ndarray) -> str:
         hz = st.tight_support(A)
         parts = []
         for k, i in enumerate(st.sx):
@@ -544,7 +582,7 @@ class TubeDesign:
             f", rule = {sc.terminal_rule!r}), so recursive feasibility is not guaranteed; refusing to fly: raise "
             "[terminal] max_iter (e.g. 200) or use rule = \"exact\"")
 
-    def contains_initial_state(self, x) -> bool:
+    def contains_initial_state(self, x: ArrayLike) -> bool:
         """x relative to the reference (6,, the lag states 0, or the full state) is in X_N = X̄_N ⊕ Z, the feasible
         set of P̌_N (4.2)."""
         x = self.full_state(x)
@@ -562,23 +600,23 @@ class TubeDesign:
     def _feasible_lp(self, a: AxisDesign, xa: np.ndarray) -> bool:
         from offboard.control.qp import build_qp
 
-        qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, _hrep(a.X_bar), _hrep(a.U_bar), _hrep(a.X_f), self.N,
+        qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, a.X_bar.hrep(), a.U_bar.hrep(), a.X_f.hrep(), self.N,
                       Z=(a._ZA, a._Zb))
         r = linprog(np.zeros(qp.C.shape[1]), A_ub=qp.C, b_ub=qp.d + qp.E @ xa,
                     bounds=[(None, None)] * qp.C.shape[1], method="highs")
-        return r.status == 0
+        return bool(r.status == 0)
 
-    def tube_distance(self, x, x_bar) -> float:
+    def tube_distance(self, x: ArrayLike, x_bar: ArrayLike) -> float:
         """Signed distance-like margin of x - x̄ to Z: max over blocks and facets of a_i.(x - x̄) - b_i (unit
         normals); <= 0 iff x is in the tube x̄ ⊕ Z."""
         z = self.full_state(x) - self.full_state(x_bar)
         return max(a.tube_margin(z[list(a.full_index)]) for a in self.axes)
 
     # ----------------------------------------------------------------------------------- export
-    def to_dict(self, vertices: bool = True) -> dict:
+    def to_dict(self, vertices: bool = True) -> dict[str, Any]:
         """The --json object of `offboard design` (sets as {"A", "b", "vertices"}, A x <= b)."""
 
-        def pset(P: Polytope, allow_vertices: bool):
+        def pset(P: Polytope, allow_vertices: bool) -> dict[str, Any]:
             A, b = P.A, P.b
             V = P.vertices.tolist() if (vertices and allow_vertices) else None
             return {"A": A.tolist(), "b": b.tolist(), "vertices": V}
@@ -600,7 +638,8 @@ class TubeDesign:
                "model": {"kind": sc.axis_model, "tau_s": np.asarray(sc.tau_s).tolist(),
                          "delay_s": np.asarray(sc.delay_s).tolist(),
                          "states": ["p", "v", "a"][:sc.n_axis]},
-               "E": None if sc.e_lower is None else {"lower": sc.e_lower.tolist(), "upper": sc.e_upper.tolist()}}
+               "E": (None if sc.e_lower is None or sc.e_upper is None
+                     else {"lower": sc.e_lower.tolist(), "upper": sc.e_upper.tolist()})}
         if self.coupled:
             out["coupled"] = axes["coupled"]
         else:

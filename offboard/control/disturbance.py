@@ -15,6 +15,8 @@ is a W fitted to a published result, not derived from the vehicle (see axis_W).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from offboard.control.scenario import Disturbance, Scenario
@@ -31,10 +33,10 @@ def _abs_linear_integral(a: float, b: float, T: float) -> float:
     return 0.5 * t0 * abs(f0) + 0.5 * (T - t0) * abs(f1)
 
 
-def zoh_support(c, lo: float, hi: float, dt: float) -> float:
+def zoh_support(c: Sequence[float] | np.ndarray, lo: float, hi: float, dt: float) -> float:
     """Exact support function of W_exact in direction c = (c_p, c_v) for d(s) in [lo, hi]."""
     m, rho = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    return m * (c[0] * dt * dt / 2.0 + c[1] * dt) + rho * _abs_linear_integral(c[0], c[1], dt)
+    return float(m * (c[0] * dt * dt / 2.0 + c[1] * dt) + rho * _abs_linear_integral(c[0], c[1], dt))
 
 
 def zoh_disturbance_hrep(lo: float, hi: float, dt: float, arc_facets: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -74,7 +76,7 @@ def accel_bounds(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     s = d.random_accel_max_mps2 + d.tracking_accel_max_mps2
     lo, hi = -s * np.ones(3), s * np.ones(3)
     g = wall_pull_bound(d, scenario.x_lower, scenario.x_upper)
-    if g > 0:
+    if g > 0 and d.wall_normal is not None:
         pull = -g * d.wall_normal  # toward the wall
         lo += np.minimum(pull, 0.0)
         hi += np.maximum(pull, 0.0)
@@ -85,7 +87,7 @@ def axis_W(scenario: Scenario, i: int) -> Polytope:
     """W of paper axis i (0, 1, 2) in (w_p [m], w_v [m/s]): the scenario's box if it gives w_lower / w_upper,
     else the outer polytope of the sampled acceleration box (module docstring)."""
     d = scenario.disturbance
-    if d.w_lower is not None:
+    if d.w_lower is not None and d.w_upper is not None:
         return Polytope.box(d.w_lower[2 * i:2 * i + 2], d.w_upper[2 * i:2 * i + 2])
     lo, hi = accel_bounds(scenario)
     return Polytope(*zoh_disturbance_hrep(lo[i], hi[i], scenario.dt, d.arc_facets))

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 import scipy.signal
+from numpy.typing import ArrayLike
 
 AXES = ("x", "y", "z")
 AXIS_STATES = {"x": (0, 1), "y": (2, 3), "z": (4, 5)}  # indices of (p, v) of each axis in the 6-vector
@@ -57,7 +58,7 @@ def coupled_model(dt: float) -> tuple[np.ndarray, np.ndarray]:
     return scipy.linalg.block_diag(A2, A2, A2), scipy.linalg.block_diag(B2, B2, B2)
 
 
-def place_poles(A: np.ndarray, B: np.ndarray, poles) -> np.ndarray:
+def place_poles(A: np.ndarray, B: np.ndarray, poles: ArrayLike) -> np.ndarray:
     """K with eig(A + B K) = poles (u = K x convention of eq. 8); single input by Ackermann's formula."""
     A = np.asarray(A, float)
     B = np.asarray(B, float)
@@ -69,19 +70,23 @@ def place_poles(A: np.ndarray, B: np.ndarray, poles) -> np.ndarray:
         phi = sum(c * np.linalg.matrix_power(A, n - i) for i, c in enumerate(coeffs))
         e = np.zeros((1, n))
         e[0, -1] = 1.0
-        return -e @ np.linalg.solve(C, phi)
-    return -scipy.signal.place_poles(A, B, poles).gain_matrix
+        K: np.ndarray = -e @ np.linalg.solve(C, phi)
+        return K
+    Km: np.ndarray = -scipy.signal.place_poles(A, B, poles).gain_matrix
+    return Km
 
 
 def block_gain(K_axis: np.ndarray) -> np.ndarray:
     """The 3x6 gain that applies the same 1x2 per-axis gain on each axis."""
-    return scipy.linalg.block_diag(K_axis, K_axis, K_axis)
+    K: np.ndarray = scipy.linalg.block_diag(K_axis, K_axis, K_axis)
+    return K
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Discrete LQR gain K (u = K x) from the Riccati equation with weights (Q, R)."""
     S = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    return -np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A)
+    K: np.ndarray = -np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A)
+    return K
 
 
 def terminal_cost(A: np.ndarray, B: np.ndarray, K_f: np.ndarray, Q: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -93,4 +98,5 @@ def terminal_cost(A: np.ndarray, B: np.ndarray, K_f: np.ndarray, Q: np.ndarray, 
     if np.max(np.abs(np.linalg.eigvals(Af))) >= 1.0:
         raise ValueError("A + B K_f must be Schur (all eigenvalues inside the unit circle)")
     Qf = scipy.linalg.solve_discrete_lyapunov(Af.T, Q + K_f.T @ P @ K_f)
-    return 0.5 * (Qf + Qf.T)
+    sym: np.ndarray = 0.5 * (Qf + Qf.T)
+    return sym

@@ -12,6 +12,7 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -45,7 +46,7 @@ MAX_WEIGHT = 1e6  # Q and P entries
 MAX_HALFSPACES = 64  # [[constraints.halfspace]] tables
 
 
-def _finite(v) -> bool:
+def _finite(v: object) -> bool:
     """A finite int or float (not a bool; an int too large for a float is not finite)."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return False
@@ -55,7 +56,7 @@ def _finite(v) -> bool:
         return False
 
 
-def _shown(v) -> str:
+def _shown(v: object) -> str:
     """repr of a bad value, at most 40 characters (error messages stay one short line)."""
     if isinstance(v, int) and not isinstance(v, bool) and abs(v) > 10**30:
         return f"a{' negative' if v < 0 else ''} {len(str(abs(v))) if abs(v) < 10**4000 else 'many'}-digit integer"
@@ -70,7 +71,7 @@ def nearest_key(section: str, key: str) -> str:
     if (section, key) in ALIASES:
         return f"{ALIASES[(section, key)]!r}"
 
-    def score(k):
+    def score(k: str) -> float:
         return difflib.SequenceMatcher(None, key.lower(), k.lower()).ratio()
 
     best = max(own, key=score) if own else None
@@ -148,7 +149,8 @@ class Scenario:
         """True when the 6-D coupled model is used (general half-spaces, or model = "coupled")."""
         return self.model == "coupled" or (self.model == "auto" and len(self.halfspaces_b) > 0)
 
-    def with_poles(self, k_poles=None, kf_poles=None) -> "Scenario":
+    def with_poles(self, k_poles: tuple[float, ...] | None = None,
+                   kf_poles: tuple[float, ...] | None = None) -> Scenario:
         """A copy with other pole sets for A + BK and/or A + BK_f (None keeps the current one)."""
         s = self
         if k_poles is not None:
@@ -186,11 +188,11 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
 
 
 class _Reader:
-    def __init__(self, source: str, data: dict):
+    def __init__(self, source: str, data: dict[str, Any]) -> None:
         self.source = source
         self.data = data
 
-    def check_keys(self, t: dict, section: str, where: str | None = None) -> None:
+    def check_keys(self, t: dict[str, Any], section: str, where: str | None = None) -> None:
         """Refuse a key that `section` does not have, naming the nearest valid one."""
         for k in t:
             if k not in KEYS[section]:
@@ -199,11 +201,11 @@ class _Reader:
                 raise ConfigError(f"scenario {self.source}: {label}: unknown key; did you mean "
                                   f"{nearest_key(section, str(k))}? (valid here: {', '.join(KEYS[section])})")
 
-    def fail(self, section: str, key: str, what: str) -> None:
+    def fail(self, section: str, key: str, what: str) -> NoReturn:
         where = f"[{section}] {key}" if section else key
         raise ConfigError(f"scenario {self.source}: {where}: {what}")
 
-    def table(self, section: str, required: bool = True) -> dict:
+    def table(self, section: str, required: bool = True) -> dict[str, Any]:
         t = self.data.get(section)
         if t is None:
             if required:
@@ -213,8 +215,9 @@ class _Reader:
             raise ConfigError(f"scenario {self.source}: [{section}]: must be a table; write [{section}]")
         return t
 
-    def number(self, t: dict, section: str, key: str, default=None, lo=None, hi=None, lo_open=False, label=None,
-               unit=""):
+    def number(self, t: dict[str, Any], section: str, key: str, default: float | None = None,
+               lo: float | None = None, hi: float | None = None, lo_open: bool = False, label: str | None = None,
+               unit: str = "") -> float:
         v = t.get(key, default)
         key = label or key
         u = f" {unit}" if unit else ""
@@ -229,7 +232,8 @@ class _Reader:
             self.fail(section, key, f"must be <= {hi:g}{u}, got {v:g}{u}")
         return v
 
-    def integer(self, t: dict, section: str, key: str, default=None, lo=None, hi=None):
+    def integer(self, t: dict[str, Any], section: str, key: str, default: int | None = None, lo: int | None = None,
+                hi: int | None = None) -> int:
         v = t.get(key, default)
         if v is None:
             self.fail(section, key, "missing; add it (see offboard/scenarios/paper.toml)")
@@ -241,8 +245,8 @@ class _Reader:
             self.fail(section, key, f"must be <= {hi}, got {_shown(v)}")
         return int(v)
 
-    def vector(self, t: dict, section: str, key: str, sizes: tuple[int, ...], default=None, label=None,
-               bound=MAX_BOX, unit="") -> np.ndarray:
+    def vector(self, t: dict[str, Any], section: str, key: str, sizes: tuple[int, ...], default: Any = None,
+               label: str | None = None, bound: float = MAX_BOX, unit: str = "") -> np.ndarray:
         """A list of finite numbers, each |entry| <= bound (`unit` names it in the message)."""
         v = t.get(key, default)
         key = label or key
@@ -262,14 +266,15 @@ class _Reader:
             out.append(float(e))
         return np.array(out)
 
-    def choice(self, t: dict, section: str, key: str, options: tuple[str, ...], default=None) -> str:
+    def choice(self, t: dict[str, Any], section: str, key: str, options: tuple[str, ...],
+               default: str | None = None) -> str:
         v = t.get(key, default)
         if not isinstance(v, str) or v not in options:
             self.fail(section, key, f"must be one of {', '.join(repr(o) for o in options)}, got {_shown(v)}")
         return v
 
 
-def _check_poles(source, section, key, poles) -> tuple[float, float]:
+def _check_poles(source: str, section: str, key: str, poles: Any) -> tuple[float, float]:
     try:
         p = tuple(float(x) for x in poles)
     except (TypeError, ValueError):
@@ -285,18 +290,19 @@ def _check_poles(source, section, key, poles) -> tuple[float, float]:
     return p
 
 
-def _per_axis(r: _Reader, t: dict, key: str, default, lo: float, hi: float) -> np.ndarray:
+def _per_axis(r: _Reader, t: dict[str, Any], key: str, default: float | None, lo: float, hi: float) -> np.ndarray:
     """[model] tau_s / delay_s: one number (every axis) or a list of 3 (x, y, z), each in [lo, hi] s."""
     v = t.get(key, default)
-    vals = r.vector(t, "model", key, (1, 3), default=default, bound=hi, unit="s") if not (
-        isinstance(v, (int, float)) and not isinstance(v, bool)) else np.array([r.number(t, "model", key, default=default,
-                                                                                        lo=lo, hi=hi, unit="s")])
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        vals = np.array([r.number(t, "model", key, default=default, lo=lo, hi=hi, unit="s")])
+    else:
+        vals = r.vector(t, "model", key, (1, 3), default=default, bound=hi, unit="s")
     if np.any(vals < lo):
         r.fail("model", key, f"must be >= {lo:g} s, got {vals.tolist()}")
     return np.repeat(vals, 3) if len(vals) == 1 else vals
 
 
-def _w_box(r: _Reader, d: dict, dk: set) -> dict:
+def _w_box(r: _Reader, d: dict[str, Any], dk: set[str]) -> dict[str, Any]:
     """[disturbance] w_lower / w_upper: W as a box in (w_p, w_v), 2 numbers (every axis) or 6 (per axis)."""
     for k in ("w_lower", "w_upper"):
         if k not in d:
@@ -313,7 +319,7 @@ def _w_box(r: _Reader, d: dict, dk: set) -> dict:
     return dict(w_lower=lo, w_upper=hi)
 
 
-def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
+def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
     """Validate the TOML data of a scenario (see load_scenario)."""
     r = _Reader(source, data)
     r.check_keys(data, "")
@@ -385,7 +391,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     f = r.table("feedback")
     r.check_keys(f, "feedback")
 
-    def gain_poles(gain: str):
+    def gain_poles(gain: str) -> tuple[float, float] | None:
         """[feedback] `<gain>_poles = [a, b]`, or None for `<gain> = "lqr"`."""
         key = f"{gain}_poles"
         if gain in f and f[gain] != "lqr":
@@ -451,7 +457,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         wall_axis = None
     else:
         r.fail("disturbance", "wall_axis", f"must be one of 'x', 'y', 'z', 'none', got {_shown(wall_axis)}")
-    if n is not None:
+    if n is not None and pt is not None:
         # X must stay on the free side of the wall (the pull is bounded only there)
         corners_min = sum(min(n[k] * xl[2 * k], n[k] * xu[2 * k]) for k in range(3))
         if corners_min - float(n @ pt) <= 0:
