@@ -319,10 +319,7 @@ class Vehicle:
         """The vehicle state at the current sim time as Python floats (read once per event time)."""
         t = self.clock.t_us
         if self._snap_t != t:
-            q = self.quad
-            self._snap = (np.asarray(q.position_ned).tolist(), np.asarray(q.velocity_ned).tolist(),
-                          np.asarray(q.quaternion).tolist(), np.asarray(q.euler).tolist(),
-                          np.asarray(q.angular_velocity_body).tolist())
+            self._snap = self.quad.telemetry_state()
             self._snap_t = t
         return self._snap
 

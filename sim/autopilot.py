@@ -3,7 +3,7 @@
 The autopilot turns flight modes and offboard/guided setpoints into the vehicle's inputs: a kinematic NED
 acceleration setpoint (gravity excluded, negative z is up) and a yaw setpoint for `Quadrotor.step`.
 It knows MAVLink numbers (commands, custom modes, type_mask bits) but does no I/O: the vehicle process
-(sim/app.py) decodes messages, calls the handlers here, and sends the acks and STATUSTEXTs queued in
+(sim/app.py, sim/dispatch.py) decodes messages, calls the handlers here, and sends the acks and STATUSTEXTs queued in
 `events`.
 
 Frames: everything here is NED (local origin at the start position's ground point), SI units.
@@ -192,7 +192,7 @@ class Autopilot:
         return self.mode
 
     def say(self, severity: int, text: str) -> None:
-        """Queue a STATUSTEXT (the app cuts it to 50 characters or sends it in chunks, see sim/app.py)."""
+        """Queue a STATUSTEXT (cut to 50 characters or sent in chunks, see sim/telemetry.py `send_texts`)."""
         self.events.append(Event(severity, text[:200]))
 
     def _say_limited(self, key: str, severity: int, text: str, every_s: float = 2.0) -> None:

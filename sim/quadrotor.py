@@ -203,11 +203,15 @@ class Quadrotor:
     @property
     def euler(self) -> np.ndarray:
         """(roll, pitch, yaw) rad, ZYX convention (as MAVLink ATTITUDE)."""
-        r = self._x[K.S_R:K.S_R + 9]
-        roll = math.atan2(r[7], r[8])
-        pitch = math.asin(max(-1.0, min(1.0, -r[6])))
-        yaw = math.atan2(r[3], r[0])
-        return np.array([roll, pitch, yaw])
+        return np.array(_euler_of(self._x[K.S_R:K.S_R + 9].tolist()))
+
+    def telemetry_state(self) -> tuple[list, list, list, list, list]:
+        """(position NED, velocity NED, quaternion (w, x, y, z), euler (roll, pitch, yaw), body rates FRD) as lists
+        of Python floats, from one read of the state: what the vehicle's telemetry is made of at an event time."""
+        x = self._x
+        r = x[K.S_R:K.S_R + 9].tolist()
+        return (x[K.S_POS:K.S_POS + 3].tolist(), x[K.S_VEL:K.S_VEL + 3].tolist(), list(_quaternion_tuple(r)),
+                list(_euler_of(r)), x[K.S_OMEGA:K.S_OMEGA + 3].tolist())
 
     @property
     def yaw(self) -> float:
@@ -261,9 +265,19 @@ def _vec3(value, name: str) -> np.ndarray:
     return v
 
 
+def _euler_of(r: list) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) rad, ZYX, of a row-major rotation matrix given as 9 floats."""
+    return math.atan2(r[7], r[8]), math.asin(max(-1.0, min(1.0, -r[6]))), math.atan2(r[3], r[0])
+
+
 def _quaternion_of(r) -> np.ndarray:
     """Unit quaternion (w, x, y, z), w >= 0, of a row-major rotation matrix (Shepperd's method)."""
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = (float(v) for v in r)
+    return np.array(_quaternion_tuple([float(v) for v in r]))
+
+
+def _quaternion_tuple(r: list) -> tuple[float, float, float, float]:
+    """_quaternion_of on 9 Python floats, in Python floats."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
     tr = r00 + r11 + r22
     if tr > 0.0:
         s = 2.0 * math.sqrt(tr + 1.0)
@@ -277,6 +291,7 @@ def _quaternion_of(r) -> np.ndarray:
     else:
         s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
         q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[0] < 0:
+        n = -n
+    return q[0] / n, q[1] / n, q[2] / n, q[3] / n

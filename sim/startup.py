@@ -23,7 +23,8 @@ ArduCopter 4.7 SITL (EKF3), ready at W = 41.6 s by default (the clock starts whe
                   STATUSTEXT (CRITICAL) "Arm: GPS 1: Bad fix" / "Arm: AHRS: waiting for home" /
                   "Arm: Need Position Estimate" (the checks ArduCopter runs on a MAVLink arm request).
 `--estimator-warmup S` sets W; the other milestones scale with it. `--startup instant` (or a vehicle that starts in
-the air) is ready at t = 0. This module only answers questions about time; sim/app.py sends the messages.
+the air) is ready at t = 0. This module only answers questions about time; sim/telemetry.py and sim/app.py send
+the messages.
 """
 
 from __future__ import annotations
