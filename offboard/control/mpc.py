@@ -326,10 +326,12 @@ class _TubeController:
         if self._sorted:
             lo = bisect_right(times, b0)
             if lo == bisect_left(times, b1):
-                if b1 - b0 <= 1e-12:
+                h = b1 - b0
+                if h <= 1e-12:
                     return ()
-                j = bisect_right(times, b0 + 1e-9) - 1
-                return ((round(b1 - b0, 9), len(times) - 1 - j if j >= 0 else -1),)
+                # no base time in (b0, b1): the last one <= b0 + 1e-9 is the last one <= b0 when h > 1e-9
+                j = lo - 1 if h > 1e-9 else bisect_right(times, b0 + 1e-9) - 1
+                return ((round(h, 9), len(times) - 1 - j if j >= 0 else -1),)
         return tuple((h, j) for h, _, j in self._segments(b0, b1))
 
     def _evolution(self, windows: Sequence[tuple[float, float] | None]) -> tuple[Array, dict[int, Array]]:
@@ -385,13 +387,20 @@ class _TubeController:
         prev = self._prev
         res = prev is not None and abs(t_base - prev[1] - self.design.dt) <= 0.25 * self.design.dt
         delays = self._delays
-        key = (
-            tuple(self._sig(t0 - d, t - d) for d in delays) if lag and t0 is not None else None,
-            tuple(self._sig(t - d, (t + age + d) - d) if t + age + d > t + 1e-12 else None for d in delays)
-            if lead else None,
-            (self._sig(prev[1], t_base) if t_base > prev[1] + 1e-12 else None) if res and prev is not None
-            else False,
-        )
+        sig = self._sig
+        lag_sig = tuple([sig(t0 - d, t - d) for d in delays]) if lag and t0 is not None else None
+        lead_sig = tuple([sig(t - d, (t + age + d) - d) if t + age + d > t + 1e-12 else None for d in delays]) \
+            if lead else None
+        res_sig: Any = False
+        if res and prev is not None:
+            tp = prev[1]
+            if t_base <= tp + 1e-12:
+                res_sig = None
+            elif lag_sig is not None and delays[0] == 0.0 and t0 == tp and t == t_base:
+                res_sig = lag_sig[0]  # the same window as the lag states' on the undelayed axes
+            else:
+                res_sig = sig(tp, t_base)
+        key = (lag_sig, lead_sig, res_sig)
         m = self._maps.get(key)
         if m is None:
             m = self._prepare_map(key, t, age)
