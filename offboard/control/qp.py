@@ -219,5 +219,3 @@ def make_solver(qp: ParametricQP, solver: str = DEFAULT_SOLVER, eps: float = 1e-
     backend: type[QPBackend] = getattr(importlib.import_module(module), cls)
     return backend(qp, eps=eps, max_iter=max_iter, solver=solver)
 
-
-QPSolver = make_solver  # the former name
