@@ -27,6 +27,9 @@ from offboard.control.qp import StepStatus as QPStatus
 from offboard.control.scenario import parse_scenario
 
 BASELINE = Path(__file__).resolve().parents[1] / "benchmarks" / "baseline_step.py"
+# the fast tier runs the model with everything (lag, delay, estimation error); the others are slow
+MODELS = [pytest.param("double integrator", marks=pytest.mark.slow), pytest.param("lag", marks=pytest.mark.slow),
+          "lag and delay"]
 
 
 def _design(**sections) -> TubeDesign:
@@ -77,7 +80,7 @@ def _run(ctrl, design, seed: int, steps: int, states: np.ndarray | None = None, 
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("name", ["double integrator", "lag", "lag and delay"])
+@pytest.mark.parametrize("name", MODELS)
 @pytest.mark.parametrize("cls", [TubeMPC, ModifiedTubeMPC])
 def test_each_block_solution_matches_clarabel_on_the_same_qp(designs, name, cls):
     design = designs[name]
@@ -100,6 +103,7 @@ def test_each_block_solution_matches_clarabel_on_the_same_qp(designs, name, cls)
     assert sum(b.solver.reused for b in ctrl.blocks) > 0  # the fast path was exercised
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("name", ["double integrator", "lag and delay"])
 def test_modified_from_random_states_matches_clarabel(designs, name):
@@ -133,6 +137,7 @@ def test_modified_from_random_states_matches_clarabel(designs, name):
     assert optimal >= 40
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("name", ["double integrator", "lag", "lag and delay"])
 @pytest.mark.parametrize("cls", [TubeMPC, ModifiedTubeMPC])
@@ -180,7 +185,7 @@ def _baseline():
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("name", ["double integrator", "lag", "lag and delay"])
+@pytest.mark.parametrize("name", MODELS)
 @pytest.mark.parametrize("kind", ["tube", "modified"])
 def test_same_steps_as_the_former_step_path(designs, name, kind):
     """u, x̄, status, residuals and tube figures equal the former implementation's to 1e-9 on closed loops,
