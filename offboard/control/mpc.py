@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg  # type: ignore[import-not-found, import-untyped, unused-ignore]
 
-from offboard.control.design import AxisDesign, TubeDesign, _hrep
+from offboard.control.design import AxisDesign, TubeDesign
 from offboard.control.model import axis_model
 from offboard.control.qp import (
     CHECK_TOL,
@@ -98,8 +98,8 @@ class _Block:
         self.su = slice(a.input_index[0], a.input_index[-1] + 1)
         assert list(range(9))[self.sx] == list(fi) and list(range(3))[self.su] == list(a.input_index)
         self.n, self.m = a.B.shape
-        self.qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, _hrep(a.X_bar), _hrep(a.U_bar), _hrep(a.X_f), N,
-                           Z=_hrep(a.Z) if modified else None)
+        self.qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, a.X_bar.hrep(), a.U_bar.hrep(), a.X_f.hrep(), N,
+                           Z=a.Z.hrep() if modified else None)
         self.solver: QPBackend = make_solver(self.qp, solver=solver, eps=eps)
         self.N = N
         self.nz = self.qp.C.shape[1]
@@ -194,7 +194,7 @@ class _TubeController:
         Wb = np.zeros(0)
         for a in design.axes:
             Wp = a.W_pv if a.W_pv is not None else a.W
-            An, bn = _hrep(Wp)
+            An, bn = Wp.hrep()
             rows = np.zeros((len(bn), 6))
             rows[:, list(a.state_index)] = An
             WA, Wb = np.vstack([WA, rows]), np.concatenate([Wb, bn + 1e-9])
@@ -669,7 +669,7 @@ class TubeMPC(_TubeController):
             else:  # coupled: an LP on P_N's constraints
                 from scipy.optimize import linprog  # type: ignore[import-not-found, import-untyped, unused-ignore]
 
-                qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, _hrep(a.X_bar), _hrep(a.U_bar), _hrep(a.X_f), self.N)
+                qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, a.X_bar.hrep(), a.U_bar.hrep(), a.X_f.hrep(), self.N)
                 r = linprog(np.zeros(qp.C.shape[1]), A_ub=qp.C, b_ub=qp.d + qp.E @ xa,
                             bounds=[(None, None)] * qp.C.shape[1], method="highs")
                 if r.status != 0 or not a.X_bar.contains(xa, tol=1e-9):
