@@ -1,3 +1,4 @@
+# ruff: noqa  (a frozen copy: kept as it was)
 """A frozen copy of the controller step path as it was before the fast step (TubeMPC, ModifiedTubeMPC, their
 QPSolver), kept as the baseline of benchmarks/bench_honest_step.py so that its ratio compares against the same
 code in the same run. Not used by the package; do not change it (it is the reference point)."""
