@@ -17,7 +17,9 @@ import csv
 import os
 import struct
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from offboard.errors import ConfigError
 
@@ -34,11 +36,11 @@ class _FailOnce:
     """The first write failure: reported once through on_failure(message), the file closed, later writes dropped."""
 
     path: Path
-    _f = None
-    on_failure = None
+    _f: Any = None  # the open file (binary or text, by subclass)
+    on_failure: Callable[[str], None] | None = None
     failure: str | None = None  # the failure's message once one happened
     dropped = 0                 # writes dropped after the failure
-    _good = None                # bytes of complete records in the file (None: unknown)
+    _good: int | None = None    # bytes of complete records in the file (None: unknown)
 
     def _fail(self, exc: BaseException) -> None:
         if self.failure is not None:
@@ -192,7 +194,7 @@ class LogFailures:
         self.log = log
         self.require = require
         self.failures: list[str] = []
-        self.agent = None
+        self.agent: Any = None
 
     def __call__(self, message: str) -> None:
         self.failures.append(message)

@@ -87,14 +87,14 @@ def sample(flights: list[Flight], dt: float, source: str = "auto", holdout: str 
     P = np.zeros((n, Km + 1, 3))
     V = np.zeros((n, Km + 1, 3))
     R = np.full((n, Km), "", dtype="<U4")
-    K = np.zeros(n, int)
+    Kn = np.zeros(n, int)
     for i, (fi, t, p, v, role) in enumerate(rows):
         k = len(t) - 1
-        K[i] = k
+        Kn[i] = k
         T[i, :k + 1], P[i, :k + 1], V[i, :k + 1], R[i, :k] = t, p, v, role
         T[i, k + 1:] = t[-1] + dt * np.arange(1, Km - k + 1)
         P[i, k + 1:], V[i, k + 1:] = p[-1], v[-1]
-    return Data(dt, flights, sources, np.array([r[0] for r in rows], int), K, T, P, V, R)
+    return Data(dt, flights, sources, np.array([r[0] for r in rows], int), Kn, T, P, V, R)
 
 
 def _accel_integrals(data: Data, tau: np.ndarray, delay: float):
@@ -214,8 +214,9 @@ def fit_axes(data: Data, H: int = 1) -> list[AxisModel]:
         cand["di+delay"] = (0.0, finer(0.0, float(delays[j])))
         i = 1 + int(np.argmin(fit[1:, 0, a]))
         cand["lag"] = (refine(a, 0, i), 0.0)
-        i, j = np.unravel_index(np.argmin(fit[1:, :, a]), fit[1:, :, a].shape)
-        tau = refine(a, int(j), int(i) + 1)
+        ii, jj = np.unravel_index(np.argmin(fit[1:, :, a]), fit[1:, :, a].shape)
+        i, j = int(ii), int(jj)
+        tau = refine(a, j, i + 1)
         cand["lag+delay"] = (tau, finer(tau, float(delays[j])))
         scores = {}
         for m, (tau, d) in cand.items():

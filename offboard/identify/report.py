@@ -23,6 +23,7 @@ import re
 from dataclasses import replace
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -170,7 +171,8 @@ def check_design(sc) -> dict:
     """Run the design on scenario sc and explain a refusal (module docstring)."""
     from offboard.control.design import TubeDesign
 
-    out = {"accepted": False, "reason": None, "axes": {}, "guaranteed_x_lower": None, "guaranteed_x_upper": None}
+    out: dict[str, Any] = {"accepted": False, "reason": None, "axes": {}, "guaranteed_x_lower": None,
+                           "guaranteed_x_upper": None}
     try:
         d = TubeDesign(sc)
         if not d.contains_initial_state(sc.x0):
