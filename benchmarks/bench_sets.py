@@ -18,11 +18,10 @@ import time
 
 import cdd
 import numpy as np
+from scipy.linalg import expm
 from scipy.optimize import linprog
 from scipy.signal import place_poles
 from scipy.spatial import ConvexHull
-
-from scipy.linalg import expm
 
 from sets import Polytope, _nd, feasible_set, max_positive_invariant, mrpi_outer, rpi_sequence
 

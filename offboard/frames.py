@@ -114,7 +114,7 @@ def body_frd_to_ned(q, v_body) -> np.ndarray:
     return R @ np.asarray(v_body, dtype=float)
 
 
-def paper_plane_to_ned(frame: "ReferenceFrame", point, normal) -> tuple[np.ndarray, np.ndarray]:
+def paper_plane_to_ned(frame: ReferenceFrame, point, normal) -> tuple[np.ndarray, np.ndarray]:
     """A plane given in paper axes about the reference (a point, a normal) -> (point in absolute NED,
     unit normal in NED)."""
     n = paper_vector_to_ned(normal)

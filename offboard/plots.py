@@ -86,7 +86,7 @@ def plot_flight(out_dir, design=None, report=None, frame=None, steps_csv=None, s
     for i, ax in enumerate(axes):
         k = 2 * i
         ax.plot(t, x[:, k], label=f"p_{names[i]} (vehicle)", color="C0")
-        ax.plot(t, xb[:, k], "--", label=f"nominal x̄", color="C1")
+        ax.plot(t, xb[:, k], "--", label="nominal x̄", color="C1")
         if ext is not None:
             ax.fill_between(t, xb[:, k] + ext[1, k], xb[:, k] + ext[0, k], color="C1", alpha=0.2, label="x̄ ⊕ Z")
         if sc is not None:
