@@ -142,7 +142,7 @@ def _pad(v: np.ndarray, n: int) -> np.ndarray:
 
 
 def _hrep(P: Polytope) -> tuple[np.ndarray, np.ndarray]:
-    """P.hrep(): (A, b), unit-norm rows, minimal (offboard.control.mpc imports this name)."""
+    """P.hrep(): (A, b), unit-norm rows, minimal (the frozen benchmarks/baseline_step.py imports this name)."""
     return P.hrep()
 
 
