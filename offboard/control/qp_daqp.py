@@ -21,6 +21,7 @@ import time
 
 import daqp  # type: ignore[import-not-found, import-untyped, unused-ignore]
 import numpy as np
+from scipy.linalg.lapack import dgesv as _gesv  # type: ignore[import-not-found, import-untyped, unused-ignore]
 
 from offboard.control.qp import CHECK_TOL, AffineMap, Array, ParametricQP, QPBackend, Solution, StepStatus
 
@@ -43,10 +44,12 @@ class DaqpBackend(QPBackend):
         Hi = np.linalg.inv(qp.H)
         # for the maps: with R = (λ_A | 1) = -S_AA⁻¹ F1_A, z = -HiG1 - HiCt_A R and slacks = F1 + S_A R, where
         # S = C H⁻¹ Cᵀ, F1 = (E + C H⁻¹ G | d), HiG1 = (H⁻¹ G | 0), HiCt = H⁻¹ Cᵀ
-        self._HiCt = Hi @ qp.C.T
-        self._S = qp.C @ self._HiCt
+        HiCt = Hi @ qp.C.T
+        self._S = qp.C @ HiCt
         self._F1 = np.hstack([qp.E + qp.C @ Hi @ qp.G, qp.d[:, None]])
-        self._HiG1 = np.hstack([Hi @ qp.G, np.zeros((len(qp.H), 1))])
+        # the map is (z, slacks, λ_A) = (base + T_A R, R) with T_A the columns A of T = (-HiCt; S)
+        self._T = np.vstack([-HiCt, self._S])
+        self._base = np.vstack([-np.hstack([Hi @ qp.G, np.zeros((len(qp.H), 1))]), self._F1])
         self._nz = nz
         self._maps: dict[bytes, AffineMap | None] = {}
         self.reused = 0  # solves answered by the reused active set
@@ -90,18 +93,26 @@ class DaqpBackend(QPBackend):
         key = active.tobytes()
         if key in self._maps:
             return self._maps[key]
-        if len(active):
-            try:
-                R = -np.linalg.solve(self._S[np.ix_(active, active)], self._F1[active])  # (λ_A | 1) rows
-            except np.linalg.LinAlgError:
-                R = None
+        na = len(active)
+        nb = len(self._base)
+        full = np.empty((nb + na, self._F1.shape[1]))
+        ok = True
+        if na:
+            # λ_A rows: S_AA R = -F1_A (LAPACK gesv, as np.linalg.solve, without its wrapper's cost)
+            _, _, R, info = _gesv(self._S.take(active, 0).take(active, 1), self._F1.take(active, 0),
+                                  overwrite_a=1, overwrite_b=1)
+            ok = info == 0
+            if ok:
+                np.negative(R, out=full[nb:])
+                np.matmul(self._T.take(active, 1), full[nb:], out=full[:nb])
+                full[:nb] += self._base
         else:
-            R = np.zeros((0, self._F1.shape[1]))
+            full[:] = self._base
         out = None
-        if R is not None:
-            full = np.vstack([-self._HiG1 - self._HiCt[:, active] @ R, self._F1 + self._S[:, active] @ R, R])
-            m = AffineMap(np.ascontiguousarray(full[:, :-1]), full[:, -1].copy(), self._nz)
-            if np.all(np.isfinite(full)) and np.abs(m.M[:self._nz] @ p + m.c[:self._nz] - z).max() <= 1e-7:
+        if ok:
+            nz = self._nz
+            m = AffineMap(full[:, :-1], full[:, -1], nz)
+            if np.isfinite(full).all() and np.abs(m.M[:nz] @ p + m.c[:nz] - z).max() <= 1e-7:
                 out = m
         if len(self._maps) < MAX_MAPS:
             self._maps[key] = out
