@@ -171,7 +171,8 @@ class TubeMixin(AgentBase):
 
     def _write_step(self, tb, in_window, res, x_rel, ref, accel) -> None:
         self.steplog.write(tb, self.phase, res.status, res.in_tube,
-                           res.tube_distance, res.solve_time_s, x_rel, res.x_bar, res.u, res.u_bar, ref, accel)
+                           res.tube_distance, res.solve_time_s, x_rel, res.x_bar, res.u, res.u_bar, ref, accel,
+                           residual=res.residual)
 
     def _telemetry(self, tb, st, log, accel) -> None:
         """Hand one step to the telemetry callback (MQTT); its failure never stops the control loop."""

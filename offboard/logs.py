@@ -124,6 +124,7 @@ STEP_FIELDS = (
     + [f"K_dx{i}" for i in range(3)]
     + [f"ref{i}" for i in range(3)]
     + [f"accel_ned{i}" for i in range(3)]
+    + [f"w{i}" for i in range(6)]  # the step's one-step residual x̂ - (A x̂ + B u) of the previous step, paper axes
 )
 """steps.csv columns. x, x_bar: paper state (p_x, v_x, p_y, v_y, p_z, v_z) relative to the current
 reference; u, u_bar, K_dx = K (x - x_bar) = u - u_bar: paper axes (z up); ref: the current reference
@@ -154,7 +155,7 @@ class StepLog(_FailOnce):
             self._good = self._f.buffer.tell()
 
     def write(self, time_boot_ms, phase, status, in_tube, tube_distance, solve_time_s,
-              x, x_bar, u, u_bar, reference, accel_ned) -> None:
+              x, x_bar, u, u_bar, reference, accel_ned, residual=None) -> None:
         if self._closed():
             return
         row = [int(time_boot_ms), phase, status, int(bool(in_tube)), f"{float(tube_distance):.6g}",
@@ -166,6 +167,7 @@ class StepLog(_FailOnce):
         row += [f"{float(a) - float(b):.6g}" for a, b in zip(u, u_bar)]
         row += [f"{float(v):.6g}" for v in reference]
         row += [f"{float(v):.6g}" for v in accel_ned]
+        row += [""] * 6 if residual is None else [f"{float(v):.6g}" for v in residual]  # empty: no residual
         try:
             self._w.writerow(row)
             self._f.flush()
@@ -249,7 +251,8 @@ def open_log(kind, path: str | os.PathLike, flag: str, *, overwrite: bool = Fals
 
 def read_steps(path: str | os.PathLike) -> dict:
     """steps.csv -> dict of numpy arrays: time_boot_ms (n,), x, x_bar (n, 6), u, u_bar, K_dx, ref,
-    accel_ned (n, 3), solve_time_ms, tube_distance (n,), in_tube (n,) bool, status and phase (lists)."""
+    accel_ned (n, 3), solve_time_ms, tube_distance (n,), in_tube (n,) bool, status and phase (lists), and w
+    (n, 6): the one-step residual of each step (NaN where there was none, or in a log without the columns)."""
     import numpy as np
 
     with open(path, newline="") as f:
@@ -267,6 +270,7 @@ def read_steps(path: str | os.PathLike) -> dict:
         "solve_time_ms": np.array([float(r["solve_time_ms"]) for r in rows]),
         "x": cols("x", 6), "x_bar": cols("x_bar", 6), "u": cols("u", 3), "u_bar": cols("u_bar", 3),
         "K_dx": cols("K_dx", 3), "ref": cols("ref", 3), "accel_ned": cols("accel_ned", 3),
+        "w": np.array([[float(r.get(f"w{i}") or "nan") for i in range(6)] for r in rows]).reshape(len(rows), 6),
     }
 
 

@@ -47,3 +47,20 @@ def test_step_csv_is_flushed_per_row(tmp_path):
     assert np.isclose(d["solve_time_ms"][0], 1.2)
     assert d["in_tube"].tolist() == [True] and d["status"] == ["optimal"]
     log.close()
+
+
+def test_step_log_keeps_the_one_step_residual(tmp_path):
+    """steps.csv carries each step's residual w (x̂ - A x̂ - B u of the period before) beside x and u, so the
+    share outside W can be measured from the log; a step without one (the first, a stale period) has none."""
+    import numpy as np
+
+    from offboard.logs import StepLog, read_steps
+
+    log = StepLog(tmp_path / "steps.csv")
+    z6, z3 = [0.0] * 6, [0.0] * 3
+    log.write(100, "tube", "optimal", True, -0.1, 1e-4, z6, z6, z3, z3, z3, z3)
+    w = [0.001, -0.02, 0.0, 0.03, -0.0005, 0.004]
+    log.write(200, "tube", "optimal", True, -0.1, 1e-4, z6, z6, z3, z3, z3, z3, residual=w)
+    log.close()
+    st = read_steps(tmp_path / "steps.csv")
+    assert np.all(np.isnan(st["w"][0])) and np.allclose(st["w"][1], w)
