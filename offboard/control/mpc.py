@@ -33,7 +33,6 @@ import math
 import time
 from bisect import bisect_left, bisect_right
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -65,26 +64,75 @@ _A9 = np.array([2, 5, 8])  # its lag states a
 _ONE = np.ones(1)
 
 
-@dataclass(slots=True)
-class StepResult:
-    """One control step. Arrays are in paper axes relative to the reference."""
+class _Layout:
+    """Where a step's arrays are in its post-processing output (see _TubeController._post_setup)."""
 
-    u: Array  # (3,) command (m/s^2), always finite and inside U
-    u_bar: Array  # (3,) nominal input ū_0
-    x_bar: Array  # (6,) nominal state x̄_0 of u = ū_0 + K(x - x̄_0)
-    x_bar_traj: Array  # (N+1, 6) predicted nominal trajectory x̄_0..x̄_N
-    u_bar_traj: Array  # (N, 3) nominal input sequence ū_0..ū_{N-1}
-    status: StepStatus  # "optimal" | "infeasible" | "failed" | "fallback"
-    solve_time_s: float  # time in the QP solver(s), all axes
-    tube_distance: float  # max facet margin of x - x̄_0 to Z (<= 0 inside the tube x̄_0 ⊕ Z)
-    in_tube: bool
-    iterations: int = 0  # solver iterations, summed over axes (0 when the last active set was reused)
-    fallback: str = ""  # "" or why the fallback command was used, per block
-    residual: Array | None = None  # (6,) last period's one-step residual w in (p, v) per axis (None: no
-    #                                regular previous period: first step, reset, reference change, stale)
-    residual_in_W: bool | None = None  # residual inside W (None when residual is None)
-    z_gauge: float = 0.0  # min lambda with x - x̄_0 in lambda Z (<= 1 inside the tube); inf for a non-finite x
-    x_bar_full: Array | None = None  # x̄_0 as a full state (with the lag states), (n_full,)
+    __slots__ = ("N", "nf", "xs", "pv", "ub", "u", "x0", "x1", "pv0", "ub0")
+
+    def __init__(self, N: int, nf: int, xs: slice, pv: slice, ub: slice, u: slice):
+        self.N, self.nf, self.xs, self.pv, self.ub, self.u = N, nf, xs, pv, ub, u
+        self.x0 = slice(xs.start, xs.start + nf)
+        self.x1 = slice(xs.start + nf, xs.start + 2 * nf)
+        self.pv0 = slice(pv.start, pv.start + 6)
+        self.ub0 = slice(ub.start, ub.start + 3)
+
+
+class StepResult:
+    """One control step. Arrays are in paper axes relative to the reference.
+
+    u (3,): the command (m/s^2), always finite and inside U; status: "optimal" | "infeasible" | "failed" |
+    "fallback"; solve_time_s: time in the QP solver(s), all axes; tube_distance: max facet margin of x - x̄_0
+    to Z (<= 0 inside the tube x̄_0 ⊕ Z); in_tube; iterations: solver iterations, summed over axes (0 when the
+    last active sets were reused); fallback: "" or why the fallback command was used, per block; residual (6,):
+    last period's one-step residual w in (p, v) per axis (None: no regular previous period: first step, reset,
+    reference change, stale); residual_in_W: the residual inside W (None when residual is None); z_gauge: min
+    lambda with x - x̄_0 in lambda Z (<= 1 inside the tube), inf for a non-finite x. The nominal arrays u_bar
+    (3,) = ū_0, x_bar (6,) = x̄_0 of u = ū_0 + K(x - x̄_0), x_bar_traj (N+1, 6) = x̄_0..x̄_N, u_bar_traj (N, 3)
+    = ū_0..ū_{N-1} and x_bar_full (n_full,) = x̄_0 with the lag states are views of the step's output, made
+    when read."""
+
+    __slots__ = ("u", "status", "solve_time_s", "tube_distance", "in_tube", "iterations", "fallback", "residual",
+                 "residual_in_W", "z_gauge", "_out", "_lay")
+
+    def __init__(self, u: Array, status: StepStatus, solve_time_s: float, tube_distance: float, in_tube: bool,
+                 iterations: int, fallback: str, z_gauge: float, out: Array, layout: _Layout):
+        self.u = u
+        self.status = status
+        self.solve_time_s = solve_time_s
+        self.tube_distance = tube_distance
+        self.in_tube = in_tube
+        self.iterations = iterations
+        self.fallback = fallback
+        self.residual: Array | None = None
+        self.residual_in_W: bool | None = None
+        self.z_gauge = z_gauge
+        self._out = out
+        self._lay = layout
+
+    @property
+    def u_bar(self) -> Array:
+        return self._out[self._lay.ub0]
+
+    @property
+    def x_bar(self) -> Array:
+        return self._out[self._lay.pv0]
+
+    @property
+    def x_bar_traj(self) -> Array:
+        return self._out[self._lay.pv].reshape(self._lay.N + 1, 6)
+
+    @property
+    def u_bar_traj(self) -> Array:
+        return self._out[self._lay.ub].reshape(self._lay.N, 3)
+
+    @property
+    def x_bar_full(self) -> Array:
+        return self._out[self._lay.x0]
+
+    def __repr__(self) -> str:
+        return (f"StepResult(u={self.u!r}, status={self.status!r}, tube_distance={self.tube_distance!r}, "
+                f"in_tube={self.in_tube!r}, z_gauge={self.z_gauge!r}, iterations={self.iterations!r}, "
+                f"fallback={self.fallback!r}, residual={self.residual!r}, residual_in_W={self.residual_in_W!r})")
 
 
 class _Block:
@@ -162,6 +210,7 @@ class _TubeController:
         self._zoh_cache: dict[tuple[float, int], tuple[Array, Array]] = {}
         self._maps: dict[tuple[Any, ...], tuple[Array, Array]] = {}
         self._plan: tuple[Array, Array] | None = None  # the last step's (x̄_0..x̄_N (N+1, n_full), ū (N, 3))
+        self._plan_out: Array | None = None  # or the last step's output (the plan made from it when needed)
         self._clear_history()
         self._setup(design)
 
@@ -263,6 +312,7 @@ class _TubeController:
         self._o_u = slice(r + 3 * N, r + 3 * N + 3)
         self._nZ = len(self._Zb)
         self._nzt = nzt
+        self._lay = _Layout(N, nf, self._o_xs, self._o_pv, self._o_ub, self._o_u)
 
     # ----------------------------------------------------------------------------------- time and prediction
     def _clear_history(self) -> None:
@@ -496,8 +546,10 @@ class _TubeController:
         dx[[0, 3, 6] if self.n_full == 9 else [0, 2, 4]] = self.reference - r
         self._prev = None  # the residual of the period across a reference change is not counted
         self._setup(new)
-        if self._plan is not None:
-            self._plan = (self._plan[0] + dx[None], self._plan[1])
+        plan = self._last_plan()
+        if plan is not None:
+            self._plan = (plan[0] + dx[None], plan[1])
+            self._plan_out = None
         self._on_reference_shift(dx)
 
     def _on_reference_shift(self, dx: Array) -> None:
@@ -507,11 +559,21 @@ class _TubeController:
         """The QPs' parameter, all blocks (the full state, block by block)."""
         raise NotImplementedError
 
+    def _last_plan(self) -> tuple[Array, Array] | None:
+        """The last step's (x̄_0..x̄_N (N+1, n_full), ū (N, 3)), or None."""
+        out = self._plan_out
+        if out is not None:
+            lay = self._lay
+            self._plan = (out[lay.xs].reshape(lay.N + 1, lay.nf), out[lay.ub].reshape(lay.N, 3))
+            self._plan_out = None
+        return self._plan
+
     def _candidate(self, b: _Block) -> tuple[Array, Array]:
         """Block b's shifted previous plan (x̄_0 = x̄_1(prev), ū with K_f x̄_N appended); the origin if none."""
-        if self._plan is None:
+        plan = self._last_plan()
+        if plan is None:
             return np.zeros(b.n), np.zeros((self.N, b.m))
-        xs, ub = self._plan
+        xs, ub = plan
         us = np.vstack([ub[1:, b.su], (b.a.K_f @ xs[-1, b.sx])[None]])
         return xs[1, b.sx].copy(), us
 
@@ -591,20 +653,15 @@ class _TubeController:
             nZ = self._nZ
             margin, gauge = out[:2 * nZ].reshape(2, nZ).max(axis=1).tolist() if finite else (np.inf, np.inf)
             out = out[2 * nZ:]
-        N, nf = self.N, self.n_full
-        xs = out[self._o_xs].reshape(N + 1, nf)
-        ub = out[self._o_ub].reshape(N, 3)
-        pv = out[self._o_pv].reshape(N + 1, 6)
-        u = out[self._o_u]
-        gauge = max(0.0, gauge)
-        self._plan = (xs, ub)
-        self._advance(xs)
-        uc = np.minimum(np.maximum(u, self.u_lower), self.u_upper)
-        return StepResult(u=uc, u_bar=ub[0], x_bar=pv[0], x_bar_traj=pv, u_bar_traj=ub,
-                          status=status, solve_time_s=t_solve, tube_distance=margin, in_tube=margin <= IN_TUBE_TOL,
-                          iterations=iters, fallback="; ".join(reasons), z_gauge=gauge, x_bar_full=xs[0])
+        lay = self._lay
+        self._plan_out = out
+        self._plan = None
+        self._advance(out, lay)
+        uc = np.minimum(np.maximum(out[lay.u], self.u_lower), self.u_upper)
+        return StepResult(uc, status, t_solve, margin, margin <= IN_TUBE_TOL, iters,
+                          "; ".join(reasons) if reasons else "", max(0.0, gauge), out, lay)
 
-    def _advance(self, xs: Array) -> None:
+    def _advance(self, out: Array, lay: _Layout) -> None:
         pass
 
 
@@ -645,6 +702,7 @@ class TubeMPC(_TubeController):
     def _anchor(self, x0: Array) -> None:
         self.x_nominal = x0.copy()  # x̄[k], full state
         self._plan = None
+        self._plan_out = None
         if not self._nominal_feasible(x0) and self.design.contains_initial_state(x0):
             m = ModifiedTubeMPC(self.design, solver=self.solver_name, eps=self.eps)
             r = m._solve_step(x0)
@@ -679,8 +737,8 @@ class TubeMPC(_TubeController):
     def _param(self, x: Array) -> Array:
         return self.x_nominal
 
-    def _advance(self, xs: Array) -> None:
-        self.x_nominal = xs[1].copy()
+    def _advance(self, out: Array, lay: _Layout) -> None:
+        self.x_nominal = out[lay.x1].copy()
 
     def _on_reference_shift(self, dx: Array) -> None:
         self.x_nominal = self.x_nominal + dx
