@@ -15,10 +15,9 @@ import time
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest  # noqa: E402
+from conftest import free_port  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
-
-from conftest import free_port  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
