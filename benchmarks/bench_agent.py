@@ -95,7 +95,7 @@ def main() -> int:
             total_wall.append(s["wall_s"])
         print(f"\n== {c} controller, {args.runs} lockstep runs (seeds 0..{args.runs - 1}), "
               f"{args.duration:g} s tube phase each")
-        print(f"latency datagram-in -> setpoint-out [ms]   p50      p99      n")
+        print("latency datagram-in -> setpoint-out [ms]   p50      p99      n")
         for name, a in (("tube phase (MPC step)", tube), ("transit (PD, no QP)", pd), ("pre/post (zero accel)", pre)):
             print(f"  {name:<24}              {pct(a, 50):7.3f}  {pct(a, 99):7.3f}  {len(a):5d}")
         print(f"  QP solve time alone [ms]            p50 {pct(solve, 50):.3f}  p99 {pct(solve, 99):.3f}")

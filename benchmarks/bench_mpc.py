@@ -156,7 +156,7 @@ def condensed_vs_sparse(design, seeds: int, steps: int) -> dict:
         x = design.scenario.x0.copy()
         for _ in range(steps):
             r = ctrl.step(x)
-            for b, (mdl, bu, rows, E) in zip(ctrl.blocks, models):
+            for b, (mdl, bu, rows, E) in zip(ctrl.blocks, models, strict=True):
                 xb = x[b.sx]
                 t0 = time.perf_counter()
                 b.solver.solve(xb)
@@ -209,7 +209,7 @@ def main(argv=None) -> int:
             bad[(name, solver)] = NOT_OPTIMAL[0]
         modified = name == "ModifiedTubeMPC"
         res["cvxpy"] = stats(closed_loop_times(
-            design, lambda: CvxpyTube(design, modified, x0), args.cvxpy_seeds, args.steps,
+            design, lambda modified=modified: CvxpyTube(design, modified, x0), args.cvxpy_seeds, args.steps,
             step_fn=lambda c, x: c.step(x)))
         rows.append((name, res))
     print(f"{'controller step (3 axes)':18s} {'backend':26s} {'wall med':>9s} {'wall p99':>9s} {'cpu med':>9s} "

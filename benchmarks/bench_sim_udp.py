@@ -61,7 +61,7 @@ def lockstep_run(sim_seconds: float, period_s: float, lpn_only: bool) -> dict:
         while True:
             try:
                 data = sock.recv(65535)
-            except (socket.timeout, TimeoutError):
+            except TimeoutError:
                 break
             if len(data) < 10 or data[0] != 0xFD or (data[7] | data[8] << 8 | data[9] << 16) != 32:
                 continue  # only LOCAL_POSITION_NED (msgid 32) is decoded

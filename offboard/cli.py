@@ -22,7 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name, modname in COMMANDS.items():
+    for _name, modname in COMMANDS.items():
         try:
             mod = importlib.import_module(modname)
         except ModuleNotFoundError as exc:

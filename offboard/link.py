@@ -155,7 +155,7 @@ class _Wire:
 
     __slots__ = ("link",)
 
-    def __init__(self, link: "Link"):
+    def __init__(self, link: Link):
         self.link = link
 
     def write(self, buf: bytes) -> None:
@@ -253,9 +253,9 @@ class LinkStats:
         if sxx < 0.25:  # less than ~1 s of spread: a real-time clock assumed
             rate = 1.0
         else:
-            rate = sum((a - mx) * (b - my) for a, b in zip(x, y)) / sxx
+            rate = sum((a - mx) * (b - my) for a, b in zip(x, y, strict=True)) / sxx
         icept = my - rate * mx
-        resid = max(abs(b - (icept + rate * a)) for a, b in zip(x, y))
+        resid = max(abs(b - (icept + rate * a)) for a, b in zip(x, y, strict=True))
         if not (rate > 0 and math.isfinite(rate)):
             return None
         self._fit = (rate, l0, v0 + icept * 1e9, resid)

@@ -286,7 +286,7 @@ def udp_stats(summary: dict, design, controller: str, seed: int) -> RunStats:
     r.steps = int(np.sum(win))
     if r.steps:
         r.outside_tube = int(np.sum(~st["in_tube"][win]))
-        r.infeasible = int(sum(s != "optimal" for s, w in zip(st["status"], win) if w))
+        r.infeasible = int(sum(s != "optimal" for s, w in zip(st["status"], win, strict=True) if w))
         r.max_z_gauge = float(z_gauge(design, st["x"][win] - st["x_bar"][win]).max())
     tube, link = summary.get("tube") or {}, summary.get("link") or {}
     if tube.get("max_z_gauge") is not None and tube.get("z_gauge_source") == "controller":
@@ -522,7 +522,7 @@ def run_grid(scenarios: list, controllers=CONTROLLERS, runs: int = 100, loop: st
         if loop == "linear" and runner.parallelism > 1:
             chunk = max(1, min(50, math.ceil(total / (4 * runner.parallelism))))
         tasks = []
-        for b, (path, design) in zip(bases, scenarios):
+        for b, (_path, design) in zip(bases, scenarios, strict=True):
             steps = max(1, int(round(duration_s / design.dt)))
             for c in controllers:
                 for k in range(0, runs, chunk):
@@ -561,7 +561,10 @@ def format_table(summaries: list[Summary]) -> str:
                      "n/a" if s.worst_latency_p99_ms is None else f"{s.worst_latency_p99_ms:.1f}",
                      str(s.stale_periods) if s.loop == "udp" else "n/a"))
     w = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
-    line = lambda cells: "  ".join(c.rjust(w[i]) if i >= 3 else c.ljust(w[i]) for i, c in enumerate(cells))
+
+    def line(cells):
+        return "  ".join(c.rjust(w[i]) if i >= 3 else c.ljust(w[i]) for i, c in enumerate(cells))
+
     out = [line(head), line(["-" * n for n in w])] + [line(r) for r in rows]
     out.append("X/U margins: distance to the constraint boundary (> 0 inside; m, m/s, m/s^2); "
                "Z gauge of x - x̄: <= 1 inside the tube")

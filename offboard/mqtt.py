@@ -106,8 +106,9 @@ import socket
 import ssl
 import time
 import urllib.parse
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Awaitable, Callable, Mapping, Sequence
+from typing import Any
 
 from offboard.errors import ConfigError, TubeflightError
 
@@ -152,7 +153,7 @@ class MqttConfig:
     @classmethod
     def from_url(cls, url: str, *, ca_file: str | None = None, cert_file: str | None = None,
                  key_file: str | None = None, tls_insecure: bool = False, password_file: str | None = None,
-                 keepalive_s: int = 5, client_id: str | None = None) -> "MqttConfig":
+                 keepalive_s: int = 5, client_id: str | None = None) -> MqttConfig:
         """Parse ``mqtt://[user:pass@]HOST[:PORT][/prefix]`` or ``mqtts://...``; ConfigError when wrong."""
         parts = urllib.parse.urlsplit(url.strip())
         scheme = parts.scheme.lower()
@@ -568,7 +569,7 @@ class MqttBridge:
         self._task = None
         self._connected.clear()
 
-    async def __aenter__(self) -> "MqttBridge":
+    async def __aenter__(self) -> MqttBridge:
         await self.start()
         return self
 

@@ -31,8 +31,9 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 from offboard.errors import ConfigError
 
@@ -256,7 +257,7 @@ class Runner:
         self.preload = list(preload)
         self.client = None
 
-    def __enter__(self) -> "Runner":
+    def __enter__(self) -> Runner:
         if self.scheduler is not None:
             try:
                 from distributed import Client

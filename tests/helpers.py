@@ -170,7 +170,7 @@ class GcsListener:
         while loop.time() < deadline:
             try:
                 data = await asyncio.wait_for(loop.sock_recv(self.sock, 4096), deadline - loop.time())
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 break
             for m in self.mav.parse_buffer(data) or []:
                 if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
@@ -258,7 +258,7 @@ def check_summary_against_tlog(s, design):
 
 
 # ------------------------------------------------------------------------------------------ MAVSDK
-async def until(read, pred, timeout: float = 15.0, every: float = 0.05):
+async def until(read, pred, timeout: float = 15.0, every: float = 0.05):  # noqa: ASYNC109 -- a poll, not a wait
     """Poll an async getter until pred(value) holds; returns the value (fails the test on timeout)."""
     deadline = time.monotonic() + timeout
     last = None

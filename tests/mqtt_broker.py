@@ -83,7 +83,7 @@ class Broker:
 
     @classmethod
     def start(cls, kind: str | None = None, port: int | None = None, *, tls: dict | None = None,
-              passwords: dict | None = None) -> "Broker":
+              passwords: dict | None = None) -> Broker:
         kind = kind or default_kind()
         if kind is None:
             raise RuntimeError("no MQTT broker: install mosquitto (apt-get install mosquitto) or amqtt (pip)")
@@ -182,7 +182,7 @@ class Broker:
                 self.kill()
         shutil.rmtree(self.workdir, ignore_errors=True)
 
-    def __enter__(self) -> "Broker":
+    def __enter__(self) -> Broker:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -199,7 +199,7 @@ def make_test_tls(directory: Path) -> dict:
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID
 
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "tubeflight test CA")])
     ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)

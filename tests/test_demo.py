@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from helpers import check_summary_against_tlog, tlog_facts, tube_size_m  # noqa: F401 - others import them from here
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,7 +4,6 @@ setpoints, LAND), lockstep over UDP loopback; the summary checked against the tl
 import asyncio
 
 import pytest
-
 from helpers import check_summary_against_tlog
 
 
@@ -12,9 +11,10 @@ from helpers import check_summary_against_tlog
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("controller", ["tube", "modified"])
 def test_ardupilot_lockstep_flight(tmp_path, controller):
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
     from offboard import TubeDesign
     from offboard.commands.demo import fly_demo
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     design = TubeDesign.from_scenario(None)
     s = asyncio.run(fly_demo(controller=controller, autopilot="ardupilot", seed=2, out=tmp_path, design=design,
@@ -31,10 +31,11 @@ def test_ardupilot_lockstep_flight(tmp_path, controller):
 @pytest.mark.timeout(60)
 def test_ardupilot_interrupt_brakes(tmp_path):
     """Ctrl-C (agent.interrupt) on ArduPilot: zero acceleration, then BRAKE (custom mode 17), acknowledged."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
     from offboard import TubeDesign
     from offboard.commands.demo import fly_demo
     from offboard.logs import read_tlog
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     held = {}
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from offboard import TubeDesign
-from sets import Polytope, is_invariant, is_rpi
+from sets import is_invariant, is_rpi
 
 
 def run_cli(*args):

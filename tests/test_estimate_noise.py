@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from offboard.identify.readers import Flight, States
-from offboard.identify.split_w import error_box, estimation_steps, gaussian_tail, summed_box
 from offboard.identify.residual_set import fit_set
+from offboard.identify.split_w import error_box, estimation_steps, gaussian_tail, summed_box
 from sim.estimate_noise import PRESETS, EstimateNoise, autocorrelation
 
 

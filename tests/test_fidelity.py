@@ -91,11 +91,11 @@ def test_the_fit_reproduces_the_table_scenario_W():
     W = axis_W(sc, 1)
     real = [u_bar_bound(A, B, model.place_poles(A, B, p), W, "rpi", 6) for p in PAPER_POLES]
     assert np.allclose(real, 1.0 - fit["coef"] @ np.array([ap, av]), atol=1e-6)
-    assert all(abs(r - p) <= TOL for r, p in zip(real, PAPER_U_BAR))
+    assert all(abs(r - p) <= TOL for r, p in zip(real, PAPER_U_BAR, strict=True))
     # the flight scenario's derived W is far from the table: the check can fail
     Wv = axis_W(load_scenario(), 1)
     derived = [u_bar_bound(A, B, model.place_poles(A, B, p), Wv, "rpi", 6) for p in PAPER_POLES]
-    assert max(abs(r - p) for r, p in zip(derived, PAPER_U_BAR)) > 0.2
+    assert max(abs(r - p) for r, p in zip(derived, PAPER_U_BAR, strict=True)) > 0.2
 
 
 def test_flight_scenario_keeps_the_derived_W_and_disturbs_the_simulator():

@@ -5,8 +5,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from offboard.frames import (ReferenceFrame, axis_to_ned, paper_accel_to_ned, paper_box_to_ned,
-                             paper_plane_to_ned, paper_state_relative)
+from offboard.frames import (
+    ReferenceFrame,
+    axis_to_ned,
+    paper_accel_to_ned,
+    paper_box_to_ned,
+    paper_plane_to_ned,
+    paper_state_relative,
+)
 
 finite = st.floats(-100, 100, allow_nan=False)
 

@@ -15,9 +15,8 @@ import io
 import math
 import os
 import re
-import socket
-import subprocess
 import signal
+import socket
 import sys
 import tomllib
 from importlib import resources
@@ -28,7 +27,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import offboard
-from offboard.cli import build_parser, main as offboard_main
+from offboard.cli import build_parser
+from offboard.cli import main as offboard_main
 from offboard.control.scenario import load_scenario, parse_scenario
 from offboard.errors import ConfigError
 from offboard.simproc import SimProcess
@@ -106,7 +106,7 @@ def test_every_numeric_flag_has_a_checked_type(command):
 
 def _flag_cases():
     for command in ("fly", "demo", "montecarlo", "sim"):
-        for flag, t in numeric_flags(PARSERS[command]).items():
+        for flag, _t in numeric_flags(PARSERS[command]).items():
             if flag not in CHECKED_LATER:
                 yield command, flag
 
@@ -441,7 +441,7 @@ async def _run(argv, cwd, timeout_s=60.0):
                                              stderr=asyncio.subprocess.PIPE, cwd=cwd, env=_env())
     try:
         _, err = await asyncio.wait_for(p.communicate(), timeout_s)
-    except asyncio.TimeoutError:
+    except TimeoutError:
         p.kill()
         _, err = await p.communicate()
         return None, err.decode(errors="replace")
@@ -515,7 +515,7 @@ def test_end_to_end_one_line_exit_2_and_the_real_vehicle_never_arms(tmp_path):
         fly_results, *other_results = asyncio.run(go())
     finally:
         gcs.close()
-    for (extra, words), (code, err) in zip(fly_cases, fly_results):
+    for (extra, words), (code, err) in zip(fly_cases, fly_results, strict=True):
         assert code is not None, f"fly {extra} was still running after 40 s"
         assert_one_line_exit_2(code, err, *words)
     for i in range(len(fly_cases)):  # nothing was received: fly never connected
@@ -523,7 +523,7 @@ def test_end_to_end_one_line_exit_2_and_the_real_vehicle_never_arms(tmp_path):
         assert not tlog.exists() or tlog.stat().st_size == 0
     assert heartbeats, "no heartbeat from the simulator's GCS link"
     assert not any(b & mavlink.MAV_MODE_FLAG_SAFETY_ARMED for b in heartbeats), "the vehicle was armed"
-    for (name, (argv, words)), (code, err) in zip(others.items(), other_results):
+    for (name, (_argv, words)), (code, err) in zip(others.items(), other_results, strict=True):
         assert code is not None, f"{name} was still running after 60 s"
         assert_one_line_exit_2(code, err, *words)
     tlog = tmp_path / "d" / "flight.tlog"  # no simulator was started by the demo, nothing flown

@@ -57,7 +57,7 @@ class Fuzzer:
         for _ in range(20):
             cls = self.rng.choice(self.classes)
             try:
-                args = [self._value(t, n, f) for f, t, n in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths)]
+                args = [self._value(t, n, f) for f, t, n in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths, strict=True)]
                 msg = cls(*args)
                 return msg.pack(self.mav)
             except Exception:
@@ -247,7 +247,7 @@ def udp_chunks(sock):
             sock.setblocking(False)
             while True:
                 out.append(sock.recv(65535))
-        except (BlockingIOError, socket.timeout, OSError):
+        except (TimeoutError, BlockingIOError, OSError):
             pass
         return out
     return recv
@@ -257,7 +257,7 @@ def assert_answers(facts):
     assert facts["ack"] == mavlink.MAV_RESULT_ACCEPTED, facts["ack"]
     assert len(facts["lpn"]) >= 20 and facts["heartbeat"] >= 1, (len(facts["lpn"]), facts["heartbeat"])
     t = facts["lpn"]
-    assert t[-1] > t[0] and all(b >= a for a, b in zip(t, t[1:]))
+    assert t[-1] > t[0] and all(b >= a for a, b in zip(t, t[1:], strict=False))
 
 
 def send_all_udp(port: int, datagrams, budget_s: float) -> int:
@@ -344,7 +344,7 @@ def tcp_chunks(sock):
         out = []
         try:
             out.append(sock.recv(65536))
-        except (socket.timeout, OSError):
+        except (TimeoutError, OSError):
             pass
         return out
     return recv
@@ -439,7 +439,8 @@ def _agent_flights_under_fuzz(tmp_path, src_systems=(1, 255)) -> dict:
             # wait for the tube phase (the CSV gets rows), then fuzz for a bounded time
             csv = out / "a.csv"
             t0 = time.monotonic()
-            while time.monotonic() - t0 < 25 and (not csv.exists() or csv.read_text().count("\n") < 5):
+            # noqa below: polls a file another process writes (no event to wait on)
+            while time.monotonic() - t0 < 25 and (not csv.exists() or csv.read_text().count("\n") < 5):  # noqa: ASYNC110
                 await asyncio.sleep(0.1)
             if True:
                 fz = Fuzzer(seed=21, src_system=src_system, src_component=1)

@@ -115,11 +115,11 @@ async def _proxy_flight(tmp_path, design, forward, reverse, hold_s, probe_hz, st
     """A real-time flight (speedup 1, instant start-up) with every datagram through a netem UdpProxy."""
     from offboard.agent import Agent, AgentConfig, default_reference_ned
     from offboard.commands.demo import sim_disturbance_args
-    from offboard.simproc import SimProcess
     from offboard.frames import ReferenceFrame
     from offboard.link import Link
     from offboard.logs import StepLog, TlogWriter
     from offboard.netem import UdpProxy
+    from offboard.simproc import SimProcess
 
     agent_port, proxy_port = free_port(), free_port()
     proxy = UdpProxy(("127.0.0.1", proxy_port), ("127.0.0.1", agent_port), forward=forward, reverse=reverse,

@@ -90,7 +90,7 @@ def test_estimation_error_tightens_X_bar_by_its_support():
     base = TubeDesign(scenario())
     e = [0.003, 0.02]
     withE = TubeDesign(scenario(estimation={"e_lower": [-e[0], -e[1]], "e_upper": e}))
-    for a0, a1 in zip(base.axes, withE.axes):
+    for a0, a1 in zip(base.axes, withE.axes, strict=True):
         assert np.allclose(a0.Z.b, a1.Z.b) and np.allclose(a0.u_bar_bound, a1.u_bar_bound)  # Ū: KZ only
         for k, d in enumerate(np.eye(2)):
             assert a1.X_bar.support(d) == pytest.approx(a0.X_bar.support(d) - e[k], abs=1e-9)
@@ -130,7 +130,7 @@ def test_lag_closed_loop_stays_in_the_tube_and_every_residual_is_the_injected_w(
     rng = np.random.default_rng(1)
     W_box = [a.W_pv.vertices for a in lag_design.axes]
     prev_w = None
-    for k in range(40):
+    for _k in range(40):
         r = ctrl.step(lag_design.pv_part(xf))
         assert r.in_tube and r.z_gauge <= 1 + 1e-6  # QP tolerance on the facet of Z
         if prev_w is None:

@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
+from conftest import free_port  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
-from conftest import free_port  # noqa: E402
 from offboard.logs import STEP_FIELDS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +58,7 @@ def check_csv_complete(path) -> list[int]:
         int(r[0])
         [float(v) for v in r[3:]]
     t = [int(r[0]) for r in rows[1:]]
-    assert all(b > a for a, b in zip(t, t[1:]))
+    assert all(b > a for a, b in zip(t, t[1:], strict=False))
     return t
 
 

@@ -16,9 +16,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import PX4_HOLD, GcsListener
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from helpers import PX4_HOLD, GcsListener
 from offboard.errors import ConfigError
 from offboard.logs import LogFailures, StepLog, TlogWriter, demo_out_dir, open_log, read_steps
 from offboard.simproc import SimProcess
@@ -207,7 +207,7 @@ def test_demo_refuses_an_explicit_out_holding_a_previous_run(tmp_path, capsys, m
 
 
 # ------------------------------------------------------------------ failing while flying
-async def _fly_against_sim(tmp_path, argv, preexec=None, timeout=90):
+async def _fly_against_sim(tmp_path, argv, preexec=None, timeout=90):  # noqa: ASYNC109 -- a process deadline
     sim = SimProcess()
     gcs = GcsListener(sim.gcs_remote)
     await sim.start(timeout_s=90)

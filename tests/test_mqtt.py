@@ -209,7 +209,7 @@ def test_last_will_marks_offline_when_the_process_dies():
     async def main():
         with Broker.start() as broker:
             async with Listener(broker.port, "tubeflight/doomed/status") as ear:
-                proc = subprocess.Popen([sys.executable, "-c", _KILLED_BRIDGE, broker.url], cwd=REPO,
+                proc = subprocess.Popen([sys.executable, "-c", _KILLED_BRIDGE, broker.url], cwd=REPO,  # noqa: ASYNC220 -- killed by pid
                                         stdout=subprocess.PIPE, text=True)
                 try:
                     line = await asyncio.to_thread(proc.stdout.readline)

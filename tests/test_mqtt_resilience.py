@@ -123,7 +123,7 @@ def test_acks_keep_the_id_of_malformed_commands():
         acks = asyncio.run(main())
     finally:
         broker.stop()
-    for (kind, payload, cid, accepted, words), ack in zip(cases, acks):  # QoS 1, one client: in order
+    for (kind, payload, cid, accepted, words), ack in zip(cases, acks, strict=True):  # QoS 1, one client: in order
         assert ack["command"] == kind and ack["id"] == cid and ack["accepted"] is accepted, (payload, ack)
         if words:
             assert words in ack["reason"], (payload, ack)

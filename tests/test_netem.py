@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import struct
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -228,7 +226,6 @@ def test_partition_windows_drop_everything_inside_only():
     async def main():
         sink, client = await endpoint(), await endpoint()
         async with UdpProxy(("127.0.0.1", 0), sink.address, forward=Impairment(partitions=windows)) as proxy:
-            loop = asyncio.get_running_loop()
             sent = []
             k = 0
             while proxy.elapsed_s() < 1.2:

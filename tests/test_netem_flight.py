@@ -24,9 +24,8 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
-
 from conftest import free_port  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 PX4_HOLD = (4 << 16) | (3 << 24)
 
@@ -79,11 +78,11 @@ async def fly_through_proxy(tmp_path, design, controller, *, forward, reverse, s
     warm-up (35 s of real time with the realistic start-up)."""
     from offboard.agent import Agent, AgentConfig
     from offboard.commands.demo import sim_disturbance_args
-    from offboard.simproc import SimProcess
     from offboard.frames import ReferenceFrame
     from offboard.link import Link
     from offboard.logs import StepLog, TlogWriter
     from offboard.netem import UdpProxy
+    from offboard.simproc import SimProcess
 
     agent_port, proxy_port = free_port(), free_port()
     proxy = UdpProxy(("127.0.0.1", proxy_port), ("127.0.0.1", agent_port), forward=forward, reverse=reverse,
@@ -148,7 +147,7 @@ def test_lossy_delayed_link_both_controllers_no_violation(tmp_path, design):
     from offboard.logs import read_steps
     from offboard.montecarlo import z_gauge
 
-    for (report, proxy, _, _, csv), controller in zip(asyncio.run(main()), ("tube", "modified")):
+    for (report, proxy, _, _, csv), controller in zip(asyncio.run(main()), ("tube", "modified"), strict=True):
         assert report.outcome == "completed", (controller, report.message)
         st = read_steps(csv)
         win = (st["time_boot_ms"] >= report.tube_start_ms) & (st["time_boot_ms"] < report.tube_end_ms)

@@ -15,9 +15,8 @@ import sys
 import time
 
 import pytest
-from test_sim_mavlink_support import REPO, Client, SimProcess, px4_mode
-
 from conftest import free_port
+from test_sim_mavlink_support import REPO, Client, SimProcess, px4_mode
 
 ARM = 400
 HOLD = px4_mode(4, 3)

@@ -189,7 +189,7 @@ def test_link_never_puts_a_non_finite_setpoint_on_the_wire():
         while True:
             try:
                 data = rx.recv(65535)
-            except socket.timeout:
+            except TimeoutError:
                 break
             for m in parser.parse_buffer(data) or []:
                 if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":

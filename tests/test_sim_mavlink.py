@@ -58,11 +58,11 @@ def test_streams_at_px4_rates_aligned_to_their_interval(idle_sim):
     sim, c = idle_sim
     for mtype, interval in (("LOCAL_POSITION_NED", 20), ("ATTITUDE_QUATERNION", 20), ("GLOBAL_POSITION_INT", 20)):
         s = _stamps(c, mtype, 6)
-        d = [b - a for a, b in zip(s, s[1:])]
+        d = [b - a for a, b in zip(s, s[1:], strict=False)]
         assert min(d) == interval and all(x % interval == 0 for x in d), (mtype, s)  # (a UDP drop skips one)
         assert all(t % interval == 0 for t in s), (mtype, s)
     odo = _stamps(c, "ODOMETRY", 5)
-    assert min(b - a for a, b in zip(odo, odo[1:])) in (33, 34), odo
+    assert min(b - a for a, b in zip(odo, odo[1:], strict=False)) in (33, 34), odo
     hb_boot = [c.recv("SYS_STATUS") for _ in range(2)]
     assert all(m is not None for m in hb_boot)
     for mtype in ("ATTITUDE", "BATTERY_STATUS", "SYS_STATUS", "HOME_POSITION", "EXTENDED_SYS_STATE"):
@@ -83,7 +83,7 @@ def test_set_message_interval_changes_and_stops_a_stream(idle_sim):
     assert ack.result == MAV_RESULT_ACCEPTED
     c.recv("LOCAL_POSITION_NED")
     s = _stamps(c, "LOCAL_POSITION_NED", 4)
-    assert min(b - a for a, b in zip(s, s[1:])) == 100 and all(t % 100 == 0 for t in s), s
+    assert min(b - a for a, b in zip(s, s[1:], strict=False)) == 100 and all(t % 100 == 0 for t in s), s
     ack = c.command(510, 32)  # GET_MESSAGE_INTERVAL
     assert ack.result == MAV_RESULT_ACCEPTED
     mi = c.recv("MESSAGE_INTERVAL")
@@ -94,7 +94,7 @@ def test_set_message_interval_changes_and_stops_a_stream(idle_sim):
     assert c.recv("LOCAL_POSITION_NED", 1.0) is None
     assert c.command(511, 32, 0).result == MAV_RESULT_ACCEPTED  # back to the default 50 Hz
     s = _stamps(c, "LOCAL_POSITION_NED", 4)
-    assert min(b - a for a, b in zip(s, s[1:])) == 20, s
+    assert min(b - a for a, b in zip(s, s[1:], strict=False)) == 20, s
     assert c.command(511, 9999, 1000).result == MAV_RESULT_UNSUPPORTED
 
 
@@ -372,7 +372,7 @@ def test_frames_carry_consecutive_sequence_numbers(idle_sim):
         m = c.recv(None, 5)
         assert m is not None
         seqs.append(m.get_seq())
-    steps = [(b - a) % 256 for a, b in zip(seqs, seqs[1:])]
+    steps = [(b - a) % 256 for a, b in zip(seqs, seqs[1:], strict=False)]
     assert steps.count(1) >= len(steps) - 2, seqs  # (a UDP drop may skip one)
 
 

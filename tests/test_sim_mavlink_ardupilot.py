@@ -30,7 +30,7 @@ def test_ardupilot_guided_takeoff_acceleration_and_guided_timeout():
         assert c.recv("LOCAL_POSITION_NED", 1.0) is None
         c.mav.request_data_stream_send(1, 1, 6, 10, 1)  # MAV_DATA_STREAM_POSITION at 10 Hz
         s = [c.recv("LOCAL_POSITION_NED", 5).time_boot_ms for _ in range(4)]
-        assert min(b - a for a, b in zip(s, s[1:])) == 100
+        assert min(b - a for a, b in zip(s, s[1:], strict=False)) == 100
         assert c.command(511, 31, 50_000).result == MAV_RESULT_ACCEPTED  # ATTITUDE_QUATERNION via SET_MESSAGE_INTERVAL
         assert c.recv("ATTITUDE_QUATERNION", 5) is not None
         # parameters: C-cast encoding (an int is sent as its float value)

@@ -11,7 +11,12 @@ import pytest
 
 from sim.app import Stream
 from sim.autopilot import (
-    MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED, Autopilot, px4_custom_mode, px4_decode_custom_mode,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_UNSUPPORTED,
+    Autopilot,
+    px4_custom_mode,
+    px4_decode_custom_mode,
 )
 from sim.clock import Clock, Lockstep
 from sim.params_mavlink import INT32, REAL32, ParamTable

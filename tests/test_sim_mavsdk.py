@@ -23,7 +23,7 @@ from mavsdk.plugins.offboard import AccelerationNed  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, LandedState  # noqa: E402
 
 
-async def _until(read, pred, timeout: float = 15.0, every: float = 0.05):
+async def _until(read, pred, timeout: float = 15.0, every: float = 0.05):  # noqa: ASYNC109 -- a poll
     """Poll an async getter until pred(value) holds; returns the value (fails the test on timeout)."""
     deadline = time.monotonic() + timeout
     last = None

@@ -16,7 +16,6 @@ from argparse import Namespace
 from pathlib import Path
 
 import pytest
-
 from conftest import free_port
 from mqtt_broker import Broker, default_kind, make_test_tls, mosquitto_path
 
@@ -65,7 +64,7 @@ class Subscriber:
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
-                for i, (_, topic, payload, retain) in enumerate(self.messages[start:], start):
+                for i, (_, topic, payload, _retain) in enumerate(self.messages[start:], start):
                     if pred(topic, payload):
                         return i
                 left = deadline - time.monotonic()
@@ -139,7 +138,7 @@ def kill_quietly(proc):
 
 def wall_pull_ned(p, point, normal, a_max, decay):
     """The simulator's wall pull (--wall-*), written out here independently: -n a_max exp(-d / decay)."""
-    d = max(0.0, sum((pi - wi) * ni for pi, wi, ni in zip(p, point, normal)))
+    d = max(0.0, sum((pi - wi) * ni for pi, wi, ni in zip(p, point, normal, strict=True)))
     a = a_max * math.exp(-d / decay)
     return [-a * ni for ni in normal]
 
@@ -257,7 +256,7 @@ def test_truth_content_rate_status_and_mavlink_agreement(broker):
     assert len(truth) == published >= 5, (len(truth), err)
     assert published <= rate * loop_wall + 2  # the rate is a ceiling per wall second
     times = [m["time"] for m in truth]
-    assert all(b > a for a, b in zip(times, times[1:])) and times[-1] <= 6.0
+    assert all(b > a for a, b in zip(times, times[1:], strict=False)) and times[-1] <= 6.0
     for m in truth:
         assert set(m) == TRUTH_FIELDS
         assert m["time_boot_ms"] == int(round(m["time"] * 1e6)) // 1000 and m["frame"] == "NED"
@@ -269,15 +268,15 @@ def test_truth_content_rate_status_and_mavlink_agreement(broker):
         # a_ext = wall pull (the model) + a random part bounded by r on each axis (+ no drag here)
         pull = wall_pull_ned(p, wall["point"], wall["normal"], wall["a_max"], wall["decay"])
         a = m["disturbance_accel_ned"]
-        assert all(abs(ai - wi) <= r_max + 1e-3 for ai, wi in zip(a, pull)), (a, pull)
-        assert all(abs(f - m["mass_kg"] * ai) < 1e-9 for f, ai in zip(m["disturbance_force_ned"], a))
+        assert all(abs(ai - wi) <= r_max + 1e-3 for ai, wi in zip(a, pull, strict=True)), (a, pull)
+        assert all(abs(f - m["mass_kg"] * ai) < 1e-9 for f, ai in zip(m["disturbance_force_ned"], a, strict=True))
     assert any(abs(m["disturbance_accel_ned"][0]) > 1e-4 for m in truth)  # the random part is there (north)
     assert sum(m["disturbance_accel_ned"][1] for m in truth) / len(truth) < -0.01  # pulled toward the wall
     # the truth is the state the MAVLink stream reports at (nearly) the same sim time
     for m in truth:
         near = min(mav.lpn, key=lambda r: abs(r[1] - m["time_boot_ms"]))
         assert abs(near[1] - m["time_boot_ms"]) <= 20
-        assert all(abs(a - b) < 0.02 for a, b in zip(near[2:], m["position_ned"])), (near, m)
+        assert all(abs(a - b) < 0.02 for a, b in zip(near[2:], m["position_ned"], strict=True)), (near, m)
     sub.close()
     # the status is retained: a dashboard that connects later reads "offline" at once
     late = Subscriber(broker.port, "tf/test/simA/sim_status")
@@ -398,8 +397,8 @@ def test_demo_mqtt_publishes_agent_state_and_sim_truth_side_by_side(broker, tmp_
             continue
         t0, t1 = before[-1], after[0]
         w = 0.0 if t1["time"] == t0["time"] else (s["time"] - t0["time"]) / (t1["time"] - t0["time"])
-        p_true = [a + w * (b - a) for a, b in zip(t0["position_ned"], t1["position_ned"])]
-        assert all(abs(a - b) < 0.05 for a, b in zip(s["position_ned"], p_true)), (s, t0, t1)
+        p_true = [a + w * (b - a) for a, b in zip(t0["position_ned"], t1["position_ned"], strict=True)]
+        assert all(abs(a - b) < 0.05 for a, b in zip(s["position_ned"], p_true, strict=True)), (s, t0, t1)
         compared += 1
     assert compared >= 3, ([s["time"] for s in states], [t["time"] for t in truth])
 

@@ -212,7 +212,7 @@ def test_rotation_stays_orthogonal_over_a_long_flight():
     """One hour of manoeuvres at 1 kHz (3.6 million exponential-map steps): ||R^T R - I|| < 1e-9."""
     q = Quadrotor((0, 0, -1000), hover=True, ground_z_ned=None)
     rng = np.random.default_rng(1)
-    for k in range(3600):
+    for _k in range(3600):
         a = rng.uniform(-3, 3, 3)
         q.step(1.0, a, yaw_sp=rng.uniform(-math.pi, math.pi))
     R = q.R

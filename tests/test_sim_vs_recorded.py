@@ -41,7 +41,7 @@ pytestmark = pytest.mark.skipif(not (PX4_DIR / "doublets.tlog").exists() or not 
                                 reason=f"recorded flights not found in {FLIGHTS}")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def recorded(path: Path):
     """[(vehicle s, msg)] of the autopilot's (system 1) and the client's messages, vehicle time from the newest
     time_boot_ms / time_usec / TIMESYNC ts1 of the autopilot plus the tlog time since."""

@@ -147,7 +147,7 @@ class AutopilotSequence:
                 reason = f"accepted, but the heartbeat still shows {self.vehicle.mode or '?'}"
             elif result in RETRY_RESULTS:
                 # the autopilot says why in a STATUSTEXT sent with (or just before) the ACK
-                await ctx.wait_until(lambda: bool(self._reason_since(wall0)), 0.2, 0.3)
+                await ctx.wait_until(lambda wall0=wall0: bool(self._reason_since(wall0)), 0.2, 0.3)
                 reason = self._reason_since(wall0) or result_name(result)
                 ctx.note_refusal(what, reason)
             else:

@@ -244,7 +244,7 @@ async def fly_demo(config: DemoConfig | None = None, /, *, design=None, log=None
     c = demo_config(config, **fields)
     t_wall = time.monotonic()
     out_dir = Path(c.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)  # noqa: ASYNC240 -- once, before any process starts
     scenario = load_scenario(c.scenario_path)
     if c.estimate_noise not in ESTIMATE_NOISE:
         raise ConfigError(f"--estimate-noise: must be one of {', '.join(ESTIMATE_NOISE)}, "
@@ -261,7 +261,7 @@ async def fly_demo(config: DemoConfig | None = None, /, *, design=None, log=None
         from offboard.signing import load_key
 
         signing_key = load_key(c.signing_key_path, "--signing-key")  # ConfigError before any process starts
-        sim_extra += ["--signing-key", str(Path(c.signing_key_path).resolve())]
+        sim_extra += ["--signing-key", str(Path(c.signing_key_path).resolve())]  # noqa: ASYNC240 -- before start
     if c.estimate_noise != "off":
         sim_extra += ["--estimate-noise", c.estimate_noise]
     sim = SimProcess(autopilot=c.autopilot, lockstep=c.lockstep, speedup=c.speedup, seed=c.seed,
@@ -304,7 +304,7 @@ async def fly_demo(config: DemoConfig | None = None, /, *, design=None, log=None
     summary["sim_stats"] = sim_stats
     summary["signing"] = _signing_summary(report, signing_key is not None, sim_stats)
     summary["log_failures"] = log_failures.failures  # the live list: failures after the flight land in it too
-    summary["scenario"] = str(Path(c.scenario_path).resolve()) if c.scenario_path else None
+    summary["scenario"] = str(Path(c.scenario_path).resolve()) if c.scenario_path else None  # noqa: ASYNC240 -- landed
     if c.plots:
         from offboard.plots import plot_flight
 

@@ -63,7 +63,7 @@ def run(args) -> int:
     print(f"scenario {sc.name} ({sc.source}): dt {sc.dt} s, N {sc.N}, "
           f"{'coupled 6-D model' if design.coupled else 'per-axis 2-D models'}, K poles {sc.k_poles or 'lqr'}, "
           f"K_f poles {sc.kf_poles or 'lqr'}, Z = "
-          f"{'Z_%d (rpi_sequence)' % sc.tube_iterations if sc.tube_method == 'rpi_sequence' else 'mrpi_outer eps %g' % sc.tube_eps}; "
+          f"{f'Z_{sc.tube_iterations:d} (rpi_sequence)' if sc.tube_method == 'rpi_sequence' else f'mrpi_outer eps {sc.tube_eps:g}'}; "
           f"designed in {total * 1e3:.0f} ms")
     for a in design.axes:
         tm = a.timings
@@ -74,8 +74,8 @@ def run(args) -> int:
             print(f"  Z = Z_x x Z_y x Z_z, per-axis areas {zs}   ({tm.get('Z', 0) * 1e3:.2f} ms)")
         else:
             print(f"  Z: area {_area(a.Z):.5g}, {len(a.Z.vertices)} vertices   ({tm.get('Z', 0) * 1e3:.2f} ms)")
-        ub = ", ".join(f"[{lo:.4f}, {hi:.4f}]" for lo, hi in zip(a.u_bar_lower, a.u_bar_upper))
-        kz = ", ".join(f"[{lo:.4f}, {hi:.4f}]" for lo, hi in zip(a.kz_lower, a.kz_upper))
+        ub = ", ".join(f"[{lo:.4f}, {hi:.4f}]" for lo, hi in zip(a.u_bar_lower, a.u_bar_upper, strict=True))
+        kz = ", ".join(f"[{lo:.4f}, {hi:.4f}]" for lo, hi in zip(a.kz_lower, a.kz_upper, strict=True))
         print(f"  |ū| <= {', '.join(f'{v:.4f}' for v in a.u_bar_bound)} m/s^2   (Ū = {ub}, KZ in {kz})")
         area = f"area {_area(a.X_f):.5g}" if a.name != "coupled" else "6-D"
         print(f"  X̄_f: {len(a.X_f.b)} facets, {area}, {a.mpi_iterations} iterations "

@@ -143,7 +143,7 @@ def per_axis_model(models, one: dict, fit, dt: float) -> dict:
     """Each axis's own fitted model (an axis too weakly excited to be fitted keeps the one-model choice):
     kind "first_order_lag" when any axis has a lag (tau 0 on the others), tau_s and delay_s per axis."""
     tau, delay, src = [], [], []
-    for i, m in enumerate(models):
+    for _i, m in enumerate(models):
         if m.excitation < fit.MIN_EXCITATION:
             tau.append(float(one["tau_s"]) if one["kind"] == "first_order_lag" else 0.0)
             delay.append(float(one["delay_s"]))
@@ -165,7 +165,7 @@ def _model_name(m: dict) -> str:
                 + (f" after a delay of {delay[0]:.3f} s" if delay[0] > 0 else ""))
     return "per axis: " + ", ".join(
         f"{ax} " + (f"lag tau {t:.3f} s" if t > 0 else "double integrator") + (f" + delay {d:.3f} s" if d > 0 else "")
-        for ax, t, d in zip("xyz", np.broadcast_to(tau, 3), np.broadcast_to(delay, 3)))
+        for ax, t, d in zip("xyz", np.broadcast_to(tau, 3), np.broadcast_to(delay, 3), strict=True))
 
 
 def run(args) -> int:
@@ -222,7 +222,7 @@ def run(args) -> int:
 
     data = fit.sample(flights, dt, source="auto", holdout=args.holdout)
     if not data.valid.any():
-        raise ConfigError("the acceleration segments are too short for dt = %g s; fly longer segments" % dt)
+        raise ConfigError(f"the acceleration segments are too short for dt = {dt:g} s; fly longer segments")
     all_truth = all(s == "truth" for s in data.sources)
     H = max(1, round(args.window / dt)) if args.window else (1 if all_truth else max(1, round(0.5 / dt)))
     models = fit.fit_axes(data, H)
@@ -265,7 +265,7 @@ def run(args) -> int:
     errs = [x for x in errs if len(x[1]) >= 4]
     by_flight = args.holdout == "last-flight" and len(errs) >= 2
     parts_f, parts_h = [], []
-    for j, (k, t, e) in enumerate(errs):
+    for j, (_k, t, e) in enumerate(errs):
         if by_flight:  # the last flight with truth is held out
             (parts_h if j == len(errs) - 1 else parts_f).append(e)
         else:  # the later half of each flight is held out (a drifting error shows as poor coverage)
@@ -353,7 +353,7 @@ def run(args) -> int:
         "flights": [{"name": f.name, "kind": f.kind, "segments": len(f.segments),
                      "seconds": float(sum(b - a for a, b in f.segments)), "fit_source": src,
                      "setpoint_resolution_s": f.setpoint_resolution_s, "notes": f.notes}
-                    for f, src in zip(flights, data.sources)],
+                    for f, src in zip(flights, data.sources, strict=True)],
         "models": {m.axis: {"model": m.model, "tau_s": m.tau_s, "delay_s": m.delay_s, "scores": m.scores,
                             "excitation_mps2": m.excitation, "warning": _warning(m, fit)} for m in models},
         "scenario_model": chosen,

@@ -107,16 +107,16 @@ def run(args) -> int:
     if csv_path is not None:
         try:
             with open(csv_path, "w", encoding="utf-8", newline="") as f:
-                f.write(csv_text(list(zip(paths, results))))
+                f.write(csv_text(list(zip(paths, results, strict=True))))
         except OSError as exc:
             raise ConfigError(f"--csv: cannot write {csv_path} ({exc.strerror or exc}); give a writable file") from None
     if args.json:
-        objs = [_scenario_object(args, p, sums) for p, sums in zip(paths, results)]
+        objs = [_scenario_object(args, p, sums) for p, sums in zip(paths, results, strict=True)]
         print(json.dumps(objs[0] if len(objs) == 1 else {"scenarios": objs}))
     else:
         cmd = "offboard montecarlo " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "offboard montecarlo"
         print(f"# {cmd}")
-        for i, (p, sums) in enumerate(zip(paths, results)):
+        for i, (p, sums) in enumerate(zip(paths, results, strict=True)):
             if len(paths) > 1:
                 print(("\n" if i else "") + f"## scenario {p if p is not None else 'the paper'}")
             print(format_table(sums))

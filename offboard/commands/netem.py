@@ -27,7 +27,6 @@ import sys
 from offboard.errors import ConfigError
 from offboard.netem import DIRECTIONS, Impairment, UdpProxy, parse_hostport
 
-
 MAX_TIME_S = 86400  # delays, jitters, partition starts and lengths: at most a day
 
 

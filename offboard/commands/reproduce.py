@@ -117,7 +117,7 @@ def fit_box(A, B, poles, paper, i: int = 6, u_max: float = 1.0, Z_kind: str = "r
     for j, name in enumerate(("a_p", "a_v")):
         other = (a_v, a_p)[j]
         lo, hi = 0.0, np.inf
-        for g, hh in zip(G, h):
+        for g, hh in zip(G, h, strict=True):
             rest = hh - g[1 - j] * other
             if g[j] > 0:
                 hi = min(hi, rest / g[j])
@@ -235,7 +235,7 @@ def run(args) -> int:
     nv = [len(Z.vertices) for Z in Zs]
     areas = [Z.volume for Z in Zs]
     a2.plot(nv, areas, "o-")
-    for i, (v, s) in enumerate(zip(nv, areas)):
+    for i, (v, s) in enumerate(zip(nv, areas, strict=True)):
         a2.annotate(f"Z_{i}", (v, s), fontsize=7)
     a2.set_xlabel("number of vertices v(Z_i)")
     a2.set_ylabel("area of Z_i")
@@ -251,7 +251,7 @@ def run(args) -> int:
     s_vehicle_m, b_vehicle_m = fit_scale(A, B, PAPER_POLES, PAPER_U_BAR, W_vehicle, n_it, u_max, Z_kind="mrpi")
     table = []
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
-    for poles, paper, color in zip(PAPER_POLES, PAPER_U_BAR, ("tab:blue", "tab:red", "k")):
+    for poles, paper, color in zip(PAPER_POLES, PAPER_U_BAR, ("tab:blue", "tab:red", "k"), strict=True):
         K = model.place_poles(A, B, poles)
         kz6, Z6, kz0 = kz_support(A, B, K, W, "rpi", n_it)
         row = dict(poles=poles, paper=paper, rpi=u_max - kz6, mrpi=u_bar_bound(A, B, K, W, "mrpi", u_max=u_max),
@@ -269,7 +269,7 @@ def run(args) -> int:
     # Figure 4: X̄_f and X̄_N for three K_f pole sets
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     term = []
-    for poles, color in zip(PAPER_KF_POLES, ("k", "tab:red", "tab:blue")):
+    for poles, color in zip(PAPER_KF_POLES, ("k", "tab:red", "tab:blue"), strict=True):
         d = TubeDesign(replace(sc, kf_poles=poles))
         a = d.axes[ai]
         a.X_f.plot(a1, color=color, alpha=0.25, label=f"λ(A+BK_f) = {poles}")
@@ -297,7 +297,7 @@ def run(args) -> int:
     save(fig, "fig5_position.png")
 
     fig, axs = plt.subplots(1, 2, figsize=(11, 3.5), sharey=True)
-    for a_, k, title in zip(axs, ("tube", "modified"), ("controller 1", "controller 2")):
+    for a_, k, title in zip(axs, ("tube", "modified"), ("controller 1", "controller 2"), strict=True):
         r = runs[k]
         u, ub = r["u"][:, ai], r["u_bar"][:, ai]
         a_.step(t[:-1], u, where="post", label="u", color="k")
@@ -353,10 +353,10 @@ def run(args) -> int:
     def rng_(t):
         return f"[{t[0]:.5f}, {t[1]:.5f}]"
 
-    res = ", ".join(f"{b - p_:+.3f}" for b, p_ in zip(fit["bounds"], PAPER_U_BAR))
-    res_m = ", ".join(f"{b - p_:+.3f}" for b, p_ in zip(fit_mrpi["bounds"], PAPER_U_BAR))
-    res_v = ", ".join(f"{b - p_:+.3f}" for b, p_ in zip(b_vehicle_scaled, PAPER_U_BAR))
-    res_vm = ", ".join(f"{b - p_:+.3f}" for b, p_ in zip(b_vehicle_m, PAPER_U_BAR))
+    res = ", ".join(f"{b - p_:+.3f}" for b, p_ in zip(fit["bounds"], PAPER_U_BAR, strict=True))
+    res_m = ", ".join(f"{b - p_:+.3f}" for b, p_ in zip(fit_mrpi["bounds"], PAPER_U_BAR, strict=True))
+    res_v = ", ".join(f"{b - p_:+.3f}" for b, p_ in zip(b_vehicle_scaled, PAPER_U_BAR, strict=True))
+    res_vm = ", ".join(f"{b - p_:+.3f}" for b, p_ in zip(b_vehicle_m, PAPER_U_BAR, strict=True))
     lines += [
         "",
         "## The fit",
@@ -405,11 +405,11 @@ def run(args) -> int:
         f"(the box above has w_p/w_v = {fit['a_p'] / fit['a_v']:.2f}, {fit['a_p'] / fit['a_v'] / (sc.dt / 2):.0f}x "
         f"the dt/2 = {sc.dt / 2:g} an acceleration disturbance gives; max residual {fit['worst']:.3f}), and the "
         "acceleration-shaped W misses by up to "
-        f"{max(abs(b - p_) for b, p_ in zip(b_vehicle_scaled, PAPER_U_BAR)):.3f}. (b) A Z_{n_it} near the mRPI: "
+        f"{max(abs(b - p_) for b, p_ in zip(b_vehicle_scaled, PAPER_U_BAR, strict=True)):.3f}. (b) A Z_{n_it} near the mRPI: "
         f"a box with w_p/w_v = {fit_mrpi['a_p'] / fit_mrpi['a_v']:.2f} (close to dt/2, i.e. nearly an "
         f"acceleration disturbance of about {fit_mrpi['a_v'] / sc.dt:.2f} m/s^2) fits to "
         f"{fit_mrpi['worst']:.3f} and the acceleration-shaped W to "
-        f"{max(abs(b - p_) for b, p_ in zip(b_vehicle_m, PAPER_U_BAR)):.3f}. (b) fits better and needs the more "
+        f"{max(abs(b - p_) for b, p_ in zip(b_vehicle_m, PAPER_U_BAR, strict=True)):.3f}. (b) fits better and needs the more "
         "physical W, which suggests the paper's Z_0 was tighter than the modal box; the table scenario follows "
         f"(a) because the paper names Z = Z_{n_it} of the Olaru et al. (2010) sequence, and (a) is within "
         f"±{FIT_TOL:g}.",

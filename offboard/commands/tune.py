@@ -304,7 +304,7 @@ def write_plots(result, out: Path) -> list:
         sel = [next((r for r in rows if r["k_poles"] == k and r["kf_poles"] == kf and _z_label(r) == z_ref), None)
                for kf in kfs]
 
-        def col(name):
+        def col(name, sel=sel):
             return [np.nan if (r is None or r[name] is None) else r[name] for r in sel]
 
         c = colors[j % len(colors)]
