@@ -106,7 +106,8 @@ def main() -> int:
               f"(first answered state .. landed) {np.median(flight_rate):.1f} sim-s/wall-s; demo incl. start-up "
               f"{np.median(total_wall):.2f} s wall")
         print(f"aims: tube p99 < 2 ms: {'met' if pct(tube, 99) < 2 else 'NOT met'}; "
-              f"10 s regulation < 0.5 s wall: {'met' if np.median(tube_wall) * 10 / args.duration < 0.5 else 'NOT met'}")
+              "10 s regulation < 0.5 s wall: "
+              f"{'met' if np.median(tube_wall) * 10 / args.duration < 0.5 else 'NOT met'}")
     return 0
 
 

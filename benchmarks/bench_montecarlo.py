@@ -96,7 +96,8 @@ def main() -> None:
             linear_run(design, controller, k, 100)
             ours.append(time.perf_counter() - t0)
         b, o = np.array(base), np.array(ours)
-        print(f"{controller:8s} simulate: median {np.median(b) * 1e3:6.1f} ms  p99 {np.percentile(b, 99) * 1e3:6.1f} ms | "
+        print(f"{controller:8s} simulate: median {np.median(b) * 1e3:6.1f} ms  "
+              f"p99 {np.percentile(b, 99) * 1e3:6.1f} ms | "
               f"montecarlo run: median {np.median(o) * 1e3:6.1f} ms  p99 {np.percentile(o, 99) * 1e3:6.1f} ms | "
               f"ratio {np.median(o) / np.median(b):.3f} | {1 / np.median(o):.1f} runs/s")
 

@@ -257,7 +257,8 @@ def main(argv=None) -> int:
             print(f"  ratio ours/RotorPy: step(0.001) {ours['rate_1k'] / r['rate']:7.0f}x   "
                   f"step(0.1) {ours['rate_100'] / r['rate']:7.0f}x")
             if args.rotorpy_seconds == args.seconds:
-                print(f"  final velocity NED: ours {np.round(ours['final'][1], 4)}  RotorPy {np.round(r['final'][1], 4)}")
+                print(f"  final velocity NED: ours {np.round(ours['final'][1], 4)}  "
+                      f"RotorPy {np.round(r['final'][1], 4)}")
         # same flight, same length, to compare outcomes
         t = args.rotorpy_seconds
         q = Quadrotor((0.0, 0.0, -10.0), params=args.vehicle, hover=True, ground_z_ned=None)
@@ -265,7 +266,8 @@ def main(argv=None) -> int:
             q.step(STEP, setpoint(i * STEP), 0.0)
         r = bench_rotorpy(args.vehicle, t, "se3")
         if r is not None:
-            print(f"same flight after {t:g} s, NED: ours p {np.round(q.position_ned, 4)} v {np.round(q.velocity_ned, 4)}"
+            print(f"same flight after {t:g} s, NED: ours p {np.round(q.position_ned, 4)} "
+                  f"v {np.round(q.velocity_ned, 4)}"
                   f" | RotorPy p {np.round(r['final'][0], 4)} v {np.round(r['final'][1], 4)}")
     if not args.no_tracking:
         tracking_report(args.vehicle, not args.no_mpc)

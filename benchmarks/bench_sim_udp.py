@@ -153,7 +153,8 @@ def main() -> int:
             misses = sum(r["misses"] for r in runs)
             cpu_rate = statistics.median(r["sim_per_cpu"] for r in runs)
             print(f"{period:>14g} s {'LPN only' if lpn_only else 'default':>10} {rate:13.1f} {rate / base_med:10.2f}x "
-                  f"{statistics.median(rts) * 1e3:12.2f} ms {pct(rts, 0.99) * 1e3:6.2f} ms {misses:7d} {cpu_rate:12.1f}")
+                  f"{statistics.median(rts) * 1e3:12.2f} ms {pct(rts, 0.99) * 1e3:6.2f} ms {misses:7d} "
+                  f"{cpu_rate:12.1f}")
     return 0
 
 

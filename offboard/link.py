@@ -628,9 +628,11 @@ class Link:
         if self.target_system is not None and src != self.target_system:
             return
         why = {"unsigned": "sends unsigned frames", "bad_signature": "signs with another key",
-               "replay": "sends replayed or stale signed frames"}.get(self.signing.last_drop, "fails the signature check")
+               "replay": "sends replayed or stale signed frames"}.get(self.signing.last_drop,
+                                                                     "fails the signature check")
         self.signing_refusal = (f"the autopilot (system {src}) {why}; refusing it with --require-signing: give the "
-                                "vehicle the same --signing-key, or drop --require-signing" if why.startswith("sends unsigned")
+                                "vehicle the same --signing-key, or drop --require-signing"
+                                if why.startswith("sends unsigned")
                                 else f"the autopilot (system {src}) {why}; give both sides the same --signing-key")
         if self._heartbeat_seen is not None:
             self._heartbeat_seen.set()

@@ -576,7 +576,8 @@ def format_table(summaries: list[Summary]) -> str:
         for r in broken[:10]:
             out.append(f"{s.controller} seed {r.seed}: {r.outcome_line or _tube_line(r)}")
         if len(broken) > 10:
-            out.append(f"{s.controller}: ... and {len(broken) - 10} more runs with the tube NOT held (--json lists them)")
+            out.append(f"{s.controller}: ... and {len(broken) - 10} more runs with the tube NOT held "
+                       "(--json lists them)")
     return "\n".join(out)
 
 

@@ -124,7 +124,8 @@ def count_violations(report, X_ned: dict, U_ned: dict, tol_state=1e-4, tol_input
 
 
 def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s) -> dict:
-    """The demo's summary (the --json object): outcome, steps, violations in the vehicle's own telemetry, errors, timings."""
+    """The demo's summary (the --json object): outcome, steps, violations in the vehicle's own telemetry, errors,
+    timings."""
     X_ned, U_ned = state_input_boxes_ned(scenario, frame)
     viol = count_violations(report, X_ned, U_ned)
     ref_ned = list(report.references_ned[-1]) if report.references_ned else list(frame.reference_ned)
@@ -350,12 +351,14 @@ def format_summary(s: dict) -> str:
         f"(boot {s['tube_phase']['start_boot_ms']} .. {s['tube_phase']['end_boot_ms']} ms), {s['steps']} MPC steps",
         f"  violations in the vehicle's telemetry: state {v['state']}, input {v['input']} "
         f"({s['telemetry_samples']['state']} LOCAL_POSITION_NED samples; {s['telemetry_samples']['input']} input "
-        + ("samples from the vehicle's POSITION_TARGET_LOCAL_NED)" if s['telemetry_samples']['input_source'] == "vehicle"
+        + ("samples from the vehicle's POSITION_TARGET_LOCAL_NED)"
+           if s['telemetry_samples']['input_source'] == "vehicle"
            else "samples from the setpoints sent: the vehicle does not stream POSITION_TARGET_LOCAL_NED)"),
     ]
     su = s.get("startup") or {}
     if su.get("time_to_ready_s") is not None:
-        lines.append(f"  ready after {su['time_to_ready_s']:.1f} s wall (vehicle time {su['ready_boot_s'] or 0:.1f} s), "
+        lines.append(f"  ready after {su['time_to_ready_s']:.1f} s wall "
+                     f"(vehicle time {su['ready_boot_s'] or 0:.1f} s), "
                      + ("picked up in the air" if su["picked_up_airborne"] else f"armed at try {su['arming_tries']}")
                      + "".join(f"; refused {n}x: {r}" for r, n in su["refusals"].items()))
     if s["final_error_m"] is not None:

@@ -63,7 +63,9 @@ def run(args) -> int:
     print(f"scenario {sc.name} ({sc.source}): dt {sc.dt} s, N {sc.N}, "
           f"{'coupled 6-D model' if design.coupled else 'per-axis 2-D models'}, K poles {sc.k_poles or 'lqr'}, "
           f"K_f poles {sc.kf_poles or 'lqr'}, Z = "
-          f"{f'Z_{sc.tube_iterations:d} (rpi_sequence)' if sc.tube_method == 'rpi_sequence' else f'mrpi_outer eps {sc.tube_eps:g}'}; "
+          + (f"Z_{sc.tube_iterations:d} (rpi_sequence)" if sc.tube_method == "rpi_sequence"
+             else f"mrpi_outer eps {sc.tube_eps:g}")
+          + "; "
           f"designed in {total * 1e3:.0f} ms")
     for a in design.axes:
         tm = a.timings
@@ -79,7 +81,8 @@ def run(args) -> int:
         print(f"  |ū| <= {', '.join(f'{v:.4f}' for v in a.u_bar_bound)} m/s^2   (Ū = {ub}, KZ in {kz})")
         area = f"area {_area(a.X_f):.5g}" if a.name != "coupled" else "6-D"
         print(f"  X̄_f: {len(a.X_f.b)} facets, {area}, {a.mpi_iterations} iterations "
-              f"(stopped by {a.mpi_stopped_by}{'' if a.X_f_invariant else '; NOT invariant: recursive feasibility is not guaranteed'})"
+              f"(stopped by {a.mpi_stopped_by}"
+              f"{'' if a.X_f_invariant else '; NOT invariant: recursive feasibility is not guaranteed'})"
               f"   ({tm.get('X_f', 0) * 1e3:.2f} ms)")
         if a.X_N is not None:
             print(f"  X̄_N: area {_area(a.X_N):.5g}, {len(a.X_N.b)} facets   ({tm.get('X_N', 0) * 1e3:.2f} ms)")

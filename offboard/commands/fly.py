@@ -146,7 +146,8 @@ async def fly(args) -> int:
 
     cfg = AgentConfig(controller=args.controller, references=refs, hold_s=args.hold, reference_ned=origin,
                       altitude_m=args.altitude, setpoint_rate_hz=args.rate, stale_timeout_s=args.stale_timeout,
-                      land=not args.no_land, state_source=args.state, status=None if args.quiet else status, log=log_all,
+                      land=not args.no_land, state_source=args.state, status=None if args.quiet else status,
+                      log=log_all,
                       telemetry=telemetry if bridge is not None else None, ready_timeout_s=args.ready_timeout,
                       transit_speed_mps=args.transit_speed, max_transit_m=args.max_transit,
                       timesync_probe_hz=getattr(args, "timesync_rate", 2.0))
@@ -225,7 +226,8 @@ def _check_start_distance(design, cfg) -> None:
     start = frame.paper_position_to_ned(x0[0::2])
     dist = float(np.linalg.norm(start))
     if not dist <= cfg.max_transit_m:
-        raise ConfigError(f"--origin-ned: the start point x0 would be at NED {tuple(round(float(c), 2) for c in start)} m, "
+        raise ConfigError("--origin-ned: the start point x0 would be at NED "
+                          f"{tuple(round(float(c), 2) for c in start)} m, "
                           f"{dist:.4g} m from home, more than --max-transit {cfg.max_transit_m:g} m; choose an origin "
                           "nearer home, or allow more with --max-transit")
 
@@ -320,7 +322,8 @@ def format_flight_summary(s: dict) -> list[str]:
                      + (f"; final error {s['final_error_m']:.3f} m" if s["final_error_m"] is not None else ""))
         v, n = s["violations"], s["telemetry_samples"]
         lines.append(f"violations in the vehicle's telemetry: state {v['state']} ({n['state']} LOCAL_POSITION_NED), "
-                     f"input {v['input']} ({n['input']} {'POSITION_TARGET_LOCAL_NED' if n['input_source'] == 'vehicle' else 'setpoints sent'})")
+                     f"input {v['input']} ({n['input']} "
+                     f"{'POSITION_TARGET_LOCAL_NED' if n['input_source'] == 'vehicle' else 'setpoints sent'})")
     if "tube" in s:
         lines += format_tube_lines(s["tube"], s["link"])
     return lines

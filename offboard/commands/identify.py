@@ -55,7 +55,8 @@ def add_parser(subparsers) -> None:
     g.add_argument("--connect", default=None, metavar="URL",
                    help="fly the excitation on this vehicle first (as offboard fly --connect: udpin:HOST:PORT, "
                         "udpout:HOST:PORT, tcp:HOST:PORT, DEV,BAUD), then identify from its tlog")
-    g.add_argument("--tlog", default=None, metavar="FILE", help="the excitation flight's tlog (default: --out with .tlog)")
+    g.add_argument("--tlog", default=None, metavar="FILE",
+                   help="the excitation flight's tlog (default: --out with .tlog)")
     g.add_argument("--truth", default=None, metavar="FILE",
                    help="the vehicle's truth log of that flight (python -m sim --truth-log FILE), read after landing")
     g.add_argument("--amplitude", type=finite_float(0.05, 10.0, "m/s²", what="an acceleration"), default=None,

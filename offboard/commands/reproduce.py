@@ -287,7 +287,8 @@ def run(args) -> int:
     ip, iv = ax_design.state_index
     t = runs["tube"]["t"]
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for k, c, lab in (("tube", "tab:blue", "controller 1 (TubeMPC)"), ("modified", "tab:red", "controller 2 (ModifiedTubeMPC)")):
+    for k, c, lab in (("tube", "tab:blue", "controller 1 (TubeMPC)"),
+                      ("modified", "tab:red", "controller 2 (ModifiedTubeMPC)")):
         ax.plot(t, runs[k]["x"][:, ip], color=c, label=lab)
     ax.axhline(sc.x_lower[ip], color="gray", ls="--", lw=0.8)
     ax.set_xlabel("t [s]")
@@ -315,7 +316,8 @@ def run(args) -> int:
     ax_design.Z.plot(ax, color="gray", alpha=0.2, label="Z")
     for k, c in (("tube", "tab:blue"), ("modified", "tab:red")):
         e = runs[k]["x"][:-1, [ip, iv]] - runs[k]["x_bar"][:, [ip, iv]]
-        ax.plot(e[:, 0], e[:, 1], ".", color=c, ms=3, label=f"x - x̄, {'controller 1' if k == 'tube' else 'controller 2'}")
+        ax.plot(e[:, 0], e[:, 1], ".", color=c, ms=3,
+                label=f"x - x̄, {'controller 1' if k == 'tube' else 'controller 2'}")
     ax.set_xlabel(lab_p)
     ax.set_ylabel(lab_v)
     ax.legend(fontsize=7)
@@ -326,7 +328,8 @@ def run(args) -> int:
     lines = [
         "# Reproduction of Michel et al., section 6",
         "",
-        f"Scenario `{sc.source}` (dt {sc.dt} s, N {sc.N}, Q = diag({sc.Q[0, 0]:g}, {sc.Q[1, 1]:g}), P = {sc.P[0, 0]:g}, "
+        f"Scenario `{sc.source}` (dt {sc.dt} s, N {sc.N}, Q = diag({sc.Q[0, 0]:g}, {sc.Q[1, 1]:g}), "
+        f"P = {sc.P[0, 0]:g}, "
         f"K poles {sc.k_poles}, K_f poles {sc.kf_poles}, Z = Z_{sc.tube_iterations}), axis **{args.axis}**, "
         f"seed {args.seed}, {args.steps} steps. Figures: " + ", ".join(f"`{f}`" for f in files) + ".",
         "",
@@ -405,11 +408,13 @@ def run(args) -> int:
         f"(the box above has w_p/w_v = {fit['a_p'] / fit['a_v']:.2f}, {fit['a_p'] / fit['a_v'] / (sc.dt / 2):.0f}x "
         f"the dt/2 = {sc.dt / 2:g} an acceleration disturbance gives; max residual {fit['worst']:.3f}), and the "
         "acceleration-shaped W misses by up to "
-        f"{max(abs(b - p_) for b, p_ in zip(b_vehicle_scaled, PAPER_U_BAR, strict=True)):.3f}. (b) A Z_{n_it} near the mRPI: "
+        f"{max(abs(b - p_) for b, p_ in zip(b_vehicle_scaled, PAPER_U_BAR, strict=True)):.3f}. "
+        f"(b) A Z_{n_it} near the mRPI: "
         f"a box with w_p/w_v = {fit_mrpi['a_p'] / fit_mrpi['a_v']:.2f} (close to dt/2, i.e. nearly an "
         f"acceleration disturbance of about {fit_mrpi['a_v'] / sc.dt:.2f} m/s^2) fits to "
         f"{fit_mrpi['worst']:.3f} and the acceleration-shaped W to "
-        f"{max(abs(b - p_) for b, p_ in zip(b_vehicle_m, PAPER_U_BAR, strict=True)):.3f}. (b) fits better and needs the more "
+        f"{max(abs(b - p_) for b, p_ in zip(b_vehicle_m, PAPER_U_BAR, strict=True)):.3f}. "
+        "(b) fits better and needs the more "
         "physical W, which suggests the paper's Z_0 was tighter than the modal box; the table scenario follows "
         f"(a) because the paper names Z = Z_{n_it} of the Olaru et al. (2010) sequence, and (a) is within "
         f"±{FIT_TOL:g}.",
