@@ -4,7 +4,8 @@ Each chunk carries the message's ``id`` and its ``chunk_seq`` (0, 1, ...). ArduP
 frame id 0; PX4 numbers every text, chunked or not, from 0 on each link: so id 0 is reassembled like any other.
 A chunk shorter than 50 characters (NUL-terminated on the wire) is the last one; a text of exactly 50 characters
 per chunk has no terminator, so a partial text is also completed when another text starts, or after ``max_age_s``
-(wall seconds). A missing chunk is shown as "…"; a chunk seen twice counts once. Autopilots pad or end texts with whitespace (PX4 ends its texts with a tab): stripped.
+(wall seconds). A missing chunk is shown as "…"; a chunk seen twice counts once. Autopilots pad or end texts with
+whitespace (PX4 ends its texts with a tab): stripped.
 """
 
 from __future__ import annotations
