@@ -69,7 +69,8 @@ class GcsListener:
 
 
 def agent_cmd(url, tmp_path, name, *extra):
-    return [sys.executable, "-m", "offboard", "fly", "--connect", url, "--quiet", "--tlog", str(tmp_path / f"{name}.tlog"),
+    return [sys.executable, "-m", "offboard", "fly", "--connect", url, "--quiet",
+            "--tlog", str(tmp_path / f"{name}.tlog"),
             "--steps", str(tmp_path / f"{name}.csv"), *extra]
 
 

@@ -39,7 +39,8 @@ EXAMPLES = int(os.environ.get("FUZZ_INPUTS_EXAMPLES", "100"))
 CODE = Path(offboard.__file__).resolve().parents[1]  # the tree under test (its subprocesses run the same code)
 
 HOSTILE = ["nan", "NaN", "inf", "-inf", "+inf", "1e308", "-1e308", "1e309", "", " ", "abc", "1,2", "0x10", "1e",
-           "--", "9" * 350, "9" * 5000, "x" * 100_000, "\u0663", "\uff11\uff10", "1\n2", "\x00", "\u202e5", "5 5", "True"]
+           "--", "9" * 350, "9" * 5000, "x" * 100_000, "\u0663", "\uff11\uff10",
+           "1\n2", "\x00", "\u202e5", "5 5", "True"]
 # flags checked elsewhere than in their type: --mqtt-rate is checked (exit 2, before arming) when --mqtt is given
 CHECKED_LATER = {"--mqtt-rate"}
 
@@ -179,7 +180,8 @@ def test_random_values_are_refused_or_finite_and_in_range(case, text):
 
 @pytest.mark.parametrize("argv, flag", [
     (["fly", "--stale-timeout", "nan"], "--stale-timeout"), (["fly", "--stale-timeout", "0"], "--stale-timeout"),
-    (["fly", "--altitude=-5"], "--altitude"), (["fly", "--hold", "nan"], "--hold"), (["fly", "--rate", "nan"], "--rate"),
+    (["fly", "--altitude=-5"], "--altitude"), (["fly", "--hold", "nan"], "--hold"),
+    (["fly", "--rate", "nan"], "--rate"),
     (["fly", "--reference", "nan,0,0"], "--reference"), (["fly", "--origin-ned", "1,inf,-2"], "--origin-ned"),
     (["demo", "--duration", "nan"], "--duration"), (["demo", "--altitude", "inf"], "--altitude"),
     (["montecarlo", "--duration", "nan"], "--duration"), (["montecarlo", "--runs", "1e308"], "--runs"),
@@ -198,9 +200,11 @@ def test_mqtt_rate_is_checked_before_anything_starts(tmp_path, capsys):
 
     for rate in ("nan", "inf", "0", "-1", "1e308"):
         code = offboard_main(["fly", "--connect", f"udpin:127.0.0.1:{_free_udp_port()}", "--mqtt", "mqtt://127.0.0.1:1",
-                              "--mqtt-rate", rate, "--tlog", str(tmp_path / "f.tlog"), "--steps", str(tmp_path / "s.csv")])
+                              "--mqtt-rate", rate, "--tlog", str(tmp_path / "f.tlog"),
+                              "--steps", str(tmp_path / "s.csv")])
         assert_one_line_exit_2(code, capsys.readouterr().err, "--mqtt-rate")
-        code = sim_main(["--udp-listen", f"127.0.0.1:{_free_udp_port()}", "--udp-remote", f"127.0.0.1:{_free_udp_port()}",
+        code = sim_main(["--udp-listen", f"127.0.0.1:{_free_udp_port()}",
+                         "--udp-remote", f"127.0.0.1:{_free_udp_port()}",
                          "--gcs-listen", "off", "--tcp", "off", "--mqtt", "mqtt://127.0.0.1:1", "--mqtt-rate", rate])
         assert_one_line_exit_2(code, capsys.readouterr().err, "--mqtt-rate")
 
@@ -257,7 +261,8 @@ SCENARIOS = {name: _paper(name) for name in ("paper.toml", "slanted_wall.toml", 
 KEY_CASES = sorted({(name, path) for name, data in SCENARIOS.items() for path in _leaves(data)},
                    key=lambda c: (c[0], [str(p) for p in c[1]]))
 NAN, INF = float("nan"), float("inf")
-SCENARIO_HOSTILE = [NAN, INF, -INF, 0, 0.0, -1, -1e-300, 1e308, -1e308, 10**30, 10**400, -(10**400), True, "", "abc", "x" * 10000,
+SCENARIO_HOSTILE = [NAN, INF, -INF, 0, 0.0, -1, -1e-300, 1e308, -1e308, 10**30, 10**400, -(10**400), True,
+                    "", "abc", "x" * 10000,
                     "\u0663", [], [NAN] * 6, [INF] * 3, [1e308] * 6, [-1e308] * 2, {}, {"a": 1}]
 
 
@@ -418,7 +423,8 @@ def test_fly_and_demo_refuse_bad_scenarios_before_connecting(command, bad, tmp_p
 
 # ---------------------------------------------------------------------------------- end to end, subprocesses
 def _env():
-    return {**os.environ, "MAVLINK20": "1", "PYTHONPATH": os.pathsep.join([str(CODE), os.environ.get("PYTHONPATH", "")])}
+    return {**os.environ, "MAVLINK20": "1",
+            "PYTHONPATH": os.pathsep.join([str(CODE), os.environ.get("PYTHONPATH", "")])}
 
 
 def _free_udp_port() -> int:
@@ -493,7 +499,8 @@ def test_end_to_end_one_line_exit_2_and_the_real_vehicle_never_arms(tmp_path):
     async def flights():
         out = []
         for i, (extra, _) in enumerate(fly_cases):  # one at a time: they all listen on the agent port
-            out.append(await _run([sys.executable, "-m", "offboard", "fly", "--connect", f"udpin:127.0.0.1:{agent_port}",
+            out.append(await _run([sys.executable, "-m", "offboard", "fly", "--connect",
+                                   f"udpin:127.0.0.1:{agent_port}",
                                    "--quiet", "--tlog", str(tmp_path / f"f{i}.tlog"), "--steps",
                                    str(tmp_path / f"s{i}.csv"), *extra], tmp_path, 40.0))
             drain()

@@ -50,14 +50,16 @@ class Fuzzer:
         bits = int("".join(ch for ch in ftype if ch.isdigit()) or 8)
         if ftype.startswith("u"):
             return r.choice([0, 1, 2**bits - 1, r.randrange(2**bits)])
-        return r.choice([0, -1, -(2 ** (bits - 1)), 2 ** (bits - 1) - 1, r.randrange(-(2 ** (bits - 1)), 2 ** (bits - 1))])
+        return r.choice([0, -1, -(2 ** (bits - 1)), 2 ** (bits - 1) - 1,
+                         r.randrange(-(2 ** (bits - 1)), 2 ** (bits - 1))])
 
     def random_message(self):
         """Any message of the dialect with random/absurd fields (target ids included)."""
         for _ in range(20):
             cls = self.rng.choice(self.classes)
             try:
-                args = [self._value(t, n, f) for f, t, n in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths, strict=True)]
+                args = [self._value(t, n, f)
+                        for f, t, n in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths, strict=True)]
                 msg = cls(*args)
                 return msg.pack(self.mav)
             except Exception:
@@ -160,7 +162,8 @@ def flood(n: int, seed: int) -> list[bytes]:
         elif i % 2:
             out.append(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(mav))
         else:
-            out.append(mavlink.MAVLink_command_long_message(1, 1, 511, 0, 32, rng.choice([1, 0, -1, 1e9]), 0, 0, 0, 0, 0)
+            out.append(mavlink.MAVLink_command_long_message(1, 1, 511, 0, 32,
+                                                           rng.choice([1, 0, -1, 1e9]), 0, 0, 0, 0, 0)
                        .pack(mav))
     return out
 

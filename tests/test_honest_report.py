@@ -240,7 +240,8 @@ def test_fly_with_a_too_small_w_says_tube_not_held_and_strict_exits_1(tmp_path):
         assert f"offboard fly: {s['outcome_line']}: " in err and m.group(0) == s["outcome_line"]
         n, outside_z = int(m.group(1)), int(m.group(2))
         st = read_steps(tmp_path / f"{name}.csv")
-        w = (st["time_boot_ms"] >= s["tube_phase"]["start_boot_ms"]) & (st["time_boot_ms"] < s["tube_phase"]["end_boot_ms"])
+        w = ((st["time_boot_ms"] >= s["tube_phase"]["start_boot_ms"])
+             & (st["time_boot_ms"] < s["tube_phase"]["end_boot_ms"]))
         assert outside_z == s["tube"]["outside_tube"] == int((~st["in_tube"][w]).sum()) > 0
         assert n == s["tube"]["tube_not_held_steps"] >= outside_z
         if m.group(3) is not None:

@@ -31,7 +31,8 @@ def test_sim_mavlink_through_a_lossy_delayed_proxy_both_ways():
                                           source_component=190)
         sim = subprocess.Popen(
             [sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{sim_port}",
-             "--udp-remote", f"127.0.0.1:{listen[1]}", "--gcs-listen", "off", "--duration", "6", "--startup", "instant", "--quiet"],
+             "--udp-remote", f"127.0.0.1:{listen[1]}", "--gcs-listen", "off", "--duration", "6",
+             "--startup", "instant", "--quiet"],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         try:
             assert sim.stdout.readline().startswith("sim ready")

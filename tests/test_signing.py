@@ -405,7 +405,8 @@ def test_mutated_signed_frames_are_all_rejected_and_the_vehicle_still_answers(ke
         try:
             assert c.heartbeat() is not None
             good = [c.mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(c.mav),
-                    c.mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0x0C3F, 0, 0, 0, 0, 0, 0, 0, 0, -1, 0, 0).pack(c.mav),
+                    c.mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0x0C3F,
+                                                               0, 0, 0, 0, 0, 0, 0, 0, -1, 0, 0).pack(c.mav),
                     c.mav.param_set_encode(1, 1, b"COM_OF_LOSS_T", 9.0, 9).pack(c.mav)]
             vehicle = ("127.0.0.1", sim.listen_port)
             sent = 0

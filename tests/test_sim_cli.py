@@ -16,7 +16,8 @@ def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 
 
 def _ports() -> list[str]:
-    return ["--udp-listen", f"127.0.0.1:{free_port()}", "--udp-remote", f"127.0.0.1:{free_port()}", "--gcs-listen", "off"]
+    return ["--udp-listen", f"127.0.0.1:{free_port()}", "--udp-remote", f"127.0.0.1:{free_port()}",
+            "--gcs-listen", "off"]
 
 
 @pytest.mark.slow

@@ -282,7 +282,8 @@ def _lockstep_run(seed: int, n_answers: int, jitter_s: float = 0.0) -> list[tupl
     import random
 
     rnd = random.Random(seed + 1000)
-    args = ("--lockstep", "--lockstep-wait-start", "--lockstep-timeout", "5", "--start-ned", "0,0,-2", "--seed", str(seed),
+    args = ("--lockstep", "--lockstep-wait-start", "--lockstep-timeout", "5", "--start-ned", "0,0,-2",
+            "--seed", str(seed),
             "--random-accel", "0.3", "--quiet")
     with SimProcess(*args) as sim:
         c = Client(sim.remote_port)
@@ -328,7 +329,8 @@ def test_lockstep_holds_then_times_out_and_runs_on():
         c = Client(sim.remote_port)
         m = c.recv("LOCAL_POSITION_NED", 10, cond=lambda p: p.time_boot_ms % 100 == 0)
         c.accel(0, 0, 0, time_boot_ms=m.time_boot_ms)  # engages lockstep
-        nxt = c.recv("LOCAL_POSITION_NED", 10, cond=lambda p: p.time_boot_ms % 100 == 0 and p.time_boot_ms > m.time_boot_ms)
+        nxt = c.recv("LOCAL_POSITION_NED", 10,
+                     cond=lambda p: p.time_boot_ms % 100 == 0 and p.time_boot_ms > m.time_boot_ms)
         assert nxt.time_boot_ms == m.time_boot_ms + 100
         # no answer for that boundary: the clock holds (no newer state) ...
         assert c.recv("LOCAL_POSITION_NED", 0.15, cond=lambda p: p.time_boot_ms > nxt.time_boot_ms) is None
@@ -403,7 +405,8 @@ def test_reposition_then_return_to_launch_lands_at_home():
         c.mav.param_set_send(1, 1, b"RTL_RETURN_ALT", 4.0, 9)
         assert c.recv("PARAM_VALUE", cond=lambda p: p.param_id == "RTL_RETURN_ALT").param_value == pytest.approx(4.0)
         lat = 47.397742 + math.degrees(4.0 / 6378137.0)  # 4 m north of home
-        c.mav.command_int_send(1, 1, 6, 192, 0, 0, -1, 1, 0, NAN, int(round(lat * 1e7)), int(round(8.545594 * 1e7)), 3.0)
+        c.mav.command_int_send(1, 1, 6, 192, 0, 0, -1, 1, 0, NAN,
+                               int(round(lat * 1e7)), int(round(8.545594 * 1e7)), 3.0)
         ack = c.recv("COMMAND_ACK", cond=lambda a: a.command == 192)
         assert ack.result == MAV_RESULT_ACCEPTED
         there = c.recv("LOCAL_POSITION_NED", 30, cond=lambda p: abs(p.x - 4.0) < 0.2 and abs(p.vx) < 0.1)

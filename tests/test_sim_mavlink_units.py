@@ -122,7 +122,8 @@ def test_setpoint_rules():
     ok = ap.setpoint_local_ned(0, 1, 1, 1, 0x0C3F, (0, 0, 0), (0, 0, 0), (0.5, 0, 0), 0, 0)
     assert ok and ap.setpoint.accel_only == (0.5, 0.0, 0.0)
     assert not ap.setpoint_local_ned(0, 1, 1, 1, 0x0C3F, (0, 0, 0), (0, 0, 0), (math.nan, 0, 0), 0, 0)
-    assert ap.setpoint_local_ned(0, 1, 1, 1, 0x0C3F, (math.nan,) * 3, (math.nan,) * 3, (0, 0, 0), math.nan, 0)  # NaN only in ignored fields
+    assert ap.setpoint_local_ned(0, 1, 1, 1, 0x0C3F, (math.nan,) * 3,
+                                 (math.nan,) * 3, (0, 0, 0), math.nan, 0)  # NaN only in ignored fields
     assert not ap.setpoint_local_ned(0, 1, 1, 1, 0x0C3F | 0x200, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0, 0)  # FORCE
     assert not ap.setpoint_local_ned(0, 2, 1, 1, 0x0C3F, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0, 0)  # other system
     assert not ap.setpoint_local_ned(0, 1, 1, 1, 0x0FFF, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0, 0)  # nothing set

@@ -57,7 +57,8 @@ async def _fly(sim: SimProcess) -> None:
         system = await m.first_autopilot(timeout_s=15.0)
         assert system is not None, "MAVSDK did not discover the simulated autopilot"
         assert await system.get_system_id() == 1
-        tel, action, offboard, param = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system), ParamAsync(system)
+        tel, action, offboard, param = (TelemetryAsync(system), ActionAsync(system),
+                                        OffboardAsync(system), ParamAsync(system))
 
         # telemetry: position, attitude, armed, flight mode, landed state
         await _check_on_ground(tel)
@@ -134,7 +135,8 @@ async def _fly_ardupilot(tcp_port: int) -> None:
         await offboard.start()
         await _until(tel.flight_mode, lambda f: f == FlightMode.OFFBOARD)  # MAVSDK's name for GUIDED
         await _until(tel.position_velocity_ned,
-                     lambda p: p.velocity.east_m_s > 0.8 and p.position.east_m > start.position.east_m + 0.5, timeout=20)
+                     lambda p: p.velocity.east_m_s > 0.8 and p.position.east_m > start.position.east_m + 0.5,
+                     timeout=20)
         await offboard.stop()
         await _until(tel.flight_mode, lambda f: f != FlightMode.OFFBOARD)
         await action.land()

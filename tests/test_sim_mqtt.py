@@ -118,7 +118,8 @@ class MavlinkListener:
 
 def start_sim(*args, mavlink_port: int | None = None) -> subprocess.Popen:
     argv = [sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{free_port()}",
-            "--udp-remote", f"127.0.0.1:{mavlink_port or free_port()}", "--gcs-listen", "off", "--startup", "instant", *args]
+            "--udp-remote", f"127.0.0.1:{mavlink_port or free_port()}",
+            "--gcs-listen", "off", "--startup", "instant", *args]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=ENV)
     line = proc.stdout.readline()
     assert line.startswith("sim ready"), (line, proc.stderr.read() if proc.poll() is not None else "")
@@ -185,8 +186,10 @@ def test_url_and_options_parse_like_the_agents(tmp_path):
     (dict(mqtt="mqtt://h:99999"), "port"), (dict(mqtt="mqtt://h/a/+"), "prefix"),
     (dict(mqtt="mqtt://h:1?x=1"), "query"), (dict(mqtt="mqtt://:p@h"), "needs a user name"),
     (dict(mqtt="mqtt://h", mqtt_rate=0.0), "--mqtt-rate"), (dict(mqtt="mqtt://h", mqtt_rate=math.nan), "--mqtt-rate"),
-    (dict(mqtt="mqtt://h", mqtt_vehicle="a/b"), "--mqtt-vehicle"), (dict(mqtt="mqtt://h", mqtt_vehicle="#"), "--mqtt-vehicle"),
-    (dict(mqtt="mqtt://h", mqtt_ca="/ca.pem"), "need TLS"), (dict(mqtt="mqtts://h", mqtt_ca="/nonexistent.pem"), "--mqtt-ca"),
+    (dict(mqtt="mqtt://h", mqtt_vehicle="a/b"), "--mqtt-vehicle"),
+    (dict(mqtt="mqtt://h", mqtt_vehicle="#"), "--mqtt-vehicle"),
+    (dict(mqtt="mqtt://h", mqtt_ca="/ca.pem"), "need TLS"),
+    (dict(mqtt="mqtts://h", mqtt_ca="/nonexistent.pem"), "--mqtt-ca"),
     (dict(mqtt="mqtts://h", mqtt_key="/k.pem"), "--mqtt-key"),
     (dict(mqtt="mqtt://u:p@h", mqtt_password_file="/etc/hostname"), "only one"),
 ])
