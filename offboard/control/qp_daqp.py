@@ -10,8 +10,9 @@ evaluates the map of the last optimal active set; when every slack and multiplie
 point satisfies the KKT conditions of the QP at p, so it is the (unique: H is positive definite) optimum,
 and no solver call is needed (the controller evaluates the maps of all its blocks in one product). Otherwise
 daqp solves the QP (its own working set warm-started from the last solve) and its active set (the
-constraints with a positive multiplier) becomes the one to reuse; a new map is accepted only if it
-reproduces daqp's solution to 1e-7.
+constraints with a positive multiplier) becomes the one to reuse once daqp returned it twice in a row (or its
+map was built before): along a transient the set moves on by a stage at every step, and a map built for each
+would never be used. A new map is accepted only if it reproduces daqp's solution to 1e-7.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ class DaqpBackend(QPBackend):
         self._base = np.vstack([-np.hstack([Hi @ qp.G, np.zeros((len(qp.H), 1))]), self._F1])
         self._nz = nz
         self._maps: dict[bytes, AffineMap | None] = {}
+        self._last_set: bytes | None = None  # the active set of daqp's last solution
         self.reused = 0  # solves answered by the reused active set
 
     def solve(self, p: Array) -> Solution:
@@ -79,7 +81,13 @@ class DaqpBackend(QPBackend):
             if all(map(math.isfinite, z.tolist())):
                 sol = self._checked(z, ub, iters, dt)
                 if sol.z is not None:
-                    self.active_map = self._affine_map(np.flatnonzero(np.asarray(info["lam"]) > 0), p, z)
+                    active = np.flatnonzero(np.asarray(info["lam"]) > 0)
+                    key = active.tobytes()
+                    # a map only for a set daqp returned twice in a row (or one already built): along a
+                    # transient the set moves on at every step, and its map would never be used
+                    self.active_map = self._affine_map(active, key, p, z) \
+                        if key == self._last_set or key in self._maps else None
+                    self._last_set = key
                 return sol
         self.active_map = None
         return Solution(None, StepStatus.INFEASIBLE if flag == -1 else StepStatus.FAILED, iters, dt)
@@ -87,10 +95,9 @@ class DaqpBackend(QPBackend):
     def _reject(self) -> None:
         self.active_map = None
 
-    def _affine_map(self, active: np.ndarray, p: Array, z: Array) -> AffineMap | None:
-        """The map of active set `active` (see the module docstring; None if its rows are dependent), checked
-        against daqp's solution z at p."""
-        key = active.tobytes()
+    def _affine_map(self, active: np.ndarray, key: bytes, p: Array, z: Array) -> AffineMap | None:
+        """The map of active set `active` (key: its bytes; see the module docstring; None if its rows are
+        dependent), checked against daqp's solution z at p."""
         if key in self._maps:
             return self._maps[key]
         na = len(active)
