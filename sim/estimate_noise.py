@@ -15,13 +15,14 @@ noise covariance P - Phi P Phi^T), so its statistics depend neither on the strea
 --seed (its own stream), started from the stationary distribution.
 
 Presets (sigma; tau per component, N/E/D):
-  px4-sih  position 0.08 / 0.08 / 0.018 m (tau 1.15 / 1.45 / 3.0 s), velocity 0.08 / 0.08 / 0.03 m/s
-           (tau 0.82 / 1.3 / 1.5 s): the PX4 v1.15 SIH estimate. Recorded against its ground truth (the ULog's
-           vehicle_local_position_groundtruth): position std 0.067, 0.088, 0.016 m and velocity 0.077, 0.074,
-           0.030 m/s in a hold; during doublets the autocorrelation at 0.1 / 0.3 / 1 / 2 s is 0.997 / 0.972 /
-           0.783 / 0.497 (position N) and 0.992 / 0.950 / 0.657 / 0.290 (velocity N), which the second-order
-           process with these tau gives to within 0.02 (a first-order process cannot match both ends: matched at
-           1 s it gives 0.976 at 0.1 s, eight times the recorded one-step variance)
+  px4-sih  position 0.08 / 0.08 / 0.018 m, velocity 0.08 / 0.08 / 0.03 m/s, tau 0.8 s on every component: the
+           PX4 v1.15 SIH estimate. Recorded against its ground truth (the ULog's vehicle_local_position_groundtruth)
+           and in its telemetry: a 6 s hold has position std 0.069, 0.089, 0.016 m and velocity 0.079, 0.077,
+           0.030 m/s; during doublets the autocorrelation at 0.1 / 1 / 2 s is 0.997 / 0.78 / 0.50 (position N)
+           and 0.992 / 0.66 / 0.29 (velocity N). With tau 0.8 s the process gives 0.993 / 0.65 / 0.29 and keeps
+           the hold's std in a 6 s window (a longer tau fits the 1 s value of the position better but leaves
+           less of sigma inside 6 s). A first-order process cannot match the short lags: matched at 1 s it gives
+           0.976 at 0.1 s, eight times the recorded one-step variance
   mocap    position 0.01 m, velocity 0.02 m/s, tau 1.0 s on every component: an EKF fusing motion capture (the
            recorded EKF's smooth shape and correlation time, at motion-capture accuracy)
   off      no noise (default)
@@ -33,7 +34,7 @@ import numpy as np
 
 PRESETS: dict[str, dict[str, tuple[float, ...]] | None] = {
     "off": None,
-    "px4-sih": {"sigma": (0.08, 0.08, 0.018, 0.08, 0.08, 0.03), "tau": (1.15, 1.45, 3.0, 0.82, 1.3, 1.5)},
+    "px4-sih": {"sigma": (0.08, 0.08, 0.018, 0.08, 0.08, 0.03), "tau": (0.8,) * 6},
     "mocap": {"sigma": (0.01, 0.01, 0.01, 0.02, 0.02, 0.02), "tau": (1.0,) * 6},
 }
 

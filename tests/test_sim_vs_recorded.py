@@ -265,7 +265,7 @@ def test_px4_sih_noise_preset_within_a_factor_2_of_the_recorded_hold():
     ratio = mine / rec
     print("recorded std", np.round(rec, 4), "sim std", np.round(mine, 4), "ratio", np.round(ratio, 2))
     assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
-    quiet = _sim_hold_std("mocap", 20.0)
-    assert np.all(quiet[:3] < 0.003) and np.all(quiet[3:] < 0.03) and np.all(quiet > 0), quiet
+    quiet = _sim_hold_std("mocap", 20.0)  # sigma 1 cm, 2 cm/s; a 6 s window sees a little less of it
+    assert np.all(quiet[:3] < 0.015) and np.all(quiet[3:] < 0.03) and np.all(quiet > 0.001), quiet
     off = _sim_hold_std("off", 20.0)
     assert np.all(off < 1e-3), off  # the truth of a vehicle holding still
