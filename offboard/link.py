@@ -37,6 +37,7 @@ import math
 import os
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # mavutil's connections frame MAVLink 2; before mavutil is imported
 
@@ -358,7 +359,7 @@ class Link:
             self.signing.attach(self.mav, link_id=0)
         self.vehicle = VehicleStatus()
         self.target_system = target_system  # None: the first autopilot heard (component 1)
-        self.counters = collections.Counter()
+        self.counters: collections.Counter[str] = collections.Counter()
         self.heartbeat_hz = heartbeat_hz
         self.connect_wait_s = 0.0  # tcp: keep trying a refused connection this long (wall s)
         self.closed_by_peer = False
@@ -369,13 +370,13 @@ class Link:
         self.defer_commands = False
         self.defer_max_s = 0.2
         self._deferred: list = []
-        self._deferred_timer = None
+        self._deferred_timer: asyncio.TimerHandle | None = None
         self._queue: asyncio.Queue = asyncio.Queue()
-        self._transport = None
-        self._peer = None
+        self._transport: Any = None  # an asyncio.DatagramTransport (udp) or an asyncio.Transport (tcp)
+        self._peer: tuple[str, int] | None = None
         self._peer_rx_s = 0.0  # monotonic time of the last datagram from the udpin peer
         self._fixed_peer = False
-        self._serial_fd = None
+        self._serial_fd: int | None = None
         self._acks: dict[int, asyncio.Future] = {}
         self._heartbeat_seen: asyncio.Event | None = None
         self._hb_task: asyncio.Task | None = None
@@ -500,6 +501,8 @@ class Link:
         else:
             try:
                 self.last_tx_ns = time.perf_counter_ns()
+                if self._serial_fd is None:  # closed: counted like a failed write
+                    raise OSError("the serial port is closed")
                 os.write(self._serial_fd, buf)
             except (OSError, TypeError):
                 self.counters["io_errors"] += 1
@@ -558,6 +561,7 @@ class Link:
                           if v.autopilot == "ardupilot" else px4_mode_name(m.custom_mode, m.base_mode))
                 v.system_status = m.system_status
                 v.heartbeat_wall_s = time.monotonic()
+                assert self._heartbeat_seen is not None  # made by open(), before any frame arrives
                 self._heartbeat_seen.set()
             elif not v.system:
                 self.counters["before_heartbeat"] += 1
@@ -616,7 +620,9 @@ class Link:
 
     def _signing_drop(self, frame) -> None:
         """A frame the signing guard dropped: count it; an autopilot heartbeat refused -> refuse the vehicle."""
-        for k, n in self.signing.counters().items():
+        guard = self.signing
+        assert guard is not None  # only the guard calls this
+        for k, n in guard.counters().items():
             if k.startswith("signing_dropped"):
                 self.counters[k] = n
         if len(frame) < 10 or frame[0] != mavlink.PROTOCOL_MARKER_V2:
@@ -628,8 +634,7 @@ class Link:
         if self.target_system is not None and src != self.target_system:
             return
         why = {"unsigned": "sends unsigned frames", "bad_signature": "signs with another key",
-               "replay": "sends replayed or stale signed frames"}.get(self.signing.last_drop,
-                                                                     "fails the signature check")
+               "replay": "sends replayed or stale signed frames"}.get(guard.last_drop, "fails the signature check")
         self.signing_refusal = (f"the autopilot (system {src}) {why}; refusing it with --require-signing: give the "
                                 "vehicle the same --signing-key, or drop --require-signing"
                                 if why.startswith("sends unsigned")
@@ -651,6 +656,7 @@ class Link:
     async def wait_heartbeat(self, timeout_s: float = 10.0) -> VehicleStatus:
         """Wait for a heartbeat from an autopilot (component 1); detects PX4 or ArduPilot from it."""
         try:
+            assert self._heartbeat_seen is not None, "open() the link first"
             async with asyncio.timeout(timeout_s):  # not wait_for: it can lose a cancellation (3.11)
                 await self._heartbeat_seen.wait()
         except TimeoutError:

@@ -367,16 +367,16 @@ def parse_command(kind: str, raw: bytes, received_s: float | None = None) -> Com
     cid = _command_id(data)
     if data.get("id") is not None and cid is None:
         raise CommandError("id must be a string or an integer")
-    ref = None
+    ref: tuple[float, float, float] | None = None
     if kind == "reference":
         r = data.get("reference")
         if not isinstance(r, list) or len(r) != 3 or not all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) for v in r):
             raise CommandError("reference must be [x, y, z]: three numbers in metres (paper axes, z up)", cid)
         try:
-            ref = tuple(float(v) for v in r)
+            ref = (float(r[0]), float(r[1]), float(r[2]))
         except OverflowError:  # a JSON integer too large for a float
-            ref = (math.inf,)
+            ref = (math.inf, math.inf, math.inf)
         if not all(math.isfinite(v) for v in ref):
             raise CommandError("reference must be finite (no NaN or infinity)", cid)
     return Command(kind=kind, id=cid, reference=ref, payload=data,
@@ -527,6 +527,17 @@ class MqttBridge:
     def connected(self) -> bool:
         return self._connected is not None and self._connected.is_set()
 
+    # the two events exist from start() on; the tasks and stop() that use them run only after it
+    @property
+    def _wake_ev(self) -> asyncio.Event:
+        assert self._wake is not None, "MqttBridge: call start() first"
+        return self._wake
+
+    @property
+    def _connected_ev(self) -> asyncio.Event:
+        assert self._connected is not None, "MqttBridge: call start() first"
+        return self._connected
+
     # ---- lifecycle
     async def start(self) -> None:
         """Start the background connection task and return at once (it connects when it can)."""
@@ -547,7 +558,7 @@ class MqttBridge:
             raise RuntimeError("MqttBridge.wait_connected: call start() first")
         try:
             async with asyncio.timeout(timeout_s):
-                await self._connected.wait()
+                await self._connected_ev.wait()
         except TimeoutError:
             return False
         return True
@@ -559,7 +570,7 @@ class MqttBridge:
         if task is None:
             return
         self._stopping = True
-        self._wake.set()
+        self._wake_ev.set()
         done, _ = await asyncio.wait({task}, timeout=timeout_s)
         if not done:  # broker hung: give up the goodbye; the will marks us offline
             task.cancel()
@@ -567,7 +578,7 @@ class MqttBridge:
         if done and not task.cancelled():
             task.exception()  # retrieved (the task recorded its errors in stats)
         self._task = None
-        self._connected.clear()
+        self._connected_ev.clear()
 
     async def __aenter__(self) -> MqttBridge:
         await self.start()
@@ -607,7 +618,7 @@ class MqttBridge:
                     await client.subscribe([(self.topics.cmd(k), 1) for k in COMMAND_KINDS])
                     await client.publish(self.topics.status, STATUS_ONLINE, qos=1, retain=True)
                     await client.subscribe([(self.topics.status, 1)])
-                    self._connected.set()
+                    self._connected_ev.set()
                     log.info("mqtt: connected to %s as %s", self.config.url, self.topics.base)
                     if self._down_said:
                         self._warn(f"mqtt: connected to {self.config.url} (after {self._tries} failed "
@@ -620,7 +631,7 @@ class MqttBridge:
                 self.stats.last_error = f"{exc.__class__.__name__}: {exc}"
                 log.exception("mqtt: unexpected error in the bridge; reconnecting")
             finally:
-                self._connected.clear()
+                self._connected_ev.clear()
                 _retrieve_disconnect_error(client)
             if session_started:
                 self.stats.disconnects += 1
@@ -638,7 +649,7 @@ class MqttBridge:
                            "unavailable until it is back; retrying in the background, the flight goes on")
             log.info("mqtt: %s unreachable (%s); retrying in %.1f s", self.config.url,
                      self.stats.last_error, delay)
-            self._wake.clear()
+            self._wake_ev.clear()
             with contextlib.suppress(TimeoutError, asyncio.TimeoutError):
                 # sleep, but wake at once for stop()
                 await asyncio.wait_for(self._wake_for_stop(), pause)
@@ -646,8 +657,8 @@ class MqttBridge:
 
     async def _wake_for_stop(self) -> None:
         while not self._stopping:
-            await self._wake.wait()
-            self._wake.clear()
+            await self._wake_ev.wait()
+            self._wake_ev.clear()
 
     async def _session(self, client) -> None:
         receiver = asyncio.create_task(self._receive(client))
@@ -662,8 +673,9 @@ class MqttBridge:
                 t.cancel()
             await asyncio.gather(*self._inflight, return_exceptions=True)
         for t in done:
-            if not t.cancelled() and t.exception() is not None:
-                raise t.exception()
+            exc = None if t.cancelled() else t.exception()
+            if exc is not None:
+                raise exc
 
     async def _send_later(self, client, topic: str, payload: bytes | str, qos: int = 1,
                           retain: bool = False, counter: str | None = None) -> None:
@@ -705,7 +717,7 @@ class MqttBridge:
         period = 1.0 / self.rate_hz
         next_state = loop.time()
         while True:
-            self._wake.clear()
+            self._wake_ev.clear()
             while self._events:
                 await self._send_later(client, self.topics.events, self._events.popleft(), counter="events")
             now = loop.time()
@@ -717,7 +729,7 @@ class MqttBridge:
                 await self._send(client, self.topics.status, STATUS_OFFLINE, qos=1, retain=True)
                 return  # ends the session; `async with` then sends DISCONNECT
             with contextlib.suppress(TimeoutError, asyncio.TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), max(0.0, next_state - loop.time()))
+                await asyncio.wait_for(self._wake_ev.wait(), max(0.0, next_state - loop.time()))
 
     async def _publish_latest_state(self, client) -> None:
         latest = self._latest

@@ -31,7 +31,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any
 
@@ -185,7 +185,7 @@ def _dask_call(fn, item):
 
 # --------------------------------------------------------------------------------------------- processes
 def _children(pid: int) -> list[int]:
-    out = []
+    out: list[int] = []
     try:
         tasks = os.listdir(f"/proc/{pid}/task")
     except OSError:
@@ -255,7 +255,7 @@ class Runner:
         self.scheduler = scheduler
         self.connect_timeout_s = connect_timeout_s
         self.preload = list(preload)
-        self.client = None
+        self.client: Any = None  # a distributed.Client (optional dependency) with a scheduler
 
     def __enter__(self) -> Runner:
         if self.scheduler is not None:
@@ -296,11 +296,14 @@ class Runner:
         if self.scheduler is not None:
             if self.client is None:
                 raise RuntimeError("Runner.map with a scheduler: use the Runner as a context manager")
-            gen = self._map_dask(fn, items)
-        elif self.workers <= 1 or total <= 1:
-            gen = ((i, fn(item)) for i, item in enumerate(items))
+            gen: Generator[tuple[int, Any], None, None] = self._map_dask(fn, items)
         else:
-            gen = self._map_local(fn, items, min(self.workers, total))
+            workers = self.workers
+            assert workers is not None  # __init__ resolves it when there is no scheduler
+            if workers <= 1 or total <= 1:
+                gen = ((i, fn(item)) for i, item in enumerate(items))
+            else:
+                gen = self._map_local(fn, items, min(workers, total))
         done = 0
         try:
             for i, r in gen:
@@ -311,7 +314,7 @@ class Runner:
         finally:
             gen.close()
 
-    def _map_local(self, fn, items, workers) -> Iterator[tuple[int, Any]]:
+    def _map_local(self, fn, items, workers) -> Generator[tuple[int, Any], None, None]:
         import multiprocessing
 
         ctx = multiprocessing.get_context("forkserver")  # no fork of a threaded parent
@@ -333,7 +336,7 @@ class Runner:
             else:  # an error, Ctrl-C or an early exit: stop the workers and everything they started
                 _cancel_pool(pool, list(index))
 
-    def _map_dask(self, fn, items) -> Iterator[tuple[int, Any]]:
+    def _map_dask(self, fn, items) -> Generator[tuple[int, Any], None, None]:
         from distributed import as_completed
 
         client = self.client

@@ -166,6 +166,7 @@ class SimProcess:
             t.start()
 
     def _not_ready(self, timeout_s: float) -> RuntimeError:
+        assert self.proc is not None  # called after start()
         if self.proc.poll() is None:
             return RuntimeError(f"the simulator did not say 'sim ready' within {timeout_s:g} s: "
                                 + " | ".join(self.output[-5:]))
@@ -201,12 +202,14 @@ class SimProcess:
 
     # ------------------------------------------------------------------ stop
     def _signal(self, sig) -> None:
+        assert self.proc is not None  # called after start()
         try:
             self.proc.send_signal(sig)
         except ProcessLookupError:
             pass
 
     def _kill(self) -> None:
+        assert self.proc is not None  # called after start()
         try:
             self.proc.kill()
         except ProcessLookupError:
