@@ -147,7 +147,10 @@ class ControlMixin(AgentBase):
         if not np.all(np.isfinite(x_rel)):
             return False
         if self.cfg.controller == "tube":
+            from offboard.control.mpc import TubeMPC  # loaded already: by _make_controller or for _prebuilt
+
             ctrl = self._prebuilt if self._prebuilt is not None else self._make_controller(x_rel)
+            assert isinstance(ctrl, TubeMPC)  # controller "tube"
             self._prebuilt = ctrl
             return bool(ctrl._nominal_feasible(x_rel))
         return bool(self.design0.contains_initial_state(x_rel))

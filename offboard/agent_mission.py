@@ -76,6 +76,7 @@ class TubeMission:
         while not agent._tube_done.done():  # references may be added at run time (request_reference)
             await agent.wait_state(lambda s: agent._tube_done.done(), cfg.hold_s * len(agent.references) + 5.0,
                                    "tube phase")
+        assert agent.report.tube_end_ms is not None  # set when the tube phase ends
         agent.event(f"tube phase done at t_boot = {agent.report.tube_end_ms / 1000:.2f} s")
         if not cfg.land:
             agent.event("holding the last reference with the MPC (no landing asked): Ctrl-C to stop")

@@ -81,6 +81,7 @@ class TubeMixin(AgentBase):
                 self._ref_index += 1
                 r = self.references[self._ref_index]
                 t_ref = time.perf_counter()
+                assert self.ctrl is not None  # the tube phase has a controller
                 self.ctrl.set_reference(r)  # rebuilds the QPs for the shifted constraints
                 self.report.counters["set_reference_ms_max"] = max(
                     self.report.counters.get("set_reference_ms_max", 0.0), (time.perf_counter() - t_ref) * 1e3)
@@ -123,6 +124,7 @@ class TubeMixin(AgentBase):
 
     def _ctrl_step(self, x_rel, tb: int, age_s: float):
         """controller.step with the measurement's vehicle time (s) and age (s)."""
+        assert self.ctrl is not None  # the tube phase has a controller
         return self.ctrl.step(x_rel, t_s=tb / 1000.0, age_s=age_s)
 
     def _gauge(self, res, x_rel) -> float:
@@ -139,6 +141,7 @@ class TubeMixin(AgentBase):
             x, x_bar = np.asarray(x_rel, dtype=float), np.asarray(res.x_bar, dtype=float)
             if not np.all(np.isfinite(x - x_bar)):
                 return math.inf
+            assert self.ctrl is not None  # the tube phase has a controller
             g = float(self.ctrl.design.z_gauge(x, x_bar))
             self.report.z_gauge_source = self.report.z_gauge_source or "agent"
             return g
@@ -178,8 +181,10 @@ class TubeMixin(AgentBase):
         """Hand one step to the telemetry callback (MQTT); its failure never stops the control loop."""
         v = self.link.vehicle
         x_rel, res, ref = log
+        telemetry = self.cfg.telemetry
+        assert telemetry is not None  # called only when a telemetry callback is configured
         try:
-            self.cfg.telemetry({"time_s": tb / 1000.0, "x": x_rel, "x_bar": res.x_bar, "u": res.u,
+            telemetry({"time_s": tb / 1000.0, "x": x_rel, "x_bar": res.x_bar, "u": res.u,
                                 "u_bar": res.u_bar, "tube_distance": res.tube_distance, "mode": v.mode,
                                 "armed": v.armed, "solve_time_s": res.solve_time_s,
                                 "status": res.status, "phase": self.phase, "reference": ref,

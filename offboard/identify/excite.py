@@ -128,6 +128,7 @@ class ExcitationMission:
 
     # ---------------------------------------------------------------- the boundary answer in phase "tube"
     def step(self, agent: Agent, st, tb: int):
+        assert self._doublet is not None  # phase TUBE is set only while a doublet is flown
         axis, a, t0 = self._doublet
         p_rel = ned_vector_to_paper(np.asarray(st.pos, float) - self.hold_ned)
         v = ned_vector_to_paper(np.asarray(st.vel, float))
@@ -301,6 +302,7 @@ async def _fly(url: str, plan: Plan, tlog_path: str, args) -> dict:
         if report.outcome == Outcome.REFUSED:
             raise ConfigError(report.message)
         raise ExcitationFailed(f"{report.outcome}: {report.message} (the tlog {tlog_path} keeps what was flown)")
+    assert mission.hold_ned is not None  # set when a completed mission started
     return {"url": url, "autopilot": report.autopilot, "tlog": str(tlog_path), "doublets_flown": mission.flown,
             "doublets_cut": len(mission.cut), "cut": list(mission.cut), "box_m": plan.box_m,
             "max_excursion_m": mission.excursion_m, "amplitude_mps2": plan.amplitude.tolist(),
