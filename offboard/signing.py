@@ -43,7 +43,7 @@ def signing_timestamp(unix_s: float | None = None) -> int:
     return int((unix_s - MAVLINK_EPOCH_UNIX_S) * 100_000)
 
 
-def load_key(path: str, what: str = "--signing-key") -> bytes:
+def load_key(path: str | os.PathLike[str], what: str = "--signing-key") -> bytes:
     """Read a key file (see the module docstring); ValueError naming `what` and the fix when it is unusable."""
     try:
         st = os.stat(path)

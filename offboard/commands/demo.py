@@ -20,6 +20,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -329,7 +330,7 @@ def _said_after_flight(log_failures, log, text: str) -> None:
 def _signing_summary(report, enabled: bool, sim_stats: dict | None) -> dict:
     """Signing figures: the vehicle's rejections (its exit statistics) and the agent's drops (link counters).
     ``vehicle_rejected`` is None (unknown) when the simulator gave no statistics (an older one, or killed)."""
-    out = {"enabled": enabled}
+    out: dict[str, Any] = {"enabled": enabled}
     if not enabled:
         return out
     vehicle = (sim_stats or {}).get("signing")
@@ -402,7 +403,8 @@ async def fly_demo_mqtt(mqtt_cfg, args, config: DemoConfig | None = None, /, *, 
     from offboard.mqtt import MqttBridge, state_message
 
     c = demo_config(config, **{k: kw.pop(k) for k in list(kw) if k in _DEMO_FIELDS or k == "lockstep"})
-    agent_ref, tasks = {}, []
+    agent_ref: dict[str, Any] = {}  # "agent": the Agent, once it flies
+    tasks = []
 
     def validate(cmd):
         agent = agent_ref.get("agent")

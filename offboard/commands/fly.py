@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import signal
 import sys
+from typing import Any
 
 from offboard.errors import ConfigError
 
@@ -126,7 +127,7 @@ async def fly(args) -> int:
     if mqtt_cfg is not None:
         from offboard.mqtt import MqttBridge
 
-        agent_ref = {}
+        agent_ref: dict[str, Any] = {}  # "agent": the Agent, once it flies
 
         def validate(cmd):  # runs in the event loop: cheap checks only
             return agent_ref["agent"].refuse_reason(cmd.kind, cmd.reference)

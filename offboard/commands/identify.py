@@ -94,7 +94,7 @@ def _pair_logs(paths: list[str]) -> list[tuple[str, str | None]]:
     """LOG arguments -> [(flight log, truth log or None)]: a truth CSV gives truth to the tlog right before it."""
     from offboard.identify.readers import is_truth_log
 
-    out = []
+    out: list[tuple[str, str | None]] = []
     for p in paths:
         if is_truth_log(p):
             if not out or out[-1][1] is not None:
@@ -265,7 +265,8 @@ def run(args) -> int:
             if fl.truth is not None and fl.truth.origin_known]
     errs = [x for x in errs if len(x[1]) >= 4]
     by_flight = args.holdout == "last-flight" and len(errs) >= 2
-    parts_f, parts_h = [], []
+    parts_f: list[np.ndarray] = []
+    parts_h: list[np.ndarray] = []
     for j, (_k, t, e) in enumerate(errs):
         if by_flight:  # the last flight with truth is held out
             (parts_h if j == len(errs) - 1 else parts_f).append(e)

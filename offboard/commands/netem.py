@@ -101,6 +101,7 @@ def parse_spec(spec: str, base: dict, what: str) -> dict:
                 raise ConfigError(f"{what}: corrupt-bits={value!r} must be an integer 1..64") from None
         elif key in _KEYS:
             name, conv = _KEYS[key]
+            assert conv is not None  # only corrupt-bits has none, parsed above
             fields[name] = conv(value, f"{what} {key}")
         else:
             raise ConfigError(f"{what}: unknown key {key!r}; use {', '.join([*_KEYS, 'partition'])}")

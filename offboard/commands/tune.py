@@ -224,11 +224,11 @@ def write_plots(result, out: Path) -> list:
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
     first_kf = kfs[0]
     if len(zs) > 1:
-        sel = [(i, r) for i, r in enumerate(rows) if r["k_poles"] == k_ref and r["kf_poles"] == first_kf]
-        for j, (i, r) in enumerate(sel):
+        z_seq = [(i, row) for i, row in enumerate(rows) if row["k_poles"] == k_ref and row["kf_poles"] == first_kf]
+        for j, (i, row) in enumerate(z_seq):
             if pdata[i] and pdata[i]["Z"] is not None:
                 L = _loop(pdata[i]["Z"])
-                ax1.plot(L[:, 0], L[:, 1], color=plt.cm.viridis(j / max(len(sel) - 1, 1)), lw=1, label=_z_label(r))
+                ax1.plot(L[:, 0], L[:, 1], color=plt.cm.viridis(j / max(len(z_seq) - 1, 1)), lw=1, label=_z_label(row))
         ax1.set_title(f"Z sequence, K poles {k_ref} (Fig. 2)")
     else:
         for j, k in enumerate(ks):
@@ -280,14 +280,14 @@ def write_plots(result, out: Path) -> list:
     # Figure 4: X_f and X_N for each K_f; their areas and X_f's facets against K_f
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4.5))
     for j, kf in enumerate(kfs):
-        i = next((i for i, r in enumerate(rows) if r["k_poles"] == k_ref and r["kf_poles"] == kf
-                  and _z_label(r) == z_ref), None)
-        if i is None or not pdata[i] or pdata[i]["X_f"] is None:
+        i_ref = next((i for i, r in enumerate(rows) if r["k_poles"] == k_ref and r["kf_poles"] == kf
+                      and _z_label(r) == z_ref), None)
+        if i_ref is None or not pdata[i_ref] or pdata[i_ref]["X_f"] is None:
             continue
         c = colors[j % len(colors)]
-        L = _loop(pdata[i]["X_f"])
+        L = _loop(pdata[i_ref]["X_f"])
         ax1.plot(L[:, 0], L[:, 1], color=c, label=f"K_f poles {kf}")
-        L = _loop(pdata[i]["X_N"])
+        L = _loop(pdata[i_ref]["X_N"])
         ax2.plot(L[:, 0], L[:, 1], color=c, label=f"K_f poles {kf}")
     for ax, name in ((ax1, "terminal set X_f_bar"), (ax2, "feasible set X_N_bar")):
         ax.set_title(f"{name}, K poles {k_ref}, {z_ref} (Fig. 4)")
@@ -301,10 +301,10 @@ def write_plots(result, out: Path) -> list:
     x = np.arange(len(kfs))
     ax3b = ax3.twinx()
     for j, k in enumerate(ks):
-        sel = [next((r for r in rows if r["k_poles"] == k and r["kf_poles"] == kf and _z_label(r) == z_ref), None)
+        sel_kf = [next((r for r in rows if r["k_poles"] == k and r["kf_poles"] == kf and _z_label(r) == z_ref), None)
                for kf in kfs]
 
-        def col(name, sel=sel):
+        def col(name, sel=sel_kf):
             return [np.nan if (r is None or r[name] is None) else r[name] for r in sel]
 
         c = colors[j % len(colors)]
