@@ -65,16 +65,20 @@ _ONE = np.ones(1)
 
 
 class _Layout:
-    """Where a step's arrays are in its post-processing output (see _TubeController._post_setup)."""
+    """Where a step's arrays are in its post-processing outputs (see _TubeController._post_setup): the eager
+    one (u, ū_0, x̄_0 in (p, v), x̄_0 and x̄_1 full) and the one computed when read (the trajectories)."""
 
     __slots__ = ("N", "nf", "xs", "pv", "ub", "u", "x0", "x1", "pv0", "ub0")
 
-    def __init__(self, N: int, nf: int, xs: slice, pv: slice, ub: slice, u: slice):
-        self.N, self.nf, self.xs, self.pv, self.ub, self.u = N, nf, xs, pv, ub, u
-        self.x0 = slice(xs.start, xs.start + nf)
-        self.x1 = slice(xs.start + nf, xs.start + 2 * nf)
-        self.pv0 = slice(pv.start, pv.start + 6)
-        self.ub0 = slice(ub.start, ub.start + 3)
+    def __init__(self, N: int, nf: int, lag: bool):
+        self.N, self.nf = N, nf
+        self.u, self.ub0, self.pv0 = slice(0, 3), slice(3, 6), slice(6, 12)
+        self.x0, self.x1 = slice(12, 12 + nf), slice(12 + nf, 12 + 2 * nf)
+        self.xs = slice(0, (N + 1) * nf)
+        r = (N + 1) * nf
+        self.pv = slice(r, r + (N + 1) * 6) if lag else self.xs
+        r += (N + 1) * 6 if lag else 0
+        self.ub = slice(r, r + 3 * N)
 
 
 class StepResult:
@@ -92,10 +96,11 @@ class StepResult:
     when read."""
 
     __slots__ = ("u", "status", "solve_time_s", "tube_distance", "in_tube", "iterations", "fallback", "residual",
-                 "residual_in_W", "z_gauge", "_out", "_lay")
+                 "residual_in_W", "z_gauge", "_out", "_lay", "_lazy", "_v", "_traj")
 
     def __init__(self, u: Array, status: StepStatus, solve_time_s: float, tube_distance: float, in_tube: bool,
-                 iterations: int, fallback: str, z_gauge: float, out: Array, layout: _Layout):
+                 iterations: int, fallback: str, z_gauge: float, out: Array, layout: _Layout, lazy: Array,
+                 v: Array):
         self.u = u
         self.status = status
         self.solve_time_s = solve_time_s
@@ -108,6 +113,15 @@ class StepResult:
         self.z_gauge = z_gauge
         self._out = out
         self._lay = layout
+        self._lazy = lazy  # the trajectories are lazy @ v
+        self._v = v
+        self._traj: Array | None = None
+
+    def _trajectories(self) -> Array:
+        t = self._traj
+        if t is None:
+            t = self._traj = self._lazy @ self._v
+        return t
 
     @property
     def u_bar(self) -> Array:
@@ -119,11 +133,11 @@ class StepResult:
 
     @property
     def x_bar_traj(self) -> Array:
-        return self._out[self._lay.pv].reshape(self._lay.N + 1, 6)
+        return self._trajectories()[self._lay.pv].reshape(self._lay.N + 1, 6)
 
     @property
     def u_bar_traj(self) -> Array:
-        return self._out[self._lay.ub].reshape(self._lay.N, 3)
+        return self._trajectories()[self._lay.ub].reshape(self._lay.N, 3)
 
     @property
     def x_bar_full(self) -> Array:
@@ -157,11 +171,11 @@ class _Batch:
     """The step when every block's last active set still holds: the blocks' active-set maps (z, checks) =
     M p + c composed with the post-processing, one product Q v with v = (x, 1) (ModifiedTubeMPC, p = x) or
     (x, 1, x̄_0) (TubeMPC, p = x̄_0): it holds the checks (all >= -CHECK_TOL: the maps hold) and
-    out = P (x, 1, [x̄_0,] z) of the post-processing. Each map's product with its block's
-    columns of P is kept with the map, so a batch is assembled from parts."""
+    out = P (x, 1, [x̄_0,] z) of the post-processing; Ql v is the lazy part Pl (x, 1, [x̄_0,] z). Each map's
+    product with its block's columns of (P; Pl) is kept with the map, so a batch is assembled from parts."""
 
     def __init__(self, ctrl: _TubeController, maps: list[AffineMap]):
-        blocks, nf, P = ctrl.blocks, ctrl.n_full, ctrl._P
+        blocks, nf, P = ctrl.blocks, ctrl.n_full, ctrl._Pall
         nzt = sum(b.nz for b in blocks)
         nck = sum(len(m.c) - m.nz for m in maps)
         ncol = nf + 1 if ctrl.modified else 2 * nf + 1
@@ -190,11 +204,13 @@ class _Batch:
         # k - 2 the negated checks (padded with a constant -1e300), then the margins, then the gauges
         L = len(ctrl._Zb)
         kc = -(-nck // L)
-        Q = np.zeros((kc * L + post.shape[0], ncol))
+        ne = len(ctrl._P)
+        Q = np.zeros((kc * L + ne, ncol))
         Q[nck:kc * L, nf] = -1e300
         Q[:nck] = -top
-        Q[kc * L:] = post
+        Q[kc * L:] = post[:ne]
         self.Q: Array = Q
+        self.Ql: Array = np.ascontiguousarray(post[ne:])
         self.L, self.k = L, kc + 2
 
 
@@ -210,7 +226,7 @@ class _TubeController:
         self._zoh_cache: dict[tuple[float, int], tuple[Array, Array]] = {}
         self._maps: dict[tuple[Any, ...], tuple[Array, Array]] = {}
         self._plan: tuple[Array, Array] | None = None  # the last step's (x̄_0..x̄_N (N+1, n_full), ū (N, 3))
-        self._plan_out: Array | None = None  # or the last step's output (the plan made from it when needed)
+        self._plan_out: StepResult | None = None  # or the last step (the plan made from it when needed)
         self._clear_history()
         self._setup(design)
 
@@ -293,26 +309,17 @@ class _TubeController:
         one = np.zeros(nc)
         one[nf] = 1.0
         xs = Phi @ X0m + Gam @ Um
-        rows = [xs]
-        if self._lag:
-            rows.append(xs.reshape(N + 1, nf, -1)[:, _PV9].reshape((N + 1) * 6, -1))
+        pv = xs.reshape(N + 1, nf, -1)[:, _PV9].reshape((N + 1) * 6, -1) if self._lag else xs
         u = Um[:3] + K @ (Xm - X0m)
         ze = ZA @ (Xm - X0m)
-        rows = [ze - self._Zb[:, None] * one, ze / self._Zb[:, None]] + rows + [Um, u]  # margins to Z, gauges
+        # margins to Z, gauges, then the eager outputs (see _Layout); the trajectories are computed when read
+        rows = [ze - self._Zb[:, None] * one, ze / self._Zb[:, None], u, Um[:3], pv[:6], xs[:2 * nf]]
         self._P: Array = np.ascontiguousarray(np.vstack(rows))
-        r = 0  # (the offsets after the margins and gauges)
-        self._o_xs = slice(r, r + (N + 1) * nf)
-        r += (N + 1) * nf
-        if self._lag:
-            self._o_pv = slice(r, r + (N + 1) * 6)
-            r += (N + 1) * 6
-        else:
-            self._o_pv = self._o_xs
-        self._o_ub = slice(r, r + 3 * N)
-        self._o_u = slice(r + 3 * N, r + 3 * N + 3)
+        self._Pl: Array = np.ascontiguousarray(np.vstack([xs, pv, Um] if self._lag else [xs, Um]))
+        self._Pall: Array = np.vstack([self._P, self._Pl])
         self._nZ = len(self._Zb)
         self._nzt = nzt
-        self._lay = _Layout(N, nf, self._o_xs, self._o_pv, self._o_ub, self._o_u)
+        self._lay = _Layout(N, nf, self._lag)
 
     # ----------------------------------------------------------------------------------- time and prediction
     def _clear_history(self) -> None:
@@ -561,10 +568,10 @@ class _TubeController:
 
     def _last_plan(self) -> tuple[Array, Array] | None:
         """The last step's (x̄_0..x̄_N (N+1, n_full), ū (N, 3)), or None."""
-        out = self._plan_out
-        if out is not None:
-            lay = self._lay
-            self._plan = (out[lay.xs].reshape(lay.N + 1, lay.nf), out[lay.ub].reshape(lay.N, 3))
+        res = self._plan_out
+        if res is not None:
+            lay, tr = self._lay, res._trajectories()
+            self._plan = (tr[lay.xs].reshape(lay.N + 1, lay.nf), tr[lay.ub].reshape(lay.N, 3))
             self._plan_out = None
         return self._plan
 
@@ -592,21 +599,22 @@ class _TubeController:
         finite = all(map(math.isfinite, x.tolist()))
         return self._commit(self._solve_step(x, finite), x, t_eff, w, finite)
 
-    def _reused(self, x: Array) -> tuple[Array, float, float] | None:
-        """(out, margin, gauge) of the post-processing (see _post_setup; out without the margins and gauges)
-        at x when every block's last active set still holds, from one product (None: a block has no map or its
-        active set changed)."""
+    def _reused(self, x: Array) -> tuple[Array, float, float, Array, Array] | None:
+        """(out, margin, gauge, lazy, v) of the post-processing (see _post_setup; out without the margins and
+        gauges; the trajectories are lazy @ v) at x when every block's last active set still holds, from one
+        product (None: a block has no map or its active set changed)."""
         bt = self._batch
         if bt is None:
             maps = [b.solver.active_map for b in self.blocks]
             if not self._steady or any(m is None for m in maps):
                 return None
             bt = self._batch = _Batch(self, [m for m in maps if m is not None])
-        out = bt.Q @ (np.concatenate([x, _ONE]) if self.modified else np.concatenate([x, _ONE, self.x_nominal]))
+        v = np.concatenate([x, _ONE]) if self.modified else np.concatenate([x, _ONE, self.x_nominal])
+        out = bt.Q @ v
         L, k = bt.L, bt.k
         red = out[:k * L].reshape(k, L).max(axis=1).tolist()
         if max(red[:-2]) <= CHECK_TOL:
-            return out[k * L:], red[-2], red[-1]
+            return out[k * L:], red[-2], red[-1], bt.Ql, v
         return None
 
     def _solve_step(self, x: Array, finite: bool = True) -> StepResult:
@@ -623,7 +631,7 @@ class _TubeController:
             reused = self._reused(x)
             t_solve = time.perf_counter() - t0
         if reused is not None:
-            out, margin, gauge = reused
+            out, margin, gauge, lazy, v = reused
         else:
             # the blocks' active sets are solved for again; the next step batches them only if none changed here
             self._batch = None
@@ -649,17 +657,18 @@ class _TubeController:
             self._steady = calls == sum(b.solver.calls for b in self.blocks)
             if not finite:  # no feedback: u = ū_0 (x taken at x̄_0)
                 x = pnom if pnom is not None else z[self._ix0]
-            out = self._P @ (np.concatenate([x, _ONE, z]) if pnom is None else np.concatenate([x, _ONE, pnom, z]))
+            v = np.concatenate([x, _ONE, z]) if pnom is None else np.concatenate([x, _ONE, pnom, z])
+            out, lazy = self._P @ v, self._Pl
             nZ = self._nZ
             margin, gauge = out[:2 * nZ].reshape(2, nZ).max(axis=1).tolist() if finite else (np.inf, np.inf)
             out = out[2 * nZ:]
         lay = self._lay
-        self._plan_out = out
         self._plan = None
         self._advance(out, lay)
         uc = np.minimum(np.maximum(out[lay.u], self.u_lower), self.u_upper)
-        return StepResult(uc, status, t_solve, margin, margin <= IN_TUBE_TOL, iters,
-                          "; ".join(reasons) if reasons else "", max(0.0, gauge), out, lay)
+        res = self._plan_out = StepResult(uc, status, t_solve, margin, margin <= IN_TUBE_TOL, iters,
+                                          "; ".join(reasons) if reasons else "", max(0.0, gauge), out, lay, lazy, v)
+        return res
 
     def _advance(self, out: Array, lay: _Layout) -> None:
         pass
