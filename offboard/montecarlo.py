@@ -34,6 +34,7 @@ import math
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -399,6 +400,7 @@ def _task_scenario_path(t: RunTask):
     copy in a temporary directory of this process."""
     if t.scenario_text is None:
         return None
+    assert t.scenario_path is not None  # given with scenario_text
     try:
         if Path(t.scenario_path).read_text(encoding="utf-8") == t.scenario_text:
             return t.scenario_path
@@ -500,14 +502,15 @@ def run_grid(scenarios: list, controllers=CONTROLLERS, runs: int = 100, loop: st
     duration_s = _check_options(loop, runs, controllers, disturbance, x0, estimate_noise, duration_s)
     if not scenarios:
         raise ConfigError("--scenario: no scenario given; give one or more TOML files")
-    sub = _scenario_dirs([p for p, _ in scenarios]) if len(scenarios) > 1 else [None]
-    bases = []
+    sub: list[str | None] = [*_scenario_dirs([p for p, _ in scenarios])] if len(scenarios) > 1 else [None]
+    bases: list[dict[str, Any]] = []
     for i, (path, design) in enumerate(scenarios):
         blob = _design_blob(design)
         text = None if path is None else Path(path).read_text(encoding="utf-8")
         key = hashlib.sha256(blob if blob is not None else f"{path}\0{text}".encode()).hexdigest()
         _DESIGNS.setdefault(key, design)  # in this process: the caller's own design object
-        d = None if out_dir is None else str(Path(out_dir) / sub[i]) if sub[i] else str(out_dir)
+        sub_i = sub[i]
+        d = None if out_dir is None else str(Path(out_dir) / sub_i) if sub_i else str(out_dir)
         bases.append(dict(scenario_index=i, design_key=key, design_blob=blob,
                           scenario_path=None if path is None else str(path), scenario_text=text, out_dir=d))
     summaries = [[Summary(controller=c, loop=loop, disturbance=disturbance) for c in controllers]

@@ -202,12 +202,12 @@ def run(args) -> int:
     # Figure 1: W, with disturbance samples of the model it bounds
     dm = DisturbanceModel(design, seed=args.seed)
     rng = np.random.default_rng(args.seed)
-    samples = []
+    drawn = []
     for _ in range(3000):
         x = np.zeros(6)
         x[[0, 2, 4]] = rng.uniform(sc.x_lower[[0, 2, 4]], sc.x_upper[[0, 2, 4]])
-        samples.append(dm.sample(x)[list(ax_design.state_index)])
-    samples = np.array(samples)
+        drawn.append(dm.sample(x)[list(ax_design.state_index)])
+    samples = np.array(drawn)
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
     W.plot(ax, color="tab:blue", alpha=0.3, label=f"W of {sc.source}")
     ax.scatter(samples[:, 0], samples[:, 1], s=2, color="k", label="w drawn by the closed loop (Figs. 5-7)")
@@ -273,6 +273,7 @@ def run(args) -> int:
         d = TubeDesign(replace(sc, kf_poles=poles))
         a = d.axes[ai]
         a.X_f.plot(a1, color=color, alpha=0.25, label=f"λ(A+BK_f) = {poles}")
+        assert a.X_N is not None  # the paper's designs are feasible
         a.X_N.plot(a2, color=color, alpha=0.25, label=f"λ(A+BK_f) = {poles}")
         term.append((poles, len(a.X_f.b), a.X_f.volume, a.mpi_iterations, a.X_N.volume))
     for a_, t in ((a1, "Fig. 4 (left): X̄_f"), (a2, "Fig. 4 (right): X̄_N")):
