@@ -21,7 +21,8 @@ def _vec3(text: str, what: str, bound: float = 1e4, unit: str = "m") -> tuple[fl
     except ValueError:
         raise ValueError(f"{what}: {shown(text)} is not three numbers n,e,d; give e.g. 0,0,-1") from None
     if len(parts) != 3 or not all(math.isfinite(v) and abs(v) <= bound for v in parts):
-        raise ValueError(f"{what}: {shown(text)} must be three finite numbers n,e,d (NED) in [-{bound:g}, {bound:g}] {unit}")
+        raise ValueError(f"{what}: {shown(text)} must be three finite numbers n,e,d (NED) in "
+                         f"[-{bound:g}, {bound:g}] {unit}")
     return tuple(parts)
 
 
@@ -42,25 +43,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("autopilot and links")
     g.add_argument("--autopilot", choices=[f.value for f in Flavour], default=Flavour.PX4.value,
                    help="flavour (default px4)")
-    g.add_argument("--instance", type=number(0, 200, "", integer=True), default=0, help="I: offsets ports and system id (sysid 1+I)")
+    g.add_argument("--instance", type=number(0, 200, "", integer=True), default=0,
+                   help="I: offsets ports and system id (sysid 1+I)")
     g.add_argument("--udp-listen", metavar="HOST:PORT", help="offboard link listen (default 127.0.0.1:14580+I)")
     g.add_argument("--udp-remote", metavar="HOST:PORT", help="offboard link remote (default 127.0.0.1:14540+I)")
-    g.add_argument("--gcs-listen", metavar="HOST:PORT", help="GCS link listen (default 127.0.0.1:18570+I; 'off' disables the GCS link)")
+    g.add_argument("--gcs-listen", metavar="HOST:PORT",
+                   help="GCS link listen (default 127.0.0.1:18570+I; 'off' disables the GCS link)")
     g.add_argument("--gcs-remote", metavar="HOST:PORT", help="GCS link remote (default 127.0.0.1:14550)")
-    g.add_argument("--tcp", metavar="HOST:PORT", help="TCP endpoint (ardupilot default 127.0.0.1:5760+10*I; 'off' disables)")
+    g.add_argument("--tcp", metavar="HOST:PORT",
+                   help="TCP endpoint (ardupilot default 127.0.0.1:5760+10*I; 'off' disables)")
     g.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing: FILE holds 32 raw bytes or a passphrase (key = SHA-256), mode 600; "
-                        "all sent frames are signed, unsigned/forged/replayed ones (but HEARTBEAT, RADIO_STATUS) dropped")
-    g.add_argument("--home", metavar="LAT,LON,ALT", help="home (deg, deg, m AMSL) of the NED origin (default PX4 SITL 47.397742,8.545594,488)")
+                        "all sent frames are signed, unsigned/forged/replayed ones (but HEARTBEAT, RADIO_STATUS) "
+                        "dropped")
+    g.add_argument("--home", metavar="LAT,LON,ALT",
+                   help="home (deg, deg, m AMSL) of the NED origin (default PX4 SITL 47.397742,8.545594,488)")
     c = p.add_argument_group("clock")
     m = c.add_mutually_exclusive_group()
-    m.add_argument("--speedup", type=number(0.01, 1e9, "x real time"), default=None, help="run S times faster than real time (default 1)")
-    m.add_argument("--lockstep", action="store_true", help="hold at each lockstep boundary until the setpoint answering it arrives")
-    c.add_argument("--lockstep-period", type=number(0.001, 10, "s"), default=0.1, help="sim seconds between lockstep boundaries (default 0.1)")
-    c.add_argument("--lockstep-timeout", type=number(0.01, 60, "s"), default=0.5, help="wall seconds to wait for an answer (default 0.5)")
+    m.add_argument("--speedup", type=number(0.01, 1e9, "x real time"), default=None,
+                   help="run S times faster than real time (default 1)")
+    m.add_argument("--lockstep", action="store_true",
+                   help="hold at each lockstep boundary until the setpoint answering it arrives")
+    c.add_argument("--lockstep-period", type=number(0.001, 10, "s"), default=0.1,
+                   help="sim seconds between lockstep boundaries (default 0.1)")
+    c.add_argument("--lockstep-timeout", type=number(0.01, 60, "s"), default=0.5,
+                   help="wall seconds to wait for an answer (default 0.5)")
     c.add_argument("--lockstep-wait-start", action="store_true",
                    help="lockstep: hold at t=0 until the first setpoint arrives (runs reproducible from t=0)")
-    c.add_argument("--seed", type=number(0, 2**32 - 1, "", integer=True), default=0, help="random disturbance and estimate-noise seed (default 0)")
+    c.add_argument("--seed", type=number(0, 2**32 - 1, "", integer=True), default=0,
+                   help="random disturbance and estimate-noise seed (default 0)")
     c.add_argument("--duration", type=number(0.001, 1e7, "s"), default=None, help="exit after S sim seconds")
     r = p.add_argument_group("realism (timing in vehicle time)")
     r.add_argument("--startup", choices=[k.value for k in StartupKind], default=StartupKind.REALISTIC.value,
@@ -73,16 +84,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="noise on the published estimate (default off; px4-sih ~0.08 m, 0.08 m/s; mocap ~1 mm, 1 cm/s)")
     v = p.add_argument_group("vehicle and disturbances (NED, per unit mass)")
     v.add_argument("--vehicle", default="x500", help="x500 | crazyflie | path to a parameter .toml (default x500)")
-    v.add_argument("--start-ned", metavar="N,E,D", default="0,0,0", help="start position (m); D < 0 starts armed, hovering in Hold")
+    v.add_argument("--start-ned", metavar="N,E,D", default="0,0,0",
+                   help="start position (m); D < 0 starts armed, hovering in Hold")
     v.add_argument("--start-yaw", type=number(-360, 360, "deg"), default=0.0, help="start yaw (deg)")
     v.add_argument("--wall-point", metavar="N,E,D", help="a point of the wall plane (m)")
     v.add_argument("--wall-normal", metavar="N,E,D", help="unit normal from the wall into free space")
-    v.add_argument("--wall-accel", type=number(0, 100, "m/s^2"), default=0.0, help="peak pull toward the wall at the wall (m/s^2)")
+    v.add_argument("--wall-accel", type=number(0, 100, "m/s^2"), default=0.0,
+                   help="peak pull toward the wall at the wall (m/s^2)")
     v.add_argument("--wall-decay", type=number(0, 1000, "m"), default=0.0, help="decay length of the pull (m)")
-    v.add_argument("--random-accel", type=number(0, 100, "m/s^2"), default=0.0, help="uniform random accel per axis in [-R, R] (m/s^2)")
+    v.add_argument("--random-accel", type=number(0, 100, "m/s^2"), default=0.0,
+                   help="uniform random accel per axis in [-R, R] (m/s^2)")
     v.add_argument("--random-hold", type=number(0.001, 10, "s"), default=0.02, help="hold time of each random draw (s)")
     v.add_argument("--wind", metavar="N,E,D", help="constant wind (m/s)")
-    v.add_argument("--drag", type=number(0, 100, "1/s"), default=0.0, help="linear drag coefficient on air-relative velocity (1/s)")
+    v.add_argument("--drag", type=number(0, 100, "1/s"), default=0.0,
+                   help="linear drag coefficient on air-relative velocity (1/s)")
     p.add_argument("--quiet", action="store_true",
                    help="no event log on stderr (the ready line and the one-line exit summary stay)")
     p.add_argument("--truth-log", metavar="FILE", default=None,
@@ -137,7 +152,8 @@ def config_from_args(args):
         tcp=None if off(args.tcp) else addr(args.tcp, "--tcp"),
         tcp_enabled=False if off(args.tcp) else (True if args.tcp else None),
         speedup=speedup, lockstep=args.lockstep, lockstep_period_s=args.lockstep_period,
-        lockstep_timeout_s=args.lockstep_timeout, lockstep_wait_start=args.lockstep_wait_start, seed=args.seed, vehicle=args.vehicle, start_ned=start,
+        lockstep_timeout_s=args.lockstep_timeout, lockstep_wait_start=args.lockstep_wait_start, seed=args.seed,
+        vehicle=args.vehicle, start_ned=start,
         start_yaw_rad=math.radians(args.start_yaw), home=home, disturbances=disturbances,
         duration_s=args.duration, quiet=args.quiet, signing_key=_signing_key(args),
         startup=args.startup, estimator_warmup_s=args.estimator_warmup, estimate_noise=args.estimate_noise,
@@ -204,8 +220,8 @@ def main(argv: list[str] | None = None) -> int:
             vehicle.truth = mqtt_truth.TruthPublisher(truth_cfg, log=mqtt_truth.stderr_log(cfg.quiet))
             vehicle.truth.start()
     except OSError as exc:
-        print(f"sim: error: cannot open a socket: {exc}; choose free ports (--udp-listen, --gcs-listen, --tcp) or another --instance",
-              file=sys.stderr)
+        print(f"sim: error: cannot open a socket: {exc}; choose free ports (--udp-listen, --gcs-listen, --tcp) or "
+              "another --instance", file=sys.stderr)
         return 2
     except ValueError as exc:
         print(f"sim: error: {exc}", file=sys.stderr)

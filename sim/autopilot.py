@@ -22,8 +22,17 @@ from enum import StrEnum
 import numpy as np
 
 from sim.modes import (
-    ARDUPILOT_MODES, PX4_MODES, PX4_RC_MAIN_MODES, Flavour, Mode, ardupilot_mode, mavlink, px4_custom_mode,
-    px4_decode_custom_mode, px4_main_name, px4_mode,
+    ARDUPILOT_MODES,
+    PX4_MODES,
+    PX4_RC_MAIN_MODES,
+    Flavour,
+    Mode,
+    ardupilot_mode,
+    mavlink,
+    px4_custom_mode,
+    px4_decode_custom_mode,
+    px4_main_name,
+    px4_mode,
 )
 from sim.params_mavlink import ParamTable
 
@@ -447,12 +456,13 @@ class Autopilot:
         elif frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
             reason = f"Setpoint rejected: frame {frame} unsupported"
         if not reason:
-            P = np.array([np.nan if type_mask & b else float(x) for b, x in zip(POS_IGNORE, pos)])
-            V = np.array([np.nan if type_mask & b else float(x) for b, x in zip(VEL_IGNORE, vel)])
-            A = np.array([np.nan if type_mask & b else float(x) for b, x in zip(ACC_IGNORE, acc)])
+            P = np.array([np.nan if type_mask & b else float(x) for b, x in zip(POS_IGNORE, pos, strict=True)])
+            V = np.array([np.nan if type_mask & b else float(x) for b, x in zip(VEL_IGNORE, vel, strict=True)])
+            A = np.array([np.nan if type_mask & b else float(x) for b, x in zip(ACC_IGNORE, acc, strict=True)])
             Y = None if type_mask & YAW_IGNORE else float(yaw)
             YR = None if type_mask & YAW_RATE_IGNORE else float(yaw_rate)
-            used = [x for b, x in zip(POS_IGNORE + VEL_IGNORE + ACC_IGNORE, list(pos) + list(vel) + list(acc))
+            used = [x for b, x in zip(POS_IGNORE + VEL_IGNORE + ACC_IGNORE, list(pos) + list(vel) + list(acc),
+                                      strict=True)
                     if not type_mask & b]
             used += [v for v in (Y, YR) if v is not None]
             if not all(math.isfinite(float(x)) for x in used):

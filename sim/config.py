@@ -45,7 +45,7 @@ class SimConfig:
     estimator_warmup_s: float | None = None  # warm-up length in vehicle seconds (None: per flavour)
     estimate_noise: str = "off"  # off | px4-sih | mocap (sim/estimate_noise.py)
 
-    def resolved(self) -> "SimConfig":
+    def resolved(self) -> SimConfig:
         """Fill the instance-dependent defaults (PX4 SITL / ArduPilot SITL port conventions)."""
         i = int(self.instance)
         if not 0 <= i <= 200:

@@ -82,7 +82,7 @@ class DisturbanceConfig:
         return -self.drag_coeff * (np.asarray(velocity_ned, dtype=float) - wind)
 
     @classmethod
-    def from_paper_axes(cls, section: dict, reference_ned=(0.0, 0.0, 0.0)) -> "DisturbanceConfig":
+    def from_paper_axes(cls, section: dict, reference_ned=(0.0, 0.0, 0.0)) -> DisturbanceConfig:
         """From a scenario [disturbance] table (paper axes x, y, z up, about the reference point).
 
         Paper axes map x -> north, y -> east, z -> -down. The wall is the plane `wall_axis` =

@@ -76,7 +76,8 @@ def pack_v2(msg, mav) -> bytes:
     while plen > 1 and payload[plen - 1] == 0:
         plen -= 1
     msg_id = msg._header.msgId  # (not msg.id: STATUSTEXT has a field named id)
-    frame = _HEADER.pack(253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16) + payload[:plen]
+    frame = _HEADER.pack(253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF,
+                         msg_id >> 16) + payload[:plen]
     crc = _mcrf4xx(bytes((crc_extra,)), _mcrf4xx(frame[1:], 0xFFFF))
     return frame + _CRC.pack(crc)
 
@@ -145,7 +146,8 @@ class UdpLink(Link):
         self.listen = listen
         self.remote = remote
         self.peers: set[tuple[str, int]] = set()
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # no SO_REUSEADDR: two vehicles on one port is an error
+        # no SO_REUSEADDR: two vehicles on one port is an error
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         except OSError:

@@ -48,7 +48,7 @@ INSTALL_HINT = "pip install tubeflight[mqtt]"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The sim's --mqtt options (paho is imported only when --mqtt is given)."""
-    g = p.add_argument_group(f"MQTT vehicle truth (needs tubeflight[mqtt])")
+    g = p.add_argument_group("MQTT vehicle truth (needs tubeflight[mqtt])")
     g.add_argument("--mqtt", metavar="URL", default=None,
                    help="publish truth to mqtt://[user:pass@]HOST:PORT[/prefix] (mqtts:// for TLS; "
                         f"prefix default {DEFAULT_PREFIX}) on <prefix>/NAME/truth and .../sim_status")

@@ -84,12 +84,12 @@ class VehicleParams:
         """Largest upward kinematic acceleration the attitude layer commands: T_max / m - g."""
         return self.thrust_max_fraction * 4 * self.thrust_max_n / self.mass_kg - self.gravity_mps2
 
-    def with_(self, **changes) -> "VehicleParams":
+    def with_(self, **changes) -> VehicleParams:
         """A copy with some fields changed (validated again)."""
         return replace(self, **changes)
 
     @classmethod
-    def from_toml(cls, path: str | Path) -> "VehicleParams":
+    def from_toml(cls, path: str | Path) -> VehicleParams:
         """Read a parameter file (sections [body], [rotors], [attitude], [physics]; units in the key names)."""
         path = Path(path)
         try:

@@ -13,7 +13,8 @@ from collections import deque
 from enum import StrEnum
 
 from sim.config import STEP_US
-from sim.modes import Flavour, mavlink as M
+from sim.modes import Flavour
+from sim.modes import mavlink as M
 
 
 class LinkKind(StrEnum):

@@ -25,7 +25,8 @@ import sys
 
 import numpy as np
 
-from sim.mavlink_io import mavlink as M, ned_to_geodetic, statustext_chunks
+from sim.mavlink_io import mavlink as M
+from sim.mavlink_io import ned_to_geodetic, statustext_chunks
 from sim.modes import Flavour
 from sim.streams import FLAVOUR_ONLY
 
@@ -78,7 +79,7 @@ def send_texts(v) -> None:
         raw = e.text.encode("ascii", "replace")
         if not v.startup.realistic:
             text = raw[:50]
-            v.send_all(lambda mav: mav.statustext_encode(e.severity, text))
+            v.send_all(lambda mav, sev=e.severity, text=text: mav.statustext_encode(sev, text))
         elif v.flavour == Flavour.PX4:
             for ls in v.links:
                 for chunk, seq in statustext_chunks(raw, Flavour.PX4):
@@ -234,7 +235,7 @@ def _position_target_local_ned(v, mav):
     acc = [float(x) for x in v.accel_sp]
     mask = M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
     for bits, vals in ((POS_BITS, pos), (VEL_BITS, vel)):
-        for b, x in zip(bits, vals):
+        for b, x in zip(bits, vals, strict=True):
             if not math.isfinite(x):
                 mask |= b
     pos = [float(x) if math.isfinite(x) else 0.0 for x in pos]
