@@ -4,7 +4,8 @@
     model.py        eq. (6) per axis and coupled 6-D, place_poles / lqr_gain, terminal_cost (Q_f of (14))
     disturbance.py  W from the [disturbance] acceleration bounds (outer polytope of the ZOH-integrated box)
     design.py       TubeDesign: K, W, Z, X̄ = X ⊖ Z, Ū = U ⊖ KZ, K_f, Q_f, X̄_f, X̄_N (per axis or coupled 6-D)
-    qp.py           the condensed parametric QPs of P_N and P̌_N, built once; QPBackend/make_solver; qp_daqp, qp_proxsuite, qp_qpsolvers
+    qp.py           the condensed parametric QPs of P_N and P̌_N, built once; QPBackend/make_solver;
+                    qp_daqp, qp_proxsuite, qp_qpsolvers
     mpc.py          TubeMPC (4.1), ModifiedTubeMPC (4.2), StepResult
     closed_loop.py  simulate(design, "tube" | "modified", x0, steps, seed) on the linear model
 """
