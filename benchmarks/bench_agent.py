@@ -58,7 +58,7 @@ async def one_run(controller: str, seed: int, duration: float, design):
         s = await fly_demo(controller=controller, seed=seed, out=d, design=design, plots=False,
                            duration_s=duration, on_sim=on_sim)
         rep = holder["agent"].report
-    lat = {}
+    lat: dict[str, list[float]] = {}
     for phase, ns in rep.latency_ns:
         lat.setdefault(phase, []).append(ns / 1e6)
     return s, rep, lat

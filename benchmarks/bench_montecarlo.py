@@ -30,6 +30,7 @@ def _machine() -> str:
             cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
     except (OSError, StopIteration):
         pass
+    cores: int | None
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:

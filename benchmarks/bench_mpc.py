@@ -82,14 +82,17 @@ class CvxpyTube:
 
     def step(self, x) -> np.ndarray:
         u = np.zeros(3)
+        xn = self.x_nominal  # controller 1: updated in place
+        assert self.modified or xn is not None  # controller 1 starts from x0
         for a, p, xb, ub, prob in self.blocks:
             idx, iu = list(a.state_index), list(a.input_index)
-            p.value = x[idx] if self.modified else self.x_nominal[idx]
+            p.value = x[idx] if self.modified or xn is None else xn[idx]
             prob.solve(solver=self.cp.CLARABEL, warm_start=True)
+            assert xb.value is not None and ub.value is not None  # solved
             xb0, ub0 = xb.value[0], ub.value[0]
             u[iu] = ub0 + a.K @ (x[idx] - xb0)
-            if not self.modified:
-                self.x_nominal[idx] = a.A @ xb0 + a.B @ ub0
+            if not self.modified and xn is not None:
+                xn[idx] = a.A @ xb0 + a.B @ ub0
         return np.clip(u, self.design.u_lower, self.design.u_upper)
 
 
@@ -142,7 +145,7 @@ def condensed_vs_sparse(design, seeds: int, steps: int) -> dict:
     """Solver time (daqp, persistent workspace) of each axis QP of P̌_N, condensed vs sparse, along closed loops."""
     import daqp
 
-    out = {"condensed": [], "sparse": []}
+    out: dict[str, list[float]] = {"condensed": [], "sparse": []}
     for seed in range(seeds):
         ctrl = ModifiedTubeMPC(design)
         models = []

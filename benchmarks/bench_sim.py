@@ -111,8 +111,9 @@ def rotorpy_params(vehicle: str) -> dict:
 
 def bench_rotorpy(vehicle: str, seconds: float, mode: str) -> dict | None:
     try:
-        from rotorpy.controllers.quadrotor_control import SE3Control
-        from rotorpy.vehicles.multirotor import Multirotor
+        # optional dependency without type information
+        from rotorpy.controllers.quadrotor_control import SE3Control  # type: ignore[import-not-found]
+        from rotorpy.vehicles.multirotor import Multirotor  # type: ignore[import-not-found]
     except Exception as e:  # pragma: no cover - optional dependency
         print(f"  RotorPy not available: {e}")
         return None

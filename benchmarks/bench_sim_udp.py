@@ -30,6 +30,13 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _grab(pattern: str, text: str) -> str:
+    """The first group of pattern in the simulator's exit statistics (stderr)."""
+    m = re.search(pattern, text)
+    assert m is not None, (pattern, text)
+    return m.group(1)
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -45,6 +52,7 @@ def lockstep_run(sim_seconds: float, period_s: float, lpn_only: bool) -> dict:
     sock.bind(("127.0.0.1", remote))
     sock.settimeout(5.0)
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stderr is not None  # PIPE
     proc.stdout.readline()
     mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     period_ms = int(round(period_s * 1000))
@@ -88,27 +96,29 @@ def lockstep_run(sim_seconds: float, period_s: float, lpn_only: bool) -> dict:
         err = proc.stderr.read()
         sock.close()
     end_wall = t_prev
+    assert first is not None and end_wall is not None, "no LOCAL_POSITION_NED from the simulator"
     sim_s = (last_ms - first[1]) / 1000.0
     wall = end_wall - first[0]
-    misses = int(re.search(r"misses (\d+)", err).group(1))
-    cpu = float(re.search(r"cpu ([0-9.]+) s", err).group(1))
-    t_end = float(re.search(r"stopped at t=([0-9.]+) s", err).group(1))
+    misses = int(_grab(r"misses (\d+)", err))
+    cpu = float(_grab(r"cpu ([0-9.]+) s", err))
+    t_end = float(_grab(r"stopped at t=([0-9.]+) s", err))
     return {"sim_per_wall": sim_s / wall, "round_trips": round_trips, "answered": answered, "misses": misses,
             "sim_per_cpu": t_end / cpu}
 
 
-def free_run(sim_seconds: float) -> float:
+def free_run(sim_seconds: float) -> tuple[float, float]:
     """The vehicle process alone: no client, pacing off (speedup 1e9): sim seconds per wall second."""
     listen, remote = free_port(), free_port()
     cmd = [sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{listen}", "--udp-remote", f"127.0.0.1:{remote}",
            "--gcs-listen", "off", "--speedup", "1e9", "--start-ned", "0,0,-2", "--duration", str(sim_seconds),
            "--random-accel", "0.1", "--quiet"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stderr is not None  # PIPE
     proc.stdout.readline()  # ready: the physics is warmed up
     proc.wait(timeout=600)
     err = proc.stderr.read()
-    wall = float(re.search(r"loop wall ([0-9.]+) s", err).group(1))
-    cpu = float(re.search(r"cpu ([0-9.]+) s", err).group(1))
+    wall = float(_grab(r"loop wall ([0-9.]+) s", err))
+    cpu = float(_grab(r"cpu ([0-9.]+) s", err))
     return sim_seconds / wall, sim_seconds / cpu
 
 
@@ -119,9 +129,9 @@ def real_time_run(sim_seconds: float) -> dict:
            "--gcs-listen", "off", "--start-ned", "0,0,-2", "--duration", str(sim_seconds), "--quiet"]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=sim_seconds * 3 + 60)
     err = proc.stderr
-    return {"wall": float(re.search(r"loop wall ([0-9.]+) s", err).group(1)),
-            "cpu": float(re.search(r"cpu ([0-9.]+) s", err).group(1)),
-            "overruns": int(re.search(r"overruns (\d+)", err).group(1))}
+    return {"wall": float(_grab(r"loop wall ([0-9.]+) s", err)),
+            "cpu": float(_grab(r"cpu ([0-9.]+) s", err)),
+            "overruns": int(_grab(r"overruns (\d+)", err))}
 
 
 def pct(xs, q):
