@@ -4,10 +4,11 @@ step (double integrator, E = {0}, Z_6, no prediction), both controllers, all thr
 
     python benchmarks/bench_honest_step.py [--seeds 5] [--steps 60]
 
-Prints median and p99 (microseconds, wall and thread CPU) per variant and the ratio to the BASELINE paper step:
-the step path as it was before the fast step (a frozen copy in benchmarks/baseline_step.py), run here on the same
-closed loops, so the ratio compares two implementations on the same machine at the same load. Each variant flies
-the closed loop of its own model (closed_loop.simulate's plant) with the scenario's disturbance; the baseline
+Prints median and p99 (microseconds, wall and thread CPU: the wall p99 includes the machine's preemptions) per
+variant and the ratio to the BASELINE paper step: the step path as it was before the fast step (a frozen copy in
+benchmarks/baseline_step.py), run here on the same closed loops, so the ratio compares two implementations on the
+same machine at the same load. Each variant flies the closed loop of its own model (closed_loop.simulate's plant)
+with the scenario's disturbance; the baseline
 and the current controller must agree on every step's u (checked, max difference printed).
 """
 
@@ -96,13 +97,14 @@ def main() -> None:
                 run(d, kind, 1, 10, i > 0, impl)  # warm-up
                 wall, cpu, bad, u = run(d, kind, a.seeds, a.steps, i > 0, impl)
                 med, p99 = np.median(wall) * 1e6, np.percentile(wall, 99) * 1e6
-                cmed = np.median(cpu) * 1e6
+                cmed, c99 = np.median(cpu) * 1e6, np.percentile(cpu, 99) * 1e6
                 if impl == "baseline":
                     u_base[name] = u
                     base = base or med
                 du = float(np.abs(u - u_base[name]).max())
                 print(f"{kind:8s} {impl:8s} {name:36s} wall median {med:7.1f} µs  p99 {p99:7.1f} µs  "
-                      f"cpu median {cmed:7.1f} µs  ratio {med / base:4.2f}  not optimal {bad}/{len(wall)}  du {du:.1e}")
+                      f"cpu median {cmed:7.1f} p99 {c99:7.1f} µs  ratio {med / base:4.2f}  "
+                      f"not optimal {bad}/{len(wall)}  du {du:.1e}")
 
 
 if __name__ == "__main__":
