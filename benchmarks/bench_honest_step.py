@@ -8,8 +8,8 @@ Prints median and p99 (microseconds, wall and thread CPU: the wall p99 includes 
 variant and the ratio to the BASELINE paper step: the step path as it was before the fast step (a frozen copy in
 benchmarks/baseline_step.py), run here on the same closed loops, so the ratio compares two implementations on the
 same machine at the same load. Each variant flies the closed loop of its own model (closed_loop.simulate's plant)
-with the scenario's disturbance; the baseline
-and the current controller must agree on every step's u (checked, max difference printed).
+with the scenario's disturbance; the baseline and the current controller must agree on every step's u (checked,
+max difference printed).
 """
 
 from __future__ import annotations
