@@ -45,7 +45,7 @@ def check_common(res, out: Path):
     """Every identification: a loadable scenario with W as written, coverage reported, a design verdict."""
     sc = load_scenario(out)
     d = sc.disturbance
-    assert d.w_lower is not None and np.all(d.w_lower < 0) and np.all(d.w_upper > 0)
+    assert d.w_lower is not None and d.w_upper is not None and np.all(d.w_lower < 0) and np.all(d.w_upper > 0)
     for i, ax in enumerate("xyz"):
         s = res["W"]["scenario"][ax]
         assert np.allclose([d.w_lower[2 * i], d.w_lower[2 * i + 1]], s["lower"], rtol=1e-5)
@@ -83,10 +83,13 @@ def test_px4_ulog_and_tlog_give_scenarios(tmp_path, capsys):
     assert code == 0, err
     check_common(res_t, tmp_path / "px4_tlog.toml")
     assert res_t["E"] is None and res_t["flights"][0]["fit_source"] == "estimate"
-    # the same flight: the tlog's and the ULog's estimate-based W agree within a factor of 2
+    # the same flight: the tlog's and the ULog's empirical W of the estimate agree within a factor of 2; the
+    # ULog's written W (the model on truth plus EKF2's one-step change at 5 sigma) is no smaller than either
+    assert res["W_split"] is not None and res_t["W_split"] is None
     for ax in "xyz":
-        a, b = res_t["W"]["scenario"][ax]["upper"][1], res["W"]["scenario"][ax]["upper"][1]
+        a, b = res_t["W"]["scenario"][ax]["upper"][1], res["W"]["estimate_empirical"][ax]["upper"][1]
         assert 0.5 < a / b < 2.0
+        assert res["W"]["scenario"][ax]["upper"][1] >= 0.9 * max(a, b)
 
 
 @pytest.mark.slow
