@@ -23,7 +23,7 @@ def _vec3(text: str, what: str, bound: float = 1e4, unit: str = "m") -> tuple[fl
     if len(parts) != 3 or not all(math.isfinite(v) and abs(v) <= bound for v in parts):
         raise ValueError(f"{what}: {shown(text)} must be three finite numbers n,e,d (NED) in "
                          f"[-{bound:g}, {bound:g}] {unit}")
-    return tuple(parts)
+    return parts[0], parts[1], parts[2]
 
 
 def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:

@@ -44,6 +44,7 @@ import signal
 import sys
 import time
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -58,6 +59,11 @@ from sim.params_mavlink import ParamTable
 from sim.quadrotor import Quadrotor
 from sim.startup import Startup
 from sim.streams import LinkKind, LinkState, Stream, default_rates
+
+if TYPE_CHECKING:
+    from sim.mqtt_truth import TruthPublisher
+    from sim.signing import SigningGuard
+    from sim.truth_log import TruthLog
 
 __all__ = ["DEFAULT_HOME", "LinkState", "SimConfig", "SimStats", "Stream", "Vehicle", "install_signal_handlers"]
 
@@ -78,7 +84,8 @@ class SimStats:
 def _make_quadrotor(cfg: SimConfig) -> Quadrotor:
     """Build the Quadrotor with whatever of the documented keywords its constructor takes."""
     accepted = inspect.signature(Quadrotor.__init__).parameters
-    kwargs = dict(position_ned=tuple(cfg.start_ned), yaw=cfg.start_yaw_rad, seed=cfg.seed, ground_z_ned=0.0)
+    kwargs: dict[str, Any] = dict(position_ned=tuple(cfg.start_ned), yaw=cfg.start_yaw_rad, seed=cfg.seed,
+                                  ground_z_ned=0.0)
     if "params" in accepted:
         kwargs["params"] = cfg.vehicle
     if "disturbances" in accepted and cfg.disturbances is not None:
@@ -87,6 +94,12 @@ def _make_quadrotor(cfg: SimConfig) -> Quadrotor:
     if in_air and "hover" in accepted:
         kwargs["hover"] = True
     return Quadrotor(**kwargs)
+
+
+def _addr(address: tuple[str, int] | None) -> tuple[str, int]:
+    """An address of a resolved SimConfig (SimConfig.resolved() fills every one)."""
+    assert address is not None, "SimConfig.resolved() fills every address"
+    return address
 
 
 class Vehicle:
@@ -125,20 +138,21 @@ class Vehicle:
         self.stats = SimStats()
         self.links: list[LinkState] = []
         self._all_links: list[LinkState] = []  # every link ever opened (TCP clients leave `links`), for the stats
-        self.offboard = self._add_link(UdpLink("offboard", cfg.udp_listen, cfg.udp_remote, self.system_id),
-                                       LinkKind.OFFBOARD)
+        self.offboard = self._add_link(
+            UdpLink("offboard", _addr(cfg.udp_listen), _addr(cfg.udp_remote), self.system_id), LinkKind.OFFBOARD)
         self.gcs = None
         if cfg.gcs_enabled:
-            self.gcs = self._add_link(UdpLink("gcs", cfg.gcs_listen, cfg.gcs_remote, self.system_id), LinkKind.GCS)
-        self.tcp_server = TcpServer(cfg.tcp, self.system_id) if cfg.tcp_enabled else None
-        self.signing = None  # sim.signing.SigningGuard: signs all sent; drops unsigned/forged/replayed (counted)
+            self.gcs = self._add_link(UdpLink("gcs", _addr(cfg.gcs_listen), _addr(cfg.gcs_remote), self.system_id),
+                                      LinkKind.GCS)
+        self.tcp_server = TcpServer(_addr(cfg.tcp), self.system_id) if cfg.tcp_enabled else None
+        self.signing: SigningGuard | None = None  # signs all sent; drops unsigned/forged/replayed (counted)
         if cfg.signing_key is not None:
             from sim.signing import SigningGuard
 
             self.signing = SigningGuard(cfg.signing_key)
             for i, ls in enumerate(self.links):
                 self.signing.attach(ls.link.mav, link_id=i)
-        self.accel_sp = np.array([0.0, 0.0, 9.80665])
+        self.accel_sp: np.ndarray | list[float] = np.array([0.0, 0.0, 9.80665])
         self.yaw_sp = float(self.quad.euler[2])
         self._next_tick_us = 0
         self._lpn_sent_at: dict[int, int] = {}
@@ -147,8 +161,8 @@ class Vehicle:
         self._snap_t = -1
         self._peers_noted: set = set()
         self._snap = None
-        self.truth = None  # sim.mqtt_truth.TruthPublisher when --mqtt is given (offer() at every event)
-        self.truth_log = None  # sim.truth_log.TruthLog when --truth-log is given (offer() at every event)
+        self.truth: TruthPublisher | None = None  # when --mqtt is given (offer() at every event)
+        self.truth_log: TruthLog | None = None  # when --truth-log is given (offer() at every event)
 
     def _rates(self, kind: str) -> dict[str, float]:
         """Default stream rates (Hz) of a link of this kind ("offboard", "gcs", "tcp") for this flavour."""
@@ -164,13 +178,13 @@ class Vehicle:
     def ready_line(self) -> str:
         c = self.cfg
         parts = [f"sim ready: {self.flavour} instance {c.instance} sysid {self.system_id} compid 1",
-                 f"offboard udp listen {c.udp_listen[0]}:{self.offboard.link.listen[1]} "
-                 f"send {c.udp_remote[0]}:{c.udp_remote[1]}"]
+                 f"offboard udp listen {_addr(c.udp_listen)[0]}:{self.offboard.link.listen[1]} "
+                 f"send {_addr(c.udp_remote)[0]}:{_addr(c.udp_remote)[1]}"]
         if self.gcs:
-            parts.append(f"gcs udp listen {c.gcs_listen[0]}:{self.gcs.link.listen[1]} "
-                         f"send {c.gcs_remote[0]}:{c.gcs_remote[1]}")
+            parts.append(f"gcs udp listen {_addr(c.gcs_listen)[0]}:{self.gcs.link.listen[1]} "
+                         f"send {_addr(c.gcs_remote)[0]}:{_addr(c.gcs_remote)[1]}")
         if self.tcp_server:
-            parts.append(f"tcp listen {c.tcp[0]}:{self.tcp_server.listen[1]}")
+            parts.append(f"tcp listen {_addr(c.tcp)[0]}:{self.tcp_server.listen[1]}")
         if c.lockstep:
             clock = f"lockstep period {c.lockstep_period_s:g} s timeout {c.lockstep_timeout_s:g} s"
             if c.lockstep_wait_start:
@@ -246,6 +260,8 @@ class Vehicle:
 
     def _report_signing(self) -> None:
         """Rejected (unsigned, forged, replayed) frames: one STATUSTEXT with the running count, <= 1 per wall s."""
+        if self.signing is None:
+            return
         text = self.signing.report_due(wall_now())
         if text:
             self.autopilot.say(MAV_SEVERITY_WARNING, text)

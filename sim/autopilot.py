@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,6 +36,9 @@ from sim.modes import (
     px4_mode,
 )
 from sim.params_mavlink import ParamTable
+
+if TYPE_CHECKING:
+    from sim.startup import Startup
 
 GRAVITY = 9.80665
 TICK_S = 0.01  # the autopilot's control period (sim/app.py calls update() at 100 Hz)
@@ -156,7 +160,7 @@ class Autopilot:
         self.now_us = 0
         self._last_reject_text_us: dict[str, int] = {}
         self.speed_limit_mps: float | None = None
-        self.startup = None  # sim.startup.Startup (set by the app): estimator readiness; None: ready at once
+        self.startup: Startup | None = None  # set by the app: estimator readiness; None: ready at once
 
     # ---------------------------------------------------------------- state for telemetry
     @property
@@ -215,7 +219,7 @@ class Autopilot:
         sp = self.setpoint
         return sp is not None and (self.now_us - sp.received_us) <= self.params.si("offboard_loss_s") * 1e6
 
-    def _enter(self, mode: str) -> None:
+    def _enter(self, mode: Mode) -> None:
         q = self.quad
         p = np.array(q.position_ned, dtype=float)
         v = np.array(q.velocity_ned, dtype=float)
@@ -593,6 +597,7 @@ class Autopilot:
                 a = self._idle()
         elif m == Mode.TAKEOFF or (m == Mode.GUIDED and self.guided_takeoff):
             tgt = self.takeoff_target_ned
+            assert tgt is not None  # set by every way into TAKEOFF and the guided takeoff
             a = self._track(tgt, vz_up=self.params.si("takeoff_speed_mps"))
             if abs(q.position_ned[2] - tgt[2]) < 0.1 and abs(q.velocity_ned[2]) < 0.3:
                 if m == Mode.TAKEOFF:

@@ -41,5 +41,5 @@ def number(lo: float, hi: float, unit: str, *, lo_open: bool = False, integer: b
         return v
 
     parse.__name__ = "number"
-    parse.lo, parse.hi = lo, hi
+    parse.lo, parse.hi = lo, hi  # type: ignore[attr-defined]  # mypy does not model attributes set on a function
     return parse

@@ -70,8 +70,8 @@ class DisturbanceConfig:
 
     def wall_accel(self, position_ned) -> np.ndarray:
         """Wall-proximity acceleration (m/s^2, NED) at a position; zero when the wall is off."""
-        if not self.wall_active:
-            return np.zeros(3)
+        if not self.wall_active or self.wall_point_ned is None or self.wall_normal_ned is None:
+            return np.zeros(3)  # (__post_init__ makes an active wall have both)
         p = [float(v) for v in position_ned]
         return np.array(wall_pull(p[0], p[1], p[2], *self.wall_point_ned, *self.wall_normal_ned,
                                   self.wall_accel_max_mps2, self.wall_decay_m))

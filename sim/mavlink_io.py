@@ -16,6 +16,7 @@ import math
 import os
 import socket
 import struct
+from collections.abc import Callable
 
 os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing; before pymavlink is imported
 
@@ -24,6 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402  (sup
 from sim.ports import bind_or_say  # noqa: E402
 
 MAVLink = mavlink2.MAVLink
+_mcrf4xx: Callable[[bytes, int], int] | None
 try:
     import fastcrc
 

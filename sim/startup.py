@@ -168,14 +168,15 @@ class Startup:
         if not self.realistic:
             return []
         if self.flavour == Flavour.PX4:
-            table = ()  # PX4 said nothing at these moments in the recorded flights
+            # PX4 said nothing at these moments in the recorded flights
+            table: tuple[tuple[str, int, int, str], ...] = ()
         else:
             table = (("standby", self.standby_us, MAV_SEVERITY_INFO, "ArduPilot Ready"),
                      ("attitude", self.attitude_us, MAV_SEVERITY_INFO, "EKF3 IMU0 tilt alignment complete"),
                      ("gps", self.gps_us, MAV_SEVERITY_INFO, "GPS 1: detected u-blox"),
                      ("origin", self.origin_us, MAV_SEVERITY_INFO, "EKF3 IMU0 origin set"),
                      ("ready", self.ready_us, MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS"))
-        out = []
+        out: list[tuple[str, int, str]] = []
         for key, at_us, sev, text in table:
             if key not in self._said and t_us >= at_us:
                 self._said.add(key)
