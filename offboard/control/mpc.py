@@ -389,6 +389,14 @@ class _TubeController:
                 # no base time in (b0, b1): the last one <= b0 + 1e-9 is the last one <= b0 when h > 1e-9
                 j = lo - 1 if h > 1e-9 else bisect_right(times, b0 + 1e-9) - 1
                 return ((round(h, 9), len(times) - 1 - j if j >= 0 else -1),)
+            # as _segments, inline: the cuts are b0, the base times inside, b1
+            n, a, sg = len(times), b0, []
+            for b in [*times[lo:bisect_left(times, b1)], b1]:
+                if b - a > 1e-12:
+                    j = bisect_right(times, a + 1e-9) - 1
+                    sg.append((round(b - a, 9), n - 1 - j if j >= 0 else -1))
+                a = b
+            return tuple(sg)
         return tuple((h, j) for h, _, j in self._segments(b0, b1))
 
     def _evolution(self, windows: Sequence[tuple[float, float] | None]) -> tuple[Array, dict[int, Array]]:
