@@ -108,9 +108,12 @@ import time
 import urllib.parse
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from offboard.errors import ConfigError, TubeflightError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 log = logging.getLogger("offboard.mqtt")
 
@@ -292,8 +295,9 @@ def _floats(v: Any) -> list[float] | None:
     return [float(a) for a in (v.tolist() if hasattr(v, "tolist") else v)]
 
 
-def state_message(*, time_s: float, x: Sequence[float], x_bar: Sequence[float] | None,
-                  u: Sequence[float], u_bar: Sequence[float] | None, tube_distance: float | None,
+def state_message(*, time_s: float, x: Sequence[float] | np.ndarray, x_bar: Sequence[float] | np.ndarray | None,
+                  u: Sequence[float] | np.ndarray, u_bar: Sequence[float] | np.ndarray | None,
+                  tube_distance: float | None,
                   mode: str, armed: bool, solve_time_s: float | None, **extra: Any) -> dict:
     """The telemetry schema on <base>/state (paper axes about the reference, SI units).
 

@@ -38,7 +38,7 @@ def mosquitto_path() -> str | None:
 
 def amqtt_available() -> bool:
     try:
-        import amqtt  # noqa: F401
+        import amqtt  # type: ignore[import-untyped]  # noqa: F401  # no type information
     except ImportError:
         return False
     return True
@@ -120,7 +120,9 @@ class Broker:
                           f"keyfile {self.tls['keyfile']}"]
             path = self.workdir / "mosquitto.conf"
             path.write_text("\n".join(lines) + "\n")
-            return [mosquitto_path(), "-c", str(path)]
+            exe = mosquitto_path()
+            assert exe is not None  # kind "mosquitto" is chosen only when it is installed
+            return [exe, "-c", str(path)]
         if self.kind == "amqtt":
             path = self.workdir / "amqtt.yaml"
             path.write_text(

@@ -37,7 +37,9 @@ def subparser(name: str):
 
     parser = build_parser()
     action = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
-    return action.choices[name]
+    choices = action.choices
+    assert isinstance(choices, dict)  # a subparsers action maps names to parsers
+    return choices[name]
 
 
 @pytest.mark.timeout(60)

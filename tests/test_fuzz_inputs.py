@@ -48,8 +48,9 @@ CHECKED_LATER = {"--mqtt-rate"}
 def _subparser(name: str):
     parser = build_parser()
     for a in parser._actions:
-        if getattr(a, "choices", None) and name in a.choices:
-            return a.choices[name]
+        choices = getattr(a, "choices", None)
+        if isinstance(choices, dict) and name in choices:  # the subparsers action
+            return choices[name]
     raise AssertionError(name)
 
 

@@ -16,6 +16,7 @@ import struct
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -216,7 +217,7 @@ def check_vehicle_answers(send, recv_chunks, timeout_s: float = 8.0) -> dict:
     mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
-    facts = {"ack": None, "lpn": [], "heartbeat": 0}
+    facts: dict[str, Any] = {"ack": None, "lpn": [], "heartbeat": 0}
     deadline = time.monotonic() + timeout_s
     last_send = 0.0
     while time.monotonic() < deadline:

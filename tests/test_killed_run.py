@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -95,7 +96,7 @@ class Relay:
         self.sock_agent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # we talk to the agent from here
         self.sock_agent.bind(("127.0.0.1", 0))
         self.sim_addr = None
-        self.log = []
+        self.log: list[Any] = []
         self._stop = False
 
     def run(self):

@@ -20,8 +20,9 @@ from helpers import sim_from_flags
 from offboard.simproc import SimProcess
 
 pytest.importorskip("mavsdk")
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
+# mavsdk ships no type information (no stubs, no py.typed)
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # type: ignore[import-untyped]  # noqa: E402
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # type: ignore[import-untyped]  # noqa: E402
 
 
 async def _session(sim: SimProcess, body) -> None:
@@ -60,7 +61,7 @@ async def _scenario() -> None:
 
         await _session(sim, slow_attitude)
         await _session(sim, fresh_client)
-        assert sim.proc.poll() is None
+        assert sim.proc is not None and sim.proc.poll() is None
 
 
 @pytest.mark.slow

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -47,7 +48,8 @@ class Listener:
     """A plain aiomqtt subscriber that records (topic, payload bytes, retain) in the background."""
 
     def __init__(self, port: int, topic: str = "tubeflight/#"):
-        self.port, self.topic, self.messages = port, topic, []
+        self.port, self.topic = port, topic
+        self.messages: list[Any] = []
         self._task = None
         self._ready = asyncio.Event()
 
@@ -238,6 +240,7 @@ def test_commands_are_validated_acknowledged_and_queued(kind):
         await asyncio.sleep(0.01)
         seen.append(cmd.kind)
         if cmd.kind == "reference":
+            assert cmd.reference is not None  # kind "reference" carries one
             if max(abs(v) for v in cmd.reference) > 2.0:
                 raise ValueError("reference: (5.0, 0.0, 1.0) is outside the feasible set X_N; keep |p| <= 2 m")
             if cmd.reference[2] < 0:

@@ -8,6 +8,7 @@ import struct
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -32,7 +33,7 @@ class Endpoint(asyncio.DatagramProtocol):
     def __init__(self, echo: bool = False):
         self.echo = echo
         self.got: list[tuple[bytes, float, tuple]] = []
-        self.transport = None
+        self.transport: Any = None  # an asyncio.DatagramTransport once connected
 
     def connection_made(self, transport):
         self.transport = transport

@@ -50,7 +50,8 @@ def _rejections(texts) -> list[tuple[int, int, int, int]]:
     for t in texts:
         m = re.match(r"Signing: (\d+) rejected \(unsig (\d+) bad (\d+) old (\d+)", t)
         if m:
-            out.append(tuple(int(g) for g in m.groups()))
+            n, u, b, o = (int(g) for g in m.groups())
+            out.append((n, u, b, o))
     return out
 
 

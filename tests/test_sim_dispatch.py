@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -71,11 +72,13 @@ class Sim:
              "--gcs-remote", f"127.0.0.1:{gcs_remote}", "--tcp", "off", "--startup", "instant",
              "--duration", str(duration), "--quiet", *flags],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None and self.proc.stderr is not None  # PIPE
         ready = self.proc.stdout.readline()
         assert ready.startswith("sim ready"), ready + self.proc.stderr.read()
         self.mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         self.parser = mavlink.MAVLink(None)
-        self.received, self.gcs_received, self.messages = 0, 0, []
+        self.received, self.gcs_received = 0, 0
+        self.messages: list[Any] = []
 
     def send(self, msg) -> None:
         self.sock.sendto(msg.pack(self.mav), ("127.0.0.1", self.listen))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import struct
 import time
+from typing import Any
 
 import pytest
 from test_sim_mavlink_support import HOLD, LAND, NAN, OFFBOARD, TAKEOFF, Client, SimProcess, px4_mode
@@ -28,7 +29,7 @@ def idle_sim():
 
 def _stamps(client: Client, mtype: str, n: int) -> list[int]:
     client.drain()
-    out = []
+    out: list[int] = []
     while len(out) < n:
         m = client.recv(mtype, 10)
         assert m is not None, f"no {mtype}"
@@ -287,7 +288,7 @@ def _lockstep_run(seed: int, n_answers: int, jitter_s: float = 0.0) -> list[tupl
             "--random-accel", "0.3", "--quiet")
     with SimProcess(*args) as sim:
         c = Client(sim.remote_port)
-        states = []
+        states: list[Any] = []
         while len(states) < n_answers:
             m = c.recv("LOCAL_POSITION_NED", 10, cond=lambda p: p.time_boot_ms % 100 == 0
                        and (not states or p.time_boot_ms > states[-1][0]))

@@ -19,5 +19,6 @@ class SimProcess(_SimProcess):
         super().__init__(**sim_flag_options(*flags, gcs=gcs))
         self.start_sync()
 
-    def stop(self, sig=signal.SIGTERM, timeout: float = 10.0) -> int | None:
+    # synchronous on purpose: the simulator's tests are not async
+    def stop(self, sig=signal.SIGTERM, timeout: float = 10.0) -> int | None:  # type: ignore[override]
         return self.stop_sync(sig, timeout)

@@ -14,13 +14,14 @@ import pytest
 from test_sim_mavlink_support import SimProcess
 
 mavsdk = pytest.importorskip("mavsdk")
-from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import OffboardAsync  # noqa: E402
-from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-from mavsdk.plugins.offboard import AccelerationNed  # noqa: E402
-from mavsdk.plugins.telemetry import FlightMode, LandedState  # noqa: E402
+# mavsdk ships no type information (no stubs, no py.typed)
+from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk  # type: ignore[import-untyped]  # noqa: E402
+from mavsdk.asyncio.plugins.action import ActionAsync  # type: ignore[import-untyped]  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import OffboardAsync  # type: ignore[import-untyped]  # noqa: E402
+from mavsdk.asyncio.plugins.param import ParamAsync  # type: ignore[import-untyped]  # noqa: E402
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # type: ignore[import-untyped]  # noqa: E402
+from mavsdk.plugins.offboard import AccelerationNed  # type: ignore[import-untyped]  # noqa: E402
+from mavsdk.plugins.telemetry import FlightMode, LandedState  # type: ignore[import-untyped]  # noqa: E402
 
 
 async def _until(read, pred, timeout: float = 15.0, every: float = 0.05):  # noqa: ASYNC109 -- a poll

@@ -121,6 +121,7 @@ def start_sim(*args, mavlink_port: int | None = None) -> subprocess.Popen:
             "--udp-remote", f"127.0.0.1:{mavlink_port or free_port()}",
             "--gcs-listen", "off", "--startup", "instant", *args]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=ENV)
+    assert proc.stdout is not None and proc.stderr is not None  # PIPE
     line = proc.stdout.readline()
     assert line.startswith("sim ready"), (line, proc.stderr.read() if proc.poll() is not None else "")
     return proc

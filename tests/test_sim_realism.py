@@ -20,6 +20,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -42,7 +43,7 @@ class Sim:
         cmd = [sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{self.udp_listen}",
                "--udp-remote", f"127.0.0.1:{self.udp_remote}", "--gcs-listen", "off"]
         self.tcp_port = None
-        self._stderr = None
+        self._stderr: str | None = None
         if tcp:
             self.tcp_port = free_port(socket.SOCK_STREAM)
             cmd += ["--tcp", f"127.0.0.1:{self.tcp_port}"]
@@ -50,6 +51,7 @@ class Sim:
             cmd += ["--tcp", "off"]
         self.proc = subprocess.Popen(cmd + list(args), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env={**os.environ, "MAVLINK20": "1"})
+        assert self.proc.stdout is not None and self.proc.stderr is not None  # PIPE
         self.ready = self.proc.stdout.readline().strip()
         if not self.ready.startswith("sim ready"):
             self.stop()
@@ -65,6 +67,7 @@ class Sim:
                 self.proc.kill()
                 self.proc.wait()
         if self._stderr is None:
+            assert self.proc.stderr is not None  # PIPE
             self._stderr = self.proc.stderr.read()
         return self._stderr
 
@@ -86,7 +89,7 @@ class Peer:
         if transport == "udp":
             self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         self.t_s = 0.0  # the newest vehicle time seen
-        self.log: list[tuple[float, object]] = []
+        self.log: list[tuple[float, Any]] = []  # (vehicle s, a pymavlink message)
         self.setpoints = False
         self.requests = 0
         if transport == "udp":  # learn the vehicle's address (udpin replies to the last sender) before sending
@@ -133,7 +136,7 @@ class Peer:
                 return m
         raise AssertionError(f"no end condition within {wall_timeout} s of wall time (vehicle t={self.t_s:.1f} s)")
 
-    def of(self, typ: str) -> list[tuple[float, object]]:
+    def of(self, typ: str) -> list[tuple[float, Any]]:
         return [(t, m) for t, m in self.log if m.get_type() == typ]
 
     def close(self):
@@ -143,7 +146,8 @@ class Peer:
 def reassemble(texts) -> list[tuple[int, str, int]]:
     """STATUSTEXT messages -> [(severity, full text, number of chunks)], joined by id and chunk_seq (id 0 or a chunk
     shorter than 50 bytes ends a text), as a MAVLink 2 client does."""
-    out, open_ = [], {}
+    out: list[tuple[int, str, int]] = []
+    open_: dict[int, dict[int, str]] = {}
     for m in texts:
         text = m.text if isinstance(m.text, str) else m.text.decode("ascii", "replace")
         last = len(text) < 50  # NUL-padded (pymavlink strips the NULs): the last chunk
