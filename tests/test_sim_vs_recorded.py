@@ -89,7 +89,8 @@ def default_set(log, t_from, t_to):
 
 
 def rate(log, typ, t_from, t_to, src=1):
-    n = sum(1 for t, m in log if t is not None and t_from <= t <= t_to and m.get_type() == typ and m.get_srcSystem() == src)
+    n = sum(1 for t, m in log if t is not None and t_from <= t <= t_to
+            and m.get_type() == typ and m.get_srcSystem() == src)
     return n / (t_to - t_from)
 
 
