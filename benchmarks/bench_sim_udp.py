@@ -5,8 +5,8 @@ client answers every boundary LOCAL_POSITION_NED with an acceleration setpoint s
 for a few lockstep periods and with the default PX4 streams or only LOCAL_POSITION_NED. Baseline in the same
 run: the same vehicle process free-running (no client, no pacing), so the ratio shows what the UDP round
 trips cost. Reports the median over repeats and the median/p99 wall time of one boundary round trip, and (from the
-sim's exit line) simulated seconds per CPU second of the vehicle process, which is less sensitive to a
-loaded machine than the wall-clock figure.
+sim's `sim: stats {JSON}` exit line) simulated seconds per CPU second of the vehicle process, which is less
+sensitive to a loaded machine than the wall-clock figure.
 
     python benchmarks/bench_sim_udp.py [--sim-seconds 30] [--repeats 3]
 """
@@ -14,9 +14,9 @@ loaded machine than the wall-clock figure.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
-import re
 import socket
 import statistics
 import subprocess
@@ -30,11 +30,13 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _grab(pattern: str, text: str) -> str:
-    """The first group of pattern in the simulator's exit statistics (stderr)."""
-    m = re.search(pattern, text)
-    assert m is not None, (pattern, text)
-    return m.group(1)
+def sim_stats(stderr: str) -> dict:
+    """The simulator's exit statistics: the JSON after "sim: stats " on its last such stderr line (keys t_s,
+    wall_s, cpu_s, overruns, signing, links and the counters, e.g. lockstep_misses)."""
+    prefix = "sim: stats "
+    lines = [line for line in stderr.splitlines() if line.startswith(prefix)]
+    assert lines, f"no '{prefix}' line on the simulator's stderr:\n{stderr}"
+    return json.loads(lines[-1][len(prefix):])
 
 
 def free_port() -> int:
@@ -99,9 +101,10 @@ def lockstep_run(sim_seconds: float, period_s: float, lpn_only: bool) -> dict:
     assert first is not None and end_wall is not None, "no LOCAL_POSITION_NED from the simulator"
     sim_s = (last_ms - first[1]) / 1000.0
     wall = end_wall - first[0]
-    misses = int(_grab(r"misses (\d+)", err))
-    cpu = float(_grab(r"cpu ([0-9.]+) s", err))
-    t_end = float(_grab(r"stopped at t=([0-9.]+) s", err))
+    stats = sim_stats(err)
+    misses = int(stats["lockstep_misses"])
+    cpu = float(stats["cpu_s"])
+    t_end = float(stats["t_s"])
     return {"sim_per_wall": sim_s / wall, "round_trips": round_trips, "answered": answered, "misses": misses,
             "sim_per_cpu": t_end / cpu}
 
@@ -117,8 +120,9 @@ def free_run(sim_seconds: float) -> tuple[float, float]:
     proc.stdout.readline()  # ready: the physics is warmed up
     proc.wait(timeout=600)
     err = proc.stderr.read()
-    wall = float(_grab(r"loop wall ([0-9.]+) s", err))
-    cpu = float(_grab(r"cpu ([0-9.]+) s", err))
+    stats = sim_stats(err)
+    wall = float(stats["wall_s"])
+    cpu = float(stats["cpu_s"])
     return sim_seconds / wall, sim_seconds / cpu
 
 
@@ -128,10 +132,8 @@ def real_time_run(sim_seconds: float) -> dict:
     cmd = [sys.executable, "-m", "sim", "--udp-listen", f"127.0.0.1:{listen}", "--udp-remote", f"127.0.0.1:{remote}",
            "--gcs-listen", "off", "--start-ned", "0,0,-2", "--duration", str(sim_seconds), "--quiet"]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=sim_seconds * 3 + 60)
-    err = proc.stderr
-    return {"wall": float(_grab(r"loop wall ([0-9.]+) s", err)),
-            "cpu": float(_grab(r"cpu ([0-9.]+) s", err)),
-            "overruns": int(_grab(r"overruns (\d+)", err))}
+    stats = sim_stats(proc.stderr)
+    return {"wall": float(stats["wall_s"]), "cpu": float(stats["cpu_s"]), "overruns": int(stats["overruns"])}
 
 
 def pct(xs, q):
