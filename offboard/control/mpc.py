@@ -58,10 +58,13 @@ __all__ = ["IN_TUBE_TOL", "ModifiedTubeMPC", "StepResult", "StepStatus", "TubeMP
 
 IN_TUBE_TOL = 1e-7  # m (or m/s): tube_distance below this counts as inside x̄ ⊕ Z
 SCHEDULE_LEN = 64  # commands kept for the prediction (the newest first)
-MAX_MAPS = 512  # prediction maps (and ZOH segments) cached per controller
+MAX_MAPS = 512  # prediction maps (and ZOH segments) cached per model (shared by the controllers of a process)
 _PV9 = np.array([0, 1, 3, 4, 6, 7])  # the (p, v) entries of a lag model's full state (n_full = 9)
 _A9 = np.array([2, 5, 8])  # its lag states a
 _ONE = np.ones(1)
+MAX_SHARED = 32  # models whose prediction maps are shared by the controllers of a process
+_SHARED: dict[tuple[Any, ...], tuple[dict[tuple[float, int], tuple[Array, Array]],
+                                     dict[tuple[Any, ...], tuple[Array, Array]]]] = {}
 
 
 class _Layout:
@@ -252,8 +255,6 @@ class _TubeController:
         self._delays = sorted({float(d) for d in self.delay_s})  # the distinct delays
         self._group = [self._delays.index(float(d)) for d in self.delay_s]  # axis -> its delay's index
         self._any_delay = bool(np.any(self.delay_s > 0))
-        self._zoh_cache.clear()
-        self._maps.clear()
         # W on (p, v) of every block as one H-representation of the 6-vector residual (unit rows, 1e-9 tolerance)
         WA = np.zeros((0, 6))
         Wb = np.zeros(0)
@@ -265,6 +266,16 @@ class _TubeController:
             WA, Wb = np.vstack([WA, rows]), np.concatenate([Wb, bn + 1e-9])
         self._WA: Array = WA
         self._Wb: Array = Wb
+        # the ZOH segments and prediction maps depend only on the model, the delays and W: shared by the
+        # controllers of this process with the same ones (a new controller does not build them again)
+        mk = (self._kind, tuple(self._tau.tolist()), tuple(self.delay_s.tolist()), design.n_axis, nf, WA.shape,
+              WA.tobytes(), Wb.tobytes())
+        shared = _SHARED.get(mk)
+        if shared is None:
+            shared = ({}, {})
+            if len(_SHARED) < MAX_SHARED:
+                _SHARED[mk] = shared
+        self._zoh_cache, self._maps = shared
         self._o_w = nf + (3 if self._lag else 0)  # where w starts in the prediction's output
         self._w_out: Array | None = None
         del A6, B6
