@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import cast
 
 MAX_SHOWN = 40  # characters of a bad value quoted in the message
 
@@ -78,7 +79,9 @@ def finite_float(lo=None, hi=None, unit: str = "", *, what: str = "a number", lo
         return v
 
     parse.__name__ = "number"
-    parse.lo, parse.hi, parse.lo_open, parse.hi_open, parse.unit = lo, hi, lo_open, hi_open, unit
+    # the range, kept on the parser for callers that inspect it (a plain function, hence the ignore)
+    parse.lo, parse.hi, parse.lo_open, parse.hi_open, parse.unit = (  # type: ignore[attr-defined]
+        lo, hi, lo_open, hi_open, unit)
     return parse
 
 
@@ -110,7 +113,9 @@ def integer(lo=None, hi=None, unit: str = "", *, what: str = "an integer"):
         return v
 
     parse.__name__ = "integer"
-    parse.lo, parse.hi, parse.lo_open, parse.hi_open, parse.unit = lo, hi, False, False, unit
+    # the range, kept on the parser for callers that inspect it (a plain function, hence the ignore)
+    parse.lo, parse.hi, parse.lo_open, parse.hi_open, parse.unit = (  # type: ignore[attr-defined]
+        lo, hi, False, False, unit)
     return parse
 
 
@@ -125,10 +130,12 @@ def triple(names: str = "n,e,d", unit: str = "m", *, bound: float, frame: str = 
             raise argparse.ArgumentTypeError(
                 f"must be three numbers {names} ({frame}, {unit}) each in [-{bound:g}, {bound:g}] {unit}, "
                 f"got {shown(text)}; e.g. {example}")
-        return v
+        return cast("tuple[float, float, float]", v)  # three finite numbers: checked above
 
     parse.__name__ = "triple"
-    parse.lo, parse.hi, parse.lo_open, parse.hi_open, parse.unit = -bound, bound, False, False, unit
+    # the range, kept on the parser for callers that inspect it (a plain function, hence the ignore)
+    parse.lo, parse.hi, parse.lo_open, parse.hi_open, parse.unit = (  # type: ignore[attr-defined]
+        -bound, bound, False, False, unit)
     return parse
 
 

@@ -88,7 +88,7 @@ def sample(flights: list[Flight], dt: float, source: str = "auto", holdout: str 
     V = np.zeros((n, Km + 1, 3))
     R = np.full((n, Km), "", dtype="<U4")
     Kn = np.zeros(n, int)
-    for i, (fi, t, p, v, role) in enumerate(rows):
+    for i, (_fi, t, p, v, role) in enumerate(rows):
         k = len(t) - 1
         Kn[i] = k
         T[i, :k + 1], P[i, :k + 1], V[i, :k + 1], R[i, :k] = t, p, v, role
@@ -202,7 +202,7 @@ def fit_axes(data: Data, H: int = 1) -> list[AxisModel]:
 
     out = []
     for a, name in enumerate(AXES):
-        def finer(tau: float, d: float) -> float:
+        def finer(tau: float, d: float, a: int = a) -> float:
             """The delay one fine step either side of d if that fits better (tau fixed)."""
             t3 = np.zeros(3)
             t3[a] = tau

@@ -112,6 +112,7 @@ def _piecewise(ev_t, ev_accel, ev_u, midpoint: bool):
         if ev_accel[k]:
             if seg_start is None or not close or not ev_accel[k - 1]:
                 if seg_start is not None:
+                    assert last_acc is not None  # set with every segment start
                     segs.append((seg_start, last_acc + (0.5 if midpoint else 1.0) * period))
                 seg_start = change_at if (close and not ev_accel[k - 1]) else t
                 sp_t.append(seg_start)
@@ -121,9 +122,11 @@ def _piecewise(ev_t, ev_accel, ev_u, midpoint: bool):
                 sp_u.append(ev_u[k])
             last_acc = t
         elif seg_start is not None:
+            assert last_acc is not None  # set with every segment start
             segs.append((seg_start, change_at if close else last_acc + (0.5 if midpoint else 1.0) * period))
             seg_start = None
     if seg_start is not None:
+        assert last_acc is not None  # set with every segment start
         segs.append((seg_start, last_acc + (0.5 if midpoint else 1.0) * period))
     return np.array(sp_t, float), np.array(sp_u, float).reshape(-1, 3), segs
 
@@ -151,7 +154,8 @@ def read_tlog(path: Path, name: str) -> Flight:
     try:
         mlog = mavutil.mavlink_connection(str(path))
     except Exception as exc:  # pymavlink raises many kinds on a bad file
-        raise ConfigError(f"{name}: cannot read as a tlog ({exc}); give a tlog, a PX4 ULog or a DataFlash .bin")
+        raise ConfigError(f"{name}: cannot read as a tlog ({exc}); give a tlog, a PX4 ULog or a DataFlash "
+                          ".bin") from None
     est, ev, other_frames = [], [], 0
     while True:
         try:
@@ -160,9 +164,9 @@ def read_tlog(path: Path, name: str) -> Flight:
             break  # a truncated last frame
         if m is None:
             break
-        wall = float(m._timestamp)
+        t_wall = float(m._timestamp)
         if m.get_type() == "LOCAL_POSITION_NED":
-            est.append((wall, m.time_boot_ms / 1e3, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+            est.append((t_wall, m.time_boot_ms / 1e3, m.x, m.y, m.z, m.vx, m.vy, m.vz))
             continue
         mask = int(m.type_mask)
         accel_only = (mask & pos_ign) == pos_ign and (mask & vel_ign) == vel_ign and (mask & acc_ign) == 0 \
@@ -170,7 +174,7 @@ def read_tlog(path: Path, name: str) -> Flight:
         if accel_only and m.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
             other_frames += 1
             accel_only = False
-        ev.append((wall, accel_only, (m.afx, m.afy, m.afz), m.time_boot_ms / 1e3))
+        ev.append((t_wall, accel_only, (m.afx, m.afy, m.afz), m.time_boot_ms / 1e3))
     mlog.close()
     if not est:
         raise ConfigError(f"{name}: no LOCAL_POSITION_NED in this tlog; identification needs the vehicle's local "
@@ -217,7 +221,7 @@ def read_tlog(path: Path, name: str) -> Flight:
     else:
         ev_t = [(e[0] - b) / a for e in ev]
     sp_t, sp_u, segs = _piecewise(ev_t, [e[1] for e in ev],
-                                  [_ned_to_paper(e[2])[0] for e in ev], midpoint=False)
+                                  [_ned_to_paper(np.asarray(e[2]))[0] for e in ev], midpoint=False)
     return _flight(name, "tlog", sp_t, sp_u, segs, estimate, None, 0.0, notes)
 
 
@@ -234,7 +238,7 @@ def read_ulog(path: Path, name: str) -> Flight:
     try:
         ulog = ULog(str(path), message_name_filter_list=topics)
     except Exception as exc:
-        raise ConfigError(f"{name}: cannot read as a PX4 ULog ({exc}); give a complete .ulg file")
+        raise ConfigError(f"{name}: cannot read as a PX4 ULog ({exc}); give a complete .ulg file") from None
     D = {}
     for d in ulog.data_list:
         if d.multi_id == 0:
@@ -310,7 +314,8 @@ def read_dataflash(path: Path, name: str) -> Flight:
     try:
         log = DFReader.DFReader_binary(str(path), zero_time_base=False)
     except Exception as exc:
-        raise ConfigError(f"{name}: cannot read as an ArduPilot DataFlash log ({exc}); give a complete .bin file")
+        raise ConfigError(f"{name}: cannot read as an ArduPilot DataFlash log ({exc}); give a complete "
+                          ".bin file") from None
     guip, est, sim2, sim, orgn, primary = [], [], [], [], None, []
     while True:
         try:
@@ -366,7 +371,9 @@ def read_dataflash(path: Path, name: str) -> Flight:
         known = bool(sim) and orgn is not None
         if known:
             A = np.array(sim)
-            abs_ned = np.array([_flat_offset_ned(*orgn, lat, lon, alt) for _, lat, lon, alt in A])
+            assert orgn is not None  # known implies it
+            abs_ned = np.array([_flat_offset_ned(orgn[0], orgn[1], orgn[2], lat, lon, alt)
+                                for _, lat, lon, alt in A])
             rel = np.column_stack([np.interp(A[:, 0], S[:, 0], S[:, 1 + i]) for i in range(3)])
             off = np.median(abs_ned - rel, axis=0)
             p += off
@@ -390,7 +397,7 @@ def _flight(name, kind, sp_t, sp_u, segs, estimate, truth, res, notes) -> Flight
     up = estimate.p[:, 2] - np.min(estimate.p[:, 2])
     air = up >= MIN_HEIGHT_M
     edges = np.flatnonzero(np.diff(np.concatenate([[0], air.astype(int), [0]])))
-    runs = [(estimate.t[i], estimate.t[j - 1]) for i, j in zip(edges[::2], edges[1::2])]
+    runs = [(estimate.t[i], estimate.t[j - 1]) for i, j in zip(edges[::2], edges[1::2], strict=True)]
     flown = [(max(a, r0), min(b, r1)) for a, b in segs for r0, r1 in runs if min(b, r1) - max(a, r0) >= 0.5]
     total, kept = sum(b - a for a, b in segs), sum(b - a for a, b in flown)
     if not flown:
@@ -466,7 +473,7 @@ def merge_same_flight(flights: list[Flight]) -> Flight:
     for f in flights:
         if f is sp:
             continue
-        for a, b in sp.segments:
+        for a, _b in sp.segments:
             near = [abs(a - a2) for a2, _ in f.segments]
             if not near or min(near) > 0.3 + f.setpoint_resolution_s:
                 raise ConfigError(f"--same-flight: {f.name} has no acceleration segment starting near {a:.2f} s "
