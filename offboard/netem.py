@@ -38,8 +38,8 @@ import ipaddress
 import math
 import random
 import socket
-from dataclasses import dataclass, field
-from typing import Iterable
+from collections.abc import Iterable
+from dataclasses import dataclass
 
 from offboard.errors import ConfigError
 
@@ -143,7 +143,7 @@ def resolve_ipv4(host: str, port: int, what: str) -> tuple[str, int]:
         infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
     except (socket.gaierror, UnicodeError) as exc:
         raise ConfigError(f"{what}: cannot resolve {host!r} ({exc}); give an IPv4 address like 127.0.0.1") from None
-    return infos[0][4][0], port
+    return str(infos[0][4][0]), port
 
 
 def parse_hostport(text: str, what: str) -> tuple[str, int]:
@@ -165,7 +165,7 @@ class _Session:
 
 
 class _ListenProtocol(asyncio.DatagramProtocol):
-    def __init__(self, proxy: "UdpProxy"):
+    def __init__(self, proxy: UdpProxy):
         self.proxy = proxy
 
     def datagram_received(self, data: bytes, addr) -> None:
@@ -176,7 +176,7 @@ class _ListenProtocol(asyncio.DatagramProtocol):
 
 
 class _UpstreamProtocol(asyncio.DatagramProtocol):
-    def __init__(self, proxy: "UdpProxy", session: _Session):
+    def __init__(self, proxy: UdpProxy, session: _Session):
         self.proxy, self.session = proxy, session
 
     def datagram_received(self, data: bytes, addr) -> None:
@@ -251,6 +251,18 @@ class UdpProxy:
         self._started_at = self._loop.time()
 
     @property
+    def _running_loop(self) -> asyncio.AbstractEventLoop:
+        """The event loop the proxy runs in (set by `start`)."""
+        assert self._loop is not None, "UdpProxy.start() has not run"
+        return self._loop
+
+    @property
+    def _stop_event(self) -> asyncio.Event:
+        """Set when the proxy stops (created by `start`)."""
+        assert self._stopped is not None, "UdpProxy.start() has not run"
+        return self._stopped
+
+    @property
     def listen_address(self) -> tuple[str, int]:
         """The bound (host, port) of the listen socket (after `start`)."""
         if self._listen_transport is None:
@@ -263,7 +275,7 @@ class UdpProxy:
         return self._started_at
 
     def elapsed_s(self) -> float:
-        return 0.0 if self._started_at is None else self._loop.time() - self._started_at
+        return 0.0 if self._started_at is None else self._running_loop.time() - self._started_at
 
     async def stop(self) -> None:
         """Close the sockets; datagrams still delayed are dropped (counted as cancelled)."""
@@ -285,7 +297,7 @@ class UdpProxy:
         self._sessions.clear()
         self._listen_transport.close()
         self._listen_transport = None
-        self._stopped.set()
+        self._stop_event.set()
         await asyncio.sleep(0)  # let the transports finish closing
 
     def request_stop(self) -> None:
@@ -298,16 +310,16 @@ class UdpProxy:
         await self.start()
         try:
             if duration_s is None:
-                await self._stopped.wait()
+                await self._stop_event.wait()
             else:
                 try:
-                    await asyncio.wait_for(self._stopped.wait(), duration_s)
-                except (TimeoutError, asyncio.TimeoutError):
+                    await asyncio.wait_for(self._stop_event.wait(), duration_s)
+                except TimeoutError:
                     pass
         finally:
             await self.stop()
 
-    async def __aenter__(self) -> "UdpProxy":
+    async def __aenter__(self) -> UdpProxy:
         await self.start()
         return self
 
@@ -336,7 +348,7 @@ class UdpProxy:
                 old.transport.close()
         session = _Session(client)
         self._sessions[client] = session
-        task = self._loop.create_task(self._connect_upstream(session))
+        task = self._running_loop.create_task(self._connect_upstream(session))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
         return session
@@ -349,7 +361,7 @@ class UdpProxy:
             _tune(sock)
             sock.connect(self.target)
             sock.setblocking(False)
-            transport, _ = await self._loop.create_datagram_endpoint(
+            transport, _ = await self._running_loop.create_datagram_endpoint(
                 lambda: _UpstreamProtocol(self, session), sock=sock)
         except OSError:
             sock.close()
@@ -379,8 +391,10 @@ class UdpProxy:
 
     def _emit_upstream(self, session: _Session, data: bytes) -> None:
         c = self.counters["forward"]
+        transport = session.transport
+        assert transport is not None  # only called once the upstream socket is up
         try:
-            session.transport.sendto(data)
+            transport.sendto(data)
         except OSError:
             c.send_errors += 1
             return
@@ -442,7 +456,7 @@ class UdpProxy:
         def fire() -> None:
             self._pending.pop(box[0], None)
             send(data)
-        box.append(self._loop.call_later(delay, fire))
+        box.append(self._running_loop.call_later(delay, fire))
         self._pending[box[0]] = direction
 
     # ---- reporting

@@ -10,7 +10,10 @@ directly as a box ([disturbance] w_lower / w_upper) draws w uniformly in that bo
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from offboard.control.design import TubeDesign
 from offboard.control.disturbance import wall_pull_bound
@@ -44,7 +47,7 @@ class DisturbanceModel:
         self.ref6 = np.zeros(6)
         self.ref6[[0, 2, 4]] = design.reference
         self.g_max = wall_pull_bound(self.d, sc.x_lower, sc.x_upper)
-        self.W_vertices = []
+        self.W_vertices: list[tuple[tuple[int, ...], np.ndarray]] | None = []
         for a in design.axes:
             parts = [a.W] if a.name != "coupled" else None
             if parts is None:  # coupled: W is the product of per-axis W; draw per axis
@@ -67,7 +70,7 @@ class DisturbanceModel:
             u = self.rng.uniform(-1, 1, 6)
             if self.kind == "extreme":
                 u = np.sign(u)
-            return 0.5 * (d.w_lower + d.w_upper) + 0.5 * (d.w_upper - d.w_lower) * u
+            return np.asarray(0.5 * (d.w_lower + d.w_upper) + 0.5 * (d.w_upper - d.w_lower) * u, float)
         k = len(self.gp)
         acc = (self.rng.uniform(-1, 1, (3, k)) * d.random_accel_max_mps2
                + self.rng.uniform(-1, 1, (3, k)) * (d.tracking_accel_max_mps2 if self.tracking else 0.0))
@@ -75,6 +78,7 @@ class DisturbanceModel:
             acc = np.sign(self.rng.uniform(-1, 1, (3, 1))) * (d.random_accel_max_mps2 + d.tracking_accel_max_mps2)
             acc = np.repeat(acc, k, axis=1)
         if d.wall_normal is not None and d.wall_accel_max_mps2 > 0:
+            assert d.wall_point_m is not None  # the scenario sets the wall normal and point together
             p = (x + self.ref6)[[0, 2, 4]]  # position about the reference point
             dist = float(d.wall_normal @ (p - d.wall_point_m))
             pull = d.wall_accel_max_mps2 * np.exp(-max(dist, 0.0) / d.wall_decay_m)
@@ -93,8 +97,9 @@ def lag_model(dt: float, tau: float) -> tuple[np.ndarray, np.ndarray]:
     return first_order_lag(dt, tau)
 
 
-def simulate(design: TubeDesign, controller_kind: str = "modified", x0=None, steps: int = 60, seed: int = 0,
-             disturbance: str = "model", solver: str = "daqp", actuator_lag_s: float = 0.0) -> dict:
+def simulate(design: TubeDesign, controller_kind: str = "modified", x0: ArrayLike | None = None, steps: int = 60,
+             seed: int = 0, disturbance: str = "model", solver: str = "daqp",
+             actuator_lag_s: float = 0.0) -> dict[str, Any]:
     """Run the closed loop for `steps` periods; returns arrays (paper axes, relative to the reference):
     t (steps+1,), x (steps+1, 6), u, u_bar (steps, 3), x_bar (steps, 6), w (steps, 6), status (steps,) str,
     tube_distance, solve_time_s (steps,), in_tube (steps,) bool, x_bar_traj (steps, N+1, 6).
