@@ -91,12 +91,14 @@ def scenario_text(text: str, name: str, w_lower: np.ndarray, w_upper: np.ndarray
     if model is not None:
         blocks += [""] + ["[model]"] + [f"# {c}" for c in model_comments] + [
             f"kind = {_toml_str(model['kind'])}",
-            f"tau_s = {_num_or_list(model['tau_s'])}         # s, first-order lag of the achieved acceleration (0: none)",
+            f"tau_s = {_num_or_list(model['tau_s'])}         # s, first-order lag of the achieved acceleration "
+            "(0: none)",
             f"delay_s = {_num_or_list(model['delay_s'])}       # s, pure delay from the setpoint to the achieved "
             "acceleration",
         ] + ([f"structure = {_toml_str(structure)}"] if structure else []) + [
             "", "[tube]",
-            "# the template RPI set (sets.template_rpi): the least RPI polytope of a fixed set of normals; its bound on",
+            "# the template RPI set (sets.template_rpi): the least RPI polytope of a fixed set of normals; its "
+            "bound on",
             "# K z is tighter than Z_6's, and it has few facets in 3-D (the lag's (p, v, a) axes)",
             'method = "template"']
     blocks += [""] + ["[disturbance]"] + [f"# {c}" for c in comments] + [
@@ -340,7 +342,8 @@ def report_text(res: dict) -> str:
         L.append(f"  {ax}: {m['model']:9s} tau {m['tau_s']:.3f} s, delay {m['delay_s']:.3f} s{flag}")
         L.append(f"      {sc}")
         lg = m["scores"]["lag"]
-        L.append(f"      (lag alone: tau {lg['tau_s']:.3f} s; lag+delay: tau {m['scores']['lag+delay']['tau_s']:.3f} s, "
+        L.append(f"      (lag alone: tau {lg['tau_s']:.3f} s; "
+                 f"lag+delay: tau {m['scores']['lag+delay']['tau_s']:.3f} s, "
                  f"delay {m['scores']['lag+delay']['delay_s']:.3f} s)")
     sm = res["scenario_model"]
     if np.ndim(sm["tau_s"]) == 0:
@@ -385,7 +388,8 @@ def report_text(res: dict) -> str:
     if poly:
         L.append("  the same residuals as an 8-facet polytope (the scenario takes a box; area against the box):")
         for ax, s in poly.items():
-            L.append(f"    {ax}: area {s['area']:.3g} vs box {s['box_area']:.3g} ({100 * s['area'] / s['box_area']:.0f} %); "
+            L.append(f"    {ax}: area {s['area']:.3g} vs box {s['box_area']:.3g} "
+                     f"({100 * s['area'] / s['box_area']:.0f} %); "
                      f"held-out inside {_share(s['held_out_share_inside'])}")
     if res.get("E"):
         L.append("E, estimation error (estimate - truth) while airborne (truth 1 m above its start), box; held out: "
@@ -394,7 +398,8 @@ def report_text(res: dict) -> str:
         for ax, s in res["E"].items():
             lo, hi = s["lower"], s["upper"]
             md = s["median"]
-            L.append(f"    {ax}: p in [{lo[0]:.4g}, {hi[0]:.4g}] m, v in [{lo[1]:.4g}, {hi[1]:.4g}] m/s (median {md[0]:.3g} m, "
+            L.append(f"    {ax}: p in [{lo[0]:.4g}, {hi[0]:.4g}] m, v in [{lo[1]:.4g}, {hi[1]:.4g}] m/s "
+                     f"(median {md[0]:.3g} m, "
                      f"{md[1]:.3g} m/s); inside: fit {_share(s['fit_share_inside'])} of {s['n_fit']}, held-out "
                      f"{_share(s['held_out_share_inside'])} of {s['n_held_out']}")
     else:
@@ -416,7 +421,8 @@ def report_text(res: dict) -> str:
             L.append(f"  {ln}")
         wi = d.get("what_if")
         if wi:
-            u = ", ".join(f"{ax} ±{max(-lo, hi):.3g}" for ax, lo, hi in zip(AXES, wi["u_lower"], wi["u_upper"]))
+            u = ", ".join(f"{ax} ±{max(-lo, hi):.3g}"
+                          for ax, lo, hi in zip(AXES, wi["u_lower"], wi["u_upper"], strict=True))
             if wi["accepted"]:
                 L.append(f"  with U widened to hold KZ (+10 %: {u} m/s²) and X to hold 1.5 Z, this W and K give a tube "
                          f"(design accepts; x0 {'in' if wi['x0_in_X_N'] else 'NOT in'} X_N)")
@@ -429,16 +435,20 @@ def report_text(res: dict) -> str:
     L.append("tightest X the tube can guarantee: the bounding box of Z ⊕ (-E) (the true x stays in x̄ ⊕ Z ⊕ (-E)); "
              "X must be strictly larger:")
     for i, ax in enumerate(AXES):
-        L.append(f"    {ax}: p in [{gl[2 * i]:.4g}, {gu[2 * i]:.4g}] m, v in [{gl[2 * i + 1]:.4g}, {gu[2 * i + 1]:.4g}] m/s"
+        L.append(f"    {ax}: p in [{gl[2 * i]:.4g}, {gu[2 * i]:.4g}] m, "
+                 f"v in [{gl[2 * i + 1]:.4g}, {gu[2 * i + 1]:.4g}] m/s"
                  f"  with {d['axes'][ax]['guaranteed_with']}")
     L.append("per axis:")
     for i, ax in enumerate(AXES):
         w = res["W"]["scenario"][ax]
         e = (res.get("E") or {}).get(ax)
         a = d["axes"][ax]
-        L.append(f"  {ax}: model {res['models'][ax]['model']} (scenario: {sm['kind']}); W p ±{max(-w['lower'][0], w['upper'][0]):.3g} m, "
-                 f"v ±{max(-w['lower'][1], w['upper'][1]):.3g} m/s, held-out inside {_share(w['held_out_share_inside'])}; "
-                 + (f"E p ±{max(-e['lower'][0], e['upper'][0]):.3g} m, v ±{max(-e['lower'][1], e['upper'][1]):.3g} m/s, "
+        L.append(f"  {ax}: model {res['models'][ax]['model']} (scenario: {sm['kind']}); "
+                 f"W p ±{max(-w['lower'][0], w['upper'][0]):.3g} m, "
+                 f"v ±{max(-w['lower'][1], w['upper'][1]):.3g} m/s, "
+                 f"held-out inside {_share(w['held_out_share_inside'])}; "
+                 + (f"E p ±{max(-e['lower'][0], e['upper'][0]):.3g} m, "
+                    f"v ±{max(-e['lower'][1], e['upper'][1]):.3g} m/s, "
                     f"held-out inside {_share(e['held_out_share_inside'])}; " if e else "E {0} (no truth); ")
                  + f"{'fits' if a['kz_in_u'] and a['z_in_x'] else 'does NOT fit'} (KZ ⊂ U {a['kz_in_u']}, "
                  f"Z ⊕ (-E) ⊂ X {a['z_in_x']}); guaranteed p ±{max(-gl[2 * i], gu[2 * i]):.3g} m, "
