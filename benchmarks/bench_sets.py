@@ -66,7 +66,7 @@ def baseline_mrpi(A_K, eps):
     F = np.array([[1, 0], [-1, 0], [0, 1], [0, -1.0]])
     g = np.array([W_HI[0], -W_LO[0], W_HI[1], -W_LO[1]])
     Ai, sp, sn = np.eye(2), np.zeros(2), np.zeros(2)
-    for s in range(1, 10000):
+    for s in range(1, 10000):  # noqa: B007 - the last s is the result, used below
         P = Wv @ Ai.T
         sp += P.max(0)
         sn += (-P).max(0)
@@ -85,7 +85,7 @@ def baseline_mrpi(A_K, eps):
 def baseline_mpi(A_cl, F, g, max_iter=500):
     for it in range(max_iter):
         ok = True
-        for f, gi in zip(F, g):
+        for f, gi in zip(F, g, strict=True):
             r = linprog(-(f @ A_cl), A_ub=F, b_ub=g, bounds=[(None, None)] * 2, method="highs")
             if -r.fun > gi + 1e-9:
                 ok = False
@@ -181,7 +181,7 @@ def main(argv=None):
     print("\n3-D: one first-order-lag axis (p, v, a), tau = 0.05 s, W 1e-6 thick along a: "
           "Z_6, X̄ = X ⊖ Z, Ω, X̄_15, X̄_15 ⊕ Z")
     fast, ref = lag_design(), lag_design_reference()
-    for name, P, Q in zip(("Z_6", "Ω", "X̄_15", "X̄_15 ⊕ Z"), fast, ref):
+    for name, P, Q in zip(("Z_6", "Ω", "X̄_15", "X̄_15 ⊕ Z"), fast, ref, strict=True):
         D = np.vstack([np.eye(3), -np.eye(3), _DIRS])
         d = np.abs((P.vertices @ D.T).max(axis=0) - (Q.vertices @ D.T).max(axis=0)).max()
         print(f"  {name:<10} vertices fast {len(P.vertices):5d} reference {len(Q.vertices):5d}   "
@@ -205,7 +205,7 @@ def planar(args):
     ours = ours_fig2(A_K, W, 8)
     base = baseline_fig2(A_K, 8)
     print(f"{'i':>2} {'area (ours)':>14} {'v (ours)':>8} {'area (baseline)':>16} {'v (baseline)':>12}")
-    for i, ((a, v), (ab, vb)) in enumerate(zip(ours, base)):
+    for i, ((a, v), (ab, vb)) in enumerate(zip(ours, base, strict=True)):
         print(f"{i:>2} {a:14.8f} {v:8d} {ab:16.8f} {vb:12d}")
     t_ours, t_base = compare(lambda: ours_fig2(A_K, W, 8), lambda: baseline_fig2(A_K, 8), args.repeat)
     print()
@@ -220,7 +220,8 @@ def planar(args):
         assert sb == r.s
         print(f"  eps={eps:.0e}: s={r.s:3d} alpha={r.alpha:.3e} vertices={len(r.Z.vertices):4d} "
               f"area={r.Z.volume:.8f} (baseline area {ConvexHull(Zb).volume:.8f}, vertices {len(Zb)})")
-        row(f"  mrpi_outer eps={eps:.0e}", compare(lambda: mrpi_outer(A_K, W, eps), lambda: baseline_mrpi(A_K, eps),
+        row(f"  mrpi_outer eps={eps:.0e}", compare(lambda eps=eps: mrpi_outer(A_K, W, eps),
+                                                   lambda eps=eps: baseline_mrpi(A_K, eps),
                                                    args.repeat, max(3, args.repeat // 10)))
 
     print("\nMaximal positively invariant set (section 6.2), K_f poles {0.95, 0.90}")

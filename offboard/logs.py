@@ -164,7 +164,7 @@ class StepLog(_FailOnce):
         row += [f"{float(v):.6g}" for v in x_bar]
         row += [f"{float(v):.6g}" for v in u]
         row += [f"{float(v):.6g}" for v in u_bar]
-        row += [f"{float(a) - float(b):.6g}" for a, b in zip(u, u_bar)]
+        row += [f"{float(a) - float(b):.6g}" for a, b in zip(u, u_bar, strict=True)]
         row += [f"{float(v):.6g}" for v in reference]
         row += [f"{float(v):.6g}" for v in accel_ned]
         row += [""] * 6 if residual is None else [f"{float(v):.6g}" for v in residual]  # empty: no residual
