@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import GcsListener, check_summary_against_tlog, tlog_facts
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from test_demo import check_summary_against_tlog, tlog_facts
 
 from offboard.commands.demo import SimProcess, fly_demo
 
@@ -36,36 +36,6 @@ def bad_scenario(tmp_path) -> Path:
     p = tmp_path / "near_wall.toml"
     p.write_text(text)
     return p
-
-
-class GcsListener:
-    """The simulator's GCS link, received on a plain UDP socket and decoded by pymavlink (a real peer)."""
-
-    def __init__(self, port):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", port))
-        self.sock.setblocking(False)
-        self.mav = mavlink.MAVLink(None)
-        self.mav.robust_parsing = True
-        self.heartbeats = []
-
-    async def wait_heartbeat(self, pred, timeout_s):
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
-        while loop.time() < deadline:
-            try:
-                data = await asyncio.wait_for(loop.sock_recv(self.sock, 4096), deadline - loop.time())
-            except TimeoutError:
-                break
-            for m in self.mav.parse_buffer(data) or []:
-                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
-                    self.heartbeats.append((m.custom_mode, m.base_mode))
-                    if pred(m):
-                        return m
-        return None
-
-    def close(self):
-        self.sock.close()
 
 
 def agent_cmd(url, tmp_path, name, *extra):

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 
 import pytest
+from helpers import check_on_ground as _check_on_ground
+from helpers import until as _until
 from test_sim_mavlink_support import SimProcess
 
 mavsdk = pytest.importorskip("mavsdk")
@@ -22,33 +23,6 @@ from mavsdk.asyncio.plugins.param import ParamAsync  # type: ignore[import-untyp
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # type: ignore[import-untyped]  # noqa: E402
 from mavsdk.plugins.offboard import AccelerationNed  # type: ignore[import-untyped]  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, LandedState  # type: ignore[import-untyped]  # noqa: E402
-
-
-async def _until(read, pred, timeout: float = 15.0, every: float = 0.05):  # noqa: ASYNC109 -- a poll
-    """Poll an async getter until pred(value) holds; returns the value (fails the test on timeout)."""
-    deadline = time.monotonic() + timeout
-    last = None
-    while time.monotonic() < deadline:
-        last = await read()
-        if pred(last):
-            return last
-        await asyncio.sleep(every)
-    raise AssertionError(f"condition not met within {timeout} s; last value {last!r}")
-
-
-async def _check_on_ground(tel) -> None:
-    """The vehicle at rest on the ground: position, attitude (Euler and quaternion) level and finite.
-
-    MAVSDK's getters return its "nothing received yet" value, NaN, until the first message of each kind:
-    position_velocity_ned comes from LOCAL_POSITION_NED, attitude_euler from ATTITUDE, attitude_quaternion
-    from ATTITUDE_QUATERNION, three streams at their own rates. So each is waited for on its own: a finite
-    position says nothing about whether an ATTITUDE has arrived yet."""
-    pv = await _until(tel.position_velocity_ned, lambda p: math.isfinite(p.position.down_m))
-    assert abs(pv.position.down_m) < 0.05
-    att = await _until(tel.attitude_euler, lambda a: math.isfinite(a.roll_deg) and math.isfinite(a.pitch_deg))
-    assert abs(att.roll_deg) < 1 and abs(att.pitch_deg) < 1
-    q = await _until(tel.attitude_quaternion, lambda q: math.isfinite(q.w))
-    assert math.isclose(q.w ** 2 + q.x ** 2 + q.y ** 2 + q.z ** 2, 1.0, abs_tol=1e-4)
 
 
 async def _fly(sim: SimProcess) -> None:
