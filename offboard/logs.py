@@ -167,7 +167,7 @@ class StepLog(_FailOnce):
         row += [f"{float(a) - float(b):.6g}" for a, b in zip(u, u_bar, strict=True)]
         row += [f"{float(v):.6g}" for v in reference]
         row += [f"{float(v):.6g}" for v in accel_ned]
-        row += [""] * 6 if residual is None else [f"{float(v):.6g}" for v in residual]  # empty: no residual
+        row += ["nan"] * 6 if residual is None else [f"{float(v):.6g}" for v in residual]  # nan: no residual
         try:
             self._w.writerow(row)
             self._f.flush()
@@ -252,7 +252,7 @@ def open_log(kind, path: str | os.PathLike, flag: str, *, overwrite: bool = Fals
 def read_steps(path: str | os.PathLike) -> dict:
     """steps.csv -> dict of numpy arrays: time_boot_ms (n,), x, x_bar (n, 6), u, u_bar, K_dx, ref,
     accel_ned (n, 3), solve_time_ms, tube_distance (n,), in_tube (n,) bool, status and phase (lists), and w
-    (n, 6): the one-step residual of each step (NaN where there was none, or in a log without the columns)."""
+    (n, 6): the one-step residual of each step (NaN where there was none: written as nan; also in a log without the columns)."""
     import numpy as np
 
     with open(path, newline="") as f:
