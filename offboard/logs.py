@@ -252,7 +252,8 @@ def open_log(kind, path: str | os.PathLike, flag: str, *, overwrite: bool = Fals
 def read_steps(path: str | os.PathLike) -> dict:
     """steps.csv -> dict of numpy arrays: time_boot_ms (n,), x, x_bar (n, 6), u, u_bar, K_dx, ref,
     accel_ned (n, 3), solve_time_ms, tube_distance (n,), in_tube (n,) bool, status and phase (lists), and w
-    (n, 6): the one-step residual of each step (NaN where there was none: written as nan; also in a log without the columns)."""
+    (n, 6): the one-step residual of each step (NaN where there was none, written as nan; also in a log without
+    the columns)."""
     import numpy as np
 
     with open(path, newline="") as f:
