@@ -109,7 +109,8 @@ def run_cli(*argv):
     (("no-such-command",), "invalid choice"),
     (("fly", "--connect", "udpin:127.0.0.1:0", "--rate", "5"), "--rate"),
     (("fly", "--connect", "udpin:127.0.0.1:0", "--hold", "0"), "--hold"),
-    (("design", "--scenario", "/nonexistent/scenario.toml"), "scenario"),
+    pytest.param(("design", "--scenario", "/nonexistent/scenario.toml"), "scenario",
+                 marks=pytest.mark.slow),  # the design's imports: about 3 s
 ], ids=["unknown-command", "fly-rate", "fly-hold", "design-missing-scenario"])
 def test_bad_input_is_one_line_and_exit_2(argv, says):
     code, lines, err = run_cli(*argv)

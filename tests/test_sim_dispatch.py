@@ -113,6 +113,7 @@ class Sim:
         return json.loads(lines[0].removeprefix("sim: stats ")), err
 
 
+@pytest.mark.slow  # a simulator process: over 2 s
 def test_stats_line_is_one_json_object_counting_each_links_packets():
     sim = Sim(duration=1.5)
     try:
@@ -138,6 +139,7 @@ def test_stats_line_is_one_json_object_counting_each_links_packets():
     assert sum(m.get_type() == "AUTOPILOT_VERSION" for m in sim.messages) == 5
 
 
+@pytest.mark.slow  # a simulator process: over 2 s
 def test_stats_line_carries_the_signing_counts(tmp_path):
     key = tmp_path / "key"
     key.write_bytes(b"tubeflight dispatch test passphrase\n")
@@ -157,6 +159,7 @@ def test_stats_line_carries_the_signing_counts(tmp_path):
     assert not [m for m in sim.messages if m.get_type() == "COMMAND_ACK"]
 
 
+@pytest.mark.slow  # a simulator process per flavour: over 2 s each
 @pytest.mark.parametrize("flavour, acked", [("px4", mavlink.MAV_CMD_DO_SET_MODE),
                                             ("ardupilot", mavlink.MAVLINK_MSG_ID_SET_MODE)])
 def test_set_mode_ack_names_what_each_autopilot_names(flavour, acked):

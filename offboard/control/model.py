@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 from numpy.typing import ArrayLike
 
 AXES = ("x", "y", "z")
@@ -72,6 +71,8 @@ def place_poles(A: np.ndarray, B: np.ndarray, poles: ArrayLike) -> np.ndarray:
         e[0, -1] = 1.0
         K: np.ndarray = -e @ np.linalg.solve(C, phi)
         return K
+    import scipy.signal  # here, not at the top: it costs about 1 s of every command's start-up
+
     Km: np.ndarray = -scipy.signal.place_poles(A, B, poles).gain_matrix
     return Km
 
