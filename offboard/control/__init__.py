@@ -6,6 +6,10 @@
     design.py       TubeDesign: K, W, Z, X̄ = X ⊖ Z, Ū = U ⊖ KZ, K_f, Q_f, X̄_f, X̄_N (per axis or coupled 6-D)
     qp.py           the condensed parametric QPs of P_N and P̌_N, built once; QPBackend/make_solver;
                     qp_daqp, qp_proxsuite, qp_qpsolvers
-    mpc.py          TubeMPC (4.1), ModifiedTubeMPC (4.2), StepResult
+    mpc.py          TubeMPC (4.1), ModifiedTubeMPC (4.2)
+    tube_controller.py  the step both share: setup, the step, the safe fallback, reference changes
+    prediction.py   delay compensation (the lag states, ZOH prediction maps) and the one-step residual
+    step_maps.py    the QP blocks, the post-processing product P, the active-set batch
+    step_result.py  StepResult (one step's u, status, tube margins, nominal arrays) and its layout
     closed_loop.py  simulate(design, "tube" | "modified", x0, steps, seed) on the linear model
 """
