@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.agent_base import AgentBase
 from offboard.frames import body_frd_to_ned
-from offboard.link import LinkError
+from offboard.link_transport import LinkError
 from offboard.vocab import COMMANDING_PHASES, Outcome
 
 

@@ -22,7 +22,8 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.link import CommandRejected, LinkError
+from offboard.link_commands import CommandRejected
+from offboard.link_transport import LinkError
 from offboard.vocab import Autopilot, Phase
 
 RETRY_RESULTS = (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_FAILED)

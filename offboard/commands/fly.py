@@ -99,7 +99,8 @@ def add_parser(subparsers) -> None:
 async def fly(args) -> int:
     from offboard import TubeDesign
     from offboard.agent import Agent, AgentConfig
-    from offboard.link import Link, LinkError
+    from offboard.link import Link
+    from offboard.link_transport import LinkError
     from offboard.logs import LogFailures, StepLog, TlogWriter, open_log
     from offboard.vocab import Outcome
 
