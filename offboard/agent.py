@@ -266,6 +266,28 @@ class Agent(ReaderMixin, ControlMixin, TubeMixin):
         """From now on the autopilot has the vehicle (its own LAND): leaving offboard control is no abort."""
         self._releasing = True
 
+    async def land_and_wait(self, failure: type[Exception] = LinkError) -> None:
+        """Hand the vehicle to the autopilot's own landing and wait until it is down (disarmed, landed state
+        on ground, or at the ground height and still), then release the autopilot's mode; `failure` (e.g.
+        LinkError) is raised when it is not down within the landing timeout."""
+        seq, link, cfg = self.sequence, self.link, self.cfg
+        if seq is None:
+            raise failure("cannot land: the autopilot is not known yet (no heartbeat)")
+        self.release_control()
+        await seq.land()
+        self.phase = Phase.LAND
+        self.event("landing")
+        ground = self.ground_d if self.ground_d is not None else 0.0
+        ok = await self.wait_state(
+            lambda s: (not link.vehicle.armed) or link.vehicle.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+            or (s.pos[2] > ground - 0.05 and abs(s.vel[2]) < 0.05),
+            cfg.land_timeout_s, "landing")
+        if not ok:
+            raise failure(f"not landed within {cfg.land_timeout_s:g} s")
+        self.phase = Phase.LANDED
+        await seq.release()
+        self.event("landed")
+
     async def _request_streams(self, extra=()) -> None:
         L = self.link
         want = [(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.state_rate_hz),

@@ -15,7 +15,6 @@ import asyncio
 from typing import TYPE_CHECKING
 
 import numpy as np
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.errors import FlightRefused
 from offboard.frames import paper_state_relative
@@ -81,20 +80,7 @@ class TubeMission:
         if not cfg.land:
             agent.event("holding the last reference with the MPC (no landing asked): Ctrl-C to stop")
             await asyncio.Event().wait()
-        agent.release_control()
-        await seq.land()
-        agent.phase = Phase.LAND
-        agent.event("landing")
-        ground = agent.ground_d if agent.ground_d is not None else 0.0
-        ok = await agent.wait_state(
-            lambda s: (not link.vehicle.armed) or link.vehicle.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
-            or (s.pos[2] > ground - 0.05 and abs(s.vel[2]) < 0.05),
-            cfg.land_timeout_s, "landing")
-        if not ok:
-            raise LinkError(f"not landed within {cfg.land_timeout_s:g} s")
-        agent.phase = Phase.LANDED
-        await seq.release()
-        agent.event("landed")
+        await agent.land_and_wait(LinkError)
         agent.report.outcome = Outcome.COMPLETED
         agent.report.message = "flight completed"
 

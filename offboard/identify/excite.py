@@ -176,7 +176,7 @@ class ExcitationMission:
 
     # ---------------------------------------------------------------- the mission
     async def fly(self, agent: Agent) -> None:
-        link, cfg, plan = agent.link, agent.cfg, self.plan
+        link, plan = agent.link, self.plan
         agent.u_lo = np.minimum(agent.u_lo, -plan.amplitude)  # the commands are the plan's, clipped to it
         agent.u_hi = np.maximum(agent.u_hi, plan.amplitude)
         seq, deadline = await agent.start_up()
@@ -209,19 +209,7 @@ class ExcitationMission:
                 await self._one_doublet(agent, k, axis)
         agent.stream_hold(self.hold_ned)
         await agent.vehicle_sleep(plan.hold_s)
-        agent.release_control()
-        await seq.land()
-        agent.phase = Phase.LAND
-        agent.event("landing")
-        ground = agent.ground_d if agent.ground_d is not None else 0.0
-        ok = await agent.wait_state(
-            lambda s: (not link.vehicle.armed) or link.vehicle.landed_state == 1  # MAV_LANDED_STATE_ON_GROUND
-            or (s.pos[2] > ground - 0.05 and abs(s.vel[2]) < 0.05), cfg.land_timeout_s, "landing")
-        if not ok:
-            raise ExcitationFailed(f"not landed within {cfg.land_timeout_s:g} s")
-        agent.phase = Phase.LANDED
-        await seq.release()
-        agent.event("landed")
+        await agent.land_and_wait(ExcitationFailed)
         agent.report.outcome = Outcome.COMPLETED
         agent.report.message = f"excitation flown: {self.flown} doublets, {len(self.cut)} cut short"
 
