@@ -64,7 +64,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing on both sides: the simulator and the agent get this key (32 raw bytes "
                         "or a passphrase, mode 600); the agent then requires signing")
-    from offboard.mqtt import add_mqtt_arguments
+    from offboard.mqtt_config import add_mqtt_arguments
 
     add_mqtt_arguments(p)  # the agent's state/status/events/commands AND the simulator's truth, one broker
     from offboard.logs import add_log_arguments
@@ -400,7 +400,8 @@ async def fly_demo_mqtt(mqtt_cfg, args, config: DemoConfig | None = None, /, *, 
                         **kw) -> dict:
     """fly_demo with the agent's MqttBridge (as `offboard fly --mqtt`) and the simulator's truth on one broker."""
     from offboard.commands.fly import _apply_commands
-    from offboard.mqtt import MqttBridge, state_message
+    from offboard.mqtt import MqttBridge
+    from offboard.mqtt_telemetry import state_message
 
     c = demo_config(config, **{k: kw.pop(k) for k in list(kw) if k in _DEMO_FIELDS or k == "lockstep"})
     agent_ref: dict[str, Any] = {}  # "agent": the Agent, once it flies
@@ -458,7 +459,7 @@ def run(args) -> int:
         print("\r  " + line[:148].ljust(148), end="", file=sys.stderr, flush=True)
 
     from offboard.logs import demo_out_dir
-    from offboard.mqtt import config_from_args as mqtt_config
+    from offboard.mqtt_config import config_from_args as mqtt_config
 
     mqtt_cfg = mqtt_config(args)  # None without --mqtt
     config = DemoConfig(

@@ -87,7 +87,7 @@ def add_parser(subparsers) -> None:
                         "everything sent is signed, badly signed or replayed frames are dropped")
     p.add_argument("--require-signing", action="store_true",
                    help="with --signing-key: drop unsigned frames and refuse an unsigned vehicle before arming")
-    from offboard.mqtt import add_mqtt_arguments
+    from offboard.mqtt_config import add_mqtt_arguments
 
     add_mqtt_arguments(p)
     from offboard.logs import add_log_arguments
@@ -121,7 +121,7 @@ async def fly(args) -> int:
     def log(text):
         print(("\n" if tty else "") + text, file=sys.stderr, flush=True)
 
-    from offboard.mqtt import config_from_args
+    from offboard.mqtt_config import config_from_args
 
     mqtt_cfg = config_from_args(args)
     bridge = None
@@ -142,7 +142,7 @@ async def fly(args) -> int:
             bridge.publish_event("agent", text=text)
 
     def telemetry(state):
-        from offboard.mqtt import state_message
+        from offboard.mqtt_telemetry import state_message
 
         bridge.publish_state(state_message(**state))
 
