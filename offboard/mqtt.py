@@ -87,6 +87,11 @@ runs this very text)::
 (Or ``async with MqttBridge(...) as bridge:``. A separate task may instead ``cmd = await
 bridge.commands.get()``.) CLI options for ``fly``/``demo``/``sim``: `add_mqtt_arguments(parser)` adds
 them and `config_from_args(args)` reads them (None when ``--mqtt`` is absent).
+
+The bridge is built in parts, one module each: mqtt_config (URL, TLS, CLI options, topic names),
+mqtt_telemetry (strict JSON, `state_message`), mqtt_commands (`parse_command`, `Command`), mqtt_session
+(connect/reconnect loop and publishing), mqtt_incoming (commands checked, queued and acknowledged); `MqttBridge`
+here adds what the control loop calls.
 """
 
 from __future__ import annotations

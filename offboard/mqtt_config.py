@@ -1,11 +1,6 @@
 """Where the MQTT bridge connects and on which topics: the broker URL and TLS settings (MqttConfig), the
-``--mqtt`` command-line options, and the topic names under ``<prefix>/<vehicle>``.
-
-Broker URL: ``mqtt://[user:pass@]HOST[:PORT][/prefix]`` (plain TCP, default port 1883) or
-``mqtts://...`` (TLS, default port 8883; the server certificate is checked against the system CAs or
-``ca_file``/``--mqtt-ca``; a client certificate with ``cert_file``/``key_file``, ``--mqtt-cert``/``--mqtt-key``).
-The prefix defaults to ``tubeflight``. Percent-escape ``@ : /`` inside user or password. A password can
-come from ``--mqtt-password-file`` instead of the URL (so it does not show in the process list).
+``--mqtt`` command-line options, and the topic names under ``<prefix>/<vehicle>`` (Topics). The URL forms and
+the topics are described in offboard/mqtt.py.
 """
 
 from __future__ import annotations
