@@ -27,10 +27,14 @@ def _vec3(text: str, what: str, bound: float = 1e4, unit: str = "m") -> tuple[fl
 
 
 def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
-    from sim.checks import OneLineParser
+    from sim.checks import OneLineParser, number
 
     p = OneLineParser(prog=prog, description="A MAVLink 2 quadrotor that PX4/ArduPilot clients fly (NED, SI units).")
     add_arguments(p)
+    p.add_argument("--fleet", type=number(1, 100, "vehicles", integer=True), default=None, metavar="N",
+                   help="serve N vehicles from this one process: vehicle k is exactly `--instance I+k` (its own "
+                        "ports and system id; I = --instance); every other flag applies to all; not with "
+                        "--lockstep or explicit ports (sim/fleet.py)")
     return p
 
 
@@ -199,26 +203,16 @@ def _disturbances(args):
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    fleet = None
     try:
         cfg = config_from_args(args)
         from sim import mqtt_truth
 
         truth_cfg = mqtt_truth.config_from_args(args)  # None without --mqtt; ValueError (exit 2) without paho
-        from sim.app import Vehicle, install_signal_handlers
-
-        vehicle = Vehicle(cfg)
-        if getattr(args, "truth_log", None):
-            from sim.truth_log import TruthLog
-
-            try:
-                vehicle.truth_log = TruthLog(args.truth_log)
-            except OSError as exc:
-                vehicle.close()
-                raise ValueError(f"--truth-log {args.truth_log}: cannot write ({exc.strerror}); give a writable "
-                                 "path") from None
-        if truth_cfg is not None:
-            vehicle.truth = mqtt_truth.TruthPublisher(truth_cfg, log=mqtt_truth.stderr_log(cfg.quiet))
-            vehicle.truth.start()
+        if getattr(args, "fleet", None) is not None:
+            fleet = _build_fleet(args, cfg, truth_cfg)
+        else:
+            vehicle = _build_vehicle(args, cfg, truth_cfg)
     except OSError as exc:
         print(f"sim: error: cannot open a socket: {exc}; choose free ports (--udp-listen, --gcs-listen, --tcp) or "
               "another --instance", file=sys.stderr)
@@ -226,8 +220,46 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"sim: error: {exc}", file=sys.stderr)
         return 2
+    if fleet is not None:
+        from sim.fleet import install_signal_handlers as fleet_signal_handlers
+
+        fleet_signal_handlers(fleet)
+        return fleet.run()
+    from sim.app import install_signal_handlers
+
     install_signal_handlers(vehicle)
     return vehicle.run()
+
+
+def _build_vehicle(args, cfg, truth_cfg):
+    """One vehicle, with its --truth-log and --mqtt outputs."""
+    from sim import mqtt_truth
+    from sim.app import Vehicle
+
+    vehicle = Vehicle(cfg)
+    if getattr(args, "truth_log", None):
+        from sim.truth_log import TruthLog
+
+        try:
+            vehicle.truth_log = TruthLog(args.truth_log)
+        except OSError as exc:
+            vehicle.close()
+            raise ValueError(f"--truth-log {args.truth_log}: cannot write ({exc.strerror}); give a writable "
+                             "path") from None
+    if truth_cfg is not None:
+        vehicle.truth = mqtt_truth.TruthPublisher(truth_cfg, log=mqtt_truth.stderr_log(cfg.quiet))
+        vehicle.truth.start()
+    return vehicle
+
+
+def _build_fleet(args, cfg, truth_cfg):
+    """--fleet N: the N vehicles of one process (sim/fleet.py); ValueError / OSError as for one vehicle."""
+    if truth_cfg is not None or getattr(args, "truth_log", None):
+        raise ValueError("--fleet: not with --mqtt or --truth-log (one vehicle's outputs); run one process per "
+                         "vehicle for those")
+    from sim.fleet import Fleet, fleet_configs
+
+    return Fleet(fleet_configs(cfg, args.fleet))
 
 
 if __name__ == "__main__":

@@ -81,6 +81,9 @@ class SimStats:
     foreign_stamps: int = 0  # setpoints stamped later than the vehicle's clock (not lockstep answers)
 
 
+_BUILD = object()  # send_due_streams: a message due, not built yet
+
+
 def _make_quadrotor(cfg: SimConfig) -> Quadrotor:
     """Build the Quadrotor with whatever of the documented keywords its constructor takes."""
     accepted = inspect.signature(Quadrotor.__init__).parameters
@@ -270,24 +273,21 @@ class Vehicle:
     def _read(self, timeout_s: float) -> None:
         """select() up to timeout_s, then read every readable socket into its link's queue."""
         fds = self._fds()
-        if timeout_s > 0:
-            try:
-                readable, _, _ = select.select(fds, [], [], timeout_s)
-            except InterruptedError:
-                return
-            except ValueError:
-                readable = fds
-            if not readable:
-                return
-        else:
+        try:  # (timeout 0: one select() for all sockets, rather than a read that fails on each idle one)
+            readable, _, _ = select.select(fds, [], [], max(timeout_s, 0.0))
+        except InterruptedError:
+            return
+        except ValueError:
             readable = fds
+        if not readable:
+            return
         if self.tcp_server and self.tcp_server in readable:
             for tl in self.tcp_server.accept():
                 if self.signing is not None:
                     self.signing.attach(tl.mav, link_id=len(self.links))
                 self._add_link(tl, LinkKind.TCP)
         for ls in self.links:
-            if (timeout_s > 0 and ls.link not in readable) or ls.link.closed:
+            if ls.link not in readable or ls.link.closed:
                 continue
             try:
                 n_peers = len(getattr(ls.link, "peers", ()))
@@ -344,19 +344,30 @@ class Vehicle:
         return telemetry.encode(self, name, mav)
 
     def send_due_streams(self) -> None:
+        """Send every stream due now on every link. A message due on several links at once is built once (its
+        fields depend on the vehicle and the time only; each link frames it with its own sequence number)."""
         t = self.clock.t_us
+        made: dict[str, Any] = {}  # name -> the message built at t, or None when withheld
         for ls in self.links:
             for s in ls.streams.values():
-                if s.next_us <= t:
-                    if not telemetry.withheld(self, s.name, t):
-                        if s.name == "LOCAL_POSITION_NED":
-                            self._lpn_sent_at[id(ls)] = t
-                        try:
-                            self.send(ls, telemetry.encode(self, s.name, ls.link.mav))
-                        except Exception as exc:
-                            self._error(f"stream {s.name}: {type(exc).__name__}: {exc}")
-                    while s.next_us <= t:
-                        s.advance()
+                if s.next_us > t:
+                    continue
+                name = s.name
+                if name in made:
+                    msg = made[name]
+                else:
+                    msg = made[name] = None if telemetry.withheld(self, name, t) else _BUILD
+                if msg is not None:
+                    if name == "LOCAL_POSITION_NED":
+                        self._lpn_sent_at[id(ls)] = t
+                    try:
+                        if msg is _BUILD:
+                            msg = made[name] = telemetry.encode(self, name, ls.link.mav)
+                        self.send(ls, msg)
+                    except Exception as exc:
+                        self._error(f"stream {name}: {type(exc).__name__}: {exc}")
+                while s.next_us <= t:
+                    s.advance()
 
     def _control_links(self) -> list[LinkState]:
         """The links a controller flies through: the offboard UDP link and every TCP client (not the GCS link)."""
@@ -459,6 +470,22 @@ class Vehicle:
 
     def step_once(self) -> None:
         """Handle the event at the current sim time, then advance physics to the next event."""
+        t_next = self.event()
+        if not (self.cfg.lockstep and self.lockstep.engaged):
+            while not self._stop:
+                delay = self.clock.wall_delay_until(t_next)
+                if delay < -MAX_LAG_S:  # starved of CPU: slow down rather than race to catch up
+                    self.overrun()
+                    break
+                if delay <= 0:
+                    break
+                if self.poll(min(delay, 0.05)):
+                    t_next = min(t_next, self.next_event_us())  # a handler may have scheduled something sooner
+        self.advance(t_next)
+
+    def event(self) -> int:
+        """The event at the current sim time: handle what arrived, send the telemetry due, the lockstep boundary,
+        the autopilot tick. Returns the sim time (us) of the next event."""
         if not (self.cfg.lockstep and self.lockstep.engaged):
             self.poll(0.0)  # (engaged lockstep: messages are handled at the boundaries only)
         self.send_due_streams()
@@ -470,21 +497,22 @@ class Vehicle:
         t = self.clock.t_us
         if t >= self._next_tick_us:
             self._tick(t)
-        t_next = self.next_event_us()
-        if not (self.cfg.lockstep and self.lockstep.engaged):
-            while not self._stop:
-                delay = self.clock.wall_delay_until(t_next)
-                if delay < -MAX_LAG_S:  # starved of CPU: slow down rather than race to catch up
-                    self.clock.rebase()
-                    self.stats.overruns += 1
-                    break
-                if delay <= 0:
-                    break
-                if self.poll(min(delay, 0.05)):
-                    t_next = min(t_next, self.next_event_us())  # a handler may have scheduled something sooner
-        self.quad.step((t_next - t) * 1e-6, self.accel_sp, self.yaw_sp)
+        return self.next_event_us()
+
+    def overrun(self) -> None:
+        """Behind the wall clock by more than MAX_LAG_S: drop the lag (pace from now), counted."""
+        self.clock.rebase()
+        self.stats.overruns += 1
+
+    def advance(self, t_next: int) -> None:
+        """Step the physics in one chunk to t_next and move the clock there."""
+        self.quad.step((t_next - self.clock.t_us) * 1e-6, self.accel_sp, self.yaw_sp)
         self.clock.advance_to(t_next)
         self.stats.chunks += 1
+
+    def end_us(self) -> int | None:
+        """--duration as sim us, or None."""
+        return None if self.cfg.duration_s is None else int(round(self.cfg.duration_s * 1e6))
 
     def run(self) -> int:
         """Print the ready line and fly until stopped (SIGINT/SIGTERM or --duration). Returns the exit code."""
@@ -493,26 +521,29 @@ class Vehicle:
             self._wait_for_tcp_client()
         self.clock.rebase()
         wall0, cpu0 = wall_now(), time.process_time()
-        end_us = None if self.cfg.duration_s is None else int(round(self.cfg.duration_s * 1e6))
+        end_us = self.end_us()
         try:
             while not self._stop:
                 if end_us is not None and self.clock.t_us >= end_us:
                     break
                 self.step_once()
         finally:
-            self.stats.lockstep_misses = self.lockstep.misses
-            s = self.stats
-            wall, cpu = wall_now() - wall0, time.process_time() - cpu0
-            print(f"sim: stopped at t={self.clock.t_s:.3f} s; loop wall {wall:.3f} s "
-                  f"cpu {cpu:.3f} s; messages in {s.messages_in} out {s.messages_out}; "
-                  f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; overruns {s.overruns}; "
-                  f"handler errors {s.handler_errors}", file=sys.stderr, flush=True)
-            if self.signing is not None:
-                print(f"sim: {self.signing.summary()}", file=sys.stderr, flush=True)
-            print("sim: stats " + json.dumps(self.stats_record(wall, cpu), separators=(",", ":")), file=sys.stderr,
-                  flush=True)
+            self.report(wall_now() - wall0, time.process_time() - cpu0)
             self.close()
         return 0
+
+    def report(self, wall: float, cpu: float) -> None:
+        """The exit lines on stderr: the one-line summary and "sim: stats {JSON}"."""
+        self.stats.lockstep_misses = self.lockstep.misses
+        s = self.stats
+        print(f"sim: stopped at t={self.clock.t_s:.3f} s; loop wall {wall:.3f} s "
+              f"cpu {cpu:.3f} s; messages in {s.messages_in} out {s.messages_out}; "
+              f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; overruns {s.overruns}; "
+              f"handler errors {s.handler_errors}", file=sys.stderr, flush=True)
+        if self.signing is not None:
+            print(f"sim: {self.signing.summary()}", file=sys.stderr, flush=True)
+        print("sim: stats " + json.dumps(self.stats_record(wall, cpu), separators=(",", ":")), file=sys.stderr,
+              flush=True)
 
     def stats_record(self, wall_s: float, cpu_s: float) -> dict:
         """The run's statistics as one JSON-ready object (the `sim: stats {...}` exit line)."""
@@ -527,7 +558,8 @@ class Vehicle:
                   "signing": None if g is None else {
                       "rejected": g.rejected, "unsigned": g.rejected_unsigned, "bad": g.rejected_bad_signature,
                       "old": g.rejected_replay, "accepted": g.accepted, "unsigned_allowed": g.unsigned_allowed},
-                  "links": links, "autopilot": str(self.flavour), "lockstep": bool(self.cfg.lockstep)}
+                  "links": links, "autopilot": str(self.flavour), "lockstep": bool(self.cfg.lockstep),
+                  "instance": int(self.cfg.instance), "system_id": self.system_id}
         record.update({k: val for k, val in asdict(s).items() if k != "overruns"})
         return record
 
