@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from sim import telemetry
-from sim.autopilot import MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING
+from sim.autopilot_base import MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING
 from sim.clock import wall_now
 from sim.mavlink_io import mavlink as M
 from sim.modes import Flavour, Mode

@@ -1,7 +1,7 @@
 """Untrusted setpoint values: the vehicle refuses NaN/inf and absurd magnitudes (rate-limited
 STATUSTEXT, the last good setpoint stays in force); the agent never sends a non-finite or out-of-U command.
 
-Bounds (sim/autopilot.py): |a| <= 100 m/s^2, |v| <= 100 m/s, each |position| <= 10 km, |yaw| <= 4 pi,
+Bounds (sim/autopilot_setpoints.py): |a| <= 100 m/s^2, |v| <= 100 m/s, each |position| <= 10 km, |yaw| <= 4 pi,
 |yaw rate| <= 20 rad/s, on the fields the type_mask uses.
 """
 

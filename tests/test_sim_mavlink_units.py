@@ -15,10 +15,9 @@ from sim.autopilot import (
     MAV_RESULT_DENIED,
     MAV_RESULT_UNSUPPORTED,
     Autopilot,
-    px4_custom_mode,
-    px4_decode_custom_mode,
 )
 from sim.clock import Clock, Lockstep
+from sim.modes import px4_custom_mode, px4_decode_custom_mode
 from sim.params_mavlink import INT32, REAL32, ParamTable
 from sim.quadrotor import Quadrotor
 
