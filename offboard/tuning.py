@@ -215,10 +215,10 @@ def run_sweep(spec: SweepSpec, workers: int | None = None, scheduler: str | None
 
 # --------------------------------------------------------------------------------------------- one task
 def axis_tube(scenario: Scenario, axis: int) -> dict:
-    """K, Z, KZ and Ū of one axis (offboard.control.design.axis_tube, TubeDesign's own computation), and whether
+    """K, Z, KZ and Ū of one axis (offboard.control.tubes.axis_tube, TubeDesign's own computation), and whether
     Z ⊂ X and Ū ≠ ∅ (11): a combination the design rejects still reports its Z metrics (and which condition
     failed on which axis)."""
-    from offboard.control.design import axis_tube as design_axis_tube
+    from offboard.control.tubes import axis_tube as design_axis_tube
 
     sc = scenario
     i = axis

@@ -4,6 +4,10 @@
     model.py        eq. (6) per axis and coupled 6-D, place_poles / lqr_gain, terminal_cost (Q_f of (14))
     disturbance.py  W from the [disturbance] acceleration bounds (outer polytope of the ZOH-integrated box)
     design.py       TubeDesign: K, W, Z, X̄ = X ⊖ Z, Ū = U ⊖ KZ, K_f, Q_f, X̄_f, X̄_N (per axis or coupled 6-D)
+    tubes.py        the reference-independent part: per axis K, W, Z, KZ, Ū; per block K_f, Q_f, E
+    axis_design.py  AxisDesign: one block's finished sets and gains
+    design_checks.py  the refusals (Z ⊄ X, a reference outside X ⊖ Z, X̄_f not invariant)
+    design_json.py  the --json object of `offboard design`
     qp.py           the condensed parametric QPs of P_N and P̌_N, built once; QPBackend/make_solver;
                     qp_daqp, qp_proxsuite, qp_qpsolvers
     mpc.py          TubeMPC (4.1), ModifiedTubeMPC (4.2)

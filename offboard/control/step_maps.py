@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg  # type: ignore[import-not-found, import-untyped, unused-ignore]
 
-from offboard.control.design import AxisDesign, TubeDesign
+from offboard.control.axis_design import AxisDesign
+from offboard.control.design import TubeDesign
 from offboard.control.prediction import ONE, PV9
 from offboard.control.qp import (
     CHECK_TOL,
