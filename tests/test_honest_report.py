@@ -80,7 +80,7 @@ def tlog_seq_loss(tlog, system=1):
 def test_demo_summary_carries_tube_and_link_figures_that_match_its_logs(tmp_path, design):
     from offboard.commands.demo import fly_demo, format_summary
     from offboard.logs import read_steps
-    from offboard.montecarlo import z_gauge
+    from offboard.montecarlo_stats import z_gauge
 
     s = asyncio.run(fly_demo(out=tmp_path, design=design, plots=False, duration_s=2.0,
                              sim_extra=("--startup", "instant")))

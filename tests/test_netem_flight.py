@@ -145,7 +145,7 @@ def test_lossy_delayed_link_both_controllers_no_violation(tmp_path, design):
             for k, c in enumerate(("tube", "modified"))))
 
     from offboard.logs import read_steps
-    from offboard.montecarlo import z_gauge
+    from offboard.montecarlo_stats import z_gauge
 
     for (report, proxy, _, _, csv), controller in zip(asyncio.run(main()), ("tube", "modified"), strict=True):
         assert report.outcome == "completed", (controller, report.message)

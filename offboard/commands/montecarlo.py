@@ -81,7 +81,8 @@ def _scenario_object(args, path, summaries) -> dict:
 
 def run(args) -> int:
     from offboard import TubeDesign
-    from offboard.montecarlo import csv_text, format_table, run_grid
+    from offboard.montecarlo import run_grid
+    from offboard.montecarlo_report import csv_text, format_table
 
     if args.runs < 1 or args.runs > 1_000_000:
         raise ConfigError(f"--runs: must be in 1..1000000, got {args.runs}; e.g. --runs 1000")
