@@ -62,6 +62,7 @@ FORCE_DISARM_MAGIC = 21196
 class Autopilot(Arming, SetpointIntake, FlightControl):
     """PX4-like (flavour "px4") or ArduPilot-copter-like (flavour "ardupilot") flight modes for a Quadrotor."""
 
+    # ---------------------------------------------------------------- mode requests
     def request_mode_px4(self, main: int, sub: int) -> tuple[int, str]:
         """DO_SET_MODE / SET_MODE for PX4: (MAV_RESULT, reason)."""
         target = px4_mode(main, sub)  # (AUTO / AUTO_READY: Hold, as PX4 treats them)
@@ -146,6 +147,7 @@ class Autopilot(Arming, SetpointIntake, FlightControl):
         self.speed_limit_mps = None if speed < 0 else float(speed)
         return MAV_RESULT_ACCEPTED, ""
 
+    # ---------------------------------------------------------------- take-off and landing
     def _start_takeoff(self, alt_above_home_m: float) -> None:
         q = self.quad
         p = np.array(q.position_ned, dtype=float)
@@ -190,6 +192,7 @@ class Autopilot(Arming, SetpointIntake, FlightControl):
         self.say(MAV_SEVERITY_INFO, "Landing at current position")
         return MAV_RESULT_ACCEPTED, ""
 
+    # ---------------------------------------------------------------- the 100 Hz step
     def update(self, now_us: int, dt_s: float) -> tuple[list[float], float]:
         """Advance the flight logic to now_us; returns (accel_sp_ned, yaw_sp) for the next dt_s of physics."""
         self.now_us = int(now_us)
