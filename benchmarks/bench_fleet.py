@@ -19,6 +19,8 @@ Per N it reports:
   age max    the worst age of the state the MPC step used (the flight summary's tube.age_s.max)
   rtt p99    the worst agent's TIMESYNC round trip p99 (the flight summary's link.latency_ms.p99)
   in tube    the worst agent's in-tube fraction (the flight summary's in_tube_fraction) and how many completed
+  cpu wait   the share of the window a process spent runnable but waiting for a core (/proc/PID/schedstat),
+             the mean over the processes: the machine's (or the fleet's own) shortage of cores
 and the largest N that is clean: no overrun, every flight completed, every in-tube fraction 1.0. The machine and
 its load average (before and after each N) are printed: other work on the machine counts against the fleet.
 
@@ -173,6 +175,18 @@ def cpu_of(procs: list[psutil.Process]) -> float:
     return total
 
 
+def run_delay_s(procs: list[psutil.Process]) -> float:
+    """Seconds the processes spent runnable but waiting for a core (Linux /proc/PID/schedstat), summed."""
+    total = 0.0
+    for pp in procs:
+        try:
+            with open(f"/proc/{pp.pid}/schedstat") as f:
+                total += int(f.read().split()[1]) * 1e-9
+        except (OSError, ValueError, IndexError):
+            pass
+    return total
+
+
 def run_n(n: int, mode: str, args, workdir: Path) -> dict:
     base = args.instance_base
     instances = range(base, base + n)
@@ -207,14 +221,16 @@ def run_n(n: int, mode: str, args, workdir: Path) -> dict:
         sim_ps = [psutil.Process(p.pid) for p in procs.sims]
         agent_ps = [psutil.Process(p.pid) for p in procs.agents]
         time.sleep(args.settle)
-        w0, s0, a0 = time.monotonic(), cpu_of(sim_ps), cpu_of(agent_ps)
+        everyone = sim_ps + agent_ps
+        w0, s0, a0, d0 = time.monotonic(), cpu_of(sim_ps), cpu_of(agent_ps), run_delay_s(everyone)
         deadline = w0 + args.flight_timeout
-        w1, s1, a1 = w0, s0, a0
+        w1, s1, a1, d1 = w0, s0, a0, d0
         while time.monotonic() < deadline:
-            s_now, a_now, w_now = cpu_of(sim_ps), cpu_of(agent_ps), time.monotonic()  # before the poll: still alive
+            # sampled before the poll, while every process is still alive
+            s_now, a_now, d_now, w_now = cpu_of(sim_ps), cpu_of(agent_ps), run_delay_s(everyone), time.monotonic()
             if any(p.poll() is not None for p in procs.agents):
                 break
-            w1, s1, a1 = w_now, s_now, a_now
+            w1, s1, a1, d1 = w_now, s_now, a_now, d_now
             time.sleep(0.2)
         for p in procs.agents:
             remaining = max(1.0, deadline - time.monotonic())
@@ -225,6 +241,7 @@ def run_n(n: int, mode: str, args, workdir: Path) -> dict:
         window = max(w1 - w0, 1e-9)
         out.update(window_s=window, cpu_sim=(s1 - s0) / window / n, cpu_agent=(a1 - a0) / window / n)
         out["sim_core_pct"] = 100 * (s1 - s0) / window
+        out["cpu_wait_pct"] = 100 * (d1 - d0) / window / len(everyone)  # per process, share of the window
         for p in procs.sims:  # stop the vehicles (SIGINT: each prints its exit lines)
             p.send_signal(signal.SIGINT)
         for p in procs.sims:
@@ -315,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"vehicles: --startup {args.startup}, real time; agents {args.stagger:g} s apart, CPU window from "
           f"{args.settle:g} s after the last start to the first exit")
     hdr = (f"{'mode':>9} {'N':>3} {'cpu/pair':>9} {'(sim':>6} {'agent)':>7} {'sim cores':>9} {'overruns':>8} "
-           f"{'solve p99':>9} {'age max':>8} {'rtt p99':>8} {'in tube':>8} {'done':>5} {'load before -> after':>26}")
+           f"{'solve p99':>9} {'age max':>8} {'rtt p99':>8} {'in tube':>8} {'done':>5} {'cpu wait':>8} "
+           f"{'load before -> after':>26}")
     results: list[dict] = []
     try:
         for mode in modes:
@@ -332,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{mode:>9} {n:3d} {1e3 * (r['cpu_sim'] + r['cpu_agent']):6.0f} ms {1e3 * r['cpu_sim']:5.0f} "
                       f"{1e3 * r['cpu_agent']:6.0f}) {r['sim_core_pct'] / 100:9.2f} {ov:>8} "
                       f"{r['solve_p99_ms']:6.1f} ms {r['age_max_s'] * 1e3:5.0f} ms {r['rtt_p99_ms']:5.1f} ms "
-                      f"{r['worst_in_tube']:8.3f} {r['completed']:2d}/{n:<2d} "
+                      f"{r['worst_in_tube']:8.3f} {r['completed']:2d}/{n:<2d} {r['cpu_wait_pct']:6.1f} % "
                       f"{r['load_before'][5:]:>12} -> {r['load_after'][5:]}", flush=True)
     except KeyboardInterrupt:
         print("interrupted: every process stopped")
@@ -343,7 +361,9 @@ def main(argv: list[str] | None = None) -> int:
         if tmp is not None:
             tmp.cleanup()
     print("cpu/pair: CPU s per pair per vehicle s, in ms; sim cores: the simulators' CPU in cores; solve p99: "
-          "steps.csv solve_time_ms; age max: summary tube.age_s.max; rtt p99: worst summary link.latency_ms.p99")
+          "steps.csv solve_time_ms; age max: summary tube.age_s.max; rtt p99: worst summary link.latency_ms.p99; "
+          "cpu wait: share of the window a process spent runnable but waiting for a core (/proc schedstat), "
+          "mean over the processes: well above 0, the machine (or the fleet itself) is short of cores")
     for mode in modes:
         clean = [r["n"] for r in results if r["mode"] == mode and r.get("clean")]
         ran = [r["n"] for r in results if r["mode"] == mode]

@@ -36,6 +36,7 @@ At exit (stderr): "sim: stopped at t=... s; loop wall ... s cpu ... s; messages 
 
 from __future__ import annotations
 
+import gc
 import inspect
 import json
 import math
@@ -65,7 +66,8 @@ if TYPE_CHECKING:
     from sim.signing import SigningGuard
     from sim.truth_log import TruthLog
 
-__all__ = ["DEFAULT_HOME", "LinkState", "SimConfig", "SimStats", "Stream", "Vehicle", "install_signal_handlers"]
+__all__ = ["DEFAULT_HOME", "LinkState", "SimConfig", "SimStats", "Stream", "Vehicle", "freeze_heap",
+           "install_signal_handlers"]
 
 
 @dataclass
@@ -519,6 +521,7 @@ class Vehicle:
         print(self.ready_line(), file=self.out, flush=True)
         if self._waits_for_tcp():
             self._wait_for_tcp_client()
+        freeze_heap()
         self.clock.rebase()
         wall0, cpu0 = wall_now(), time.process_time()
         end_us = self.end_us()
@@ -562,6 +565,14 @@ class Vehicle:
                   "instance": int(self.cfg.instance), "system_id": self.system_id}
         record.update({k: val for k, val in asdict(s).items() if k != "overruns"})
         return record
+
+def freeze_heap() -> None:
+    """Before the loop: move everything built so far (modules, the MAVLink dialect, the physics) out of the
+    garbage collector's reach (gc.freeze), so that a full collection scans only what the loop made since: it
+    took ~0.1-0.3 s over the whole start-up heap, a stall the paced clock counts as an overrun."""
+    gc.collect()
+    gc.freeze()
+
 
 def install_signal_handlers(vehicle: Vehicle) -> None:
     signal.signal(signal.SIGINT, vehicle.request_stop)

@@ -24,7 +24,7 @@ import signal
 import sys
 import time
 
-from sim.app import Vehicle
+from sim.app import Vehicle, freeze_heap
 from sim.clock import wall_now
 from sim.config import MAX_LAG_S, SimConfig
 
@@ -89,6 +89,7 @@ class Fleet:
         for v in self.vehicles:
             if v._waits_for_tcp():  # ArduPilot: every vehicle holds t = 0 until its first TCP client
                 v._wait_for_tcp_client()
+        freeze_heap()
         now = wall_now()
         for v in self.vehicles:  # one time base: the vehicles' events fall due together
             v.clock.rebase()
