@@ -26,6 +26,7 @@ import hashlib
 import os
 import stat
 import time
+from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as _mavlink
 
@@ -36,46 +37,37 @@ REPORT_EVERY_S = 1.0  # at most one STATUSTEXT about rejections per wall second
 
 
 def load_key(path: str, what: str = "--signing-key") -> bytes:
-    """Read a key file (see the module docstring); ValueError naming `what` and the fix when it is unusable."""
+    """The key in a key file (the format in the module docstring, the same the agent reads); ValueError naming
+    `what`, what is wrong with the file and the fix."""
     try:
         st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            raise ValueError(f"{what}: {path!r} is not a regular file")
-        if st.st_mode & 0o077:
-            raise ValueError(f"{what}: {path!r} is readable or writable by group/others (mode "
-                             f"{stat.S_IMODE(st.st_mode):04o}); run chmod 600 {path}")
-        if st.st_size > KEY_FILE_MAX_BYTES:
-            raise ValueError(f"{what}: {path!r} is {st.st_size} bytes; a key file holds 32 bytes or a short passphrase")
-        with open(path, "rb") as f:
-            data = f.read(KEY_FILE_MAX_BYTES + 1)
+        regular, loose = stat.S_ISREG(st.st_mode), st.st_mode & 0o077
+        small = regular and not loose and st.st_size <= KEY_FILE_MAX_BYTES
+        data = Path(path).read_bytes() if small else b""
     except OSError as exc:
         raise ValueError(f"{what}: cannot read {path!r}: {exc.strerror}; give a key file (32 bytes or a passphrase)"
                          ) from None
-    try:
-        line = data.decode("utf-8")  # a line of text ending in a newline is a passphrase, whatever its length
-        raw = not (line.endswith("\n") and all(ch.isprintable() or ch in " \t\r\n" for ch in line))
-    except UnicodeDecodeError:
-        raw = True
-    if len(data) == 32 and raw:
+    problem = ("is not a regular file" if not regular else
+               f"is readable or writable by group/others (mode {stat.S_IMODE(st.st_mode):04o}); run chmod 600 {path}"
+               if loose else "" if small else f"is {st.st_size} bytes; a key file holds 32 bytes or a short passphrase")
+    text = data.decode("utf-8", "replace")  # a line of text ending in a newline is a passphrase, whatever its length
+    is_line = text.endswith("\n") and "\ufffd" not in text and all(c.isprintable() or c in " \t\r\n" for c in text)
+    if len(data) == 32 and not is_line and not problem:
         return data
-    if not data.strip():
-        raise ValueError(f"{what}: {path!r} is empty; put 32 raw bytes or a passphrase in it")
+    if not problem and not data.strip():
+        problem = "is empty; put 32 raw bytes or a passphrase in it"
+    if problem:
+        raise ValueError(f"{what}: {path!r} {problem}")
     return hashlib.sha256(data.strip()).digest()
 
 
 class ClockedSigning(_mavlink.MAVLinkSigning):
-    """pymavlink's signing state; its outgoing `timestamp` never falls behind the wall clock."""
+    """pymavlink's signing state whose outgoing `timestamp` (read for every frame sent; pymavlink adds 1 per frame)
+    is never behind the wall clock: max(now, the last value pymavlink set)."""
 
     _ts = 0
-
-    @property
-    def timestamp(self) -> int:
-        now = time.time_ns() // 10_000 - MAVLINK_EPOCH_10US  # integer arithmetic: read for every frame
-        return now if now > self._ts else self._ts
-
-    @timestamp.setter
-    def timestamp(self, value: int) -> None:
-        self._ts = value
+    timestamp = property(lambda self: max(time.time_ns() // 10_000 - MAVLINK_EPOCH_10US, self._ts),
+                         lambda self, value: setattr(self, "_ts", value))
 
 
 class SigningGuard:
