@@ -82,11 +82,10 @@ def test_bundled_vehicle_boot_to_landing(tmp_path, autopilot, controller, sim_pr
     assert s["ready_boot_s"] > 30  # the bundled vehicle's estimator warm-up, as the real autopilots'
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(600)
-@pytest.mark.parametrize("controller", ["tube", "modified"])
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_real_sitl_boot_to_landing(tmp_path, autopilot, controller):
+def fly_real_sitl(tmp_path: Path, autopilot: str, controller: str, extra=()) -> dict:
+    """Start a fresh real SITL (the command TUBEFLIGHT_<AUTOPILOT>_SITL names), fly `offboard fly` against it right
+    after, stop it, and return the checked summary; skip when no SITL is named or the namespace is not
+    loopback-only."""
     var, url_var, default_url = SITL[autopilot]
     cmd = os.environ.get(var)
     if not cmd:
@@ -102,8 +101,8 @@ def test_real_sitl_boot_to_landing(tmp_path, autopilot, controller):
     try:
         time.sleep(0.5)  # the agent right after the autopilot, as a user would start them
         assert sitl.poll() is None, (tmp_path / "sitl.log").read_text(errors="replace")[-2000:]
-        p = subprocess.run(fly_cmd(url, controller, tmp_path, ("--ready-timeout", "240")), capture_output=True,
-                           text=True, timeout=560, cwd=ROOT, env={**os.environ, "MAVLINK20": "1"})
+        p = subprocess.run(fly_cmd(url, controller, tmp_path, ("--ready-timeout", "240", *extra)),
+                           capture_output=True, text=True, timeout=560, cwd=ROOT, env={**os.environ, "MAVLINK20": "1"})
     finally:
         try:
             os.killpg(sitl.pid, signal.SIGTERM)
@@ -119,3 +118,46 @@ def test_real_sitl_boot_to_landing(tmp_path, autopilot, controller):
     assert s["autopilot"] == autopilot
     print(json.dumps({k: s[k] for k in ("time_to_ready_s", "ready_boot_s", "arming_tries", "in_tube_fraction",
                                         "final_error_m", "violations", "refusals")}))
+    return s
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("controller", ["tube", "modified"])
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_real_sitl_boot_to_landing(tmp_path, autopilot, controller):
+    fly_real_sitl(tmp_path, autopilot, controller)
+
+
+RECORDED = ROOT.parent / "shared" / "flights" / "arducopter-4.7-sitl"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("controller", ["tube", "modified"])
+def test_real_arducopter_holds_the_tube_identified_from_its_recorded_flight(tmp_path, controller):
+    """The whole honest loop on a real autopilot: identify the ArduCopter model, W and E from a recorded ArduCopter
+    SITL flight (its tlog and DataFlash log), design on the paper's geometry with K poles (0.85, 0.75) (the slowest
+    the identify report asks for), then fly a fresh ArduCopter SITL with that scenario: every step in the tube,
+    no violation (with the paper's double integrator the same flight is in the tube on about 2 % of its steps)."""
+    if not os.environ.get(SITL["ardupilot"][0]):
+        pytest.skip(f"{SITL['ardupilot'][0]} is not set: name a shell command that starts a fresh ArduCopter SITL")
+    if not (RECORDED / "doublets.tlog").exists():
+        pytest.skip(f"no recorded ArduCopter flight in {RECORDED}")
+    import lzma
+    import shutil
+
+    with lzma.open(RECORDED / "doublets.BIN.xz") as src, open(tmp_path / "doublets.BIN", "wb") as dst:
+        shutil.copyfileobj(src, dst)
+    base = (ROOT / "offboard" / "scenarios" / "paper.toml").read_text()
+    assert "k_poles = [0.7, 0.6]" in base
+    (tmp_path / "base.toml").write_text(base.replace("k_poles = [0.7, 0.6]", "k_poles = [0.85, 0.75]", 1))
+    scenario = tmp_path / "arducopter.toml"
+    r = subprocess.run([sys.executable, "-m", "offboard", "identify", str(RECORDED / "doublets.tlog"),
+                        str(tmp_path / "doublets.BIN"), "--same-flight", "--base", str(tmp_path / "base.toml"),
+                        "--out", str(scenario)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0 and "design: ACCEPTED" in r.stdout, (r.stdout + r.stderr)[-3000:]
+    s = fly_real_sitl(tmp_path, "ardupilot", controller, ("--scenario", str(scenario)))
+    assert s["tube"]["in_tube_fraction"] == 1.0 and s["tube"]["outside_tube"] == 0, s["tube"]
+    # the one-step residuals against the identified W: the share inside is reported; most must be inside
+    assert s["tube"]["residual_outside_W_fraction"] <= 0.05, s["tube"]
