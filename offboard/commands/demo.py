@@ -251,7 +251,10 @@ async def fly_demo(config: DemoConfig | None = None, /, *, design=None, log=None
     if c.estimate_noise not in ESTIMATE_NOISE:
         raise ConfigError(f"--estimate-noise: must be one of {', '.join(ESTIMATE_NOISE)}, "
                           f"got {c.estimate_noise!r}")
-    overrides = {"timesync_probe_hz": 0.0 if c.lockstep else 2.0, **(c.agent_overrides or {})}
+    # in lockstep the vehicle's clock waits for the agent, so a state older than 1 wall second only means a
+    # starved simulator process (a loaded machine), not a stale estimate: allow 5 s there
+    overrides = {"timesync_probe_hz": 0.0 if c.lockstep else 2.0, **({"stale_timeout_s": 5.0} if c.lockstep else {}),
+                 **(c.agent_overrides or {})}
     cfg = AgentConfig(controller=c.controller, hold_s=c.duration_s, altitude_m=c.altitude_m, log=log, status=status,
                       **overrides)
     frame = ReferenceFrame(cfg.reference_ned or default_reference_ned(scenario.x0, c.altitude_m))
