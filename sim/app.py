@@ -474,21 +474,59 @@ class Vehicle:
         """Handle the event at the current sim time, then advance physics to the next event."""
         t_next = self.event()
         if not (self.cfg.lockstep and self.lockstep.engaged):
-            while not self._stop:
-                delay = self.clock.wall_delay_until(t_next)
-                if delay < -MAX_LAG_S:  # starved of CPU: slow down rather than race to catch up
-                    self.overrun()
-                    break
-                if delay <= 0:
-                    break
-                if self.poll(min(delay, 0.05)):
-                    t_next = min(t_next, self.next_event_us())  # a handler may have scheduled something sooner
+            t_next = self._wait(t_next)
         self.advance(t_next)
 
-    def event(self) -> int:
-        """The event at the current sim time: handle what arrived, send the telemetry due, the lockstep boundary,
-        the autopilot tick. Returns the sim time (us) of the next event."""
-        if not (self.cfg.lockstep and self.lockstep.engaged):
+    def _wait(self, t_next: int) -> int:
+        """Paced clock: wait (select() on the sockets, handling what arrives) until the wall clock allows the event
+        at t_next; returns the event time to step to (a handler may schedule something sooner).
+
+        A quiet event (`quiet_until`: the bare autopilot tick, nothing to send) does not wake the process: it runs
+        when the event after it is due, or as soon as a packet arrives after its own time, so that every packet
+        is still handled between the same two events as if the process had woken for each (same messages, same
+        values, same order; a STATUSTEXT the tick says goes out up to one tick later in wall time)."""
+        while not self._stop:
+            later = self.quiet_until(t_next)
+            delay = self.clock.wall_delay_until(t_next if later is None else later)
+            pending = any(ls.pending for ls in self.links)
+            if later is not None and (delay <= 0 or pending) and self.clock.wall_delay_until(t_next) <= 0:
+                self.advance(t_next)  # the quiet event is due and something follows it: run it first
+                t_next = self.event(read=False)
+                continue
+            if delay < -MAX_LAG_S:  # starved of CPU: slow down rather than race to catch up
+                self.overrun()
+                break
+            if delay <= 0:
+                break
+            if not pending:
+                self._read(min(delay, 0.05))
+                if later is not None or not any(ls.pending for ls in self.links):
+                    continue  # (arrived during a quiet wait: before or after the quiet event's time?)
+            if self.poll(0.0):
+                t_next = min(t_next, self.next_event_us())  # a handler may have scheduled something sooner
+        return t_next
+
+    def quiet_until(self, t_next: int) -> int | None:
+        """Paced clock, no lockstep: when the event at t_next is the bare autopilot tick (no stream due on any
+        link, not the end, no truth outputs), the sim time (us) of the event after it, if that is at most one
+        tick later; else None."""
+        if self.cfg.lockstep or t_next != self._next_tick_us or self.truth is not None or self.truth_log is not None:
+            return None
+        due = min(ls.next_due() for ls in self.links)
+        if due <= t_next:
+            return None
+        after = t_next + TICK_US if due >= t_next + TICK_US else int(due)
+        end = self.end_us()
+        if end is not None:
+            if t_next >= end:
+                return None
+            after = min(after, end)
+        return after
+
+    def event(self, read: bool = True) -> int:
+        """The event at the current sim time: handle what arrived (unless read=False), send the telemetry due, the
+        lockstep boundary, the autopilot tick. Returns the sim time (us) of the next event."""
+        if read and not (self.cfg.lockstep and self.lockstep.engaged):
             self.poll(0.0)  # (engaged lockstep: messages are handled at the boundaries only)
         self.send_due_streams()
         if self.truth is not None:

@@ -5,7 +5,8 @@ its own ports (offboard 14580+I+k / 14540+I+k, GCS 18570+I+k, TCP 5760+10*(I+k))
 own streams, autopilot, physics and statistics; every other flag applies to all N. One loop serves them all: it
 waits (one select() on every vehicle's sockets) until the first vehicle's next event is due on the wall clock or
 a packet arrives, then runs each vehicle whose event is due, each as its own process would (sim/app.py
-`Vehicle.event`, `overrun`, `advance`). Since the clocks start together, the vehicles' events fall due together and
+`Vehicle.event`, `overrun`, `advance`; a quiet event, the bare autopilot tick, waits for the next one or the next
+packet as in `Vehicle._wait`). Since the clocks start together, the vehicles' events fall due together and
 one wake-up serves all of them, instead of one per process.
 
 Prints each vehicle's ready line (one per vehicle, in instance order), then "sim fleet ready: N vehicles,
@@ -105,6 +106,7 @@ class Fleet:
                     break
                 for k in active:
                     v = self.vehicles[k]
+                    t_next[k] = self._quiet_event(v, t_next[k], force=False)
                     delay = v.clock.wall_delay_until(t_next[k])
                     if delay > 0:
                         continue
@@ -133,7 +135,7 @@ class Fleet:
         """Until the first active vehicle's next event is due on the wall clock: select() on every socket and
         let each vehicle handle what it received (a handler may bring its next event forward)."""
         while not self._stop:
-            delay = min(self.vehicles[k].clock.wall_delay_until(t_next[k]) for k in active)
+            delay = min(self._wake_delay(self.vehicles[k], t_next[k]) for k in active)
             if delay <= 0:
                 return
             owners = self._owners()
@@ -147,10 +149,34 @@ class Fleet:
                 if id(v) in seen:
                     continue
                 seen.add(id(v))
+                k = self.vehicles.index(v)
+                if k not in active:
+                    v.poll(0.0)
+                    continue
+                v._read(0.0)
+                if any(ls.pending for ls in v.links):  # a quiet event due before the packet runs first
+                    t_next[k] = self._quiet_event(v, t_next[k], force=True)
                 if v.poll(0.0):
-                    k = self.vehicles.index(v)
-                    if k in active:
-                        t_next[k] = min(t_next[k], v.next_event_us())
+                    t_next[k] = min(t_next[k], v.next_event_us())
+
+    @staticmethod
+    def _wake_delay(v: Vehicle, t_next: int) -> float:
+        """Wall s until vehicle v needs the process awake: its next event, or the one after a quiet one."""
+        later = v.quiet_until(t_next)
+        return v.clock.wall_delay_until(t_next if later is None else later)
+
+    @staticmethod
+    def _quiet_event(v: Vehicle, t_next: int, force: bool) -> int:
+        """Run v's quiet event at t_next (the bare tick, sim/app.py `Vehicle.quiet_until`) if it is due and
+        something follows it (force: a packet arrived; else the event after it is due too); returns v's next
+        event time."""
+        later = v.quiet_until(t_next)
+        if later is None or v.clock.wall_delay_until(t_next) > 0:
+            return t_next
+        if not force and v.clock.wall_delay_until(later) > 0:
+            return t_next
+        v.advance(t_next)
+        return v.event(read=False)
 
 
 def install_signal_handlers(fleet: Fleet) -> None:
