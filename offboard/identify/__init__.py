@@ -1,7 +1,7 @@
 """`offboard identify`: per-axis prediction models and the one-step disturbance set W from recorded flights.
 
 One job per module:
-  readers.py       flight logs (our tlogs, PX4 ULog, ArduPilot DataFlash .bin) -> time series in paper axes
+  readers/         flight logs (our tlogs, PX4 ULog, ArduPilot DataFlash .bin) -> time series in paper axes
   fit.py           per-axis models: double integrator, + first-order lag tau, + pure delay; residuals
   residual_set.py  W (and the estimation-error set E) as polytopes from residuals, with coverage
   report.py        scenario TOML text, the design check, the readable report and the JSON object
