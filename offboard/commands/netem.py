@@ -25,7 +25,8 @@ import signal
 import sys
 
 from offboard.errors import ConfigError
-from offboard.netem import DIRECTIONS, Impairment, UdpProxy, parse_hostport
+from offboard.netem import UdpProxy
+from offboard.netem_model import DIRECTIONS, Impairment, parse_hostport
 
 MAX_TIME_S = 86400  # delays, jitters, partition starts and lengths: at most a day
 
