@@ -72,9 +72,9 @@ def test_reproduce_prints_the_table_with_residuals(tmp_path):
 def test_the_fit_reproduces_the_table_scenario_W():
     """The LP fit, redone from scratch, lands on the box shipped in paper_table.toml, and its matching ranges
     are a real interval around it; the vehicle's derived W, by contrast, does not match the table."""
-    from offboard.commands.reproduce import PAPER_POLES, PAPER_U_BAR, fit_box, u_bar_bound
     from offboard.control import model
     from offboard.control.disturbance import axis_W
+    from offboard.control.paper_fit import PAPER_POLES, PAPER_U_BAR, fit_box, u_bar_bound
 
     A, B = model.double_integrator(0.1)
     fit = fit_box(A, B, PAPER_POLES, PAPER_U_BAR, 6)
