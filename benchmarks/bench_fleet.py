@@ -258,6 +258,9 @@ def run_n(n: int, mode: str, args, workdir: Path) -> dict:
         out["vehicles_reporting"] = len(stats)
         out["overruns"] = sum(int(s.get("overruns", 0)) for s in stats) if len(stats) == n else None
         fracs, solve, ages, rtts, completed = [], [], [], [], 0
+        errors = [f"agent {i}: exit {p.returncode}: " + (procs.stderr(p) or ["(no output)"])[-1]
+                  for i, p in zip(instances, procs.agents, strict=True) if p.returncode not in (0, None)]
+        out["agent_errors"] = errors
         for d in summaries:
             try:
                 summary = json.loads((d / "fly.json").read_text() or "null") or {}
@@ -352,6 +355,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['solve_p99_ms']:6.1f} ms {r['age_max_s'] * 1e3:5.0f} ms {r['rtt_p99_ms']:5.1f} ms "
                       f"{r['worst_in_tube']:8.3f} {r['completed']:2d}/{n:<2d} {r['cpu_wait_pct']:6.1f} % "
                       f"{r['load_before'][5:]:>12} -> {r['load_after'][5:]}", flush=True)
+                for e in r["agent_errors"][:3]:
+                    print(f"{'':>14}{e[:200]}")
     except KeyboardInterrupt:
         print("interrupted: every process stopped")
     finally:

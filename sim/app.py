@@ -10,8 +10,12 @@ Loop (sim time in integer microseconds, physics on the 1 ms grid):
       arrives (a setpoint stamped >= the boundary or a TIMESYNC reply with ts1 >= it; select() on the sockets)
       or the wall timeout passes,
     run the autopilot tick (mode logic -> acceleration and yaw setpoint),
-    wait (select() on the sockets) until the wall clock allows the next event, unless lockstep is engaged,
+    wait (select() on the sockets) until the wall clock allows the next event, unless lockstep is engaged
+      (a quiet event, the bare autopilot tick, does not wake the process: it runs when the event after it is due
+      or a packet arrives after its time; `Vehicle._wait`),
     step the physics in one chunk to the next event.
+Before the loop the start-up heap is frozen out of the garbage collector's reach (`freeze_heap`). `python -m sim
+--fleet N` (sim/fleet.py) runs N of these vehicles in one process and one loop.
 Nothing a peer sends can stop the loop: every handler is wrapped, errors are counted (`stats`).
 
 Start-up (sim/startup.py, --startup realistic by default, all in vehicle time): the estimator warms up as the real
