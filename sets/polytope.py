@@ -1,4 +1,6 @@
-"""Convex polytopes {x : A x <= b} with lazy H- and V-representations (2-D fast path, n-D via cdd/qhull).
+"""The Polytope class: convex polytopes {x : A x <= b} with lazy H- and V-representations (2-D fast path, n-D via
+cdd/qhull), their construction, conversions (sets/_convert.py) and predicates.  The set operations behind its
+operators live in sets/_algebra.py, distances and the Chebyshev ball in sets/distance.py, drawing in sets/_plot.py.
 
 Tolerances: rows of A are scaled to unit norm, so b and every ``tol`` below are Euclidean distances.
 Vertices closer than ``REL_TOL * scale`` and facets within that of each other are merged
@@ -9,23 +11,19 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import _nd, _planar
+from . import _algebra, _convert, _nd, _planar, _plot, distance
+from .distance import ChebyshevBall, distance_to_polytope, hausdorff_distance
+
+__all__ = ["CONTAINS_TOL", "REL_TOL", "ChebyshevBall", "Polytope", "distance_to_polytope", "hausdorff_distance"]
 
 REL_TOL = _planar.REL_TOL
 CONTAINS_TOL = 1e-9
 """Default absolute slack (distance units) of contains / is_rpi / is_invariant."""
-
-
-class ChebyshevBall(NamedTuple):
-    """Largest ball inside a polytope: center (n,) and radius."""
-
-    center: np.ndarray
-    radius: float
 
 
 def _as_matrix(M: ArrayLike, name: str) -> np.ndarray:
@@ -162,35 +160,13 @@ class Polytope:
     def product(cls, parts: Sequence[Polytope]) -> Polytope:
         """P_1 × ... × P_k from the parts' minimal H-representations (block-diagonal rows; no vertices
         are enumerated: for the 6-D Z and W of the coupled model). See cartesian_product for two sets."""
-        if not parts or not all(isinstance(p, Polytope) for p in parts):
-            raise TypeError("product needs a nonempty sequence of Polytopes")
-        reps = [p.hrep() for p in parts]
-        n = sum(p.dim for p in parts)
-        A = np.zeros((sum(len(a) for a, _ in reps), n))
-        r = c = 0
-        for (Ap, _), p in zip(reps, parts, strict=True):
-            A[r:r + len(Ap), c:c + p.dim] = Ap
-            r, c = r + len(Ap), c + p.dim
-        return cls(A, np.concatenate([b for _, b in reps]))
+        return _algebra.product(parts)
 
     @classmethod
     def minkowski_sum(cls, parts: Sequence[Polytope]) -> Polytope:
         """P_1 ⊕ ... ⊕ P_k (e.g. F_s = ⊕_{i<s} A_K^i W of mrpi_outer); in 2-D one edge merge of all the
         polygons, which is cheaper than k - 1 pairwise sums."""
-        if not parts or not all(isinstance(p, Polytope) for p in parts):
-            raise TypeError("minkowski_sum needs a nonempty sequence of Polytopes")
-        first = parts[0]
-        for p in parts[1:]:
-            first._check_same_dim(p, "Minkowski sum")
-        if first.dim == 2:
-            loops = [p._need_vertices("Minkowski sum") for p in parts]
-            if any(len(V) == 0 for V in loops):
-                return cls.empty(2)
-            return cls._from_loop(_planar.minkowski_sum_many(loops))
-        out = first
-        for p in parts[1:]:
-            out = out + p
-        return out
+        return _algebra.minkowski_sum_many(parts)
 
     # ------------------------------------------------------------------ representations
     @property
@@ -199,43 +175,16 @@ class Polytope:
         return self._n
 
     def _compute_vertices(self) -> None:
-        A, b = self._raw()
-        n = self._n
-        if n == 2 and _planar.normals_bounded(A) and len(A) <= 150:  # pairwise O(m^3) path, else qhull
-            self._V = _planar.hrep_to_loop(A, b)
-            self._bounded = True
-            if len(self._V) == 0:
-                self._set_empty()
+        V, facets = _convert.vertices(*self._raw(), self._bounded)
+        self._bounded = V is not None
+        if V is None:
             return
-        if n == 1:
-            pos, neg = A[:, 0] > 0, A[:, 0] < 0
-            hi = np.min(b[pos] / A[pos, 0]) if pos.any() else np.inf
-            lo = np.max(b[neg] / A[neg, 0]) if neg.any() else -np.inf
-            if lo > hi + 1e-9 * max(1.0, abs(lo), abs(hi)):
-                self._set_empty()
-                return
-            if not (np.isfinite(lo) and np.isfinite(hi)):
-                self._bounded = False
-                return
-            hi = max(hi, lo)
-            self._V = np.array([[lo], [hi]]) if hi > lo else np.array([[lo]])
-            self._bounded = True
-            return
-        V, bounded = _nd.h_to_v(A, b, bounded=self._bounded)  # n >= 3: _bounded True came from lp_bounded(A)
-        if not bounded:
-            self._bounded = False
-            return
-        self._bounded = True
         if len(V) == 0:
             self._set_empty()
             return
-        if n == 2:
-            self._V = _planar.hull(V)
-        else:
-            Vh, Am, bm = _nd.hull(V)
-            self._V = Vh
-            if Am is not None:
-                self._Amin, self._bmin = Am, bm
+        self._V = V
+        if facets is not None:
+            self._Amin, self._bmin = facets
 
     def _need_vertices(self, what: str) -> np.ndarray:
         if self._V is None and self._bounded is not False:
@@ -290,15 +239,8 @@ class Polytope:
     def _compute_minimal_h(self) -> None:
         if self._V is not None:
             V = self._V
-            if len(V) == 0:
-                return
-            if self._n == 2:
-                self._Amin, self._bmin = _planar.loop_to_hrep(V)
-                return
-            Vh, A, b = _nd.hull(V)
-            if A is None:
-                A, b = _nd.cdd_v_to_h(V)
-            self._Amin, self._bmin = A, b
+            if len(V) != 0:
+                self._Amin, self._bmin = _convert.facets(V)
             return
         if self.is_empty:
             self._set_empty()
@@ -383,50 +325,18 @@ class Polytope:
     # ------------------------------------------------------------------ algebra
     def translate(self, t: ArrayLike) -> Polytope:
         """{x + t : x in P}."""
-        t = self._vector(t, "translate")
-        if self._V is not None and len(self._V) == 0:
-            return Polytope.empty(self._n)
-        out = object.__new__(Polytope)
-        out._n = self._n
-        out._bounded = self._bounded
-        out._V = None if self._V is None else self._V + t
-        out._feasible = self._feasible
-        out._Araw = self._Araw
-        out._braw = None if self._Araw is None or self._braw is None else self._braw + self._Araw @ t
-        out._Amin = self._Amin
-        out._bmin = None if self._Amin is None or self._bmin is None else self._bmin + self._Amin @ t
-        return out
+        return _algebra.translate(self, t)
 
     def __add__(self, other: Polytope | ArrayLike) -> Polytope:
         """Minkowski sum P ⊕ Q (paper eq. (9) tube {x̄} ⊕ Z); a vector is a translation."""
-        if not isinstance(other, Polytope):
-            return self.translate(other)
-        self._check_same_dim(other, "Minkowski sum")
-        V1 = self._need_vertices("Minkowski sum")
-        V2 = other._need_vertices("Minkowski sum")
-        if len(V1) == 0 or len(V2) == 0:
-            return Polytope.empty(self._n)
-        if self._n == 2:
-            return Polytope._from_loop(_planar.minkowski_sum(V1, V2))
-        S = (V1[:, None, :] + V2[None, :, :]).reshape(-1, self._n)
-        return Polytope._from_points(S, self._n)
+        return _algebra.minkowski_sum(self, other)
 
     def __radd__(self, other: Polytope | ArrayLike) -> Polytope:
         return self.__add__(other)
 
     def __sub__(self, other: Polytope | ArrayLike) -> Polytope:
         """Pontryagin difference P ⊖ Q = {x : x + Q ⊆ P} (paper eqs. (10), (11)); a vector translates."""
-        if not isinstance(other, Polytope):
-            return self.translate(-self._vector(other, "translate"))
-        self._check_same_dim(other, "Pontryagin difference")
-        if not other.is_bounded:
-            raise ValueError("Pontryagin difference P - Q needs a bounded Q")
-        if other.is_empty:
-            raise ValueError("Pontryagin difference P - Q with an empty Q is all of R^n; pass a nonempty Q")
-        if self._V is not None and len(self._V) == 0:
-            return Polytope.empty(self._n)
-        A, b = self._any_hrep()  # any H-representation of P gives P ⊖ Q exactly
-        return Polytope(A, b - other.support(A))
+        return _algebra.pontryagin_difference(self, other)
 
     def __neg__(self) -> Polytope:
         return (-np.eye(self._n)) @ self
@@ -444,60 +354,22 @@ class Polytope:
 
     def __rmatmul__(self, M: ArrayLike) -> Polytope:
         """Linear image M P = {M x : x in P} (e.g. A_K Z, K Z of eq. (11))."""
-        M = _as_matrix(M, "M")
-        if M.shape[1] != self._n:
-            raise ValueError(f"M @ P: M has {M.shape[1]} columns but P is {self._n}-D")
-        m = M.shape[0]
-        if self._V is not None or self.is_bounded:
-            V = self._need_vertices("M @ P")
-            if len(V) == 0:
-                return Polytope.empty(m)
-            if m == 2 and self._n == 2:
-                return Polytope._from_loop(_planar.linear_map(M, V))
-            return Polytope._from_points(V @ M.T, m)
-        if m == self._n and np.linalg.cond(M) < 1e12:
-            A, b = self._any_hrep()
-            return Polytope(A @ np.linalg.inv(M), b)
-        raise ValueError("M @ P for an unbounded P needs an invertible square M")
+        return _algebra.linear_image(M, self)
 
     def __matmul__(self, other: object) -> Any:
         return NotImplemented
 
     def inverse_image(self, M: ArrayLike) -> Polytope:
         """Preimage {x : M x in P} (the Ω iteration's A(Ω) A_cl x <= b(Ω), section 6.2)."""
-        M = _as_matrix(M, "M")
-        if M.shape[0] != self._n:
-            raise ValueError(f"inverse_image: M has {M.shape[0]} rows but P is {self._n}-D")
-        A, b = self._any_hrep()
-        return Polytope(A @ M, b)
+        return _algebra.inverse_image(self, M)
 
     def __and__(self, other: Polytope) -> Polytope:
         """Intersection P ∩ Q."""
-        self._check_same_dim(other, "intersection")
-        A1, b1 = self._any_hrep()
-        A2, b2 = other._any_hrep()
-        out = Polytope(np.vstack([A1, A2]), np.concatenate([b1, b2]))
-        if _nd.FAST and out._bounded is None and (self._bounded is True or other._bounded is True):
-            out._bounded = True  # inside a bounded set (what lp_bounded would find, without its LP)
-        return out
+        return _algebra.intersection(self, other)
 
     def cartesian_product(self, other: Polytope) -> Polytope:
         """P × Q = {(x, y) : x in P, y in Q} (e.g. the 6-D Z from three 2-D axis sets), no hull needed."""
-        if not isinstance(other, Polytope):
-            raise TypeError("cartesian_product needs a Polytope")
-        n1, n2 = self._n, other._n
-        if self.is_empty or other.is_empty:
-            return Polytope.empty(n1 + n2)
-        A1, b1 = self._hrep() if self.is_bounded else self._any_hrep()
-        A2, b2 = other._hrep() if other.is_bounded else other._any_hrep()
-        A = np.block([[A1, np.zeros((len(A1), n2))], [np.zeros((len(A2), n1)), A2]])
-        out = Polytope(A, np.concatenate([b1, b2]))
-        if self.is_bounded and other.is_bounded:
-            V1, V2 = self._need_vertices("cartesian_product"), other._need_vertices("cartesian_product")
-            out._V = np.hstack([np.repeat(V1, len(V2), axis=0), np.tile(V2, (len(V1), 1))])
-            out._Amin, out._bmin = out._Araw, out._braw
-            out._bounded = True
-        return out
+        return _algebra.cartesian_product(self, other)
 
     # ------------------------------------------------------------------ queries
     def support(self, d: ArrayLike) -> Any:
@@ -548,46 +420,11 @@ class Polytope:
 
     def chebyshev_center(self) -> ChebyshevBall:
         """Center and radius of the largest Euclidean ball inside P (LP)."""
-        A, b = self._any_hrep() if self._Amin is None else self._hrep()
-        n = self._n
-        c = np.zeros(n + 1)
-        c[-1] = 1.0
-        Aext = np.hstack([A, np.ones((len(A), 1))])  # rows are unit norm
-        Aext = np.vstack([Aext, np.r_[np.zeros(n), -1.0]])
-        bext = np.r_[b, 0.0]
-        status, val, sol = _nd.lp_max(c, Aext, bext)
-        if status == "infeasible":
-            raise ValueError("chebyshev_center of an empty polytope; check the constraints")
-        if status == "unbounded" or sol is None:
-            raise ValueError("chebyshev_center: P contains arbitrarily large balls (unbounded)")
-        return ChebyshevBall(sol[:n], float(max(sol[n], 0.0)))
+        return distance.chebyshev_ball(self)
 
     def project(self, dims: ArrayLike) -> Polytope:
         """Projection onto the coordinates dims (e.g. (2, 3) for (p_y, v_y) of the 6-D state)."""
-        dims = [int(i) for i in np.atleast_1d(dims)]
-        if not dims or len(set(dims)) != len(dims) or any(i < 0 or i >= self._n for i in dims):
-            raise ValueError(f"project: dims must be indices in 0..{self._n - 1}, got {dims}")
-        if self.is_bounded:
-            V = self._need_vertices("project")
-            if len(V) == 0:
-                return Polytope.empty(len(dims))
-            return Polytope._from_points(V[:, dims], len(dims))
-        import cdd
-
-        A, b = self._any_hrep()
-        elim = [i + 1 for i in range(self._n) if i not in dims]
-        mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]).tolist(), rep_type=cdd.RepType.INEQUALITY)
-        out = cdd.block_elimination(mat, set(elim))  # Fourier-Motzkin; drops the eliminated columns
-        kept = sorted(set(dims))
-        arr = np.array(out.array, dtype=float).reshape(-1, len(kept) + 1)
-        if len(arr) == 0:
-            return Polytope(np.zeros((0, len(dims))), np.zeros(0))
-        cols = [kept.index(i) for i in dims]
-        lin = sorted(out.lin_set)
-        Ap, bp = -arr[:, 1:][:, cols], arr[:, 0]
-        if lin:
-            Ap, bp = np.vstack([Ap, -Ap[lin]]), np.concatenate([bp, -bp[lin]])
-        return Polytope(Ap, bp)
+        return _algebra.project(self, dims)
 
     def equals(self, other: Polytope, tol: float = 1e-7) -> bool:
         """P = Q up to Hausdorff distance tol (unbounded sets: mutual inclusion with slack tol)."""
@@ -602,126 +439,4 @@ class Polytope:
 
     def plot(self, ax: Any = None, **kwargs: Any) -> Any:
         """Draw a 2-D polytope (filled) or a 1-D interval on a matplotlib axis; returns the artist."""
-        if self._n not in (1, 2):
-            raise ValueError(f"plot draws 1-D or 2-D polytopes; project this {self._n}-D one first")
-        import matplotlib.pyplot as plt
-
-        if ax is None:
-            ax = plt.gca()
-        V = self._need_vertices("plot")
-        if len(V) == 0:
-            return None
-        if self._n == 1:
-            (line,) = ax.plot([V.min(), V.max()], [0.0, 0.0], **kwargs)
-            return line
-        kwargs.setdefault("alpha", 0.4)
-        if len(V) < 3:
-            (line,) = ax.plot(V[:, 0], V[:, 1], **kwargs)
-            return line
-        (patch,) = ax.fill(V[:, 0], V[:, 1], **kwargs)
-        return patch
-
-
-def distance_to_polytope(points: ArrayLike, P: Polytope) -> np.ndarray:
-    """Euclidean distance of each point (m, n) to the bounded polytope P (0 inside); QP in n-D."""
-    X = np.atleast_2d(np.asarray(points, dtype=float))
-    V = P._need_vertices("distance")
-    if len(V) == 0:
-        raise ValueError("distance to an empty polytope is undefined")
-    if P.dim == 2:
-        return _planar.distance_to(X, V)
-    if P.dim == 1:
-        lo, hi = V.min(), V.max()
-        x = X[:, 0]
-        out1: np.ndarray = np.maximum(0.0, np.maximum(lo - x, x - hi))
-        return out1
-    A, b = P._hrep()
-    inside = np.all(X @ A.T <= b + 1e-12 * _planar.scale_of(V), axis=1)
-    out = np.zeros(len(X))
-    for k in np.nonzero(~inside)[0]:
-        d = _wolfe_distance(X[k], V)
-        out[k] = _qp_distance(X[k], A, b) if d is None else d
-    return out
-
-
-def _wolfe_distance(x: np.ndarray, V: np.ndarray, max_iter: int = 500) -> float | None:
-    """Distance from x to conv(V) by Wolfe's minimum-norm-point algorithm (finite, exact up to
-    round-off); None if it did not converge (the caller then solves a QP)."""
-    y = _wolfe_nearest(x, V, max_iter)
-    return None if y is None else float(np.linalg.norm(y - x))
-
-
-def _wolfe_nearest(x: np.ndarray, V: np.ndarray, max_iter: int = 500) -> np.ndarray | None:
-    """Nearest point of conv(V) to x (Wolfe 1976), or None if it did not converge."""
-    P = V - x
-    s2 = float(np.max(np.einsum("ij,ij->i", P, P)))
-    eps = 1e-12 * s2
-    i = int(np.argmin(np.einsum("ij,ij->i", P, P)))
-    S = [i]
-    lam = np.array([1.0])
-    y = P[i].copy()
-    for _ in range(max_iter):
-        j = int(np.argmin(P @ y))
-        if y @ y - P[j] @ y <= eps or j in S:
-            nearest: np.ndarray = x + y
-            return nearest
-        S.append(j)
-        lam = np.append(lam, 0.0)
-        for _inner in range(len(S) + 5):
-            PS = P[S]
-            k = len(S)
-            K = np.block([[PS @ PS.T, np.ones((k, 1))], [np.ones((1, k)), np.zeros((1, 1))]])
-            mu = np.linalg.lstsq(K, np.r_[np.zeros(k), 1.0], rcond=None)[0][:k]
-            if np.all(mu > 1e-14):
-                lam = mu
-                break
-            neg = mu <= 1e-14
-            den = lam[neg] - mu[neg]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratios = np.where(den > 0, lam[neg] / den, np.inf)
-            theta = float(min(1.0, ratios.min()))
-            lam = lam + theta * (mu - lam)
-            keep = lam > 1e-14
-            if not keep.any():
-                return None
-            S = [S[t] for t in range(k) if keep[t]]
-            lam = lam[keep]
-            lam = lam / lam.sum()
-        else:
-            return None
-        y = P[S].T @ lam
-    return None
-
-
-def _qp_distance(x: np.ndarray, A: np.ndarray, b: np.ndarray) -> float:
-    """min ||y - x|| s.t. A y <= b (distance to the polytope): QP (proxqp) polished by KKT on its active set."""
-    import qpsolvers
-
-    n = len(x)
-    y = qpsolvers.solve_qp(np.eye(n), -x, G=A, h=b, solver="proxqp", eps_abs=1e-12, eps_rel=0.0)
-    if y is None:
-        y = qpsolvers.solve_qp(np.eye(n), -x, G=A, h=b, solver="clarabel")
-    if y is None:
-        raise RuntimeError("distance QP failed; the polytope may be badly conditioned")
-    # polish: y = x - A_J^T μ on the active rows J with μ >= 0 (exact when J is right)
-    s = max(1.0, float(np.abs(b).max()))
-    J = np.nonzero(A @ y >= b - 1e-7 * s)[0]
-    if len(J):
-        AJ = A[J]
-        mu = np.linalg.lstsq(AJ @ AJ.T, AJ @ x - b[J], rcond=None)[0]
-        y2 = x - AJ.T @ mu
-        if np.all(mu >= -1e-12) and np.all(A @ y2 <= b + 1e-12 * s):
-            y = y2
-    return float(np.linalg.norm(y - x))
-
-
-def hausdorff_distance(P: Polytope, Q: Polytope) -> float:
-    """Exact Hausdorff distance max(max_{v∈vert P} d(v, Q), max_{v∈vert Q} d(v, P)) (section 6.2 test)."""
-    if not isinstance(P, Polytope) or not isinstance(Q, Polytope):
-        raise TypeError("hausdorff_distance needs two Polytopes")
-    P._check_same_dim(Q, "hausdorff_distance")
-    VP = P._need_vertices("hausdorff_distance")
-    VQ = Q._need_vertices("hausdorff_distance")
-    if len(VP) == 0 or len(VQ) == 0:
-        raise ValueError("hausdorff_distance needs nonempty polytopes")
-    return float(max(distance_to_polytope(VP, Q).max(), distance_to_polytope(VQ, P).max()))
+        return _plot.plot(self, ax, **kwargs)

@@ -313,7 +313,7 @@ def test_qhull_halfspace_vs_cdd_vertices(seed, n):
 @given(seed=seeds, n=st.sampled_from([2, 3, 4, 6]))
 def test_point_distance_wolfe_vs_qp(seed, n):
     # two independent exact-distance methods: Wolfe's min-norm point on vertices vs QP on facets
-    from sets.polytope import _qp_distance, _wolfe_distance, _wolfe_nearest
+    from sets.distance import _qp_distance, _wolfe_distance, _wolfe_nearest
 
     P = rand_poly(seed, n, k=n + 6)
     rng = np.random.default_rng(seed + 4)
