@@ -164,6 +164,7 @@ class Vehicle:
         self.accel_sp: np.ndarray | list[float] = np.array([0.0, 0.0, 9.80665])
         self.yaw_sp = float(self.quad.euler[2])
         self._next_tick_us = 0
+        self._streams_due_us: float = 0.0  # the first stream due on any link, as of the last next_event_us
         self._lpn_sent_at: dict[int, int] = {}
         self._stop = False
         self._boundary_done_us = -1
@@ -382,7 +383,8 @@ class Vehicle:
     # ---------------------------------------------------------------- main loop
     def next_event_us(self) -> int:
         t = self.clock.t_us
-        nxt = min(self._next_tick_us, min(ls.next_due() for ls in self.links))
+        self._streams_due_us = due = min(ls.next_due() for ls in self.links)  # (for quiet_until)
+        nxt = min(self._next_tick_us, due)
         if self.cfg.lockstep:
             nxt = min(nxt, self.lockstep.next_boundary_us(t))
         if self.cfg.duration_s is not None:
@@ -516,8 +518,8 @@ class Vehicle:
         tick later; else None."""
         if self.cfg.lockstep or t_next != self._next_tick_us or self.truth is not None or self.truth_log is not None:
             return None
-        due = min(ls.next_due() for ls in self.links)
-        if due <= t_next:
+        due = self._streams_due_us  # as of the last next_event_us (streams change at events and in handlers,
+        if due <= t_next:           # both followed by one); a stream missed here still goes out at the event
             return None
         after = t_next + TICK_US if due >= t_next + TICK_US else int(due)
         end = self.end_us()
