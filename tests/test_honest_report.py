@@ -78,7 +78,8 @@ def tlog_seq_loss(tlog, system=1):
 @pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_demo_summary_carries_tube_and_link_figures_that_match_its_logs(tmp_path, design):
-    from offboard.commands.demo import fly_demo, format_summary
+    from offboard.commands.demo import fly_demo
+    from offboard.demo_summary import format_summary
     from offboard.logs import read_steps
     from offboard.montecarlo_stats import z_gauge
 

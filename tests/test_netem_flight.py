@@ -124,7 +124,7 @@ async def fly_through_proxy(tmp_path, design, controller, *, forward, reverse, s
 
 def violations(report, design):
     from offboard.agent import default_reference_ned
-    from offboard.commands.demo import count_violations, state_input_boxes_ned
+    from offboard.demo_summary import count_violations, state_input_boxes_ned
     from offboard.frames import ReferenceFrame
 
     frame = ReferenceFrame(report.reference_ned or default_reference_ned(design.scenario.x0, 2.0))

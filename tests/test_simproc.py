@@ -9,7 +9,8 @@ import signal
 
 import pytest
 
-from offboard.commands.demo import _signing_summary, format_summary
+from offboard.demo_summary import format_summary
+from offboard.demo_summary import signing_summary as _signing_summary
 from offboard.simproc import SimProcess, parse_stats
 
 

@@ -240,7 +240,7 @@ def flight_summary(report, design, frame) -> dict:
     in the vehicle's own telemetry (LOCAL_POSITION_NED against X, setpoints against U) during the tube phase."""
     import numpy as np
 
-    from offboard.commands.demo import count_violations, state_input_boxes_ned
+    from offboard.demo_summary import count_violations, state_input_boxes_ned
 
     X_ned, U_ned = state_input_boxes_ned(design.scenario, frame)
     viol = count_violations(report, X_ned, U_ned)
