@@ -172,8 +172,9 @@ def _model_name(m: dict) -> str:
 def run(args) -> int:
     from offboard.control.scenario import parse_scenario
     from offboard.identify import fit
+    from offboard.identify.check import check_design, feasibility_lines
     from offboard.identify.readers import attach_truth, merge_same_flight, read_flight, read_truth_log
-    from offboard.identify.report import base_text, check_design, feasibility_lines, report_text, scenario_text
+    from offboard.identify.report import base_text, report_text, scenario_text
     from offboard.identify.residual_set import airborne_errors, fit_set
 
     connect = getattr(args, "connect", None)

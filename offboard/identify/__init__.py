@@ -4,7 +4,8 @@ One job per module:
   readers/         flight logs (our tlogs, PX4 ULog, ArduPilot DataFlash .bin) -> time series in paper axes
   fit.py           per-axis models: double integrator, + first-order lag tau, + pure delay; residuals
   residual_set.py  W (and the estimation-error set E) as polytopes from residuals, with coverage
-  report.py        scenario TOML text, the design check, the readable report and the JSON object
+  check.py         the design check on the identified scenario (and what would fit when it refuses)
+  report.py        scenario TOML text, the readable report and the JSON object
 
 Frames: every log is NED on the wire or on disk; the readers convert to the paper's axes (x = N, y = E,
 z = up) at their boundary, so everything after them is in paper axes, SI units.
