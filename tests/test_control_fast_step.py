@@ -249,3 +249,32 @@ def test_every_backend_behind_the_one_interface(designs, solver):
     assert np.allclose(sol.z, ref.z, atol=1e-4)
     with pytest.raises(ValueError, match="solver must be one of"):
         make_solver(b.qp, "nope")
+
+
+@pytest.mark.parametrize("cls", [TubeMPC, ModifiedTubeMPC], ids=["TubeMPC", "ModifiedTubeMPC"])
+@pytest.mark.parametrize("timing", ["regular", "age changes", "late periods"])
+def test_regular_steps_reuse_the_prediction_pattern_it_would_compute(designs, cls, timing):
+    """After enough regular periods the prediction's map key is the last step's without computing it: at every
+    step it equals the key computed from the command schedule (periods late by 30 %, ages that change)."""
+    from offboard.control.prediction import DelayPrediction
+
+    d = designs["lag and delay"]
+    A, B = _plant(d)
+    ctrl = _controller(cls, d)
+    dm = DisturbanceModel(d, seed=3)
+    x, t, reused = d.full_state(d.scenario.x0), 0.0, 0
+    for k in range(120):
+        t += d.dt * (1.3 if timing == "late periods" and k % 17 == 5 else 1.0)
+        age = 0.0 if timing == "regular" else (0.02 if k % 40 < 30 else 0.035) if timing == "age changes" else 0.01
+        prev, t0 = ctrl._prev, ctrl._t_last
+        will_reuse = ctrl._key is not None and t0 is not None and abs(t - t0 - d.dt) <= 1e-12 and \
+            age == ctrl._age and ctrl._regular + 1 >= ctrl._regular_need
+        lag = ctrl._lag and t0 is not None and t > t0 + 1e-12
+        res = prev is not None and abs(t + age - prev[1] - d.dt) <= 0.25 * d.dt
+        want = DelayPrediction._pattern(ctrl, t, t0, age, lag, age > 0 or ctrl._any_delay, res, prev)
+        x6 = d.pv_part(x)
+        r = ctrl.step(x6, t_s=t, age_s=age)
+        assert ctrl._key == want, (k, ctrl._key, want)
+        reused += will_reuse
+        x = A @ x + B @ r.u + d.full_state(dm.sample(x6))
+    assert reused > 60, reused  # the fast path is taken

@@ -96,6 +96,11 @@ class DelayPrediction:
         self._t_last: float | None = None  # last measurement time (s)
         self._k = 0  # steps since the reset (the clock when t_s is not given)
         self._prev: tuple[Array, float] | None = None  # (predicted full state, its base time) of the last step
+        # regular steps in a row (t - t_last = dt, the same age, a command committed at each): once they cover
+        # every window the prediction looks into, the pattern of segments (the map's key) is the last step's
+        self._regular = 0
+        self._key: tuple[Any, ...] | None = None
+        self._age = 0.0
 
     def _schedule(self, t_base: float, u: Array) -> None:
         if self._times and t_base < self._times[-1]:
@@ -215,21 +220,14 @@ class DelayPrediction:
         t_base = t + age
         prev = self._prev
         res = prev is not None and abs(t_base - prev[1] - self.design.dt) <= 0.25 * self.design.dt
-        delays = self._delays
-        sig = self._sig
-        lag_sig = tuple([sig(t0 - d, t - d) for d in delays]) if lag and t0 is not None else None
-        lead_sig = tuple([sig(t - d, (t + age + d) - d) if t + age + d > t + 1e-12 else None for d in delays]) \
-            if lead else None
-        res_sig: Any = False
-        if res and prev is not None:
-            tp = prev[1]
-            if t_base <= tp + 1e-12:
-                res_sig = None
-            elif lag_sig is not None and delays[0] == 0.0 and t0 == tp and t == t_base:
-                res_sig = lag_sig[0]  # the same window as the lag states' on the undelayed axes
-            else:
-                res_sig = sig(tp, t_base)
-        key = (lag_sig, lead_sig, res_sig)
+        dt = self.design.dt
+        self._regular = self._regular + 1 if (t0 is not None and abs(t - t0 - dt) <= 1e-12 and age == self._age
+                                              and self._sorted) else 0
+        self._age = age
+        if self._key is not None and self._regular >= self._regular_need:
+            key = self._key
+        else:
+            key = self._key = self._pattern(t, t0, age, lag, lead, res, prev)
         m = self._maps.get(key)
         if m is None:
             m = self._prepare_map(key, t, age)
@@ -250,6 +248,33 @@ class DelayPrediction:
         self._t_last = t
         self._k += 1
         return out[:nf], t_base, out[self._o_w:self._o_w + 6] if res else None
+
+    @property
+    def _regular_need(self) -> int:
+        """Regular steps after which the key repeats: the longest window (delay + age + a period) in periods,
+        and two more (the command in effect at a window's start, and the residual's period)."""
+        dt = self.design.dt
+        return int(math.ceil((max(self._delays) + self._age + dt) / dt)) + 3
+
+    def _pattern(self, t: float, t0: float | None, age: float, lag: bool, lead: bool, res: bool,
+                 prev: tuple[Array, float] | None) -> tuple[Any, ...]:
+        """The key of this step's prediction map: the patterns of zero-order-hold segments of its windows."""
+        delays = self._delays
+        sig = self._sig
+        t_base = t + age
+        lag_sig = tuple([sig(t0 - d, t - d) for d in delays]) if lag and t0 is not None else None
+        lead_sig = tuple([sig(t - d, (t + age + d) - d) if t + age + d > t + 1e-12 else None for d in delays]) \
+            if lead else None
+        res_sig: Any = False
+        if res and prev is not None:
+            tp = prev[1]
+            if t_base <= tp + 1e-12:
+                res_sig = None
+            elif lag_sig is not None and delays[0] == 0.0 and t0 == tp and t == t_base:
+                res_sig = lag_sig[0]  # the same window as the lag states' on the undelayed axes
+            else:
+                res_sig = sig(tp, t_base)
+        return (lag_sig, lead_sig, res_sig)
 
     def _prepare_map(self, key: tuple[Any, ...], t: float, age: float) -> tuple[Array, Array]:
         """(P, cols): (x_f, [a], [w, A_W w - b_W]) = P (x6, [a], [x_prev], uh[cols], 1) for this step's
@@ -310,6 +335,8 @@ class DelayPrediction:
         if finite:
             self._schedule(t_base, res.u)
             self._prev = (xf, t_base)
+        else:
+            self._regular = 0  # no command recorded: the pattern changes
         if w is not None:
             res.residual = w
             res.residual_in_W = bool(self._w_out[6:].max() <= 0.0) if self._w_out is not None else None
