@@ -1,4 +1,4 @@
-"""The vectorised n-D kernels of sets/_nd.py against the reference loops they replace (``reference_path``)
+"""The vectorised n-D kernels of sets/_nd against the reference loops they replace (``reference_path``)
 and against independent oracles (support functions by LP, random points), on random 3-D polytopes,
 including thin ones (1e-6 thick along one axis, like the tube design's W along the lag state)."""
 import numpy as np
