@@ -104,6 +104,7 @@ class Fleet:
                 self._wait(active, t_next)
                 if self._stop:
                     break
+                now = wall_now()  # vehicles that overrun in one pass restart on one time base (events together)
                 for k in active:
                     v = self.vehicles[k]
                     t_next[k] = self._quiet_event(v, t_next[k], force=False)
@@ -112,6 +113,7 @@ class Fleet:
                         continue
                     if delay < -MAX_LAG_S:  # starved of CPU: slow down rather than race to catch up
                         v.overrun()
+                        v.clock._wall0 = now
                     v.advance(t_next[k])
                     end = ends[k]
                     if end is not None and v.clock.t_us >= end:
