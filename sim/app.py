@@ -562,10 +562,10 @@ class Vehicle:
 
     def run(self) -> int:
         """Print the ready line and fly until stopped (SIGINT/SIGTERM or --duration). Returns the exit code."""
+        freeze_heap()  # before the ready line: a stop asked right after it finds the loop running
         print(self.ready_line(), file=self.out, flush=True)
         if self._waits_for_tcp():
             self._wait_for_tcp_client()
-        freeze_heap()
         self.clock.rebase()
         wall0, cpu0 = wall_now(), time.process_time()
         end_us = self.end_us()

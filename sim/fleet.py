@@ -84,13 +84,13 @@ class Fleet:
 
     def run(self) -> int:
         """Print the ready lines and fly every vehicle until stopped (SIGINT/SIGTERM) or --duration."""
+        freeze_heap()  # before the ready lines, as a single vehicle does
         for v in self.vehicles:
             print(v.ready_line(), file=self.out, flush=True)
         print(self.ready_line(), file=self.out, flush=True)
         for v in self.vehicles:
             if v._waits_for_tcp():  # ArduPilot: every vehicle holds t = 0 until its first TCP client
                 v._wait_for_tcp_client()
-        freeze_heap()
         now = wall_now()
         for v in self.vehicles:  # one time base: the vehicles' events fall due together
             v.clock.rebase()
