@@ -12,7 +12,7 @@ Loop (sim time in integer microseconds, physics on the 1 ms grid):
     run the autopilot tick (mode logic -> acceleration and yaw setpoint),
     wait (select() on the sockets) until the wall clock allows the next event, unless lockstep is engaged
       (a quiet event, the bare autopilot tick, does not wake the process: it runs when the event after it is due
-      or a packet arrives after its time; `Vehicle._wait`),
+      or a packet arrives after its time; `VehicleWaits._wait`),
     step the physics in one chunk to the next event.
 Before the loop the start-up heap is frozen out of the garbage collector's reach (`freeze_heap`). `python -m sim
 --fleet N` (sim/fleet.py) runs N of these vehicles in one process and one loop.
@@ -28,7 +28,8 @@ the published estimate only.
 MAVLink 2, system 1 + instance, component 1. Parts: sim/config.py (SimConfig, timing), sim/streams.py (per-link
 stream rates and schedules), sim/telemetry.py (what is sent: one encoder per message, STATUSTEXT chunks),
 sim/dispatch.py (what is handled: one handler per message id and per command id), sim/autopilot.py (modes,
-arming, setpoints), sim/quadrotor.py (physics), sim/clock.py (pacing, lockstep).
+arming, setpoints), sim/quadrotor.py (physics), sim/clock.py (pacing, lockstep), sim/vehicle_waits.py (the loop's
+waits: lockstep holds, the paced clock, ArduPilot's boot), sim/vehicle_report.py (the counters and exit lines).
 Signing (--signing-key, sim/signing.py): every link signs all it sends; only frames signed with the key and a
   fresh timestamp reach the handlers above (unsigned HEARTBEAT and RADIO_STATUS excepted); rejections are
   counted and said in one STATUSTEXT per wall second at most ("Signing: N rejected (unsig U bad B old O)").
@@ -40,15 +41,11 @@ At exit (stderr): "sim: stopped at t=... s; loop wall ... s cpu ... s; messages 
 
 from __future__ import annotations
 
-import gc
 import inspect
-import json
 import math
 import select
-import signal
 import sys
 import time
-from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -56,7 +53,7 @@ import numpy as np
 from sim import dispatch, telemetry
 from sim.autopilot import MAV_SEVERITY_WARNING, Autopilot
 from sim.clock import Clock, Lockstep, wall_now
-from sim.config import DEFAULT_HOME, MAX_LAG_S, STEP_US, TICK_US, SimConfig
+from sim.config import DEFAULT_HOME, STEP_US, TICK_US, SimConfig
 from sim.estimate_noise import EstimateNoise
 from sim.mavlink_io import TcpServer, UdpLink
 from sim.modes import Flavour, Mode
@@ -64,6 +61,8 @@ from sim.params_mavlink import ParamTable
 from sim.quadrotor import Quadrotor
 from sim.startup import Startup
 from sim.streams import LinkKind, LinkState, Stream, default_rates
+from sim.vehicle_report import SimStats, VehicleReport, freeze_heap, install_signal_handlers
+from sim.vehicle_waits import VehicleWaits
 
 if TYPE_CHECKING:
     from sim.mqtt_truth import TruthPublisher
@@ -72,19 +71,6 @@ if TYPE_CHECKING:
 
 __all__ = ["DEFAULT_HOME", "LinkState", "SimConfig", "SimStats", "Stream", "Vehicle", "freeze_heap",
            "install_signal_handlers"]
-
-
-@dataclass
-class SimStats:
-    handler_errors: int = 0
-    last_error: str = ""
-    messages_in: int = 0
-    messages_out: int = 0
-    chunks: int = 0
-    lockstep_holds: int = 0
-    lockstep_misses: int = 0
-    overruns: int = 0
-    foreign_stamps: int = 0  # setpoints stamped later than the vehicle's clock (not lockstep answers)
 
 
 _BUILD = object()  # send_due_streams: a message due, not built yet
@@ -111,7 +97,7 @@ def _addr(address: tuple[str, int] | None) -> tuple[str, int]:
     return address
 
 
-class Vehicle:
+class Vehicle(VehicleWaits, VehicleReport):
     """The whole simulated vehicle process (without the CLI): build with a SimConfig, then `run()`."""
 
     def __init__(self, cfg: SimConfig, out=None):
@@ -391,72 +377,6 @@ class Vehicle:
             nxt = min(nxt, int(round(self.cfg.duration_s * 1e6)))
         return max(int(nxt), t + STEP_US) if nxt <= t else int(nxt)
 
-    def _lockstep_boundary(self) -> None:
-        t = self.clock.t_us
-        if not (self.cfg.lockstep and self.lockstep.is_boundary(t)) or self._boundary_done_us == t:
-            return
-        self._boundary_done_us = t
-        self._send_boundary_state()
-        if t == 0 and self.cfg.lockstep_wait_start:
-            self._wait_for_first_setpoint()
-        if not self.lockstep.at_boundary(t // 1000, wall_now()):
-            return
-        self.stats.lockstep_holds += 1
-        while self.lockstep.holding and not self._stop:
-            remaining = self.lockstep.wall_deadline() - wall_now()
-            if remaining <= 0:
-                self.lockstep.timed_out(wall_now())
-                self.stats.lockstep_misses += 1
-                self.clock.rebase()
-                self.autopilot._say_limited("lockstep", MAV_SEVERITY_WARNING,
-                                            f"Lockstep: no setpoint for t={t // 1000} ms, real time", every_s=5.0)
-                self.flush_events()
-                break
-            self.poll(min(remaining, 0.05), until_answer=True)
-
-    def _send_boundary_state(self) -> None:
-        """On every control link: the boundary LOCAL_POSITION_NED (once the estimator offers one), then a TIMESYNC
-        request (tc1 = 0, ts1 = the boundary's sim time in ns) that the client may answer instead of a setpoint."""
-        t = self.clock.t_us
-        for ls in self._control_links():
-            if self._lpn_sent_at.get(id(ls)) != t and not telemetry.withheld(self, "LOCAL_POSITION_NED", t):
-                self.send(ls, self.encode("LOCAL_POSITION_NED", ls.link.mav))
-                self._lpn_sent_at[id(ls)] = t
-            self.send(ls, ls.link.mav.timesync_encode(0, (t // 1000) * 1_000_000))
-
-    def _wait_for_first_setpoint(self) -> None:
-        """--lockstep-wait-start: hold at t = 0 (no wall timeout) until the first answer (a setpoint or a TIMESYNC
-        reply) arrives, re-sending a HEARTBEAT, the t = 0 state and the TIMESYNC request every 0.1 s of wall time for
-        a client that is still starting up."""
-        next_send = wall_now() + 0.1
-        ls_ = self.lockstep
-        ls_.engaged, ls_.waiting_ms, ls_.wait_started = True, 0, wall_now()  # a hold at t = 0 with no timeout
-        while ls_.holding and not self._stop:
-            now = wall_now()
-            if now >= next_send:
-                for ls in self._control_links():
-                    self.send(ls, self.encode("HEARTBEAT", ls.link.mav))
-                self._lpn_sent_at.clear()
-                self._send_boundary_state()
-                next_send = now + 0.1
-            self.poll(max(0.0, min(next_send - now, 0.05)), until_answer=True)
-        self.clock.rebase()
-
-    def _waits_for_tcp(self) -> bool:
-        """ArduPilot SITL does not boot until a client connects on its TCP port (realistic start-up, TCP on)."""
-        return self.flavour == Flavour.ARDUPILOT and self.startup.realistic and self.tcp_server is not None
-
-    def _wait_for_tcp_client(self) -> None:
-        """Hold the clock at t = 0, sending nothing, until the first TCP client connects (or a stop is asked).
-        Whatever arrives on the UDP links meanwhile is dropped: the autopilot is not up yet."""
-        while not self._stop and not any(ls.kind == LinkKind.TCP for ls in self.links):
-            self._read(0.05)
-            for ls in self.links:
-                if ls.kind != LinkKind.TCP:
-                    ls.pending.clear()
-        if not self.cfg.quiet and not self._stop:
-            print("sim: first tcp client connected: the clock starts", file=sys.stderr)
-
     def _tick(self, t: int) -> None:
         """The autopilot's 100 Hz step; a failure keeps the last good setpoint (counted, never fatal)."""
         self._next_tick_us = t + TICK_US
@@ -483,52 +403,6 @@ class Vehicle:
             t_next = self._wait(t_next)
         self.advance(t_next)
 
-    def _wait(self, t_next: int) -> int:
-        """Paced clock: wait (select() on the sockets, handling what arrives) until the wall clock allows the event
-        at t_next; returns the event time to step to (a handler may schedule something sooner).
-
-        A quiet event (`quiet_until`: the bare autopilot tick, nothing to send) does not wake the process: it runs
-        when the event after it is due, or as soon as a packet arrives after its own time, so that every packet
-        is still handled between the same two events as if the process had woken for each (same messages, same
-        values, same order; a STATUSTEXT the tick says goes out up to one tick later in wall time)."""
-        while not self._stop:
-            later = self.quiet_until(t_next)
-            delay = self.clock.wall_delay_until(t_next if later is None else later)
-            pending = any(ls.pending for ls in self.links)
-            if later is not None and (delay <= 0 or pending) and self.clock.wall_delay_until(t_next) <= 0:
-                self.advance(t_next)  # the quiet event is due and something follows it: run it first
-                t_next = self.event(read=False)
-                continue
-            if delay < -MAX_LAG_S:  # starved of CPU: slow down rather than race to catch up
-                self.overrun()
-                break
-            if delay <= 0:
-                break
-            if not pending:
-                self._read(min(delay, 0.05))
-                if later is not None or not any(ls.pending for ls in self.links):
-                    continue  # (arrived during a quiet wait: before or after the quiet event's time?)
-            if self.poll(0.0):
-                t_next = min(t_next, self.next_event_us())  # a handler may have scheduled something sooner
-        return t_next
-
-    def quiet_until(self, t_next: int) -> int | None:
-        """Paced clock, no lockstep: when the event at t_next is the bare autopilot tick (no stream due on any
-        link, not the end, no truth outputs), the sim time (us) of the event after it, if that is at most one
-        tick later; else None."""
-        if self.cfg.lockstep or t_next != self._next_tick_us or self.truth is not None or self.truth_log is not None:
-            return None
-        due = self._streams_due_us  # as of the last next_event_us (streams change at events and in handlers,
-        if due <= t_next:           # both followed by one); a stream missed here still goes out at the event
-            return None
-        after = t_next + TICK_US if due >= t_next + TICK_US else int(due)
-        end = self.end_us()
-        if end is not None:
-            if t_next >= end:
-                return None
-            after = min(after, end)
-        return after
-
     def event(self, read: bool = True) -> int:
         """The event at the current sim time: handle what arrived (unless read=False), send the telemetry due, the
         lockstep boundary, the autopilot tick. Returns the sim time (us) of the next event."""
@@ -544,11 +418,6 @@ class Vehicle:
         if t >= self._next_tick_us:
             self._tick(t)
         return self.next_event_us()
-
-    def overrun(self) -> None:
-        """Behind the wall clock by more than MAX_LAG_S: drop the lag (pace from now), counted."""
-        self.clock.rebase()
-        self.stats.overruns += 1
 
     def advance(self, t_next: int) -> None:
         """Step the physics in one chunk to t_next and move the clock there."""
@@ -579,45 +448,3 @@ class Vehicle:
             self.close()
         return 0
 
-    def report(self, wall: float, cpu: float) -> None:
-        """The exit lines on stderr: the one-line summary and "sim: stats {JSON}"."""
-        self.stats.lockstep_misses = self.lockstep.misses
-        s = self.stats
-        print(f"sim: stopped at t={self.clock.t_s:.3f} s; loop wall {wall:.3f} s "
-              f"cpu {cpu:.3f} s; messages in {s.messages_in} out {s.messages_out}; "
-              f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; overruns {s.overruns}; "
-              f"handler errors {s.handler_errors}", file=sys.stderr, flush=True)
-        if self.signing is not None:
-            print(f"sim: {self.signing.summary()}", file=sys.stderr, flush=True)
-        print("sim: stats " + json.dumps(self.stats_record(wall, cpu), separators=(",", ":")), file=sys.stderr,
-              flush=True)
-
-    def stats_record(self, wall_s: float, cpu_s: float) -> dict:
-        """The run's statistics as one JSON-ready object (the `sim: stats {...}` exit line)."""
-        s = self.stats
-        g = self.signing
-        links: dict[str, dict[str, int]] = {}
-        for ls in self._all_links:
-            c = links.setdefault(ls.link.name, {"in": 0, "out": 0})
-            c["in"] += ls.packets_in
-            c["out"] += ls.packets_out
-        record = {"t_s": self.clock.t_s, "wall_s": wall_s, "cpu_s": cpu_s, "overruns": s.overruns,
-                  "signing": None if g is None else {
-                      "rejected": g.rejected, "unsigned": g.rejected_unsigned, "bad": g.rejected_bad_signature,
-                      "old": g.rejected_replay, "accepted": g.accepted, "unsigned_allowed": g.unsigned_allowed},
-                  "links": links, "autopilot": str(self.flavour), "lockstep": bool(self.cfg.lockstep),
-                  "instance": int(self.cfg.instance), "system_id": self.system_id}
-        record.update({k: val for k, val in asdict(s).items() if k != "overruns"})
-        return record
-
-def freeze_heap() -> None:
-    """Before the loop: move everything built so far (modules, the MAVLink dialect, the physics) out of the
-    garbage collector's reach (gc.freeze), so that a full collection scans only what the loop made since: it
-    took ~0.1-0.3 s over the whole start-up heap, a stall the paced clock counts as an overrun."""
-    gc.collect()
-    gc.freeze()
-
-
-def install_signal_handlers(vehicle: Vehicle) -> None:
-    signal.signal(signal.SIGINT, vehicle.request_stop)
-    signal.signal(signal.SIGTERM, vehicle.request_stop)
