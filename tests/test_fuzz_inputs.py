@@ -157,6 +157,7 @@ NUMBERS = st.one_of(
 )
 
 
+@pytest.mark.slow  # ~4.5 s of parsed command lines
 @settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(case=st.sampled_from(list(_flag_cases())), text=NUMBERS)
 def test_random_values_are_refused_or_finite_and_in_range(case, text):
