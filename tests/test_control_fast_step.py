@@ -252,10 +252,11 @@ def test_every_backend_behind_the_one_interface(designs, solver):
 
 
 @pytest.mark.parametrize("cls", [TubeMPC, ModifiedTubeMPC], ids=["TubeMPC", "ModifiedTubeMPC"])
-@pytest.mark.parametrize("timing", ["regular", "age changes", "late periods"])
+@pytest.mark.parametrize("timing", ["regular", "age changes", "late periods", "reference change"])
 def test_regular_steps_reuse_the_prediction_pattern_it_would_compute(designs, cls, timing):
     """After enough regular periods the prediction's map key is the last step's without computing it: at every
-    step it equals the key computed from the command schedule (periods late by 30 %, ages that change)."""
+    step it equals the key computed from the command schedule (periods late by 30 %, ages that change, a
+    reference change, which drops the residual of its period)."""
     from offboard.control.prediction import DelayPrediction
 
     d = designs["lag and delay"]
@@ -272,6 +273,10 @@ def test_regular_steps_reuse_the_prediction_pattern_it_would_compute(designs, cl
         lag = ctrl._lag and t0 is not None and t > t0 + 1e-12
         res = prev is not None and abs(t + age - prev[1] - d.dt) <= 0.25 * d.dt
         want = DelayPrediction._pattern(ctrl, t, t0, age, lag, age > 0 or ctrl._any_delay, res, prev)
+        if timing == "reference change" and k == 60:
+            ctrl.set_reference(np.array([0.0, 0.3, 0.2]))
+            prev, res = None, False
+            want = DelayPrediction._pattern(ctrl, t, t0, age, lag, age > 0 or ctrl._any_delay, res, prev)
         x6 = d.pv_part(x)
         r = ctrl.step(x6, t_s=t, age_s=age)
         assert ctrl._key == want, (k, ctrl._key, want)

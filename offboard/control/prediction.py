@@ -101,6 +101,7 @@ class DelayPrediction:
         self._regular = 0
         self._key: tuple[Any, ...] | None = None
         self._age = 0.0
+        self._flags: tuple[bool, bool, bool] | None = None
 
     def _schedule(self, t_base: float, u: Array) -> None:
         if self._times and t_base < self._times[-1]:
@@ -221,9 +222,10 @@ class DelayPrediction:
         prev = self._prev
         res = prev is not None and abs(t_base - prev[1] - self.design.dt) <= 0.25 * self.design.dt
         dt = self.design.dt
+        flags = (lag, lead, res)  # which evolutions the map has: a reference change drops the residual's
         self._regular = self._regular + 1 if (t0 is not None and abs(t - t0 - dt) <= 1e-12 and age == self._age
-                                              and self._sorted) else 0
-        self._age = age
+                                              and self._sorted and flags == self._flags) else 0
+        self._age, self._flags = age, flags
         if self._key is not None and self._regular >= self._regular_need:
             key = self._key
         else:
