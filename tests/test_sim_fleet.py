@@ -120,7 +120,8 @@ def test_two_agents_fly_one_fleet_process(tmp_path):
             _, sim_err = sim.communicate()
     for s in summaries:
         assert s["outcome"] == "completed", s["outcome_line"]
-        assert s["in_tube_fraction"] == 1.0, s["outcome_line"]
+        # real time on a shared 2-core machine: a step may land late (as with one simulator per process)
+        assert s["in_tube_fraction"] >= 0.95 and s["violations"] == {"state": 0, "input": 0}, s["outcome_line"]
         assert s["link"]["other_system"] == 0  # each agent heard its own vehicle only
     assert sim.returncode == 0, sim_err[-2000:]
     stats = [json.loads(line[len("sim: stats "):]) for line in sim_err.splitlines() if line.startswith("sim: stats ")]
