@@ -39,3 +39,17 @@ def sim_process():
     yield make
     for sim in made:
         sim.stop_sync(timeout_s=2.0)
+
+
+# The longest modules (a 30-minute lockstep soak, ~100-140 s; the identified-W Monte Carlo over UDP, ~80-95 s)
+# start first, so that with one worker per core (pyproject's `-n auto`) neither worker is left alone with them at
+# the end. Whole modules move, in their own order, so that a module-scoped fixture is still built once.
+LONGEST_FIRST = ("test_soak.py", "test_honest_loop.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    def rank(item) -> int:
+        name = item.path.name
+        return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: every other test keeps its order

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import signal
+import time
 
 import pytest
 
@@ -79,11 +80,12 @@ def test_started_and_stopped_both_ways_with_its_exit_statistics(sim_process):
     sim = sim_process(speedup=4.0, startup="instant", start=True)
     assert sim.ready_line.startswith("sim ready") and sim.proc.poll() is None
     assert sim.stats() is None  # still running
+    time.sleep(0.5)  # let the vehicle clock run (stopped right after its ready line, on a busy machine it read 0)
     assert sim.stop_sync(signal.SIGTERM) == 0 and sim.stop_sync() == 0  # idempotent
     assert "sim: stopped at t=" in sim.stderr()
     stats = sim.stats()
-    if stats is not None:  # (a simulator without the line: the figures are unknown, said as None)
-        assert stats["t_s"] > 0 and stats["signing"] is None and "links" in stats
+    assert stats is not None  # the bundled simulator always ends with its stats line
+    assert stats["t_s"] > 0 and stats["signing"] is None and "links" in stats
 
     async def from_asyncio():
         other = sim_process(startup="instant")
