@@ -149,3 +149,12 @@ def outcome_line(outcome: str, f: dict) -> str:
     if f.get("residual_steps"):
         why.append(f"residual outside W on {f.get('residual_outside_W', 0)}")
     return f"{outcome}, tube NOT held on {n} step{'s' if n != 1 else ''} ({', '.join(why)})"
+
+
+def with_violations(line: str, violations: dict, samples: dict) -> str:
+    """The outcome line plus the constraint violations in the vehicle's own telemetry, when there are any: e.g.
+    "completed, tube NOT held on 99 steps (...); X violated on 36 of 505 state samples" (``violations``:
+    {"state": n, "input": n}; ``samples``: {"state": n, "input": n}, how many were checked)."""
+    said = [f"{name} violated on {violations[kind]} of {samples[kind]} {kind} samples"
+            for kind, name in (("state", "X"), ("input", "U")) if violations.get(kind)]
+    return "; ".join([line, *said])

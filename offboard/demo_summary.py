@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from offboard.agent_report import with_violations
+
 
 def state_input_boxes_ned(scenario, frame) -> tuple[dict, dict]:
     """X and U of the scenario in absolute NED: X over (n, e, d, v_n, v_e, v_d), U over (a_n, a_e, a_d)."""
@@ -68,7 +70,8 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
         "autopilot": report.autopilot,
         "seed": seed,
         "outcome": report.outcome,
-        "outcome_line": report.outcome_line(tube),
+        "outcome_line": with_violations(report.outcome_line(tube), viol,
+                                        {"state": viol["state_samples"], "input": viol["input_samples"]}),
         "message": report.message,
         "mode": mode,
         "duration_s": (t1 - t0) / 1000.0 if t0 is not None else 0.0,

@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,7 +47,24 @@ def fly_cmd(url: str, controller: str, tmp_path: Path, extra=()) -> list[str]:
             "--tlog", str(tmp_path / "flight.tlog"), "--steps", str(tmp_path / "steps.csv"), *extra]
 
 
-def check_flight(rc: int, out: str, err: str) -> dict:
+def recount_state_violations(s: dict, tlog: Path) -> tuple[int, int, float]:
+    """From the flight's tlog, independently of the agent: the vehicle's LOCAL_POSITION_NED samples stamped in the
+    tube phase, how many lie outside the summary's X (NED), and the worst excursion beyond it."""
+    from offboard.logs import read_tlog
+
+    lo, hi = np.array(s["X_ned"]["lower"]), np.array(s["X_ned"]["upper"])
+    t0, t1 = s["tube_phase"]["start_boot_ms"], s["tube_phase"]["end_boot_ms"]
+    S = np.array([[m.x, m.y, m.z, m.vx, m.vy, m.vz] for m in read_tlog(tlog, ["LOCAL_POSITION_NED"])
+                  if m.get_srcSystem() != 255 and t0 <= m.time_boot_ms <= t1]).reshape(-1, 6)
+    beyond = np.maximum(lo - S, S - hi).max(axis=1, initial=-np.inf)
+    return len(S), int(np.sum(beyond > 1e-4)), float(beyond.max(initial=0.0))
+
+
+def check_flight(rc: int, out: str, err: str, tlog: Path, *, guaranteed: bool = True) -> dict:
+    """The flight completed, every setpoint stayed in U, and the state constraint: with ``guaranteed`` (a scenario
+    whose tube holds on this vehicle) no LOCAL_POSITION_NED sample outside X; without it (the paper's W, which has
+    no term for a real autopilot's attitude loop and estimator, so its tube is not held there) samples outside X are
+    possible, and then the summary must say how many, as the tlog recounts them, in its closing line."""
     assert rc == 0, err[-3000:]
     lines = [ln for ln in out.splitlines() if ln.strip()]
     assert len(lines) == 1, out
@@ -54,8 +72,15 @@ def check_flight(rc: int, out: str, err: str) -> dict:
     assert s["outcome"] == "completed", s["message"]
     assert s["tube_phase"]["start_boot_ms"] is not None and s["tube_phase"]["steps"] > 0
     assert s["time_to_ready_s"] is not None and s["arming_tries"] >= 1 and not s["picked_up_airborne"]
-    assert s["violations"] == {"state": 0, "input": 0}, s
     assert s["telemetry_samples"]["state"] > 0 and s["telemetry_samples"]["input"] > 0
+    assert s["violations"]["input"] == 0, s  # u is clipped into U whatever the tube does
+    n, outside, worst = recount_state_violations(s, tlog)
+    assert (n, outside) == (s["telemetry_samples"]["state"], s["violations"]["state"]), (n, outside, s["violations"])
+    s["worst_beyond_X"] = worst
+    if guaranteed or s["tube"]["tube_held"]:
+        assert outside == 0, s
+    elif outside:
+        assert s["outcome_line"].endswith(f"X violated on {outside} of {n} state samples"), s["outcome_line"]
     return s
 
 
@@ -77,12 +102,12 @@ def test_bundled_vehicle_boot_to_landing(tmp_path, autopilot, controller, sim_pr
         finally:
             await sim.stop()
 
-    s = check_flight(*asyncio.run(main()))
+    s = check_flight(*asyncio.run(main()), tmp_path / "flight.tlog")
     assert s["autopilot"] == autopilot
     assert s["ready_boot_s"] > 30  # the bundled vehicle's estimator warm-up, as the real autopilots'
 
 
-def fly_real_sitl(tmp_path: Path, autopilot: str, controller: str, extra=()) -> dict:
+def fly_real_sitl(tmp_path: Path, autopilot: str, controller: str, extra=(), *, guaranteed: bool = True) -> dict:
     """Start a fresh real SITL (the command TUBEFLIGHT_<AUTOPILOT>_SITL names), fly `offboard fly` against it right
     after, stop it, and return the checked summary; skip when no SITL is named or the namespace is not
     loopback-only."""
@@ -114,10 +139,11 @@ def fly_real_sitl(tmp_path: Path, autopilot: str, controller: str, extra=()) -> 
                 pass
             sitl.wait(10)
         log.close()
-    s = check_flight(p.returncode, p.stdout, p.stderr)
+    s = check_flight(p.returncode, p.stdout, p.stderr, tmp_path / "flight.tlog", guaranteed=guaranteed)
     assert s["autopilot"] == autopilot
     print(json.dumps({k: s[k] for k in ("time_to_ready_s", "ready_boot_s", "arming_tries", "in_tube_fraction",
-                                        "final_error_m", "violations", "refusals")}))
+                                        "final_error_m", "violations", "worst_beyond_X", "outcome_line",
+                                        "refusals")}))
     return s
 
 
@@ -126,7 +152,10 @@ def fly_real_sitl(tmp_path: Path, autopilot: str, controller: str, extra=()) -> 
 @pytest.mark.parametrize("controller", ["tube", "modified"])
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_real_sitl_boot_to_landing(tmp_path, autopilot, controller):
-    fly_real_sitl(tmp_path, autopilot, controller)
+    """The paper's scenario on a real autopilot: boot to landing with nothing changed but the endpoint. Its W does
+    not cover the autopilot's attitude loop and estimator (the tube is not held), so X is not guaranteed: a PX4 SIH
+    flight of ModifiedTubeMPC once reached 1.045 m/s against v <= 1 on 36 of 505 samples, and said so."""
+    fly_real_sitl(tmp_path, autopilot, controller, guaranteed=False)
 
 
 RECORDED = ROOT.parent / "shared" / "flights" / "arducopter-4.7-sitl"

@@ -59,7 +59,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when the tube was not held (an MPC step with x - x̄ outside Z, or a one-step "
-                        "residual outside W; the summary says on how many steps); default: exit 0")
+                        "residual outside W; the summary says on how many steps) or the vehicle's telemetry left "
+                        "X or U; default: exit 0")
     p.add_argument("--estimate-noise", choices=ESTIMATE_NOISE, default="off",
                    help="noise on the simulator's published estimate (python -m sim --estimate-noise): off "
                         "(default), px4-sih or mocap")
@@ -338,7 +339,8 @@ def run(args) -> int:
     else:
         print(format_summary(summary))
     code = {"completed": 0, "interrupted": 130}.get(summary["outcome"], 1)
-    if code == 0 and getattr(args, "strict", False) and not summary["tube"]["tube_held"]:
+    broken = not summary["tube"]["tube_held"] or any(summary["violations"].values())
+    if code == 0 and getattr(args, "strict", False) and broken:
         print(f"demo: --strict: {summary['outcome_line']}", file=sys.stderr)
         return 1
     return code

@@ -11,7 +11,8 @@ gives the time to ready, arming tries, refusal reasons, in-tube fraction, final 
 violations in the vehicle's own telemetry, and what the tube guarantee rests on: the worst Z gauge, the
 one-step residuals outside W, the MAVLink loss, the latency (TIMESYNC round trips) and the stale control
 periods. A flight with any MPC step outside the tube (or a residual outside W) ends "completed, tube NOT held
-on N steps (...)"; with --strict it then exits 1. Ctrl-C: zero acceleration, then Hold/Brake.
+on N steps (...)", and "; X violated on n of m state samples" when the vehicle's telemetry left X; with
+--strict either exits 1. Ctrl-C: zero acceleration, then Hold/Brake.
 """
 
 from __future__ import annotations
@@ -75,7 +76,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print the flight summary as one JSON object on stdout")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when the tube was not held (an MPC step with x - x̄ outside Z, or a one-step "
-                        "residual outside W; the closing line says on how many steps); default: exit 0")
+                        "residual outside W; the closing line says on how many steps) or the vehicle's telemetry "
+                        "left X or U; default: exit 0")
     p.add_argument("--timesync-rate", type=hertz(0, 50), default=2.0, metavar="HZ",
                    help="our own TIMESYNC requests per second, for the latency, the vehicle's clock and the state "
                         "age given to the controller (default 2; 0: none, latency unknown, age 0)")
@@ -209,7 +211,8 @@ async def fly(args) -> int:
 
         print(json.dumps(summary))
     code = {Outcome.COMPLETED: 0, Outcome.INTERRUPTED: 130, Outcome.HOLD: 0}.get(report.outcome, 3)
-    if code == 0 and getattr(args, "strict", False) and not summary["tube"]["tube_held"]:
+    broken = not summary["tube"]["tube_held"] or any(summary["violations"].values())
+    if code == 0 and getattr(args, "strict", False) and broken:
         print(f"offboard fly: --strict: {summary['outcome_line']}", file=sys.stderr)
         return 1
     return code
@@ -240,6 +243,7 @@ def flight_summary(report, design, frame) -> dict:
     in the vehicle's own telemetry (LOCAL_POSITION_NED against X, setpoints against U) during the tube phase."""
     import numpy as np
 
+    from offboard.agent_report import with_violations
     from offboard.demo_summary import count_violations, state_input_boxes_ned
 
     X_ned, U_ned = state_input_boxes_ned(design.scenario, frame)
@@ -252,8 +256,10 @@ def flight_summary(report, design, frame) -> dict:
         if window:
             final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
     tube = report.tube_figures()
+    samples = {"state": viol["state_samples"], "input": viol["input_samples"]}
     return {
-        "outcome": report.outcome, "outcome_line": report.outcome_line(tube), "message": report.message,
+        "outcome": report.outcome, "outcome_line": with_violations(report.outcome_line(tube), viol, samples),
+        "message": report.message,
         "autopilot": report.autopilot, "controller": report.controller,
         "time_to_ready_s": report.ready_wall_s,
         "ready_boot_s": report.ready_boot_ms / 1000.0 if report.ready_boot_ms is not None else None,
@@ -265,6 +271,7 @@ def flight_summary(report, design, frame) -> dict:
         "violations": {"state": viol["state"], "input": viol["input"]},
         "telemetry_samples": {"state": viol["state_samples"], "input": viol["input_samples"],
                               "input_source": viol["input_source"]},
+        "X_ned": X_ned, "U_ned": U_ned,
         "not_optimal": sum(v for k, v in report.statuses.items() if k != "optimal"),
         "tube": tube,
         "link": link_figures(report),
