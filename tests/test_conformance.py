@@ -13,11 +13,14 @@ against any endpoint:
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import fcntl
 import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -120,6 +123,23 @@ def fly_real_sitl(tmp_path: Path, autopilot: str, controller: str, extra=(), *, 
         pytest.skip(f"not in a loopback-only network namespace (interfaces: {', '.join(names) or 'none'}): the SITL "
                     "binds 0.0.0.0; run the tests inside `unshare -n` with `ip link set lo up`")
     url = os.environ.get(url_var, default_url)
+    with real_sitl_turn():
+        return _fly_real_sitl(tmp_path, cmd, url, autopilot, controller, extra, guaranteed)
+
+
+@contextlib.contextmanager
+def real_sitl_turn():
+    """One real SITL at a time on this machine, whatever the pytest-xdist workers: two would fight over the same
+    ports (PX4's 14540/14580, ArduCopter's 5760) and cores. An exclusive lock on a file in the temporary folder."""
+    with open(Path(tempfile.gettempdir()) / "tubeflight-real-sitl.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _fly_real_sitl(tmp_path: Path, cmd: str, url: str, autopilot: str, controller: str, extra, guaranteed: bool):
     log = open(tmp_path / "sitl.log", "wb")
     sitl = subprocess.Popen(cmd, shell=True, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                             cwd=tmp_path)
