@@ -151,10 +151,10 @@ def outcome_line(outcome: str, f: dict) -> str:
     return f"{outcome}, tube NOT held on {n} step{'s' if n != 1 else ''} ({', '.join(why)})"
 
 
-def with_violations(line: str, violations: dict, samples: dict) -> str:
+def with_violations(line: str, violations: dict) -> str:
     """The outcome line plus the constraint violations in the vehicle's own telemetry, when there are any: e.g.
-    "completed, tube NOT held on 99 steps (...); X violated on 36 of 505 state samples" (``violations``:
-    {"state": n, "input": n}; ``samples``: {"state": n, "input": n}, how many were checked)."""
-    said = [f"{name} violated on {violations[kind]} of {samples[kind]} {kind} samples"
+    "completed, tube NOT held on 99 steps (...); X violated on 36 of 505 state samples" (``violations``: what
+    demo_summary.count_violations returns: "state"/"input" outside, "state_samples"/"input_samples" checked)."""
+    said = [f"{name} violated on {violations[kind]} of {violations[kind + '_samples']} {kind} samples"
             for kind, name in (("state", "X"), ("input", "U")) if violations.get(kind)]
     return "; ".join([line, *said])

@@ -49,6 +49,12 @@ def count_violations(report, X_ned: dict, U_ned: dict, tol_state=1e-4, tol_input
     return out
 
 
+def strict_broken(summary: dict) -> bool:
+    """What --strict exits 1 on (`fly`, `demo`): the tube was not held on some MPC step, or the vehicle's
+    telemetry left X or U during the tube phase."""
+    return not summary["tube"]["tube_held"] or any(summary["violations"].values())
+
+
 def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s) -> dict:
     """The demo's summary (the --json object): outcome, steps, violations in the vehicle's own telemetry, errors,
     timings."""
@@ -70,8 +76,7 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
         "autopilot": report.autopilot,
         "seed": seed,
         "outcome": report.outcome,
-        "outcome_line": with_violations(report.outcome_line(tube), viol,
-                                        {"state": viol["state_samples"], "input": viol["input_samples"]}),
+        "outcome_line": with_violations(report.outcome_line(tube), viol),
         "message": report.message,
         "mode": mode,
         "duration_s": (t1 - t0) / 1000.0 if t0 is not None else 0.0,

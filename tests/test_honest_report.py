@@ -311,8 +311,8 @@ def test_outcome_line_names_the_constraint_violations_in_the_telemetry():
     from offboard.agent_report import with_violations
 
     line = "completed, tube NOT held on 99 steps (x - x̄ outside Z on 93)"
-    assert with_violations(line, {"state": 0, "input": 0}, {"state": 505, "input": 100}) == line
-    assert with_violations(line, {"state": 36, "input": 0}, {"state": 505, "input": 100}) == \
-        line + "; X violated on 36 of 505 state samples"
-    assert with_violations("completed", {"state": 2, "input": 3}, {"state": 50, "input": 10}) == \
+    counted = {"state": 0, "input": 0, "state_samples": 505, "input_samples": 100}
+    assert with_violations(line, counted) == line
+    assert with_violations(line, {**counted, "state": 36}) == line + "; X violated on 36 of 505 state samples"
+    assert with_violations("completed", {"state": 2, "input": 3, "state_samples": 50, "input_samples": 10}) == \
         "completed; X violated on 2 of 50 state samples; U violated on 3 of 10 input samples"

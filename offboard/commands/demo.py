@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from offboard.demo_summary import format_summary, signing_summary, summarize
+from offboard.demo_summary import format_summary, signing_summary, strict_broken, summarize
 from offboard.errors import ConfigError
 from offboard.simproc import SimProcess, _vec
 from offboard.simproc import free_udp_port as _free_udp_port  # noqa: F401 - older callers import it from here
@@ -339,8 +339,7 @@ def run(args) -> int:
     else:
         print(format_summary(summary))
     code = {"completed": 0, "interrupted": 130}.get(summary["outcome"], 1)
-    broken = not summary["tube"]["tube_held"] or any(summary["violations"].values())
-    if code == 0 and getattr(args, "strict", False) and broken:
+    if code == 0 and getattr(args, "strict", False) and strict_broken(summary):
         print(f"demo: --strict: {summary['outcome_line']}", file=sys.stderr)
         return 1
     return code

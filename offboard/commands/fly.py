@@ -101,6 +101,7 @@ def add_parser(subparsers) -> None:
 async def fly(args) -> int:
     from offboard import TubeDesign
     from offboard.agent import Agent, AgentConfig
+    from offboard.demo_summary import strict_broken
     from offboard.link import Link
     from offboard.link_transport import LinkError
     from offboard.logs import LogFailures, StepLog, TlogWriter, open_log
@@ -211,8 +212,7 @@ async def fly(args) -> int:
 
         print(json.dumps(summary))
     code = {Outcome.COMPLETED: 0, Outcome.INTERRUPTED: 130, Outcome.HOLD: 0}.get(report.outcome, 3)
-    broken = not summary["tube"]["tube_held"] or any(summary["violations"].values())
-    if code == 0 and getattr(args, "strict", False) and broken:
+    if code == 0 and getattr(args, "strict", False) and strict_broken(summary):
         print(f"offboard fly: --strict: {summary['outcome_line']}", file=sys.stderr)
         return 1
     return code
@@ -256,9 +256,8 @@ def flight_summary(report, design, frame) -> dict:
         if window:
             final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
     tube = report.tube_figures()
-    samples = {"state": viol["state_samples"], "input": viol["input_samples"]}
     return {
-        "outcome": report.outcome, "outcome_line": with_violations(report.outcome_line(tube), viol, samples),
+        "outcome": report.outcome, "outcome_line": with_violations(report.outcome_line(tube), viol),
         "message": report.message,
         "autopilot": report.autopilot, "controller": report.controller,
         "time_to_ready_s": report.ready_wall_s,
