@@ -7,6 +7,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before any pymavlink import: MAVLink 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import pytest
+from realtime_lock import pytest_configure, pytest_runtest_protocol  # noqa: F401 -- hooks: realtime tests run alone
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
@@ -53,3 +54,4 @@ def pytest_collection_modifyitems(session, config, items):
         return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
 
     items.sort(key=rank)  # stable: every other test keeps its order
+

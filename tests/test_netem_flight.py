@@ -133,6 +133,7 @@ def violations(report, design):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 @pytest.mark.timeout(120)
 def test_lossy_delayed_link_both_controllers_no_violation(tmp_path, design):
     from offboard.netem import Impairment

@@ -78,6 +78,7 @@ def test_fleet_configs_are_the_instances():
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_two_agents_fly_one_fleet_process(tmp_path):
     """One `python -m sim --fleet 2` process, two unchanged `offboard fly` agents, each on its own vehicle's port
     and system id: both flights complete with every MPC step in the tube, and each vehicle reports its own
@@ -119,6 +120,7 @@ def test_two_agents_fly_one_fleet_process(tmp_path):
             sim.kill()
             _, sim_err = sim.communicate()
     for s in summaries:
+        print(f"\nfleet agent: in tube {s['in_tube_fraction']:.2f}; {s['outcome_line']}")
         assert s["outcome"] == "completed", s["outcome_line"]
         # real time on a shared 2-core machine: a step may land late (as with one simulator per process)
         assert s["in_tube_fraction"] >= 0.95 and s["violations"] == {"state": 0, "input": 0}, s["outcome_line"]

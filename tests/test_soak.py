@@ -22,6 +22,7 @@ HOLD_S = 30.0
 # a cycle of references (paper axes about the scenario origin), each inside X ⊖ Z, steps small enough that
 # the state after a change lies in the new reference's X_N
 CYCLE = [(0.0, 0.0, 0.0), (0.3, 0.3, 0.2), (0.0, 0.5, 0.4), (-0.3, 0.2, 0.2)]
+LOCKSTEP_TIMEOUT_S = 10.0
 
 
 def rss_kib() -> int:
@@ -72,8 +73,12 @@ def soak(tmp_path_factory):
 
     tmp_path = tmp_path_factory.mktemp("soak")
     t0 = time.monotonic()
+    # lockstep waits up to LOCKSTEP_TIMEOUT_S wall seconds for each answer, as a Monte Carlo flight does: with one
+    # pytest-xdist worker per core this process can be starved for over the simulator's default 0.5 s, and a miss
+    # then would measure the machine, not the agent (the answer lag in vehicle time is checked below)
     s = asyncio.run(fly_demo(controller="modified", seed=4, out=tmp_path, design=design, plots=False,
-                             duration_s=HOLD_S, on_sim=on_sim, agent_overrides={"references": refs}))
+                             duration_s=HOLD_S, on_sim=on_sim, agent_overrides={"references": refs},
+                             sim_extra=("--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S))))
     wall = time.monotonic() - t0
     holder["task"].cancel()
     return s, np.array(samples, dtype=float), holder["sim"].output, wall
@@ -94,7 +99,7 @@ def test_soak_30_minutes_lockstep_memory_clock_queues(soak):
     # clock: the agent answers the vehicle's newest state: never more than one control period behind
     lag_ms = S[:, 4] - S[:, 5]
     assert lag_ms.max() <= 100 + 20, lag_ms.max()
-    # lockstep never timed out over the half hour (every boundary answered in time)
+    # lockstep never timed out over the half hour (every boundary answered, within LOCKSTEP_TIMEOUT_S of wall time)
     stop = [ln for ln in sim_output if "lockstep holds" in ln]
     assert stop, sim_output[-5:]
     holds, misses = map(int, re.search(r"lockstep holds (\d+) misses (\d+)", stop[-1]).groups())
