@@ -26,6 +26,7 @@ os.environ.setdefault("MAVLINK20", "1")  # mavutil's connections frame MAVLink 2
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
+from offboard.link_decode import FrameDecoder  # noqa: E402
 from offboard.link_modes import ARDUCOPTER_MODES, px4_mode_name  # noqa: E402
 from offboard.link_stats import LinkStats  # noqa: E402
 from offboard.link_transport import LinkError, LinkTransport  # noqa: E402
@@ -77,15 +78,19 @@ class LinkReceiver(LinkTransport):
         self._acks: dict[int, asyncio.Future] = {}  # command -> the future its COMMAND_ACK resolves
         self._heartbeat_seen: asyncio.Event | None = None
         self._texts = StatusTextAssembler()
+        self._decoder = FrameDecoder(self.mav)
 
     def _on_bytes(self, data: bytes) -> bool:
         """Parse, log and dispatch incoming bytes; True if they carried a frame from the vehicle."""
         rx_ns = time.perf_counter_ns()
-        try:
-            msgs = self.mav.parse_buffer(data)
-        except Exception:  # the codec's own errors on garbage: drop, count
-            self.counters["bad_data"] += 1
-            return False
+        # whole unsigned MAVLink 2 frames: the fast decoder (the same messages); anything else: pymavlink's parser
+        msgs = self._decoder.decode(data) if self.signing is None else None
+        if msgs is None:
+            try:
+                msgs = self.mav.parse_buffer(data)
+            except Exception:  # the codec's own errors on garbage: drop, count
+                self.counters["bad_data"] += 1
+                return False
         if not msgs:
             return False
         from_vehicle = False
