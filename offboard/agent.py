@@ -288,10 +288,17 @@ class Agent(ReaderMixin, ControlMixin, TubeMixin):
         await seq.release()
         self.event("landed")
 
+    def target_rate_hz(self) -> float:
+        """The POSITION_TARGET_LOCAL_NED rate to ask for: the input changes once per control period, so two echoes
+        a period see every setpoint's value (the state stream's 50 Hz would send 2.5 times the frames for nothing)."""
+        if self.cfg.target_rate_hz is not None:
+            return float(self.cfg.target_rate_hz)
+        return min(self.cfg.state_rate_hz, max(10.0, 2000.0 / self.dt_ms))
+
     async def _request_streams(self, extra=()) -> None:
         L = self.link
         want = [(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.state_rate_hz),
-                (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, self.cfg.state_rate_hz),
+                (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, self.target_rate_hz()),
                 *([(mavlink.MAVLINK_MSG_ID_ODOMETRY, self.cfg.state_rate_hz)] if self._odometry else []),
                 (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
                 (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0), *extra]

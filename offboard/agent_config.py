@@ -24,6 +24,8 @@ class AgentConfig:
     setpoint_rate_hz: float = 20.0           # re-send rate of the last setpoint (>= 10 Hz)
     stale_timeout_s: float = 1.0             # wall seconds without a fresh state -> zero accel, then Hold
     state_rate_hz: float = 50.0              # state stream rate requested
+    target_rate_hz: float | None = None      # POSITION_TARGET_LOCAL_NED (the input check's echo) rate requested;
+                                             # None: two per control period, at least 10 Hz, at most state_rate_hz
     state_source: str = "local_position_ned"  # or "odometry" (ODOMETRY, pose in LOCAL_NED, time_usec clock)
     pre_offboard_stream_s: float = 1.0       # vehicle seconds of the hold stream before switching to OFFBOARD
     ready_timeout_s: float = 120.0           # heartbeat, valid estimate, arming accepted: within this (s)
@@ -47,6 +49,8 @@ class AgentConfig:
             raise ConfigError(f"controller must be 'tube' or 'modified' (got {self.controller!r})")
         if not self.setpoint_rate_hz >= 10.0:
             raise ConfigError("setpoint_rate_hz must be >= 10 (PX4 needs a steady setpoint stream)")
+        if self.target_rate_hz is not None and not (math.isfinite(self.target_rate_hz) and self.target_rate_hz > 0):
+            raise ConfigError("target_rate_hz must be > 0 Hz (or None: two per control period)")
         if self.state_source not in ("local_position_ned", "odometry"):
             raise ConfigError("state_source must be 'local_position_ned' or 'odometry'")
         if not self.hold_s > 0:

@@ -94,6 +94,22 @@ def test_lockstep_flights(tmp_path, design, controller, seed, references, state)
                                                     s["origin_ned"][2] - 0.2])
         assert s["duration_s"] == pytest.approx(8.0)
     assert len(f["boundaries"]) == s["steps"] + 1  # states t0 .. t1; the MPC steps answer t0 .. t1 - dt
+    # the agent asks for the state at 50 Hz and the input check's echo at two per control period (20 Hz)
+    rate = echo_rates(tmp_path / "flight.tlog")
+    assert 45 <= rate["LOCAL_POSITION_NED"] <= 55 and 18 <= rate["POSITION_TARGET_LOCAL_NED"] <= 22, rate
+
+
+def echo_rates(tlog) -> dict:
+    """Per message type (the vehicle's LOCAL_POSITION_NED and POSITION_TARGET_LOCAL_NED): how many per second of
+    vehicle time, over the last 3 s of the tlog's vehicle time (the rates asked for have taken effect)."""
+    from offboard.logs import read_tlog
+
+    times: dict = {"LOCAL_POSITION_NED": [], "POSITION_TARGET_LOCAL_NED": []}
+    for m in read_tlog(tlog, list(times)):
+        if m.get_srcSystem() != 255:
+            times[m.get_type()].append(m.time_boot_ms)
+    end = max(max(t) for t in times.values())
+    return {k: sum(1 for x in t if x > end - 3000) / 3.0 for k, t in times.items()}
 
 
 @pytest.mark.slow
