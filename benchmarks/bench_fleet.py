@@ -9,6 +9,13 @@ each, started one after the other: each waits for the previous one's ready line)
 Both modes start the vehicles with the same flags (--startup instant by default, so no 35 s estimator warm-up;
 the GCS link on, sending to one port nobody listens on, so that no agent hears another vehicle's GCS stream).
 
+The agents fly the paper's scenario (fly's default, `--scenario paper`), or a scenario file, or `--scenario
+identified`: before the table, `offboard identify --connect` flies its excitation once on a lockstep vehicle (the
+same simulator, with a truth log) and the agents fly the scenario it writes. Neither is a pure measure of the
+fleet's timing: the paper's W does not cover the bundled vehicle's attitude loop (N = 1 leaves the tube on 0-1 %
+of its steps), and a scenario identified in lockstep, where the vehicle applies the answer at the boundary's own
+autopilot tick, meets in real time a setpoint that acts one tick (10 ms) later (N = 1: 87-95 % in tube).
+
 Per N it reports:
   cpu/pair   CPU seconds of the simulator(s) and the agents, per pair, per vehicle second (psutil, summed over
              every process, over the window from --settle s after the last agent started to the first agent's
@@ -206,13 +213,15 @@ def run_n(n: int, mode: str, args, workdir: Path) -> dict:
                             subprocess.PIPE, "sim")
             read_ready(p, n, args.ready_timeout)
         summaries = []
+        scenario = [] if args.scenario_path is None else ["--scenario", str(args.scenario_path)]
         for k, i in enumerate(instances):
             d = workdir / f"{mode}-n{n}-{i}"
             d.mkdir(parents=True, exist_ok=True)
             f = open(d / "fly.json", "w")
             procs.spawn([sys.executable, "-m", "offboard", "fly", "--connect", f"udpin:127.0.0.1:{14540 + i}",
                          "--target-system", str(1 + i), "--json", "--quiet", "--overwrite",
-                         "--tlog", str(d / "flight.tlog"), "--steps", str(d / "steps.csv"), *args.fly_args],
+                         "--tlog", str(d / "flight.tlog"), "--steps", str(d / "steps.csv"), *scenario,
+                         *args.fly_args],
                         f, "agent")
             f.close()
             summaries.append(d)
@@ -304,6 +313,35 @@ def leftovers() -> list[str]:
     return mine
 
 
+def scenario_for(choice: str, workdir: Path) -> Path | None:
+    """The scenario file the agents fly (None: the paper's, fly's default). "identified": `offboard identify
+    --connect` against a lockstep vehicle of the same simulator (with its truth log), written in workdir."""
+    if choice == "paper":
+        print("scenario: the paper's (fly's default; its W does not cover the bundled vehicle's attitude loop)")
+        return None
+    if choice != "identified":
+        print(f"scenario: {choice}")
+        return Path(choice)
+    from offboard.simproc import SimProcess
+
+    out, truth = workdir / "identified.toml", workdir / "identify-truth.csv"
+    t0 = time.monotonic()
+    with SimProcess(autopilot="px4", seed=1, startup="instant",
+                    extra=["--truth-log", str(truth), "--lockstep-timeout", "10"]) as sim:
+        r = subprocess.run([sys.executable, "-m", "offboard", "identify", "--connect", sim.url, "--out", str(out),
+                            "--truth", str(truth), "--json"], cwd=REPO, capture_output=True, text=True, timeout=600)
+    if r.returncode != 0:
+        raise RuntimeError(f"offboard identify --connect failed (exit {r.returncode}): "
+                           f"{(r.stderr.strip().splitlines() or ['no output'])[-1]}")
+    res = json.loads(r.stdout)
+    if not res["design"]["accepted"]:
+        raise RuntimeError(f"the identified scenario's design refused: {res['design'].get('reason')}; "
+                           "use --scenario paper")
+    print(f"scenario: identified from this vehicle in {time.monotonic() - t0:.0f} s "
+          f"(offboard identify --connect, lockstep), design accepted: {out}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, nargs="+", default=[1, 2, 4, 8, 12, 16, 24], help="fleet sizes to run")
@@ -318,6 +356,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ready-timeout", type=float, default=120.0, help="wall s for the simulators to be ready")
     ap.add_argument("--flight-timeout", type=float, default=240.0, help="wall s for the flights")
     ap.add_argument("--workdir", default=None, help="where the agents' logs go (default a temporary folder)")
+    ap.add_argument("--scenario", default="paper",
+                    help="what the agents fly: paper (default), identified (identified from this vehicle in "
+                         "lockstep first), or a scenario .toml")
     ap.add_argument("--fly-arg", dest="fly_args", action="append", default=[],
                     help="an extra `offboard fly` argument (repeat), e.g. --fly-arg=--hold=5")
     args = ap.parse_args(argv)
@@ -331,9 +372,18 @@ def main(argv: list[str] | None = None) -> int:
         workdir = Path(tmp.name)
     else:
         workdir = Path(args.workdir)
+    if args.scenario not in ("identified", "paper") and not Path(args.scenario).is_file():
+        print(f"bench_fleet: error: --scenario: no file {args.scenario!r}; give identified, paper or a .toml",
+              file=sys.stderr)
+        return 2
     print(f"machine: {machine()}; {load()} at the start")
     print(f"vehicles: --startup {args.startup}, real time; agents {args.stagger:g} s apart, CPU window from "
           f"{args.settle:g} s after the last start to the first exit")
+    try:
+        args.scenario_path = scenario_for(args.scenario, workdir)
+    except RuntimeError as exc:
+        print(f"bench_fleet: error: {exc}", file=sys.stderr)
+        return 1
     hdr = (f"{'mode':>9} {'N':>3} {'cpu/pair':>9} {'(sim':>6} {'agent)':>7} {'sim cores':>9} {'overruns':>8} "
            f"{'solve p99':>9} {'age max':>8} {'rtt p99':>8} {'in tube':>8} {'done':>5} {'cpu wait':>8} "
            f"{'load before -> after':>26}")
