@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import linprog
 
 from offboard.control import design_checks
 from offboard.control.axis_design import AxisDesign
@@ -37,6 +36,14 @@ from offboard.errors import ConfigError
 from sets import Polytope, feasible_set, max_positive_invariant
 
 __all__ = ["AxisDesign", "TubeDesign"]
+
+
+def linprog(*args: Any, **kwargs: Any) -> Any:
+    """scipy.optimize.linprog, imported on first use: scipy.optimize costs ~0.6 s of start-up (an agent's design
+    rarely needs an LP, and a fleet starts many agents)."""
+    from scipy.optimize import linprog as _linprog  # type: ignore[import-not-found, import-untyped, unused-ignore]
+
+    return _linprog(*args, **kwargs)
 
 
 def _hrep(P: Polytope) -> tuple[np.ndarray, np.ndarray]:

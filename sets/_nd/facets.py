@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import cdd
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
 
 from .._planar import REL_TOL, scale_of
 from .merge import _first_of_each_row, merge_close_points, unique_points, unique_rows
@@ -66,6 +65,8 @@ def hull(V: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | Non
         if hi - lo <= tol:
             return V[:1], None, None
         return np.array([[lo], [hi]]), np.array([[1.0], [-1.0]]), np.array([hi, -lo])
+    from scipy.spatial import ConvexHull, QhullError  # (here: scipy.spatial costs ~0.4 s of start-up)
+
     try:
         h = ConvexHull(V)
     except (QhullError, ValueError):
@@ -87,6 +88,8 @@ def volume(V: np.ndarray) -> float:
         return 0.0
     if n == 1:
         return float(V.max() - V.min())
+    from scipy.spatial import ConvexHull, QhullError
+
     try:
         return float(ConvexHull(V).volume)
     except (QhullError, ValueError):

@@ -3,11 +3,20 @@ LP, none for box rows) and redundancy removal (one LP per row).
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
-from scipy.optimize import linprog
 
 from .. import _nd  # the package: _nd.FAST is read when called (reference_path switches it)
 from .merge import unique_rows
+
+
+def linprog(*args: Any, **kwargs: Any) -> Any:
+    """scipy.optimize.linprog, imported on first use: scipy.optimize costs ~0.6 s of start-up (an agent's design
+    rarely needs an LP, and a fleet starts many agents)."""
+    from scipy.optimize import linprog as _linprog  # type: ignore[import-not-found, import-untyped, unused-ignore]
+
+    return _linprog(*args, **kwargs)
 
 
 def lp_max(c: np.ndarray, A: np.ndarray, b: np.ndarray) -> tuple[str, float, np.ndarray | None]:

@@ -4,7 +4,6 @@ within a tolerance, clusters of close points, exact unique rows by lexsort.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .. import _nd  # the package: _nd.FAST is read when called (reference_path switches it)
 from .._planar import REL_TOL, scale_of
@@ -24,6 +23,8 @@ def close_pairs(M: np.ndarray, tol: float, p: float = 2.0) -> np.ndarray:
     slack = 8.0 * M.shape[1] * np.finfo(float).eps * float(np.abs(u).sum()) * float(np.abs(M).max())
     if np.all(np.diff(proj) > lip * tol + slack):
         return np.zeros((0, 2), dtype=int)
+    from scipy.spatial import cKDTree  # (here: scipy.spatial costs ~0.4 s of start-up)
+
     pairs: np.ndarray = cKDTree(M).query_pairs(tol, p=p, output_type="ndarray")
     return pairs
 
@@ -62,6 +63,8 @@ def merge_close_points(V: np.ndarray) -> np.ndarray:
     if len(V) < 2:
         return V
     tol = REL_TOL * scale_of(V)
+    from scipy.spatial import cKDTree
+
     pairs = close_pairs(V, tol) if _nd.FAST else cKDTree(V).query_pairs(tol, output_type="ndarray")
     if len(pairs) == 0:
         return V

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import cdd
 import numpy as np
-from scipy.spatial import QhullError
 
 from .. import _nd  # the package: _nd.FAST is read when called (reference_path switches it)
 from .._planar import scale_of
@@ -37,6 +36,8 @@ def h_to_v(A: np.ndarray, b: np.ndarray, bounded: bool | None = None) -> tuple[n
     """Vertices of {x : A x <= b} (unit rows): qhull halfspace intersection about the Chebyshev center
     when full-dimensional (robust), cdd otherwise; returns (vertices, bounded).  bounded=True: the
     caller already knows lp_bounded(A) (saves that LP)."""
+    from scipy.spatial import QhullError  # (here: scipy.spatial costs ~0.4 s of start-up)
+
     m, n = A.shape
     if not (bounded is True and _nd.FAST) and not lp_bounded(A):
         if not is_feasible(A, b):
