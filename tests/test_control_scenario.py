@@ -40,7 +40,8 @@ def _mutate(path, value):
 
 
 @pytest.mark.parametrize("path, value, words", [
-    (("dt",), -0.1, ["dt", "> 0"]),
+    (("dt",), -0.1, ["dt", ">= 0.001 s"]),
+    (("dt",), 1e-104, ["dt", ">= 0.001 s"]),  # (not the random_hold_s it would default)
     (("horizon",), 1.5, ["horizon", "integer"]),
     (("weights", "Q"), [10, -1], ["[weights] Q", "> 0"]),
     (("weights", "P"), "x", ["[weights] P"]),

@@ -148,7 +148,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str) or not name.isprintable() or not 0 < len(name) <= 100:
         r.fail("", "name", f"must be a one-line string of 1..100 printable characters, got {shown(name)}")
-    dt = r.number(data, "", "dt", lo=0.0, lo_open=True, hi=10.0, unit="s")
+    dt = r.number(data, "", "dt", lo=1e-3, hi=10.0, unit="s")
     N = r.integer(data, "", "horizon", lo=1, hi=200)
     axis_kind, tau_s, delay_s = "double_integrator", np.zeros(3), np.zeros(3)
     if isinstance(data.get("model"), dict):  # [model] table: the axis model (and the structure)
