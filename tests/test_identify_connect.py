@@ -20,7 +20,9 @@ def fly_identify(tmp_path, capsys, sim_extra=(), args=(), seed=0, tag="a"):
     truth = tmp_path / f"truth-{tag}.csv"
     out = tmp_path / f"s-{tag}.toml"
     with SimProcess(autopilot="px4", seed=seed, startup="instant",
-                    extra=["--estimate-noise", "mocap", "--truth-log", str(truth), *sim_extra]) as sim:
+                    # lockstep exact under load: a starved worker must not time a boundary out (10 s, not 0.5)
+                    extra=["--estimate-noise", "mocap", "--truth-log", str(truth), "--lockstep-timeout", "10",
+                           *sim_extra]) as sim:
         code = main(["identify", "--connect", sim.url, "--out", str(out), "--truth", str(truth), "--hold", "1",
                      "--json", *args])
     cap = capsys.readouterr()

@@ -182,8 +182,11 @@ def test_udp_table_same_on_a_dask_cluster(udp_sequential, dask_cluster):
 def test_ctrl_c_with_two_workers_leaves_no_simulator(tmp_path):
     """SIGINT while two flights run in two workers: exit 130 with one line, no queued flight starts, and no
     simulator (nor worker) process is left."""
+    # 60 vehicle s per flight: the interrupt comes while the first two fly, however fast (or slowly, on a loaded
+    # machine) this test sees their first steps
     p = subprocess.Popen([sys.executable, "-m", "offboard", "montecarlo", "--loop", "udp", "--runs", "3",
-                          "--controller", "tube", "--workers", "2", "--startup", "instant", "--out", str(tmp_path)],
+                          "--controller", "tube", "--workers", "2", "--startup", "instant", "--duration", "60",
+                          "--out", str(tmp_path)],
                          cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
     sims, others, cmd = set(), set(), {}
