@@ -150,6 +150,8 @@ class Vehicle(VehicleWaits, VehicleReport):
         self.accel_sp: np.ndarray | list[float] = np.array([0.0, 0.0, 9.80665])
         self.yaw_sp = float(self.quad.euler[2])
         self._next_tick_us = 0
+        self._last_tick_us: int | None = None
+        self._noise_next_us = 0
         self._streams_due_us: float = 0.0  # the first stream due on any link, as of the last next_event_us
         self._lpn_sent_at: dict[int, int] = {}
         self._stop = False
@@ -378,16 +380,21 @@ class Vehicle(VehicleWaits, VehicleReport):
         return max(int(nxt), t + STEP_US) if nxt <= t else int(nxt)
 
     def _tick(self, t: int) -> None:
-        """The autopilot's 100 Hz step; a failure keeps the last good setpoint (counted, never fatal)."""
+        """The autopilot's 100 Hz step (and one at each setpoint's arrival when free-running, `setpoint_arrived`);
+        a failure keeps the last good setpoint (counted, never fatal)."""
+        elapsed_us = TICK_US if self._last_tick_us is None else t - self._last_tick_us
+        self._last_tick_us = t
         self._next_tick_us = t + TICK_US
-        self.noise.step(TICK_US * 1e-6)
+        while self._noise_next_us <= t:  # the estimate's noise on its own 100 Hz grid, whatever the ticks
+            self.noise.step(TICK_US * 1e-6)
+            self._noise_next_us += TICK_US
         for key, sev, text in self.startup.milestones(t):
             self.autopilot.say(sev, text)
             if key == "origin" and self.flavour == Flavour.ARDUPILOT:  # ArduPilot announces its new origin and home
                 for name in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
                     self.send_all(lambda mav, n=name: self.encode(n, mav))
         try:
-            a, yaw = self.autopilot.update(t, TICK_US * 1e-6)
+            a, yaw = self.autopilot.update(t, elapsed_us * 1e-6)
             a = [float(x) for x in a]
             if not (all(math.isfinite(x) for x in a) and math.isfinite(yaw)):
                 raise ValueError(f"non-finite autopilot output {a}, {yaw}")
@@ -395,6 +402,18 @@ class Vehicle(VehicleWaits, VehicleReport):
         except Exception as exc:
             self._error(f"autopilot update: {type(exc).__name__}: {exc}")
         self.flush_events()
+
+    def setpoint_arrived(self) -> None:
+        """A setpoint was just handled. Free-running (real time, speedup, lockstep not engaged), the autopilot ticks
+        at its arrival (the next 1 ms of the grid) instead of at the next 100 Hz tick, as PX4's and ArduPilot's
+        position controllers run on new data: the setpoint acts a link latency after it was sent, as it does in
+        engaged lockstep at the boundary it answers (there the tick at the boundary follows the hold)."""
+        if self.cfg.lockstep and self.lockstep.engaged:
+            return
+        t = self.clock.t_us
+        arrival = max(t + STEP_US, -(-self.clock.paced_target_us() // STEP_US) * STEP_US)
+        if arrival < self._next_tick_us:
+            self._next_tick_us = arrival
 
     def step_once(self) -> None:
         """Handle the event at the current sim time, then advance physics to the next event."""

@@ -60,6 +60,8 @@ def _set_position_target_local_ned(v, m, ls) -> None:
     v.autopilot.setpoint_local_ned(m.time_boot_ms, m.target_system, m.target_component, m.coordinate_frame,
                                    m.type_mask, (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz), m.yaw,
                                    m.yaw_rate)
+    if ls.control:
+        v.setpoint_arrived()
 
 
 def _command_long(v, m, ls) -> None:
