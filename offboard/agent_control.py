@@ -6,6 +6,10 @@ and in the transit a carrot that moves from the vehicle toward the start point x
 at no more than transit_speed_mps), and in the tube phases the mission's acceleration (the tube MPC's, see
 offboard.agent_tube). The transit ends as soon as the measured state lies in the controller's feasible set
 around the first reference (X̄_N for TubeMPC, X_N for ModifiedTubeMPC); a noisy estimate never blocks it.
+With a model that has a delay or a lag, a hand-over comes first: zero acceleration for the periods that cover
+the delay and three lag time constants, so that the commands the controller's prediction assumes were sent
+before its first step (none) are the ones the vehicle received; the autopilot's position control had commanded
+accelerations no model knows. If the state has left the feasible set by then, the carrot goes on.
 Every acceleration sent is finite and inside U. Commands deferred to a boundary go out just before its answer.
 """
 
@@ -34,6 +38,10 @@ class ControlMixin(AgentBase):
         self._carrot_tb: int | None = None
         self._first_answer_ms: int | None = None
         self._last_hb_vehicle_ms = 0
+        sc = self.design0.scenario
+        lead_s = float(np.max(sc.delay_s)) + 3.0 * float(np.max(sc.tau_s))
+        self._handover_ms = int(np.ceil(lead_s * 1000.0 / self.dt_ms - 1e-9)) * self.dt_ms if lead_s > 0 else 0
+        self._handover_end_ms: int | None = None  # the hand-over's end (vehicle ms) while it runs
 
     def stream_silent(self) -> None:
         """No setpoint at all from the next boundary on (the streamer stops re-sending too)."""
@@ -68,6 +76,8 @@ class ControlMixin(AgentBase):
         accel = pos = log = None
         if phase in MPC_PHASES or (phase == Phase.TRANSIT and self._takeover(st, tb)):
             accel, log = self.mission.step(self, st, tb)  # type: ignore[arg-type]  # self is the Agent
+        elif phase == Phase.TRANSIT and self._handover_end_ms is not None:
+            accel = (0.0, 0.0, 0.0)  # the hand-over: no acceleration, what the controller will assume was sent
         elif phase == Phase.TRANSIT:
             pos = self._advance_carrot(st, tb)
         elif self.sp_mode == SetpointMode.HOLD:
@@ -157,9 +167,18 @@ class ControlMixin(AgentBase):
 
     def _takeover(self, st: State, tb: int) -> bool:
         """In the controller's feasible set around the first reference: start the tube phase now."""
+        if self._handover_end_ms is not None and tb < self._handover_end_ms:
+            return False  # the hand-over goes on
         x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), self.references[0])
         if not self._feasible_start(x_rel):
+            self._handover_end_ms = None  # (drifted out during the hand-over: the carrot goes on)
             return False
+        if self._handover_end_ms is None and self._handover_ms > 0:
+            self._handover_end_ms = tb + self._handover_ms
+            self._event(f"hand-over: zero acceleration for {self._handover_ms} ms (the model's delay and lag) "
+                        "before the MPC's first step")
+            return False
+        self._handover_end_ms = None
         self._start_tube(x_rel, tb)
         return True
 

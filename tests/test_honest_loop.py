@@ -58,3 +58,31 @@ def test_identified_W_holds_every_residual_of_the_udp_monte_carlo(tmp_path, caps
         assert s["outside_tube"] == 0 and s["residual_outside_W"] == 0
         assert s["residual_steps"] >= 0.9 * s["steps"]  # the residuals were really computed
         assert np.isfinite(s["max_z_gauge"]) and s["max_z_gauge"] <= 1 + 1e-6
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+@pytest.mark.timeout(300)
+def test_identified_in_lockstep_holds_when_flown_in_real_time(tmp_path, capsys):
+    """Identified in lockstep, flown in real time by `offboard fly` (take-off, transit, the hand-over in zero
+    acceleration that the model's delay and lag ask for, the tube): the tube held on every step and every one-step
+    residual lay in the identified W. In real time the vehicle applies a setpoint as it arrives, as in lockstep at
+    the boundary it answers; without that or without the hand-over, residuals left W."""
+    truth, out = tmp_path / "truth.csv", tmp_path / "identified.toml"
+    with SimProcess(autopilot="px4", seed=1, startup="instant",
+                    extra=["--truth-log", str(truth), "--lockstep-timeout", "10"]) as sim:
+        code = main(["identify", "--connect", sim.url, "--out", str(out), "--truth", str(truth), "--json"])
+    res = json.loads(capsys.readouterr().out)
+    assert code == 0 and res["design"]["accepted"], res["design"].get("reason")
+    scn = tomllib.loads(out.read_text())
+    assert max(scn["model"]["delay_s"]) > 0 or max(np.atleast_1d(scn["model"]["tau_s"])) > 0  # a hand-over is due
+    with SimProcess(autopilot="px4", seed=2, startup="instant", lockstep=False) as sim:
+        code = main(["fly", "--connect", sim.url, "--scenario", str(out), "--json", "--quiet", "--strict",
+                     "--tlog", str(tmp_path / "f.tlog"), "--steps", str(tmp_path / "steps.csv")])
+    cap = capsys.readouterr()
+    s = json.loads(cap.out)
+    assert code == 0, (s["outcome_line"], cap.err[-1500:])  # --strict: 1 if the tube was not held
+    assert s["outcome"] == "completed" and s["outcome_line"] == "completed", s["outcome_line"]
+    assert s["in_tube_fraction"] == 1.0 and s["violations"] == {"state": 0, "input": 0}
+    assert s["tube"]["residual_outside_W"] == 0 and s["tube"]["residual_steps"] >= 90, s["tube"]
+    assert "hand-over: zero acceleration" in cap.err
