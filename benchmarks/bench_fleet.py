@@ -13,8 +13,8 @@ The agents fly the paper's scenario (fly's default, `--scenario paper`), or a sc
 identified`: before the table, `offboard identify --connect` flies its excitation once on a lockstep vehicle (the
 same simulator, with a truth log) and the agents fly the scenario it writes. Neither is a pure measure of the
 fleet's timing: the paper's W does not cover the bundled vehicle's attitude loop (N = 1 leaves the tube on 0-1 %
-of its steps), and a scenario identified in lockstep, where the vehicle applies the answer at the boundary's own
-autopilot tick, meets in real time a setpoint that acts one tick (10 ms) later (N = 1: 87-95 % in tube).
+of its steps); the identified scenario holds at N = 1 and 2 (100 % in the tube, no residual outside W), so beyond
+that a step outside the tube is the fleet's timing.
 
 Per N it reports:
   cpu/pair   CPU seconds of the simulator(s) and the agents, per pair, per vehicle second (psutil, summed over
