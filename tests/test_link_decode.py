@@ -83,14 +83,17 @@ def test_every_message_the_same_as_pymavlink_decodes_it():
     fixed = 0
     for _ in range(400):
         msgs = [random_message(rng, rng.choice(TYPES)) for _ in range(rng.randint(1, 6))]
-        fixed += sum(1 for m in msgs if sum(m.lengths) == len(m.lengths) and "s" not in m.unpacker.format
-                     and "c" not in m.unpacker.format)
+        fixed += sum(1 for m in msgs if _fixed_fields(m))
         data = encode(msgs, src=rng.randint(1, 254), comp=rng.choice([1, 0, 190]))
         got, want = dec.decode(data), reference(data)
         assert got is not None and len(got) == len(want) == len(msgs)
         for a, b in zip(got, want, strict=True):
             same(a, b)
     assert dec.fast == fixed > 500  # the fixed-field frames took the fast path; arrays/strings: pymavlink's decode
+
+
+def _fixed_fields(m) -> bool:
+    return sum(m.lengths) == len(m.lengths) and "s" not in m.unpacker.format and "c" not in m.unpacker.format
 
 
 def test_what_pymavlink_must_judge_is_handed_back():
@@ -141,17 +144,19 @@ def test_the_agents_link_decodes_a_px4_vehicles_stream_fast(tmp_path):
             tlog = TlogWriter(tmp_path / "rx.tlog")
             async with Link(sim.url, tlog=tlog) as link:
                 await link.wait_heartbeat(10)
-                n = 0
-                while n < 150:
+                fixed = 0
+                while fixed + 1 < 150:
                     m = await asyncio.wait_for(link.recv(), 5)
-                    n += m is not None
+                    fixed += m is not None and _fixed_fields(m)
                 counters = dict(link.counters)
                 fast = link._decoder.fast
             tlog.close()
-            return counters, fast
+            return counters, fast, fixed
 
-    counters, fast = asyncio.run(main())
+    counters, fast, fixed = asyncio.run(main())
     assert counters.get("bad_data", 0) == 0
-    assert fast >= 0.9 * counters["received"]  # STATUSTEXT and the like go through pymavlink's decode
+    # every fixed-field frame handed over came through the fast path (the vehicle sends a frame per datagram);
+    # those with arrays or strings (STATUSTEXT, ATTITUDE_QUATERNION, ODOMETRY) went through pymavlink's decode
+    assert fast >= fixed >= 149, (fast, fixed, counters)
     from_vehicle = [m for m in read_tlog(tmp_path / "rx.tlog") if m.get_srcSystem() != 255]
     assert len(from_vehicle) >= counters["received"]
