@@ -38,20 +38,14 @@ from sets import Polytope, feasible_set, max_positive_invariant
 __all__ = ["AxisDesign", "TubeDesign"]
 
 
-def linprog(*args: Any, **kwargs: Any) -> Any:
-    """scipy.optimize.linprog, imported on first use: scipy.optimize costs ~0.6 s of start-up (an agent's design
-    rarely needs an LP, and a fleet starts many agents)."""
-    from scipy.optimize import linprog as _linprog  # type: ignore[import-not-found, import-untyped, unused-ignore]
-
-    return _linprog(*args, **kwargs)
-
-
 def _hrep(P: Polytope) -> tuple[np.ndarray, np.ndarray]:
     """P.hrep(): (A, b), unit-norm rows, minimal (the frozen benchmarks/baseline_step.py imports this name)."""
     return P.hrep()
 
 
 def _lp_redundant(A: np.ndarray, b: np.ndarray, j: int, keep: list[int]) -> bool:
+    from scipy.optimize import linprog  # here, as in mpc.py: scipy.optimize costs ~0.6 s of an agent's start-up
+
     others = [k for k in keep if k != j]
     r = linprog(-A[j], A_ub=A[others], b_ub=b[others], bounds=[(None, None)] * A.shape[1], method="highs")
     return bool(r.status == 0 and -r.fun <= b[j] + 1e-9)
@@ -255,6 +249,8 @@ class TubeDesign:
         return True
 
     def _feasible_lp(self, a: AxisDesign, xa: np.ndarray) -> bool:
+        from scipy.optimize import linprog
+
         from offboard.control.qp import build_qp
 
         qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, a.X_bar.hrep(), a.U_bar.hrep(), a.X_f.hrep(), self.N,
