@@ -85,8 +85,27 @@ class ReaderMixin(AgentBase):
         return ok
 
     async def vehicle_sleep(self, seconds: float) -> None:
-        """``seconds`` of vehicle time (or of wall time, if that passes first: a silent or slow vehicle)."""
-        await self.wait_until(lambda: False, seconds, seconds)
+        """``seconds`` of vehicle time, with a wall-time backstop of 3 x seconds + 5 s (a silent vehicle).
+
+        Once a state estimate has come, on the state's clock: the sleep ends at the first state stamped
+        ``seconds`` after the current one, i.e. at a control boundary. A lockstep vehicle then wakes the caller at
+        the same boundary whatever the machine's load or how the datagrams were batched (on any message's clock,
+        a stream message mid-period ends it, and the state the caller then reads is the boundary before it or
+        after it, depending on which datagrams were read together). Before any state, on any message's clock."""
+        wall = 3.0 * seconds + 5.0
+        if self.state.time_boot_ms < 0:
+            await self.wait_until(lambda: False, seconds, wall)
+            return
+        target = self.state.time_boot_ms + int(round(seconds * 1000))
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.append((lambda s: s.time_boot_ms >= target, target, fut))
+        try:
+            async with asyncio.timeout(wall):
+                await fut
+        except TimeoutError:
+            pass
+        if self._abort_reason is not None:
+            raise asyncio.CancelledError()
 
     def _check_msg_waiters(self) -> None:
         vms = self.link.vehicle.vehicle_ms
