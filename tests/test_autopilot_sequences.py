@@ -102,6 +102,37 @@ def test_px4_waits_for_the_estimator_retries_arming_and_flies_the_steps(design, 
 
 @pytest.mark.slow
 @pytest.mark.timeout(120)
+def test_vehicle_sleep_ends_at_the_state_that_reaches_its_vehicle_time(design, tmp_path):
+    """Lockstep: a vehicle sleep ends at the first state estimate stamped at or after its vehicle time, and the
+    caller then reads that very state. Neither a stream message mid-period (the caller would read the state
+    before it) nor the wall clock (a loaded machine runs lockstep slower than real time) ends it: so a seeded
+    run's steps (identify's doublets start after such a sleep) fall on the same boundaries whatever the load."""
+    async def main():
+        async with session(design, tmp_path, "px4") as agent:
+            await agent.start_up()
+            states = []  # every state's stamp, as the reader takes it
+            orig = agent._on_state
+
+            def spy(tb, *a):
+                states.append(tb)
+                return orig(tb, *a)
+            agent._on_state = spy
+            ends = []
+            for s in (0.3, 0.25, 1.0, 0.05, 0.42) * 4:
+                t0 = agent.state.time_boot_ms
+                await agent.vehicle_sleep(s)
+                ends.append((t0, s, agent.state.time_boot_ms))
+            return ends, states
+
+    ends, states = asyncio.run(main())
+    for t0, s, t1 in ends:
+        target = t0 + round(s * 1000)
+        first = min(tb for tb in states if tb >= target)
+        assert t1 == first, (t0, s, t1, first)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
 def test_ardupilot_takes_off_without_a_single_setpoint_then_holds_in_guided(design, tmp_path):
     async def main():
         async with session(design, tmp_path, "ardupilot") as agent:
