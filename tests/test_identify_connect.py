@@ -1,6 +1,8 @@
 """`offboard identify --connect`: the excitation flown on the real bundled simulator process (lockstep, its
 truth log on), the scenario written from that flight, the box held, and one-line errors on bad input."""
 
+import contextlib
+import io
 import json
 import os
 import tomllib
@@ -14,26 +16,33 @@ from offboard.cli import main  # noqa: E402
 from offboard.simproc import SimProcess  # noqa: E402
 
 
-def fly_identify(tmp_path, capsys, sim_extra=(), args=(), seed=0, tag="a"):
+def fly_identify(tmp_path, sim_extra=(), args=(), seed=0, tag="a"):
     """Start the simulator (PX4 flavour, lockstep, instant start-up, mocap-grade estimate noise, truth log),
-    run `offboard identify --connect` against it in-process -> (exit code, JSON result, paths)."""
+    run `offboard identify --connect` against it in-process -> (exit code, JSON result, paths, stderr)."""
     truth = tmp_path / f"truth-{tag}.csv"
     out = tmp_path / f"s-{tag}.toml"
+    stdout, stderr = io.StringIO(), io.StringIO()
     with SimProcess(autopilot="px4", seed=seed, startup="instant",
                     # lockstep exact under load: a starved worker must not time a boundary out (10 s, not 0.5)
                     extra=["--estimate-noise", "mocap", "--truth-log", str(truth), "--lockstep-timeout", "10",
-                           *sim_extra]) as sim:
+                           *sim_extra]) as sim, \
+            contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         code = main(["identify", "--connect", sim.url, "--out", str(out), "--truth", str(truth), "--hold", "1",
                      "--json", *args])
-    cap = capsys.readouterr()
-    res = json.loads(cap.out) if code == 0 else None
-    return code, res, out, truth, cap.err
+    res = json.loads(stdout.getvalue()) if code == 0 else None
+    return code, res, out, truth, stderr.getvalue()
+
+
+@pytest.fixture(scope="module")
+def seven(tmp_path_factory):
+    """One excitation flight with seed 7: checked in full below, and flown again for the determinism check."""
+    return fly_identify(tmp_path_factory.mktemp("seven"), seed=7)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(240)
-def test_connect_flies_the_excitation_and_writes_model_w_and_e(tmp_path, capsys):
-    code, res, out, truth, err = fly_identify(tmp_path, capsys)
+def test_connect_flies_the_excitation_and_writes_model_w_and_e(seven, tmp_path, capsys):
+    code, res, out, truth, err = seven
     assert code == 0, err
     data = tomllib.loads(out.read_text())
     m = data["model"]
@@ -86,8 +95,8 @@ def test_connect_flies_the_excitation_and_writes_model_w_and_e(tmp_path, capsys)
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_connect_is_deterministic_for_a_seed(tmp_path, capsys):
-    runs = [fly_identify(tmp_path, capsys, seed=7, tag=t) for t in ("a", "b")]
+def test_connect_is_deterministic_for_a_seed(seven, tmp_path):
+    runs = [seven, fly_identify(tmp_path, seed=7, tag="b")]
     for code, _res, _out, _truth, err in runs:
         assert code == 0, err
     (_, a, oa, _, _), (_, b, ob, _, _) = runs
@@ -95,6 +104,11 @@ def test_connect_is_deterministic_for_a_seed(tmp_path, capsys):
     assert da["model"] == db["model"]
     assert np.allclose(da["disturbance"]["w_upper"], db["disturbance"]["w_upper"], rtol=1e-6, atol=1e-9)
     assert np.allclose(da["estimation"]["e_upper"], db["estimation"]["e_upper"], rtol=1e-6, atol=1e-9)
+    # the same flight frame for frame: the truth logs agree on every 20 ms row both have (after the landing the
+    # simulator runs on until it is stopped, for however long that takes)
+    ta, tb = (t.read_text().splitlines() for t in (runs[0][3], runs[1][3]))
+    n = min(len(ta), len(tb))
+    assert n > 2000 and ta[:n] == tb[:n], next(i for i in range(n) if ta[i] != tb[i])
 
 
 @pytest.mark.slow
@@ -102,7 +116,7 @@ def test_connect_is_deterministic_for_a_seed(tmp_path, capsys):
 def test_doublets_are_cut_to_stay_in_the_box(tmp_path, capsys):
     """A steady wind pushes the axes the doublet leaves alone (acceleration-only setpoints: no position control
     on them): the doublets are cut before the predicted position leaves the box, and the truth stays near it."""
-    code, res, out, truth, err = fly_identify(tmp_path, capsys, sim_extra=["--wind", "1,0,0", "--drag", "0.3"],
+    code, res, out, truth, err = fly_identify(tmp_path, sim_extra=["--wind", "1,0,0", "--drag", "0.3"],
                                               args=["--box", "0.6", "--duration", "0.8"])
     assert code == 0, err
     ex = res["excitation"]

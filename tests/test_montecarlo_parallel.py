@@ -94,11 +94,12 @@ def dask_cluster():
                 time.sleep(0.5)
         yield addr
     finally:
+        # SIGTERM, then SIGKILL after 5 s (a loaded machine once spent 20 s waiting on a worker's SIGTERM)
         for p in reversed(procs):
             p.terminate()
         for p in procs:
             try:
-                p.wait(20)
+                p.wait(5)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
