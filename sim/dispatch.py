@@ -57,11 +57,12 @@ def _set_position_target_local_ned(v, m, ls) -> None:
             v.lockstep.answer(int(m.time_boot_ms), wall_now())
         else:
             v.stats.foreign_stamps += 1
-    v.autopilot.setpoint_local_ned(m.time_boot_ms, m.target_system, m.target_component, m.coordinate_frame,
-                                   m.type_mask, (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz), m.yaw,
-                                   m.yaw_rate)
-    if ls.control:
-        v.setpoint_arrived()
+    accepted = v.autopilot.setpoint_local_ned(m.time_boot_ms, m.target_system, m.target_component,
+                                              m.coordinate_frame, m.type_mask, (m.x, m.y, m.z), (m.vx, m.vy, m.vz),
+                                              (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate)
+    if ls.control and accepted:
+        v.setpoint_arrived((m.coordinate_frame, m.type_mask, m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz,
+                            m.yaw, m.yaw_rate))
 
 
 def _command_long(v, m, ls) -> None:
