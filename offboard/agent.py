@@ -83,7 +83,7 @@ class Agent(ReaderMixin, ControlMixin, TubeMixin):
         self.report = FlightReport(controller=self.cfg.controller, reference_ned=self.frame.reference_ned)
         self.report.references_ned = [tuple(self.frame.paper_position_to_ned(r)) for r in self.references]
         self.phase = Phase.CONNECT
-        self.streamer = SetpointStreamer(link, self.cfg.setpoint_rate_hz)
+        self.streamer = SetpointStreamer(link, self.cfg.setpoint_rate_hz, copies=self.cfg.setpoint_copies)
         self.sequence = None           # the autopilot's sequence (offboard.autopilots), once the heartbeat is in
         self.awaiting = ""             # what the live status says is awaited
         self.ground_d = None           # NED down of the ground where the vehicle was armed (None: picked up)

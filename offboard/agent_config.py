@@ -22,6 +22,8 @@ class AgentConfig:
     reference_ned: tuple | None = None       # absolute NED of the scenario origin; None: see default_reference_ned
     altitude_m: float = 2.0                  # default origin: this high above the local NED origin
     setpoint_rate_hz: float = 20.0           # re-send rate of the last setpoint (>= 10 Hz)
+    setpoint_copies: int = 1                 # each new acceleration setpoint sent this many times back to back
+                                             # (a link losing a share p of datagrams loses all of them p^N)
     stale_timeout_s: float = 1.0             # wall seconds without a fresh state -> zero accel, then Hold
     state_rate_hz: float = 50.0              # state stream rate requested
     target_rate_hz: float | None = None      # POSITION_TARGET_LOCAL_NED (the input check's echo) rate requested;
@@ -49,6 +51,8 @@ class AgentConfig:
             raise ConfigError(f"controller must be 'tube' or 'modified' (got {self.controller!r})")
         if not self.setpoint_rate_hz >= 10.0:
             raise ConfigError("setpoint_rate_hz must be >= 10 (PX4 needs a steady setpoint stream)")
+        if not (isinstance(self.setpoint_copies, int) and 1 <= self.setpoint_copies <= 5):
+            raise ConfigError(f"setpoint_copies must be an integer 1..5 (got {self.setpoint_copies!r})")
         if self.target_rate_hz is not None and not (math.isfinite(self.target_rate_hz) and self.target_rate_hz > 0):
             raise ConfigError("target_rate_hz must be > 0 Hz (or None: two per control period)")
         if self.state_source not in ("local_position_ned", "odometry"):

@@ -1,5 +1,6 @@
 """SetpointStreamer: the agent's streamer task (each new setpoint at once, the last one re-sent at the
-setpoint rate in between)."""
+setpoint rate in between; a new acceleration setpoint optionally sent more than once, back to back, against a
+lossy link)."""
 
 from __future__ import annotations
 
@@ -11,12 +12,14 @@ from offboard.link import Link
 
 class SetpointStreamer:
     """Sends each new setpoint at once; re-sends the last one at ``rate_hz`` (wall) until stopped or silenced.
-    A setpoint is an acceleration (``publish``) or a position for the autopilot's own control
-    (``publish_position``); ``silence`` sends nothing more until the next one."""
+    A setpoint is an acceleration (``publish``, sent ``copies`` times back to back: a datagram the link drops then
+    costs nothing unless every copy is dropped, where a single one would act only at its re-send) or a position
+    for the autopilot's own control (``publish_position``); ``silence`` sends nothing more until the next one."""
 
-    def __init__(self, link: Link, rate_hz: float):
+    def __init__(self, link: Link, rate_hz: float, copies: int = 1):
         self.link = link
         self.period = 1.0 / rate_hz
+        self.copies = int(copies)
         self.time_boot_ms: int | None = None
         self.accel_ned = (0.0, 0.0, 0.0)
         self.position_ned: tuple | None = None  # set: the last setpoint was a position
@@ -31,7 +34,8 @@ class SetpointStreamer:
         self.time_boot_ms = time_boot_ms
         self.accel_ned = accel_ned
         self.position_ned = None
-        self.link.send_accel_setpoint(time_boot_ms, accel_ned)
+        for _ in range(self.copies):
+            self.link.send_accel_setpoint(time_boot_ms, accel_ned)
         self._last = time.monotonic()
 
     def publish_position(self, time_boot_ms: int, pos_ned) -> None:

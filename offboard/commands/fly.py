@@ -60,6 +60,10 @@ def add_parser(subparsers) -> None:
                    help="see --origin-ned (default 2 m)")
     p.add_argument("--rate", type=hertz(10, 1000), default=20.0, metavar="HZ",
                    help="setpoint re-send rate, 10..1000 Hz (default 20)")
+    p.add_argument("--setpoint-copies", type=integer(1, 5, what="a number of copies"), default=1, metavar="N",
+                   help="send each new acceleration setpoint N times back to back, 1..5 (default 1): on a link "
+                        "that drops a share p of datagrams, a setpoint is then lost only with p^N, not acted on "
+                        "late at its re-send")
     p.add_argument("--stale-timeout", type=seconds(0.1, 10), default=1.0, metavar="S",
                    help="no fresh state for this long (wall s, 0.1..10): zero acceleration, then Hold (default 1)")
     p.add_argument("--state", choices=("local_position_ned", "odometry"), default="local_position_ned",
@@ -150,7 +154,8 @@ async def fly(args) -> int:
         bridge.publish_state(state_message(**state))
 
     cfg = AgentConfig(controller=args.controller, references=refs, hold_s=args.hold, reference_ned=origin,
-                      altitude_m=args.altitude, setpoint_rate_hz=args.rate, stale_timeout_s=args.stale_timeout,
+                      altitude_m=args.altitude, setpoint_rate_hz=args.rate, setpoint_copies=args.setpoint_copies,
+                      stale_timeout_s=args.stale_timeout,
                       land=not args.no_land, state_source=args.state, status=None if args.quiet else status,
                       log=log_all,
                       telemetry=telemetry if bridge is not None else None, ready_timeout_s=args.ready_timeout,
