@@ -189,7 +189,9 @@ def _baseline():
 @pytest.mark.parametrize("kind", ["tube", "modified"])
 def test_same_steps_as_the_former_step_path(designs, name, kind):
     """u, x̄, status, residuals and tube figures equal the former implementation's to 1e-9 on closed loops,
-    with irregular periods, measurement ages, a non-finite state and an infeasible state in the sequence."""
+    with irregular periods, measurement ages, a non-finite state and an infeasible state in the sequence. (The
+    one change of behaviour since, TubeMPC anchoring x̄ again after an irregular period, is asked of the former
+    path too, by its own anchor.)"""
     old = _baseline()
     design = designs[name]
     new_c = TubeMPC(design, design.scenario.x0) if kind == "tube" else ModifiedTubeMPC(design)
@@ -199,6 +201,7 @@ def test_same_steps_as_the_former_step_path(designs, name, kind):
     dm = DisturbanceModel(design, seed=9)
     rng = np.random.default_rng(2)
     t = 0.0
+    prev_base = None  # the last finite step's base time (measurement time + age)
     for k in range(50):
         x6 = design.pv_part(x)
         if k == 20:
@@ -208,6 +211,12 @@ def test_same_steps_as_the_former_step_path(designs, name, kind):
             x6 = np.array([0.0, 0.0, 0.95, 0.99, 0.0, 0.0])  # outside X_N: infeasible (fallback)
         age = float(rng.choice([0.0, 0.0, 0.013, 0.04]))
         t += design.dt * float(rng.choice([1.0, 1.0, 1.0, 0.5, 2.0]))
+        finite = bool(np.all(np.isfinite(x6)))
+        if kind == "tube" and finite and prev_base is not None and abs(t + age - prev_base - design.dt) > \
+                0.25 * design.dt:
+            old_c._anchor_pending = True  # the one change since: TubeMPC anchors x̄ again after an irregular period
+        if finite:
+            prev_base = t + age
         rn, ro = new_c.step(x6, t_s=t, age_s=age), old_c.step(x6, t_s=t, age_s=age)
         assert rn.status == ro.status, k
         assert isinstance(rn.status, StepStatus) and rn.status == str(ro.status)

@@ -196,3 +196,29 @@ def test_irregular_period_gives_no_residual():
     assert r.residual is not None
     r = ctrl.step(x, t_s=0.35)  # a stale period (a lost sample)
     assert r.residual is None and r.residual_in_W is None
+
+
+def test_tube_mpc_anchors_its_nominal_again_after_a_stale_period_and_only_then():
+    """A stale period (the vehicle held the last command, not u = ū + K(x - x̄)) moves x - x̄ by a step no W
+    bounds: TubeMPC then anchors x̄ at the measured state again, as at its start, and the tube holds from there.
+    After a regular period the same jump is the flight's: x̄ stays, and the step is reported outside the tube."""
+    d = TubeDesign(scenario())
+    A, B = model.axis_model(d.dt, "double_integrator", 0.0)
+    A6, B6 = scipy.linalg.block_diag(A, A, A), scipy.linalg.block_diag(B, B, B)
+    kick = np.array([0.0, 0.25, 0.0, -0.25, 0.0, 0.2])  # m/s on each velocity: far outside Z
+
+    def fly(stale: bool):
+        ctrl = TubeMPC(d, d.scenario.x0)
+        x, k = d.scenario.x0.copy(), 0
+        for _ in range(5):
+            r = ctrl.step(x, t_s=k * d.dt)
+            assert r.in_tube
+            x, k = A6 @ x + B6 @ r.u, k + 1
+        if stale:  # the sample at k is lost: the vehicle flies r.u for a second period
+            x, k = A6 @ x + B6 @ r.u, k + 1
+        return ctrl.step(x + kick, t_s=k * d.dt), x + kick
+
+    r, x = fly(stale=True)
+    assert r.in_tube and r.residual is None and np.allclose(r.x_bar, x)
+    r, x = fly(stale=False)
+    assert not r.in_tube and r.residual is not None and not r.residual_in_W

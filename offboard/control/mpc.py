@@ -30,7 +30,8 @@ class TubeMPC(TubeController):
 
     Start (reset): x̄[0] = x0 when x0 is in X̄_N (feasible for P_N). Otherwise, when x0 is in X_N = X̄_N ⊕ Z,
     x̄[0] is the optimal x̄_0 of the modified problem P̌_N(x0): then x0 ∈ x̄[0] ⊕ Z and P_N(x̄[0]) is feasible,
-    so the tube guarantees hold from the first step. Outside X_N, x̄[0] = x0 and the first step falls back."""
+    so the tube guarantees hold from the first step. Outside X_N, x̄[0] = x0 and the first step falls back.
+    After a step whose period was not one dt (a stale period: step's t_s), x̄ is anchored again the same way."""
 
     modified = False
 
@@ -60,7 +61,11 @@ class TubeMPC(TubeController):
                 self.x_nominal = r.x_bar_full.copy()
 
     def _step(self, x: Array, t_eff: float, w: Array | None) -> StepResult:
-        if self._anchor_pending:
+        # after a period that was not one dt long (a lost or late state: the vehicle held the last command, not
+        # u = ū + K(x - x̄), so x - x̄ took a step no W bounds) x̄ is anchored again at the state, as at the start:
+        # the tube then holds from this step on while the residuals stay in W. (The stale period is the
+        # flight's to report; ModifiedTubeMPC re-chooses x̄_0 at every step anyway.)
+        if self._anchor_pending or self._irregular:
             self._anchor_pending = False
             if np.all(np.isfinite(x)) and not np.array_equal(x, self.x_nominal):
                 self._anchor(x)

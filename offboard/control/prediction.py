@@ -96,6 +96,7 @@ class DelayPrediction:
         self._t_last: float | None = None  # last measurement time (s)
         self._k = 0  # steps since the reset (the clock when t_s is not given)
         self._prev: tuple[Array, float] | None = None  # (predicted full state, its base time) of the last step
+        self._irregular = False  # this step's period was not one dt after the last step's (a stale period)
         # regular steps in a row (t - t_last = dt, the same age, a command committed at each): once they cover
         # every window the prediction looks into, the pattern of segments (the map's key) is the last step's
         self._regular = 0
@@ -221,6 +222,7 @@ class DelayPrediction:
         t_base = t + age
         prev = self._prev
         res = prev is not None and abs(t_base - prev[1] - self.design.dt) <= 0.25 * self.design.dt
+        self._irregular = prev is not None and not res  # a period skipped or cut short since the last step
         dt = self.design.dt
         flags = (lag, lead, res)  # which evolutions the map has: a reference change drops the residual's
         self._regular = self._regular + 1 if (t0 is not None and abs(t - t0 - dt) <= 1e-12 and age == self._age
