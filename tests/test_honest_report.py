@@ -162,7 +162,9 @@ def test_netem_loss_and_latency_are_measured_and_the_age_is_given_to_the_control
     fwd = Impairment(loss=0.10, delay_s=delay, duplicate=0.05)  # vehicle -> agent
     rev = Impairment(loss=0.10, delay_s=delay)                  # agent -> vehicle
     # the state at 10 Hz, one a control period: a lost one leaves its period without a fresh state
-    report, proxy, ages = asyncio.run(_proxy_flight(tmp_path, design, fwd, rev, hold_s=4.0, probe_hz=5.0,
+    # 6 s of tube: ~60 periods, so that some lose their state (a 10 % loss leaves all 40 of a 4 s tube with a
+    # state 1.5 % of the time: it happened once in CI)
+    report, proxy, ages = asyncio.run(_proxy_flight(tmp_path, design, fwd, rev, hold_s=6.0, probe_hz=5.0,
                                                     state_rate_hz=10.0))
     assert report.outcome == "completed", report.message
     ln, c = report.link, proxy.counters["forward"]
@@ -188,7 +190,8 @@ def test_netem_loss_and_latency_are_measured_and_the_age_is_given_to_the_control
     got = {m.time_boot_ms // 100 for m in read_tlog(tmp_path / "flight.tlog", ["LOCAL_POSITION_NED"])
            if m.get_srcSystem() == 1 and t0 <= m.time_boot_ms < t1}
     missing = len(set(range(t0 // 100, t1 // 100)) - got)
-    assert report.stale_periods >= 1 and abs(report.stale_periods - missing) <= 2, (report.stale_periods, missing)
+    assert abs(report.stale_periods - missing) <= 2, (report.stale_periods, missing)
+    assert report.stale_periods >= 1 or missing == 0, (report.stale_periods, missing)
     s = flight_summary(report, design, _frame(report, design))
     assert s["link"]["stale_periods"] == report.stale_periods
     lines = format_flight_summary(s)
