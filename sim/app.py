@@ -151,7 +151,7 @@ class Vehicle(VehicleWaits, VehicleReport):
         self.yaw_sp = float(self.quad.euler[2])
         self._next_tick_us = 0
         self._last_tick_us: int | None = None
-        self._setpoint_key: tuple | None = None  # the fields of the last setpoint accepted on a control link
+        self._setpoint_key: tuple | None = None  # stamp and fields of the last setpoint accepted on a control link
         self._noise_next_us = 0
         self._streams_due_us: float = 0.0  # the first stream due on any link, as of the last next_event_us
         self._lpn_sent_at: dict[int, int] = {}
@@ -405,12 +405,14 @@ class Vehicle(VehicleWaits, VehicleReport):
         self.flush_events()
 
     def setpoint_arrived(self, key: tuple) -> None:
-        """A setpoint with these fields (frame, type mask, values) was just accepted on a control link.
+        """A setpoint with these fields (its time_boot_ms stamp, frame, type mask, values) was just accepted on a
+        control link.
         Free-running (real time, speedup, lockstep not engaged), the autopilot ticks at its arrival (the next 1 ms
         of the grid) instead of at the next 100 Hz tick, as PX4's and ArduPilot's position controllers run on new
         data: the setpoint acts a link latency after it was sent, as it does in engaged lockstep at the boundary it
-        answers (there the tick at the boundary follows the hold). A setpoint equal to the last one (the client's
-        re-sends between control periods) changes nothing and ticks nothing: the 100 Hz grid carries on."""
+        answers (there the tick at the boundary follows the hold). A re-send of the last one (the same stamp and
+        values: a client's re-sends between control periods) ticks nothing: the 100 Hz grid carries on. A new
+        step with the same values (a new stamp) ticks, as the autopilot's outputs depend on when it runs."""
         if key == self._setpoint_key:
             return
         self._setpoint_key = key

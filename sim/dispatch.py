@@ -61,8 +61,8 @@ def _set_position_target_local_ned(v, m, ls) -> None:
                                               m.coordinate_frame, m.type_mask, (m.x, m.y, m.z), (m.vx, m.vy, m.vz),
                                               (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate)
     if ls.control and accepted:
-        v.setpoint_arrived((m.coordinate_frame, m.type_mask, m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz,
-                            m.yaw, m.yaw_rate))
+        v.setpoint_arrived((m.time_boot_ms, m.coordinate_frame, m.type_mask, m.x, m.y, m.z, m.vx, m.vy, m.vz,
+                            m.afx, m.afy, m.afz, m.yaw, m.yaw_rate))
 
 
 def _command_long(v, m, ls) -> None:

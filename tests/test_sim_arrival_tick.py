@@ -1,6 +1,7 @@
 """The free-running vehicle's autopilot tick at a setpoint's arrival: a new setpoint on the offboard link is acted
 on when it arrives (the autopilot ticks then, off its 100 Hz grid), as PX4's and ArduPilot's position controllers
-run on new data; the same setpoint re-sent between control periods changes nothing and ticks nothing.
+run on new data; a re-send (the same stamp and values) between control periods ticks nothing, a new step with
+the same values does.
 
 The vehicle runs in this process (its own loop, `step_once`, paced in real time); the setpoints come from a real
 UDP socket on 127.0.0.1 in pymavlink's wire format."""
@@ -40,13 +41,13 @@ def test_a_new_setpoint_ticks_at_arrival_and_a_resent_one_does_not():
     sock.bind(("127.0.0.1", remote))
     mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
 
-    def send(afz: float) -> None:
-        m = mav.set_position_target_local_ned_encode(v.clock.time_boot_ms, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
+    def send(afz: float, stamp_ms: int) -> None:
+        m = mav.set_position_target_local_ned_encode(stamp_ms, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
                                                      ACCEL_ONLY, 0, 0, 0, 0, 0, 0, 0.0, 0.0, afz, 0, 0)
         sock.sendto(m.pack(mav), ("127.0.0.1", listen))
 
-    # new; then the same again twice and a new one, each sent mid-way between two ticks of the grid (which the
-    # first setpoint's arrival tick shifts), from another thread while the vehicle waits for its next event
+    # new; then re-sent twice and a new step with the same values, each sent mid-way between two ticks of the
+    # grid (which the first setpoint's arrival tick shifts), from another thread while the vehicle waits
     handled: list[tuple[int, int]] = []  # the next tick's time before and after each setpoint was handled
     arrived = v.setpoint_arrived
 
@@ -66,11 +67,11 @@ def test_a_new_setpoint_ticks_at_arrival_and_a_resent_one_does_not():
 
     def sender() -> None:
         mid_grid(200_000, 0)
-        send(-0.5)
+        send(-0.5, 200)
         mid_grid(240_000, 0)
-        for afz in (-0.5, -0.5, -0.8):
+        for afz, stamp in ((-0.5, 200), (-0.5, 200), (-0.5, 300)):  # re-sent twice; then a new step, same values
             mid_grid(v.clock.paced_target_us() + 15_000, ticks[-1])
-            send(afz)
+            send(afz, stamp)
     th = threading.Thread(target=sender)
     try:
         v.clock.rebase()
