@@ -10,7 +10,7 @@ The context (the agent, offboard.agent.Agent) gives a sequence:
   event(text)                          a log line
   wait_state(pred, vehicle_s, what)    until pred(state) holds on a new state (False after vehicle_s)
   wait_until(pred, vehicle_s, wall_s)  until pred() holds, checked on every message (False on timeout)
-  vehicle_sleep(s)                     s seconds of vehicle time (a wall backstop of 3 s + 5 s: a silent vehicle)
+  vehicle_sleep(s)                     s seconds of vehicle time (a wall backstop of 3 x s + 5 s: a silent vehicle)
   stream_silent()                      no setpoints at all (lockstep boundaries answered by TIMESYNC replies)
   stream_hold(pos_ned=None)            a position setpoint (default: where the vehicle is now), re-sent
 """
