@@ -404,6 +404,14 @@ class Vehicle(VehicleWaits, VehicleReport):
             self._error(f"autopilot update: {type(exc).__name__}: {exc}")
         self.flush_events()
 
+    def now_us(self) -> int:
+        """The vehicle's clock when a message is handled (us): the sim time in engaged lockstep; free-running, the
+        time the wall clock has reached (messages are handled while the loop waits for its next event, and a
+        real autopilot reads its clock, not the time of its last event), never behind the sim time."""
+        if self.cfg.lockstep and self.lockstep.engaged:
+            return self.clock.t_us
+        return max(self.clock.t_us, self.clock.paced_target_us())
+
     def setpoint_arrived(self, key: tuple) -> None:
         """A setpoint with these fields (its time_boot_ms stamp, frame, type mask, values) was just accepted on a
         control link.

@@ -123,8 +123,8 @@ def _request_data_stream(v, m, ls) -> None:
 
 
 def _timesync(v, m, ls) -> None:
-    if m.tc1 == 0:  # a request: answer tc1 = our time (ns)
-        v.send(ls, ls.link.mav.timesync_encode(v.clock.t_us * 1000, m.ts1))
+    if m.tc1 == 0:  # a request: answer tc1 = our clock now (ns), as the autopilots do (not the last event's time)
+        v.send(ls, ls.link.mav.timesync_encode(v.now_us() * 1000, m.ts1))
     elif ls.control and v.cfg.lockstep:
         # a reply to our request stamped ts1 = boundary ns answers that boundary like a setpoint does
         if 0 <= m.ts1 <= v.clock.t_us * 1000:
