@@ -11,6 +11,8 @@ the delay and three lag time constants, so that the commands the controller's pr
 before its first step (none) are the ones the vehicle received; the autopilot's position control had commanded
 accelerations no model knows. If the state has left the feasible set by then, the carrot goes on.
 Every acceleration sent is finite and inside U. Commands deferred to a boundary go out just before its answer.
+The controller does its first step's one-off work (warm_up) after the answers of the transit's first boundary
+and of the hand-over's first, off the latency path, so that its first steps take what a step takes.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ class ControlMixin(AgentBase):
         lead_s = float(np.max(sc.delay_s)) + 3.0 * float(np.max(sc.tau_s))
         self._handover_ms = int(np.ceil(lead_s * 1000.0 / self.dt_ms - 1e-9)) * self.dt_ms if lead_s > 0 else 0
         self._handover_end_ms: int | None = None  # the hand-over's end (vehicle ms) while it runs
+        self._warm_due = True  # warm the controller up after this boundary's answer (see _answer_boundary)
 
     def stream_silent(self) -> None:
         """No setpoint at all from the next boundary on (the streamer stops re-sending too)."""
@@ -104,6 +107,9 @@ class ControlMixin(AgentBase):
             self._last_hb_vehicle_ms = tb
             self._hb_vehicle_ms = tb
             self.link.send_heartbeat()
+        if self._warm_due and phase == Phase.TRANSIT and self.phase == Phase.TRANSIT:
+            self._warm_due = False
+            self._warm_up_controller(st, tb)
         if log is not None:
             self._log_step(tb, *log, accel)
             if self.cfg.telemetry is not None:
@@ -175,6 +181,7 @@ class ControlMixin(AgentBase):
             return False
         if self._handover_end_ms is None and self._handover_ms > 0:
             self._handover_end_ms = tb + self._handover_ms
+            self._warm_due = True  # again at the state and age of the hand-over's start
             self._event(f"hand-over: zero acceleration for {self._handover_ms} ms (the model's delay and lag) "
                         "before the MPC's first step")
             return False

@@ -53,6 +53,27 @@ class TubeMixin(AgentBase):
             return ModifiedTubeMPC(self.design0)
         return TubeMPC(self.design0, x_rel)
 
+    def _warm_up_controller(self, st: State, tb: int) -> None:
+        """The first MPC step's one-off work (prediction maps, the QP solvers' first solves, P̌_N) done now, after
+        this boundary's answer left, at the state and the age of now: the steps that count start warm. A
+        controller without warm_up, or one that fails it, is left as it is (said once)."""
+        ctrl = self._prebuilt
+        warm = getattr(ctrl, "warm_up", None)
+        if warm is None:
+            return
+        x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), self.references[0])
+        if not np.all(np.isfinite(x_rel)):
+            return
+        age = self._age_estimate_s(tb)
+        try:
+            took = warm(x_rel, t_s=tb / 1000.0, age_s=age if age is not None else 0.0)
+        except Exception as exc:  # noqa: BLE001 - a controller's warm-up is an optimisation, never a failure
+            if not self.report.counters.get("warm_up_failed"):
+                self._event(f"controller warm-up failed ({exc!r}); its first steps do that work")
+            self.report.counters["warm_up_failed"] = 1
+            return
+        self.report.counters["warm_step_ms"] = round(float(took) * 1e3, 3)
+
     def _start_tube(self, x_rel, tb: int) -> None:
         ctrl = self._prebuilt
         self._prebuilt = None
@@ -109,6 +130,15 @@ class TubeMixin(AgentBase):
         """The controller's age_s: from the measurement (vehicle time tb) to when this command takes effect on
         the vehicle = (the vehicle's clock now - tb) + the uplink latency (RTT / 2), from the link's TIMESYNC
         round trips. 0 while either is unknown, or when the estimate is negative or beyond max_age_s."""
+        age = self._age_estimate_s(tb)
+        if age is None:
+            self.report.counters["age_untrusted"] = self.report.counters.get("age_untrusted", 0) + 1
+            return 0.0
+        return age
+
+    def _age_estimate_s(self, tb: int) -> float | None:
+        """_state_age_s's estimate; None when it is untrusted (negative beyond the clock map's error, or beyond
+        max_age_s)."""
         stats = self.link.stats
         now = stats.vehicle_time_s()
         up = stats.one_way_s()
@@ -118,8 +148,7 @@ class TubeMixin(AgentBase):
         if -stats.CLOCK_TOLERANCE_S <= age < 0.0:  # within the clock map's own error of "no age"
             return 0.0
         if not (0.0 <= age <= self.cfg.max_age_s):
-            self.report.counters["age_untrusted"] = self.report.counters.get("age_untrusted", 0) + 1
-            return 0.0
+            return None
         return float(age)
 
     def _ctrl_step(self, x_rel, tb: int, age_s: float):

@@ -86,3 +86,5 @@ def test_identified_in_lockstep_holds_when_flown_in_real_time(tmp_path, capsys):
     assert s["in_tube_fraction"] == 1.0 and s["violations"] == {"state": 0, "input": 0}
     assert s["tube"]["residual_outside_W"] == 0 and s["tube"]["residual_steps"] >= 90, s["tube"]
     assert "hand-over: zero acceleration" in cap.err
+    assert s["tube_phase"]["warm_step_ms"] > 0  # the controller did its first step's work during the transit
+    assert s["tube"]["age_s"]["p50"] > 0  # the clock map gives each state its age (the link's ~1-3 ms)

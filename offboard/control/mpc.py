@@ -39,6 +39,22 @@ class TubeMPC(TubeController):
         super().__init__(design, solver=solver, eps=eps)
         self.reset(x0)
 
+    def _setup(self, design: TubeDesign) -> None:
+        super()._setup(design)
+        self._helper: ModifiedTubeMPC | None = None  # P̌_N for an anchor outside X̄_N (built once per design)
+
+    def _modified_helper(self) -> ModifiedTubeMPC:
+        """The modified problem P̌_N of this design (built at its first use, or by warm_up)."""
+        if self._helper is None:
+            self._helper = ModifiedTubeMPC(self.design, solver=self.solver_name, eps=self.eps)
+        return self._helper
+
+    def warm_up(self, x: Any, *, t_s: float, age_s: float = 0.0, steps: int | None = None) -> float:
+        """TubeController.warm_up, and P̌_N built and solved once (what a start or an anchor outside X̄_N
+        uses), so that no first step or re-anchoring builds it."""
+        self._modified_helper()._solve_step(self._full(np.asarray(x, dtype=float).reshape(6), self._a))
+        return super().warm_up(x, t_s=t_s, age_s=age_s, steps=steps)
+
     def reset(self, x0: Any) -> None:
         """Restart the nominal trajectory at the measured state x0 (6,) relative to the reference (see class)."""
         x0 = np.asarray(x0, float).reshape(6)
@@ -55,8 +71,7 @@ class TubeMPC(TubeController):
         self._plan = None
         self._plan_out = None
         if not self._nominal_feasible(x0) and self.design.contains_initial_state(x0):
-            m = ModifiedTubeMPC(self.design, solver=self.solver_name, eps=self.eps)
-            r = m._solve_step(x0)
+            r = self._modified_helper()._solve_step(x0)
             if r.status == StepStatus.OPTIMAL and r.x_bar_full is not None:
                 self.x_nominal = r.x_bar_full.copy()
 

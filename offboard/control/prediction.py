@@ -13,7 +13,9 @@ regular period exactly x̂_{k+1} - A x̂_k - B u_k, the quantity W bounds.
 Cost: one affine map per distinct pattern of zero-order-hold segments (the segment lengths and which past
 command acts on each: with regular periods the same few patterns recur), built once and shared by the
 controllers of a process with the same model, delays and W, so that a prediction is two small matrix-vector
-products.
+products. The age is taken to the nearest AGE_RESOLUTION_S (0.5 ms): a measured age differs from step to step
+by fractions of a millisecond, and each distinct age would be a new pattern (a map built, about 1 ms, in the
+step); the prediction's error from the rounding is at most AGE_RESOLUTION_S / 2 times the change of command.
 """
 
 from __future__ import annotations
@@ -30,13 +32,14 @@ from offboard.control.model import axis_model
 from offboard.control.qp import Array
 from offboard.control.step_result import StepResult
 
-__all__ = ["A9", "ONE", "PV9", "DelayPrediction"]
+__all__ = ["A9", "AGE_RESOLUTION_S", "ONE", "PV9", "DelayPrediction"]
 
 SCHEDULE_LEN = 64  # commands kept for the prediction (the newest first)
 MAX_MAPS = 512  # prediction maps (and ZOH segments) cached per model (shared by the controllers of a process)
 PV9 = np.array([0, 1, 3, 4, 6, 7])  # the (p, v) entries of a lag model's full state (n_full = 9)
 A9 = np.array([2, 5, 8])  # its lag states a
 ONE = np.ones(1)
+AGE_RESOLUTION_S = 0.0005  # s: the age of a measurement is taken to the nearest multiple of this (see above)
 MAX_SHARED = 32  # models whose prediction maps are shared by the controllers of a process
 _ZohCache = dict[tuple[float, int], tuple[Array, Array]]
 _MapCache = dict[tuple[Any, ...], tuple[Array, Array]]
@@ -216,6 +219,7 @@ class DelayPrediction:
         cached by the pattern of segments."""
         t = float(t_s) if t_s is not None else self._k * self.design.dt
         age = max(0.0, float(age_s)) if math.isfinite(age_s) else 0.0
+        age = round(age / AGE_RESOLUTION_S) * AGE_RESOLUTION_S  # the same float for the same multiple
         t0 = self._t_last
         lag = self._lag and t0 is not None and t > t0 + 1e-12
         lead = age > 0 or self._any_delay

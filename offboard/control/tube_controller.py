@@ -17,6 +17,7 @@ The normal and the fallback step share one post-processing path.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from typing import Any
@@ -33,6 +34,9 @@ from offboard.control.step_result import StepLayout, StepResult
 __all__ = ["IN_TUBE_TOL", "TubeController"]
 
 IN_TUBE_TOL = 1e-7  # m (or m/s): tube_distance below this counts as inside x̄ ⊕ Z
+# what a step changes besides the caches (prediction maps, the solvers' warm starts): warm_up puts these back
+_HISTORY = ("_times", "_uh", "_sorted", "_a", "_t_last", "_k", "_prev", "_irregular", "_regular", "_key", "_age",
+            "_flags", "_w_out", "x_nominal", "_plan", "_plan_out", "_anchor_pending")
 
 
 class TubeController(StepMaps, DelayPrediction):
@@ -106,6 +110,29 @@ class TubeController(StepMaps, DelayPrediction):
         xs, ub = plan
         us = np.vstack([ub[1:, b.su], (b.a.K_f @ xs[-1, b.sx])[None]])
         return xs[1, b.sx].copy(), us
+
+    def warm_up(self, x: Any, *, t_s: float, age_s: float = 0.0, steps: int | None = None) -> float:
+        """Do a first step's one-off work now, off the control path: `steps` throwaway steps at the state x (6,)
+        relative to the reference, one period apart from vehicle time t_s (s), each age_s (s) old, build the
+        prediction maps of the steps after a start (shared by the process's controllers of the model) and warm
+        the QP solvers. The controller is then as before (its command history, plan and x̄; the caches only
+        make the steps that count faster, never different). steps defaults to the periods after which the
+        prediction's pattern repeats. Returns the last throwaway step's time (s), what a step costs once warm."""
+        x6 = np.asarray(x, dtype=float).reshape(6)
+        if not all(map(math.isfinite, x6.tolist())):
+            raise ValueError("warm_up: x must be 6 finite numbers (p_x, v_x, p_y, v_y, p_z, v_z)")
+        saved = {k: copy.copy(getattr(self, k)) for k in _HISTORY if hasattr(self, k)}
+        n = steps if steps is not None else self._regular_need + 1
+        took = 0.0
+        try:
+            for k in range(max(1, n)):
+                t0 = time.perf_counter()
+                self.step(x6, t_s=t_s + k * self.design.dt, age_s=age_s)
+                took = time.perf_counter() - t0
+        finally:
+            for k, v in saved.items():
+                setattr(self, k, v)
+        return took
 
     # ------------------------------------------------------------------------------------------------ the step
     def step(self, x: Any, *, t_s: float | None = None, age_s: float = 0.0) -> StepResult:
