@@ -5,13 +5,19 @@ one worker per core such a test must not share the machine with another worker's
 lock on one file for the run (all workers of one run share PYTEST_XDIST_TESTRUNUID), a realtime test an exclusive
 one; a turnstile lock, taken first and held by a realtime test while it waits, keeps the other workers from
 starving it. Without xdist nothing is locked. tests/conftest.py imports its hooks.
+
+`with alone():` inside a test runs only that part alone (e.g. the real-time flight after a lockstep
+identification that may share the machine): the test's shared lock is given up, then taken exclusive the way a
+realtime test takes it, and shared again after.
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import tempfile
+from collections.abc import Iterator
 
 import pytest
 
@@ -28,6 +34,27 @@ def _lock_path(name: str) -> str:
     return os.path.join(folder, f"{os.environ.get('PYTEST_XDIST_TESTRUNUID', 'solo')}.{name}.lock")
 
 
+_held: list = []  # the running test's (turnstile, cpu) lock files, while it holds the shared lock
+
+
+@contextlib.contextmanager
+def alone() -> Iterator[None]:
+    """Run the body alone under pytest-xdist (see the module docstring); nothing to do without xdist or inside
+    a test marked realtime (it runs alone already)."""
+    if not _held:
+        yield
+        return
+    turnstile, cpu = _held[-1]
+    fcntl.flock(cpu, fcntl.LOCK_UN)  # first: two workers asking at once then cannot wait on each other's share
+    fcntl.flock(turnstile, fcntl.LOCK_EX)
+    fcntl.flock(cpu, fcntl.LOCK_EX)
+    try:
+        yield
+    finally:
+        fcntl.flock(cpu, fcntl.LOCK_SH)
+        fcntl.flock(turnstile, fcntl.LOCK_UN)
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     if "PYTEST_XDIST_WORKER" not in os.environ:
@@ -41,9 +68,12 @@ def pytest_runtest_protocol(item, nextitem):
         else:
             fcntl.flock(cpu, fcntl.LOCK_SH)
             fcntl.flock(turnstile, fcntl.LOCK_UN)
+            _held.append((turnstile, cpu))
         try:
             yield
         finally:
+            if not alone:
+                _held.pop()
             fcntl.flock(cpu, fcntl.LOCK_UN)
             if alone:
                 fcntl.flock(turnstile, fcntl.LOCK_UN)

@@ -16,6 +16,8 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from realtime_lock import alone  # noqa: E402
+
 from offboard.cli import main  # noqa: E402
 from offboard.simproc import SimProcess  # noqa: E402
 
@@ -61,7 +63,6 @@ def test_identified_W_holds_every_residual_of_the_udp_monte_carlo(tmp_path, caps
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 @pytest.mark.timeout(300)
 def test_identified_in_lockstep_holds_when_flown_in_real_time(tmp_path, capsys):
     """Identified in lockstep, flown in real time by `offboard fly` (take-off, transit, the hand-over in zero
@@ -76,7 +77,9 @@ def test_identified_in_lockstep_holds_when_flown_in_real_time(tmp_path, capsys):
     assert code == 0 and res["design"]["accepted"], res["design"].get("reason")
     scn = tomllib.loads(out.read_text())
     assert max(scn["model"]["delay_s"]) > 0 or max(np.atleast_1d(scn["model"]["tau_s"])) > 0  # a hand-over is due
-    with SimProcess(autopilot="px4", seed=2, startup="instant", lockstep=False) as sim:
+    with alone(), SimProcess(autopilot="px4", seed=2, startup="instant", lockstep=False) as sim:
+        # the real-time flight alone under xdist (its figures depend on the CPU it gets); the lockstep
+        # identification above may share the machine
         code = main(["fly", "--connect", sim.url, "--scenario", str(out), "--json", "--quiet", "--strict",
                      "--tlog", str(tmp_path / "f.tlog"), "--steps", str(tmp_path / "steps.csv")])
     cap = capsys.readouterr()
