@@ -11,8 +11,10 @@ the delay and three lag time constants, so that the commands the controller's pr
 before its first step (none) are the ones the vehicle received; the autopilot's position control had commanded
 accelerations no model knows. If the state has left the feasible set by then, the carrot goes on.
 Every acceleration sent is finite and inside U. Commands deferred to a boundary go out just before its answer.
-The controller does its first step's one-off work (warm_up) after the answers of the transit's first boundary
-and of the hand-over's first, off the latency path, so that its first steps take what a step takes.
+The controller is built and does its first step's one-off work (warm_up) before arming (offboard.agent_mission),
+and again at the hand-over's age after the hand-over's first answer, off the latency path, so that its first
+steps take what a step takes. Neither the hand-over nor the tube starts on a state that waited in the socket
+while the agent was busy (_fresh).
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ class ControlMixin(AgentBase):
         lead_s = float(np.max(sc.delay_s)) + 3.0 * float(np.max(sc.tau_s))
         self._handover_ms = int(np.ceil(lead_s * 1000.0 / self.dt_ms - 1e-9)) * self.dt_ms if lead_s > 0 else 0
         self._handover_end_ms: int | None = None  # the hand-over's end (vehicle ms) while it runs
-        self._warm_due = True  # warm the controller up after this boundary's answer (see _answer_boundary)
+        self._warm_due = False  # warm the controller up after this boundary's answer (see _answer_boundary)
 
     def stream_silent(self) -> None:
         """No setpoint at all from the next boundary on (the streamer stops re-sending too)."""
@@ -75,6 +77,7 @@ class ControlMixin(AgentBase):
         self._next_boundary_ms = (tb // dt_ms + 1) * dt_ms
         if not self.streamer.enabled:
             return
+        self.note_age(tb)  # every phase's: the tube's ages are the median of a long window (agent_tube)
         phase = self.phase
         accel = pos = log = None
         if phase in MPC_PHASES or (phase == Phase.TRANSIT and self._takeover(st, tb)):
@@ -157,6 +160,15 @@ class ControlMixin(AgentBase):
         self._carrot = c
         return c
 
+    def _fresh(self, tb: int) -> bool:
+        """The state at tb is no older than the link's usual age (the median) plus a quarter period: not one
+        of a backlog of states read after the agent was busy (the vehicle flew them under other commands than
+        the controller's prediction would assume). True while the age is unknown."""
+        raw = self._age_estimate_s(tb)
+        if raw is None or not self._age_window:
+            return True
+        return raw <= float(np.median(self._age_window)) + 0.25 * self.dt_ms / 1000.0
+
     def _feasible_start(self, x_rel) -> bool:
         """x_rel in the controller's feasible set: X̄_N (TubeMPC, x̄_0 = x) or X_N (ModifiedTubeMPC)."""
         x_rel = np.asarray(x_rel, dtype=float)
@@ -172,9 +184,12 @@ class ControlMixin(AgentBase):
         return bool(self.design0.contains_initial_state(x_rel))
 
     def _takeover(self, st: State, tb: int) -> bool:
-        """In the controller's feasible set around the first reference: start the tube phase now."""
+        """In the controller's feasible set around the first reference: start the tube phase now (the hand-over
+        first, when the model asks for one). Neither starts on a state that waited (see _fresh)."""
         if self._handover_end_ms is not None and tb < self._handover_end_ms:
             return False  # the hand-over goes on
+        if not self._fresh(tb):
+            return False  # a backlog (the agent was busy): the transit or the hand-over goes on
         x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), self.references[0])
         if not self._feasible_start(x_rel):
             self._handover_end_ms = None  # (drifted out during the hand-over: the carrot goes on)

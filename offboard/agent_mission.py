@@ -40,6 +40,11 @@ class TubeMission:
             await agent.wait_until(lambda: v.landed_state != 0, 1.0, 2.0)
         airborne = agent.is_airborne()
         self.check_transit_distance(agent)  # FlightRefused: before anything is armed
+        # build the QPs and do the first step's one-off work now, long before the control path needs them (the
+        # build blocks the loop for up to a few hundred ms: states then queue up; x̄_0 is reset at tube start)
+        agent._prebuilt = agent._make_controller(paper_state_relative(agent.x0, agent.references[0]))
+        agent._warm_up_controller(agent.state, agent.state.time_boot_ms, x_rel=paper_state_relative(
+            agent.x0, agent.references[0]))
         if airborne:
             agent.report.airborne_start = True
             agent.event(f"vehicle already armed and in the air ({v.mode}): picking it up")
@@ -61,8 +66,8 @@ class TubeMission:
             raise LinkError(f"the vehicle did not enter {seq.offboard_mode} (mode {v.mode})")
         agent._offboard_seen = True
         agent._tube_done = asyncio.get_running_loop().create_future()
-        # build the QPs now, off the control path (x̄_0 is reset to the measured state at tube start)
-        agent._prebuilt = agent._make_controller(paper_state_relative(agent.x0, agent.references[0]))
+        if agent._prebuilt is None:  # (built before arming)
+            agent._prebuilt = agent._make_controller(paper_state_relative(agent.x0, agent.references[0]))
         length = agent._start_transit()
         agent.phase = Phase.TRANSIT
         agent.event(f"{v.mode}: the MPC takes over once the state is in "

@@ -3,7 +3,13 @@ held for hold_s of vehicle time; one more may be asked at run time), one MPC ste
 
 Timing: each MPC step gets the state's vehicle time (t_s = time_boot_ms / 1000) and its age (age_s: the
 vehicle's clock now minus t_s, plus the uplink latency RTT / 2, both from the link's TIMESYNC round trips; 0
-while unknown, e.g. without `timesync_probe_hz`) for the controller's delay compensation.
+while unknown, e.g. without `timesync_probe_hz`) for the controller's delay compensation: the median of the
+last AGE_MEDIAN_PERIODS boundaries' estimates, every phase's (the take-off's and the transit's too: a state
+that waited in the socket while the agent built its controller is one outlier of many), so that the
+controller's states lie one dt apart. A per-state age would shift
+each predicted state along its path by v times the change of age, a jump of x - x̄ no W of a lockstep
+identification holds; the link's jitter about the median acts only through the change of command (the vehicle
+flies the last command that much longer or shorter).
 
 Honest reporting (FlightReport.tube_figures): per MPC step of the tube window the in-tube flag, the Z gauge of
 x - x̄_0 and whether the controller's one-step residual lay in W; a control period whose boundary state never
@@ -12,7 +18,9 @@ came is a stale period. An infeasible QP uses the controller's safe fallback and
 
 from __future__ import annotations
 
+import collections
 import math
+import statistics
 import time
 from typing import TYPE_CHECKING
 
@@ -25,6 +33,8 @@ from offboard.vocab import Phase
 
 if TYPE_CHECKING:
     from offboard.agent_types import Controller
+
+AGE_MEDIAN_PERIODS = 51  # the age given to the controller: the median of this many boundaries' estimates
 
 
 class TubeMixin(AgentBase):
@@ -44,6 +54,9 @@ class TubeMixin(AgentBase):
         self._fallback_said = False
         self._prev_step_ms: int | None = None  # the previous MPC step of the tube window (stale periods)
         self._age_s = 0.0                     # the age_s given to the controller at the last step
+        self._age_window: collections.deque[float] = collections.deque(maxlen=AGE_MEDIAN_PERIODS)
+        self._age_noted_ms: int | None = None  # the state whose age was noted last
+        self._age_untrusted = False
         self._gauge_failed = False
 
     def _make_controller(self, x_rel):
@@ -53,18 +66,19 @@ class TubeMixin(AgentBase):
             return ModifiedTubeMPC(self.design0)
         return TubeMPC(self.design0, x_rel)
 
-    def _warm_up_controller(self, st: State, tb: int) -> None:
+    def _warm_up_controller(self, st: State, tb: int, x_rel=None) -> None:
         """The first MPC step's one-off work (prediction maps, the QP solvers' first solves, P̌_N) done now, after
-        this boundary's answer left, at the state and the age of now: the steps that count start warm. A
+        this boundary's answer left, at the state (or x_rel) and the age of now: the steps that count start warm. A
         controller without warm_up, or one that fails it, is left as it is (said once)."""
         ctrl = self._prebuilt
         warm = getattr(ctrl, "warm_up", None)
         if warm is None:
             return
-        x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), self.references[0])
+        if x_rel is None:
+            x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), self.references[0])
         if not np.all(np.isfinite(x_rel)):
             return
-        age = self._age_estimate_s(tb)
+        age = float(statistics.median(self._age_window)) if self._age_window else self._age_estimate_s(tb)
         try:
             took = warm(x_rel, t_s=tb / 1000.0, age_s=age if age is not None else 0.0)
         except Exception as exc:  # noqa: BLE001 - a controller's warm-up is an optimisation, never a failure
@@ -80,7 +94,7 @@ class TubeMixin(AgentBase):
         if ctrl is not None and self.cfg.controller == "tube":
             # TubeMPC: the nominal starts at the measured x (or, when x is in X_N but not in X̄_N, at the
             # modified problem's x̄₀ so that the tube holds from the first step)
-            ctrl.reset(np.array(x_rel, dtype=float))
+            ctrl.reset(np.array(x_rel, dtype=float), anchor_at_first_step=True)
         elif ctrl is None:
             ctrl = self._make_controller(x_rel)
         self.ctrl = ctrl
@@ -129,16 +143,29 @@ class TubeMixin(AgentBase):
     def _state_age_s(self, tb: int) -> float:
         """The controller's age_s: from the measurement (vehicle time tb) to when this command takes effect on
         the vehicle = (the vehicle's clock now - tb) + the uplink latency (RTT / 2), from the link's TIMESYNC
-        round trips. 0 while either is unknown, or when the estimate is negative or beyond max_age_s."""
-        age = self._age_estimate_s(tb)
-        if age is None:
+        round trips, as the median of the last AGE_MEDIAN_PERIODS boundaries' estimates (see the module
+        docstring). 0 while unknown, or when this state's estimate is negative or beyond max_age_s (counted: the
+        clock map is off)."""
+        if self._age_noted_ms != tb:
+            self.note_age(tb)
+        if self._age_untrusted:
             self.report.counters["age_untrusted"] = self.report.counters.get("age_untrusted", 0) + 1
             return 0.0
-        return age
+        return float(statistics.median(self._age_window)) if self._age_window else 0.0
+
+    def note_age(self, tb: int) -> None:
+        """The age estimate of the state at vehicle time tb into the median's window (at every boundary, as the
+        state is answered; an unknown one adds nothing, an untrusted one is remembered for _state_age_s)."""
+        self._age_noted_ms = tb
+        age = self._age_estimate_s(tb)
+        self._age_untrusted = age is None
+        stats = self.link.stats
+        if age is not None and stats.vehicle_time_s() is not None and stats.one_way_s() is not None:
+            self._age_window.append(age)
 
     def _age_estimate_s(self, tb: int) -> float | None:
-        """_state_age_s's estimate; None when it is untrusted (negative beyond the clock map's error, or beyond
-        max_age_s)."""
+        """_state_age_s's estimate for one state; None when it is untrusted (negative beyond the clock map's
+        error, or beyond max_age_s); 0 while the clock map or the latency is unknown."""
         stats = self.link.stats
         now = stats.vehicle_time_s()
         up = stats.one_way_s()

@@ -190,12 +190,15 @@ def _baseline():
 def test_same_steps_as_the_former_step_path(designs, name, kind):
     """u, x̄, status, residuals and tube figures equal the former implementation's to 1e-9 on closed loops,
     with irregular periods, measurement ages, a non-finite state and an infeasible state in the sequence. (The
-    one change of behaviour since, TubeMPC anchoring x̄ again after an irregular period, is asked of the former
-    path too, by its own anchor.)"""
+    two changes of behaviour since are asked of the former path too: TubeMPC anchoring x̄ again after an
+    irregular period, by its own anchor; the residual over one dt of the model from the last base time, not
+    over the base times' own spacing, by its own evolution.)"""
     old = _baseline()
     design = designs[name]
     new_c = TubeMPC(design, design.scenario.x0) if kind == "tube" else ModifiedTubeMPC(design)
     old_c = old.TubeMPC(design, design.scenario.x0) if kind == "tube" else old.ModifiedTubeMPC(design)
+    evolve = old_c._evolve  # (used for the residual only)
+    old_c._evolve = lambda xp, tp, t1: evolve(xp, tp, tp + design.dt)
     A, B = _plant(design)
     x = design.full_state(design.scenario.x0)
     dm = DisturbanceModel(design, seed=9)

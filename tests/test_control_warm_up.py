@@ -106,3 +106,32 @@ def test_ages_within_half_the_resolution_share_a_map_and_a_step(design):
     assert _maps() == built  # the jittered ages met the maps of the rounded ones
     for r, s in zip(ra, rb, strict=True):
         assert np.array_equal(r.u, s.u)
+
+
+def test_the_residual_is_what_moves_x_minus_x_bar_off_A_K_when_the_age_changes(design):
+    """x̂ₖ₊₁ - x̄ₖ₊₁ = A_K (x̂ₖ - x̄ₖ) + wₖ₊₁ on (p, v) at every step whose command was not clipped, with an age
+    that changes from step to step (the base times then are not dt apart): the residual is taken over one dt
+    of the model, so a tube that breaks shows a residual outside W (over the base times' own spacing it missed
+    the shift of the state along its path, v times the change of age)."""
+    import scipy.linalg
+
+    prediction._SHARED.clear()
+    ctrl = TubeMPC(design, design.scenario.x0)
+    A = scipy.linalg.block_diag(*[a.A for a in design.axes])
+    B = scipy.linalg.block_diag(*[a.B for a in design.axes])
+    A_K = A + B @ ctrl.K
+    pv = prediction.PV9 if design.n_full == 9 else np.arange(6)
+    rng = np.random.default_rng(4)
+    x = design.full_state(design.scenario.x0)
+    prev_e, checked = None, 0
+    for k in range(40):
+        age = 0.001 * float(rng.integers(1, 6))  # 1-5 ms, changing
+        r = ctrl.step(design.pv_part(x), t_s=2.0 + 0.1 * k, age_s=age)
+        e = ctrl._prev[0] - r.x_bar_full
+        if prev_e is not None and r.residual is not None:
+            assert np.allclose(e[pv], (A_K @ prev_e)[pv] + r.residual, atol=1e-9), (k, e[pv] - (A_K @ prev_e)[pv])
+            checked += 1
+        unclipped = np.allclose(r.u, r.u_bar + ctrl.K @ e, atol=1e-12)
+        prev_e = e if unclipped else None
+        x = A @ x + B @ r.u + design.full_state(rng.normal(0.0, 1e-4, 6))
+    assert checked >= 30

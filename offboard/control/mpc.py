@@ -55,13 +55,20 @@ class TubeMPC(TubeController):
         self._modified_helper()._solve_step(self._full(np.asarray(x, dtype=float).reshape(6), self._a))
         return super().warm_up(x, t_s=t_s, age_s=age_s, steps=steps)
 
-    def reset(self, x0: Any) -> None:
-        """Restart the nominal trajectory at the measured state x0 (6,) relative to the reference (see class)."""
+    def reset(self, x0: Any, *, anchor_at_first_step: bool = False) -> None:
+        """Restart the nominal trajectory at the measured state x0 (6,) relative to the reference (see class).
+        anchor_at_first_step: leave the anchor (its P̌_N solve, when x0 is outside X̄_N) to the first step, which
+        anchors again anyway at the state it solves for (x̄ = x0 until then): a restart on the control path."""
         x0 = np.asarray(x0, float).reshape(6)
         if not np.all(np.isfinite(x0)):
             raise ValueError("x0 must be 6 finite numbers (p_x, v_x, p_y, v_y, p_z, v_z) relative to the reference")
         self._clear_history()
-        self._anchor(self._full(x0, self._a))
+        if anchor_at_first_step:
+            self.x_nominal = self._full(x0, self._a)
+            self._plan = None
+            self._plan_out = None
+        else:
+            self._anchor(self._full(x0, self._a))
         # the first step anchors x̄[0] again at the state it solves for (the measurement predicted to the time
         # its command takes effect, with the lag states): the tube then holds from that step on
         self._anchor_pending = True

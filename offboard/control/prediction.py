@@ -7,8 +7,11 @@ reports: the controller computes it from its own commands (the lag filter of wha
 effect at t + lead, lead = [model] delay_s + age_s (step's argument: measurement age + uplink latency). The
 controller predicts the state to t + lead from the measurement with the commands already sent (exact zero-order
 hold segments of the model), and solves for that state. The one-step residual w (StepResult.residual) is then
-the predicted state minus the model's prediction of it from the previous step's state and command: over a
-regular period exactly x̂_{k+1} - A x̂_k - B u_k, the quantity W bounds.
+the predicted state minus the model's prediction of it over one dt from the previous step's state and command
+(the commands sent, exact zero-order hold): x̂_{k+1} - A x̂_k - B u_k, the quantity W bounds, so that
+x̂_{k+1} - x̄_{k+1} = A_K (x̂_k - x̄_k) + w whenever u was not clipped. When the two base times were not exactly
+dt apart (the age changed), the predicted state lies that much further along its path, and w counts it: it
+moves x - x̄ just as a disturbance does. (A period more than 25 % off dt gives no residual: a stale period.)
 
 Cost: one affine map per distinct pattern of zero-order-hold segments (the segment lengths and which past
 command acts on each: with regular periods the same few patterns recur), built once and shared by the
@@ -278,10 +281,11 @@ class DelayPrediction:
             tp = prev[1]
             if t_base <= tp + 1e-12:
                 res_sig = None
-            elif lag_sig is not None and delays[0] == 0.0 and t0 == tp and t == t_base:
+            elif (lag_sig is not None and delays[0] == 0.0 and t0 == tp and t == t_base
+                  and abs(t_base - tp - self.design.dt) <= 1e-12):
                 res_sig = lag_sig[0]  # the same window as the lag states' on the undelayed axes
             else:
-                res_sig = sig(tp, t_base)
+                res_sig = sig(tp, tp + self.design.dt)
         return (lag_sig, lead_sig, res_sig)
 
     def _prepare_map(self, key: tuple[Any, ...], t: float, age: float) -> tuple[Array, Array]:
@@ -299,7 +303,9 @@ class DelayPrediction:
             evo.append(self._evolution([(t - d[i], (t + age + d[i]) - d[i]) if leadk[g[i]] is not None else None
                                         for i in range(3)]))
         if resk is not False and prev is not None:
-            evo.append(self._evolution([(prev[1], t + age)] * 3) if resk is not None else (np.eye(nf), {}))
+            # the model over one dt from the last step's base time (not to this one's: see the module docstring)
+            evo.append(self._evolution([(prev[1], prev[1] + self.design.dt)] * 3) if resk is not None
+                       else (np.eye(nf), {}))
         cols = sorted({c for _, gm in evo for c in gm})
         na = 3 if lag else 0
         nv = 6 + na + (nf if resk is not False else 0) + len(cols) + 1  # the last: a constant 1
