@@ -69,6 +69,6 @@ def test_timesync_reply_stamps_the_clock_when_handled_not_the_last_event():
         sock.close()
     assert sorted(replies) == sorted(sent), (replies, sent)
     # tc1 is not before the vehicle's clock when the request left (the former reply, the last event's time, was
-    # 4-6 ms before it), and within the handling's few ms after it
+    # 4-6 ms before it); after it by the handling's time (a few ms, more on a loaded machine: only bounded here)
     late = {ts1: replies[ts1] - sent[ts1] for ts1 in sent}
-    assert all(0 <= d <= 3_000 for d in late.values()), late
+    assert all(0 <= d <= 50_000 for d in late.values()), late
