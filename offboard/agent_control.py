@@ -164,10 +164,11 @@ class ControlMixin(AgentBase):
         """The state at tb is no older than the link's usual age (the median) plus a quarter period: not one
         of a backlog of states read after the agent was busy (the vehicle flew them under other commands than
         the controller's prediction would assume). True while the age is unknown."""
-        raw = self._age_estimate_s(tb)
-        if raw is None or not self._age_window:
+        raw = self._age_last if self._age_noted_ms == tb else self._age_estimate_s(tb)
+        median = self.median_age_s()
+        if raw is None or median is None:
             return True
-        return raw <= float(np.median(self._age_window)) + 0.25 * self.dt_ms / 1000.0
+        return raw <= median + 0.25 * self.dt_ms / 1000.0
 
     def _feasible_start(self, x_rel) -> bool:
         """x_rel in the controller's feasible set: X̄_N (TubeMPC, x̄_0 = x) or X_N (ModifiedTubeMPC)."""

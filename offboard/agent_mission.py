@@ -42,9 +42,9 @@ class TubeMission:
         self.check_transit_distance(agent)  # FlightRefused: before anything is armed
         # build the QPs and do the first step's one-off work now, long before the control path needs them (the
         # build blocks the loop for up to a few hundred ms: states then queue up; x̄_0 is reset at tube start)
-        agent._prebuilt = agent._make_controller(paper_state_relative(agent.x0, agent.references[0]))
-        agent._warm_up_controller(agent.state, agent.state.time_boot_ms, x_rel=paper_state_relative(
-            agent.x0, agent.references[0]))
+        x0_rel = paper_state_relative(agent.x0, agent.references[0])
+        agent._prebuilt = agent._make_controller(x0_rel)
+        agent._warm_up_controller(agent.state, agent.state.time_boot_ms, x_rel=x0_rel)
         if airborne:
             agent.report.airborne_start = True
             agent.event(f"vehicle already armed and in the air ({v.mode}): picking it up")

@@ -57,6 +57,7 @@ class TubeMixin(AgentBase):
         self._age_window: collections.deque[float] = collections.deque(maxlen=AGE_MEDIAN_PERIODS)
         self._age_noted_ms: int | None = None  # the state whose age was noted last
         self._age_untrusted = False
+        self._age_last: float | None = None  # the last noted state's own estimate (None: untrusted)
         self._gauge_failed = False
 
     def _make_controller(self, x_rel):
@@ -78,7 +79,9 @@ class TubeMixin(AgentBase):
             x_rel = paper_state_relative(self.frame.ned_to_paper_state(st.pos, st.vel), self.references[0])
         if not np.all(np.isfinite(x_rel)):
             return
-        age = float(statistics.median(self._age_window)) if self._age_window else self._age_estimate_s(tb)
+        age = self.median_age_s()
+        if age is None:
+            age = self._age_estimate_s(tb)
         try:
             took = warm(x_rel, t_s=tb / 1000.0, age_s=age if age is not None else 0.0)
         except Exception as exc:  # noqa: BLE001 - a controller's warm-up is an optimisation, never a failure
@@ -151,13 +154,18 @@ class TubeMixin(AgentBase):
         if self._age_untrusted:
             self.report.counters["age_untrusted"] = self.report.counters.get("age_untrusted", 0) + 1
             return 0.0
-        return float(statistics.median(self._age_window)) if self._age_window else 0.0
+        age = self.median_age_s()
+        return 0.0 if age is None else age
+
+    def median_age_s(self) -> float | None:
+        """The median of the noted age estimates (s), None before the first."""
+        return float(statistics.median(self._age_window)) if self._age_window else None
 
     def note_age(self, tb: int) -> None:
         """The age estimate of the state at vehicle time tb into the median's window (at every boundary, as the
         state is answered; an unknown one adds nothing, an untrusted one is remembered for _state_age_s)."""
         self._age_noted_ms = tb
-        age = self._age_estimate_s(tb)
+        age = self._age_last = self._age_estimate_s(tb)
         self._age_untrusted = age is None
         stats = self.link.stats
         if age is not None and stats.vehicle_time_s() is not None and stats.one_way_s() is not None:
