@@ -55,3 +55,20 @@ def pytest_collection_modifyitems(session, config, items):
 
     items.sort(key=rank)  # stable: every other test keeps its order
 
+
+
+def run_vehicle_while(v, sender, until_us: int) -> None:
+    """Run an in-process sim Vehicle's own loop (paced in real time) to sim time until_us while `sender` runs in
+    another thread; then join it and close the vehicle's links."""
+    import threading
+
+    th = threading.Thread(target=sender)
+    try:
+        v.clock.rebase()
+        th.start()
+        while v.clock.t_us < until_us:
+            v.step_once()
+    finally:
+        th.join()
+        for ls in v.links:
+            ls.link.close()

@@ -11,12 +11,11 @@ from __future__ import annotations
 import io
 import os
 import socket
-import threading
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from conftest import free_port  # noqa: E402
+from conftest import free_port, run_vehicle_while  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from sim.app import Vehicle  # noqa: E402
@@ -72,17 +71,10 @@ def test_a_new_setpoint_ticks_at_arrival_and_a_resent_one_does_not():
         for afz, stamp in ((-0.5, 200), (-0.5, 200), (-0.5, 300)):  # re-sent twice; then a new step, same values
             mid_grid(v.clock.paced_target_us() + 15_000, ticks[-1])
             send(afz, stamp)
-    th = threading.Thread(target=sender)
     try:
-        v.clock.rebase()
-        th.start()
-        while v.clock.t_us < 450_000:
-            v.step_once()
+        run_vehicle_while(v, sender, 450_000)
     finally:
-        th.join()
         sock.close()
-        for ls in v.links:
-            ls.link.close()
     assert len(handled) == 4, handled
     for (before, after), new in zip(handled, (True, False, False, True), strict=True):
         if new:  # acted on at its arrival: the tick moved sooner than the grid's next one, and it ran

@@ -12,12 +12,11 @@ from __future__ import annotations
 import io
 import os
 import socket
-import threading
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from conftest import free_port  # noqa: E402
+from conftest import free_port, run_vehicle_while  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from sim.app import Vehicle  # noqa: E402
@@ -45,16 +44,7 @@ def test_timesync_reply_stamps_the_clock_when_handled_not_the_last_event():
             ts1 = k + 1
             sent[ts1] = v.clock.paced_target_us()
             sock.sendto(mav.timesync_encode(0, ts1).pack(mav), ("127.0.0.1", listen))
-    th = threading.Thread(target=sender)
-    try:
-        v.clock.rebase()
-        th.start()
-        while v.clock.t_us < 450_000:
-            v.step_once()
-    finally:
-        th.join()
-        for ls in v.links:
-            ls.link.close()
+    run_vehicle_while(v, sender, 450_000)
     parser = mavlink.MAVLink(None)
     replies: dict[int, int] = {}
     try:
