@@ -68,18 +68,21 @@ def test_identified_W_holds_every_residual_of_the_udp_monte_carlo(tmp_path, caps
 def test_identified_in_lockstep_holds_when_flown_in_real_time(tmp_path, capsys):
     """Identified in lockstep, flown in real time by `offboard fly` (take-off, transit, the hand-over in zero
     acceleration that the model's delay and lag ask for, the tube): the tube held on every step and every one-step
-    residual lay in the identified W but, at most, the first after the hand-over. In real time the vehicle
-    applies a setpoint as it arrives, as in lockstep at the boundary it answers; without that or without the
-    hand-over, residuals left W. The first residual is the one exception measured: the lockstep W has no term for
-    the link's timing (z's W is 0.5 mm and 8.6 mm/s), and the first command, a jump of ~0.9 m/s² from the
-    hand-over's zero, took effect a few ms off the age given: 1.0-1.4 of W on z in about a third of the runs."""
+    residual lay in the identified W. In real time the vehicle applies a setpoint as it arrives, as in lockstep at
+    the boundary it answers; without that or without the hand-over, residuals left W. W holds the link's timing
+    (--link-jitter 4 ms, within the design's budget of ~7 ms): without it, the lockstep W (z: 0.5 mm, 8.6 mm/s)
+    had no room for the first command, a jump of ~0.9 m/s² from the hand-over's zero, taking effect a few ms off
+    the age given, and that first residual was 1.0-1.4 of W on z in about a third of the runs on a loaded
+    machine."""
     truth, out = tmp_path / "truth.csv", tmp_path / "identified.toml"
     with SimProcess(autopilot="px4", seed=1, startup="instant",
                     extra=["--truth-log", str(truth), "--lockstep-timeout", "10"]) as sim:
-        code = main(["identify", "--connect", sim.url, "--out", str(out), "--truth", str(truth), "--json"])
+        code = main(["identify", "--connect", sim.url, "--out", str(out), "--truth", str(truth), "--json",
+                     "--link-jitter", "0.004"])
     res = json.loads(capsys.readouterr().out)
     assert code == 0 and res["design"]["accepted"], res["design"].get("reason")
     scn = tomllib.loads(out.read_text())
+    assert scn["disturbance"]["link_jitter_s"] == 0.004 and min(res["W_link_half_widths"]) > 0
     assert max(scn["model"]["delay_s"]) > 0 or max(np.atleast_1d(scn["model"]["tau_s"])) > 0  # a hand-over is due
     with alone(), SimProcess(autopilot="px4", seed=2, startup="instant", lockstep=False) as sim:
         # the real-time flight alone under xdist (its figures depend on the CPU it gets); the lockstep
@@ -97,7 +100,8 @@ def test_identified_in_lockstep_holds_when_flown_in_real_time(tmp_path, capsys):
         rows = [r for r in csv.DictReader(f) if r["phase"] == "tube" and r["w0"] != "nan"]
     w = np.array([[float(r[f"w{k}"]) for k in range(6)] for r in rows])
     out_rows = [k for k in range(len(w)) if np.any(w[k] < lo - 1e-9) or np.any(w[k] > hi + 1e-9)]
-    assert len(out_rows) == outside and out_rows in ([], [0]), (out_rows, s["outcome_line"])  # only the first
+    assert len(out_rows) == outside == 0, (out_rows, s["outcome_line"])  # every residual in W
+    assert code == 0 and s["tube"]["tube_held"] and s["tube"]["link_jitter_covered_s"] == 0.004
     assert "hand-over: zero acceleration" in cap.err
     assert s["tube_phase"]["warm_step_ms"] > 0  # the controller did its first step's work during the transit
     assert s["tube"]["age_s"]["p50"] > 0  # the clock map gives each state its age (the link's ~1-3 ms)

@@ -117,9 +117,27 @@ def test_doublets_are_cut_to_stay_in_the_box(tmp_path, capsys):
     """A steady wind pushes the axes the doublet leaves alone (acceleration-only setpoints: no position control
     on them): the doublets are cut before the predicted position leaves the box, and the truth stays near it."""
     code, res, out, truth, err = fly_identify(tmp_path, sim_extra=["--wind", "1,0,0", "--drag", "0.3"],
-                                              args=["--box", "0.6", "--duration", "0.8"])
+                                              args=["--box", "0.6", "--duration", "0.8", "--rate", "50",
+                                                    "--setpoint-copies", "2"])
     assert code == 0, err
     ex = res["excitation"]
+    # flown as `fly --rate 50 --setpoint-copies 2` would be: each new acceleration setpoint twice back to back
+    # (the tlog holds every frame the agent sent; re-sends between periods are in wall time, and a lockstep
+    # vehicle's periods pass faster than that)
+    assert ex["setpoint_rate_hz"] == 50.0 and ex["setpoint_copies"] == 2
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(out.with_suffix(".tlog")))
+    sent = []
+    while (m := log.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
+        if m.get_srcSystem() != 1 and m.type_mask == 0x0C3F:
+            sent.append((m.time_boot_ms, m.afx, m.afy, m.afz))
+    per_period: dict = {}
+    for tb, *a in sent:
+        per_period.setdefault(tb, []).append(tuple(a))
+    n = np.array([len(v) for v in per_period.values()])
+    assert len(n) > 20 and np.all(n >= 2), np.bincount(n)
+    assert all(len(set(v)) == 1 for v in per_period.values())  # copies of one setpoint, not two setpoints
     assert ex["doublets_cut"] >= 1 and len(ex["cut"]) == ex["doublets_cut"]
     assert ex["max_excursion_m"] <= 0.6
     rows = np.loadtxt(truth, delimiter=",", skiprows=2)

@@ -261,6 +261,7 @@ def flight_summary(report, design, frame) -> dict:
         if window:
             final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
     tube = report.tube_figures()
+    tube["link_jitter_covered_s"] = float(design.scenario.disturbance.link_jitter_s)
     return {
         "outcome": report.outcome, "outcome_line": with_violations(report.outcome_line(tube), viol),
         "message": report.message,
@@ -317,6 +318,13 @@ def format_tube_lines(tube: dict, link: dict) -> list[str]:
                  + (f"p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms ({lat['samples']} TIMESYNC round trips / 2)"
                     if lat["samples"] else "n/a (no TIMESYNC round trips)")
                  + f", {link['stale_periods']} stale control periods")
+    if tube["steps"] and tube["residual_outside_W"] and lat["samples"]:
+        j = 1e3 * float(tube.get("link_jitter_covered_s") or 0.0)
+        spread = lat["p99"] - lat["p50"]
+        if spread > j:
+            lines.append(f"  W holds a term for setpoints up to ±{j:g} ms off the time assumed; this link's latency "
+                         f"spread (p99 - p50) was {spread:.1f} ms: offboard identify --link-jitter S puts the link "
+                         "in W (--jitter-budget: how much the design takes)")
     return lines
 
 

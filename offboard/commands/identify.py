@@ -23,7 +23,7 @@ from offboard.errors import ConfigError
 
 
 def add_parser(subparsers) -> None:
-    from offboard.checks import finite_float, integer, seconds
+    from offboard.checks import finite_float, hertz, integer, seconds
 
     p = subparsers.add_parser("identify", help="identify per-axis models and W from flight logs; write a scenario",
                               description=__doc__.split("\n\n")[0])
@@ -50,6 +50,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--one-model", action="store_true",
                    help="one model for every axis (the candidate with the smallest W on x and y) instead of each "
                         "axis's own fit (default: per axis: [model] tau_s and delay_s per axis)")
+    p.add_argument("--link-jitter", type=seconds(0.0, 0.5), default=0.0, metavar="S",
+                   help="the link the tube will fly over delivers a setpoint up to ±S off the time the controller "
+                        "assumes (its latency's spread, plus a re-send interval where a setpoint can be lost): W "
+                        "gets the worst-case term for it, ⊕ (2 S Δu, as m/s and × dt as m, Δu the width of U; "
+                        "default 0: a W for the link the flights were flown over)")
+    p.add_argument("--jitter-budget", action="store_true",
+                   help="also find the largest --link-jitter the design still accepts (about a dozen designs)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     g = p.add_argument_group("flying the excitation (--connect)")
     g.add_argument("--connect", default=None, metavar="URL",
@@ -72,6 +79,12 @@ def add_parser(subparsers) -> None:
                    help="position hold before each doublet (vehicle seconds, default 3)")
     g.add_argument("--altitude", type=finite_float(1.0, 50.0, "m", what="a height"), default=3.0, metavar="M",
                    help="take-off height above the ground (default 3 m)")
+    g.add_argument("--rate", type=hertz(10, 1000), default=None, metavar="HZ",
+                   help="setpoint re-send rate, 10..1000 Hz (default 20, or 1/dt if faster): fly the excitation "
+                        "through the link as `offboard fly --rate` will, so that W holds what the link adds")
+    g.add_argument("--setpoint-copies", type=integer(1, 5, what="a number of copies"), default=1, metavar="N",
+                   help="send each new acceleration setpoint N times back to back, 1..5 (default 1), as "
+                        "`offboard fly --setpoint-copies`")
     g.add_argument("--ready-timeout", type=seconds(1, 3600), default=120.0, metavar="S",
                    help="wait this long for the heartbeat, a valid estimate and arming accepted (default 120)")
     p.set_defaults(func=run)
@@ -185,6 +198,11 @@ def run(args) -> int:
     if not connect and (args.truth or args.tlog):
         raise ConfigError(f"{'--truth' if args.truth else '--tlog'}: only with --connect (a truth log for LOGs "
                           "goes right after its tlog)")
+    flown_only = [o for o, v in (("--rate", getattr(args, "rate", None)),
+                                 ("--setpoint-copies", getattr(args, "setpoint_copies", 1) != 1)) if v]
+    if not connect and flown_only:
+        raise ConfigError(f"{flown_only[0]}: only with --connect (it sets how the excitation is flown); drop it "
+                          "for LOGs")
     logs = list(args.logs)
     if args.same_flight and len(logs) < 2:
         raise ConfigError("--same-flight: needs two or more LOGs of one flight (e.g. its tlog and the autopilot's "
@@ -289,6 +307,13 @@ def run(args) -> int:
 
     lo = np.concatenate([W_scn[ax].lower for ax in ("x", "y", "z")])
     hi = np.concatenate([W_scn[ax].upper for ax in ("x", "y", "z")])
+    jitter = float(args.link_jitter or 0.0)
+    link_half = None
+    if jitter > 0:  # W ⊕ W_link (offboard/identify/link_timing.py)
+        from offboard.identify.link_timing import link_timing_box
+
+        link_half = link_timing_box(dt, chosen["tau_s"], base.u_lower, base.u_upper, jitter)
+        lo, hi = lo - link_half, hi + link_half
     names = ", ".join(f"{f.name} ({f.kind})" for f in flights)
     held = ", ".join(f"{ax} {100 * (s.held_share or 0):.2f} %" for ax, s in W_scn.items())
     model_name = _model_name(chosen)
@@ -303,6 +328,12 @@ def run(args) -> int:
         f"(e+ - A e, over every airborne sample) at its median ± {args.sigmas:g} standard deviations "
         f"({split['tail_per_component']:.2g} of a Gaussian's steps outside, per component); held-out share of the "
         f"estimate's residuals inside: {held}.")
+    if link_half is not None:
+        w_text += (f" Then ⊕ W_link, the link's timing: a setpoint taking effect up to ±{1e3 * jitter:g} ms off the "
+                   "time assumed, at any change of command inside U (|w_v| <= 2 j Δu c, |w_p| <= that × dt; c "
+                   "for a lag's spread): half-widths " + ", ".join(
+                       f"{ax} {link_half[2 * i]:.3g} m, {link_half[2 * i + 1]:.3g} m/s"
+                       for i, ax in enumerate(("x", "y", "z"))) + " (link_jitter_s).")
     comments = [
         f"Identified by `offboard identify` from {names}; dt {dt} s; base {base_name}.",
         w_text,
@@ -334,7 +365,8 @@ def run(args) -> int:
         comments.append("No truth in these logs: no [estimation] section (E = {0}, the estimate taken as exact).")
     name = "identified-" + Path(logs[0]).name.split(".")[0]
     out_text = scenario_text(text, name, lo, hi, comments, model={k: chosen[k] for k in ("kind", "tau_s", "delay_s")},
-                             e_box=e_box, model_comments=model_comments, e_comments=e_comments or ())
+                             e_box=e_box, model_comments=model_comments, e_comments=e_comments or (),
+                             link_jitter_s=jitter)
     out_path = Path(args.out)
     try:
         out_path.write_text(out_text, encoding="utf-8")
@@ -349,6 +381,12 @@ def run(args) -> int:
     if sc is not None:
         design = check_design(sc)
         design["feasibility"] = feasibility_lines(sc, design)
+    budget = None
+    if args.jitter_budget and sc is not None:
+        from offboard.identify.link_timing import jitter_budget
+
+        # on W without this run's link term: the jitter the design can take in all
+        budget = jitter_budget(sc if link_half is None else _without_link(sc, link_half))
 
     res = {
         "dt": dt, "holdout": args.holdout, "window_steps": H, "coverage": args.coverage, "margin": args.margin,
@@ -365,6 +403,10 @@ def run(args) -> int:
         "E": None if E is None else {ax: s.to_dict() for ax, s in E.items()},
         "E_holdout": "last-flight" if by_flight else "halves",
         "design": design,
+        "link_jitter_s": jitter,
+        "W_link_half_widths": None if link_half is None else link_half.tolist(),
+        "jitter_budget_s": budget,
+        "budget_asked": bool(args.jitter_budget),
         "excitation": flown,
     }
     if args.json:
@@ -372,6 +414,15 @@ def run(args) -> int:
     else:
         print(report_text(res))
     return 0
+
+
+def _without_link(sc, half: np.ndarray):
+    """sc with this run's W_link taken out of its W again (half: its half-widths)."""
+    from dataclasses import replace
+
+    d = sc.disturbance
+    return replace(sc, disturbance=replace(d, w_lower=np.asarray(d.w_lower) + half,
+                                           w_upper=np.asarray(d.w_upper) - half, link_jitter_s=0.0))
 
 
 def _warning(m, fit) -> str | None:

@@ -54,6 +54,9 @@ class Disturbance:
     # None: W is derived from the accelerations above (offboard/control/disturbance.py)
     w_lower: np.ndarray | None = None
     w_upper: np.ndarray | None = None
+    # the setpoint arrival jitter (s, ±) that W holds a term for (offboard identify --link-jitter); 0: none.
+    # Informational: W already includes it; `offboard fly` compares it with the link it measures
+    link_jitter_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -295,9 +298,13 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
                                          hi=MAX_ACCEL, unit="m/s^2"),
         arc_facets=r.integer(d, "disturbance", "arc_facets", default=4, lo=1, hi=64),
         wall_axis=wall_axis, wall_position_m=wall_pos,
+        link_jitter_s=r.number(d, "disturbance", "link_jitter_s", default=0.0, lo=0.0, hi=1.0, unit="s"),
     )
     if "w_lower" in d or "w_upper" in d:
         dist = replace(dist, **w_box(r, d, dk))
+    elif "link_jitter_s" in d:
+        r.fail("disturbance", "link_jitter_s", "only with W given as a box (w_lower/w_upper), which holds its term "
+               "(offboard identify --link-jitter writes both); drop it")
     elif dist.random_accel_max_mps2 + dist.tracking_accel_max_mps2 <= 0:
         r.fail("disturbance", "random_accel_max_mps2",
                "random + tracking allowance must be > 0 (W needs the origin in its interior)")

@@ -30,7 +30,7 @@ KEYS = {
     "initial": ("x0", "reference"),
     "disturbance": ("wall_axis", "wall_position_m", "wall_normal", "wall_point_m", "wall_accel_max_mps2",
                     "wall_decay_m", "random_accel_max_mps2", "random_hold_s", "tracking_accel_max_mps2",
-                    "arc_facets", "w_lower", "w_upper"),
+                    "arc_facets", "w_lower", "w_upper", "link_jitter_s"),
 }
 # names other texts use for a key of ours: (section, name) -> our key
 ALIASES = {("weights", "R"): "P", ("", "N"): "horizon", ("terminal", "iterations"): "max_iter"}
@@ -196,7 +196,7 @@ def w_box(r: Reader, d: dict[str, Any], dk: set[str]) -> dict[str, Any]:
     for k in ("w_lower", "w_upper"):
         if k not in d:
             r.fail("disturbance", k, "missing; give both w_lower and w_upper (the corners of the W box)")
-    accel = sorted(k for k in d if k in dk and not k.startswith("w_") and k != "arc_facets")
+    accel = sorted(k for k in d if k in dk and not k.startswith("w_") and k not in ("arc_facets", "link_jitter_s"))
     if accel:
         r.fail("disturbance", accel[0], "cannot be combined with w_lower/w_upper (W given directly); give "
                "either the box or the acceleration model")

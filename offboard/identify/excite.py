@@ -56,6 +56,8 @@ class Plan:
     altitude_m: float
     ready_timeout_s: float
     dt: float
+    rate_hz: float = 20.0  # the setpoint re-send rate between periods (as offboard fly --rate)
+    setpoint_copies: int = 1  # each new setpoint sent this many times back to back (as fly --setpoint-copies)
 
     def doublet(self, k: int, axis: int) -> tuple[float, float]:
         """(signed amplitude, sweep half-width a T^2 / 2) of doublet k on axis."""
@@ -85,7 +87,9 @@ def plan_from_args(args, scenario) -> Plan:
                           "larger --box")
     return Plan(amplitude=amp, box_m=float(args.box), doublets=int(args.doublets), pulse_s=float(args.duration),
                 hold_s=float(args.hold), altitude_m=float(args.altitude), ready_timeout_s=float(args.ready_timeout),
-                dt=float(scenario.dt))
+                dt=float(scenario.dt),
+                rate_hz=float(args.rate) if getattr(args, "rate", None) is not None else max(20.0, 1.0 / scenario.dt),
+                setpoint_copies=int(getattr(args, "setpoint_copies", 1) or 1))
 
 
 class _NoDesign:
@@ -262,7 +266,7 @@ async def _fly(url: str, plan: Plan, tlog_path: str, args) -> dict:
             print("\r" + line[:150].ljust(150), end="", file=sys.stderr, flush=True)
 
     cfg = AgentConfig(ready_timeout_s=plan.ready_timeout_s, log=log, status=status,
-                      setpoint_rate_hz=max(20.0, 1.0 / plan.dt))
+                      setpoint_rate_hz=plan.rate_hz, setpoint_copies=plan.setpoint_copies)
     failures = LogFailures(log)
     tlog = open_log(TlogWriter, tlog_path, "--tlog", overwrite=False, on_failure=failures)
     link = Link(url, tlog=tlog)
@@ -294,5 +298,6 @@ async def _fly(url: str, plan: Plan, tlog_path: str, args) -> dict:
     return {"url": url, "autopilot": report.autopilot, "tlog": str(tlog_path), "doublets_flown": mission.flown,
             "doublets_cut": len(mission.cut), "cut": list(mission.cut), "box_m": plan.box_m,
             "max_excursion_m": mission.excursion_m, "amplitude_mps2": plan.amplitude.tolist(),
-            "pulse_s": plan.pulse_s, "hold_ned": mission.hold_ned.tolist(),
+            "pulse_s": plan.pulse_s, "hold_ned": mission.hold_ned.tolist(), "setpoint_rate_hz": plan.rate_hz,
+            "setpoint_copies": plan.setpoint_copies,
             "windows": [(int(ax), float(a), int(t0), int(t1), bool(c)) for ax, a, t0, t1, c in mission.doublet_windows]}

@@ -46,7 +46,8 @@ def _fmt(v: np.ndarray) -> str:
 
 
 def scenario_text(text: str, name: str, w_lower: np.ndarray, w_upper: np.ndarray, comments: list[str],
-                  model: dict | None = None, e_box: tuple | None = None, model_comments=(), e_comments=()) -> str:
+                  model: dict | None = None, e_box: tuple | None = None, model_comments=(), e_comments=(),
+                  link_jitter_s: float = 0.0) -> str:
     """The base TOML text with `name`, [disturbance], [model] and [estimation] replaced (others kept verbatim).
 
     model: {"kind", "tau_s", "delay_s"} (None: no [model] section, the base's top level `model` kept);
@@ -95,7 +96,8 @@ def scenario_text(text: str, name: str, w_lower: np.ndarray, w_upper: np.ndarray
         "# W as a box in (w_p [m], w_v [m/s]) per paper axis: (p_x, v_x, p_y, v_y, p_z, v_z)",
         f"w_lower = {_fmt(w_lower)}",
         f"w_upper = {_fmt(w_upper)}",
-    ]
+    ] + ([f"link_jitter_s = {link_jitter_s:.6g}   # s, ± setpoint arrival jitter that W holds a term for"]
+         if link_jitter_s > 0 else [])
     if e_box is not None:
         blocks += [""] + ["[estimation]"] + [f"# {c}" for c in e_comments] + [
             "# E (estimate - truth) as a box in (p [m], v [m/s]) per paper axis: (p_x, v_x, p_y, v_y, p_z, v_z)",
@@ -209,6 +211,17 @@ def report_text(res: dict) -> str:
         for n in ex.get("cut", []):
             L.append(f"  {n}")
     L.append(f"scenario written: {res['out']} (base {res['base']})")
+    half = res.get("W_link_half_widths")
+    if half:
+        L.append(f"  its W is the W above ⊕ W_link for a setpoint up to ±{1e3 * res['link_jitter_s']:g} ms off the "
+                 "time assumed (--link-jitter): half-widths "
+                 + ", ".join(f"{ax} {half[2 * i]:.3g} m, {half[2 * i + 1]:.3g} m/s" for i, ax in enumerate(AXES)))
+    if res.get("jitter_budget_s") is not None:
+        L.append(f"link jitter budget: the design accepts W ⊕ W_link up to ±{1e3 * res['jitter_budget_s']:.1f} ms "
+                 "(fly over a link whose setpoints arrive within that of the time assumed, and give it as "
+                 "--link-jitter)")
+    elif res.get("budget_asked"):
+        L.append("link jitter budget: none (the design refuses this W without a link term)")
     if d["accepted"]:
         L.append("design: ACCEPTED")
     else:
