@@ -135,6 +135,7 @@ def test_identify_link_jitter_widens_w_by_the_term_and_fly_says_when_the_link_is
     assert any("±2 ms" in ln and "9.0 ms" in ln and "--link-jitter" in ln for ln in lines), lines
     assert len(format_tube_lines({**tube, "residual_outside_W": 0}, link)) == len(lines) - 1
     assert len(format_tube_lines({**tube, "link_jitter_covered_s": 0.01}, link)) == len(lines) - 1
+    assert len(format_tube_lines({**tube, "link_jitter_covered_s": None}, link)) == len(lines) - 1  # W not a box
 
 
 @pytest.mark.slow

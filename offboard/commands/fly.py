@@ -261,7 +261,8 @@ def flight_summary(report, design, frame) -> dict:
         if window:
             final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
     tube = report.tube_figures()
-    tube["link_jitter_covered_s"] = float(design.scenario.disturbance.link_jitter_s)
+    dist = design.scenario.disturbance  # None: W is derived from accelerations (no link term can be in it)
+    tube["link_jitter_covered_s"] = float(dist.link_jitter_s) if dist.w_lower is not None else None
     return {
         "outcome": report.outcome, "outcome_line": with_violations(report.outcome_line(tube), viol),
         "message": report.message,
@@ -318,8 +319,9 @@ def format_tube_lines(tube: dict, link: dict) -> list[str]:
                  + (f"p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms ({lat['samples']} TIMESYNC round trips / 2)"
                     if lat["samples"] else "n/a (no TIMESYNC round trips)")
                  + f", {link['stale_periods']} stale control periods")
-    if tube["steps"] and tube["residual_outside_W"] and lat["samples"]:
-        j = 1e3 * float(tube.get("link_jitter_covered_s") or 0.0)
+    if tube["steps"] and tube["residual_outside_W"] and lat["samples"] and tube.get("link_jitter_covered_s") \
+            is not None:  # an identified W (a box): its link term, or none, against this link
+        j = 1e3 * float(tube["link_jitter_covered_s"])
         spread = lat["p99"] - lat["p50"]
         if spread > j:
             lines.append(f"  W holds a term for setpoints up to ±{j:g} ms off the time assumed; this link's latency "
