@@ -45,6 +45,9 @@ class AgentConfig:
     telemetry: Callable[[dict], None] | None = None  # after each MPC step (e.g. MQTT), never blocking
     timesync_probe_hz: float = 0.0           # our own TIMESYNC requests (latency, clock map, state age); 0: none
     max_age_s: float = 0.5                   # a state age estimated beyond this is not trusted (0 is given)
+    abort_outside_x: float | None = None     # in the tube phase, an estimate beyond X by more than this share of
+                                             # X's half-width on any component: MPC stopped, zero acceleration,
+                                             # then Hold (outcome left_x); None: fly on and report the violation
 
     def __post_init__(self):
         if self.controller not in ("tube", "modified"):
@@ -65,6 +68,9 @@ class AgentConfig:
             raise ConfigError("transit_speed_mps must be in (0, 5] m/s")
         if not (math.isfinite(self.max_transit_m) and self.max_transit_m > 0):
             raise ConfigError("max_transit_m must be > 0 m")
+        if self.abort_outside_x is not None and not (math.isfinite(self.abort_outside_x)
+                                                     and self.abort_outside_x >= 0):
+            raise ConfigError("abort_outside_x must be >= 0 (a share of X's half-width), or None")
 
 
 def default_reference_ned(x0, altitude_m: float) -> tuple[float, float, float]:

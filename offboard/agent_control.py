@@ -27,7 +27,7 @@ import numpy as np
 from offboard.agent_base import AgentBase
 from offboard.agent_reader import State
 from offboard.frames import paper_accel_to_ned, paper_state_relative
-from offboard.vocab import MPC_PHASES, Phase, SetpointMode
+from offboard.vocab import MPC_PHASES, Outcome, Phase, SetpointMode, hold_mode
 
 
 class ControlMixin(AgentBase):
@@ -79,6 +79,8 @@ class ControlMixin(AgentBase):
             return
         self.note_age(tb)  # every phase's: the tube's ages are the median of a long window (agent_tube)
         phase = self.phase
+        if phase in MPC_PHASES and self.cfg.abort_outside_x is not None and self._left_x(st):
+            return  # aborted: the safe stop sends zero acceleration, then Hold
         accel = pos = log = None
         if phase in MPC_PHASES or (phase == Phase.TRANSIT and self._takeover(st, tb)):
             accel, log = self.mission.step(self, st, tb)  # type: ignore[arg-type]  # self is the Agent
@@ -117,6 +119,25 @@ class ControlMixin(AgentBase):
             self._log_step(tb, *log, accel)
             if self.cfg.telemetry is not None:
                 self._telemetry(tb, st, log, accel)
+
+    def _left_x(self, st: State) -> bool:
+        """The estimate beyond X by more than cfg.abort_outside_x of X's half-width on some component: abort
+        (Outcome.LEFT_X) and say which component, by how much. X is the scenario's box about its origin."""
+        sc = self.design0.scenario
+        x = self.frame.ned_to_paper_state(st.pos, st.vel)
+        lo, hi = np.asarray(sc.x_lower, dtype=float), np.asarray(sc.x_upper, dtype=float)
+        half = 0.5 * (hi - lo)
+        beyond = np.maximum(lo - x, x - hi) / half
+        k = int(np.argmax(beyond))
+        limit = float(self.cfg.abort_outside_x or 0.0)
+        if not (np.isfinite(beyond[k]) and beyond[k] > limit):
+            return False
+        name = ("p_x", "v_x", "p_y", "v_y", "p_z", "v_z")[k]
+        unit = "m" if k % 2 == 0 else "m/s"
+        self.abort(Outcome.LEFT_X, f"left X at t_boot = {st.time_boot_ms / 1000:.2f} s: {name} = {x[k]:.3f} {unit}, "
+                   f"beyond X's [{lo[k]:g}, {hi[k]:g}] by {beyond[k]:.2f} of its half-width (> --abort-outside-x "
+                   f"{limit:g}): MPC stopped, zero acceleration, then {hold_mode(self.link.vehicle.autopilot)}")
+        return True
 
     def safe_accel(self, u) -> tuple:
         """u (paper axes) -> NED acceleration, finite and inside U (a non-finite u becomes zero)."""

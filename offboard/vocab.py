@@ -45,6 +45,7 @@ class Outcome(StrEnum):
     LEFT_OFFBOARD = "left_offboard"    # the pilot or a failsafe took the vehicle out of offboard control
     INTERRUPTED = "interrupted"        # Ctrl-C / SIGTERM
     HOLD = "hold"                      # a Hold asked at run time (MQTT)
+    LEFT_X = "left_x"                  # the estimate left X by more than abort_outside_x (fly --abort-outside-x)
     REFUSED = "refused"                # refused before arming (FlightRefused)
     NOT_READY = "not_ready"            # the autopilot did not become ready or kept refusing (NotReady)
     LOG_FAILED = "log_failed"          # a log failed with --require-log

@@ -233,3 +233,47 @@ def test_ctrl_c_commands_hold_and_exits_clearly(tmp_path):
     assert rc == 130, err
     assert "interrupted" in err and "vehicle commanded to HOLD" in err and "Traceback" not in err
     assert hb is not None, (seen, err)  # the vehicle holds, armed, in the air
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_abort_outside_x_stops_the_mpc_and_holds_at_the_first_boundary_beyond(tmp_path, capsys):
+    """A wind the tube cannot fight (1.2 m/s² of drag against |u| <= 1) pushes the vehicle out of X. With
+    `--abort-outside-x 0.1` the agent stops at the first boundary state beyond X by more than a tenth of its
+    half-width (the boundary before was within it), names the component, commands zero acceleration and Hold, and
+    exits 3 with outcome left_x; without it, the same flight flies its whole hold outside X and says so."""
+    import csv
+    import json
+
+    import numpy as np
+
+    from offboard.cli import main
+    from offboard.control.scenario import load_scenario
+    from offboard.simproc import SimProcess as Sim
+
+    lo, hi = (np.array(v) for v in (load_scenario(None).x_lower, load_scenario(None).x_upper))
+    half = 0.5 * (hi - lo)
+    runs = {}
+    for tag, extra in (("abort", ["--abort-outside-x", "0.1"]), ("on", [])):
+        with Sim(autopilot="px4", seed=1, startup="instant",
+                 extra=["--wind", "4,0,0", "--drag", "0.3", "--lockstep-timeout", "10"]) as sim:
+            code = main(["fly", "--connect", sim.url, "--json", "--quiet", "--tlog", str(tmp_path / f"{tag}.tlog"),
+                         "--steps", str(tmp_path / f"{tag}.csv"), *extra])
+        cap = capsys.readouterr()
+        with open(tmp_path / f"{tag}.csv") as f:
+            rows = [r for r in csv.DictReader(f) if r["phase"] == "tube"]
+        runs[tag] = (code, json.loads(cap.out), cap.err, rows)
+    code, s, err, rows = runs["abort"]
+    assert code == 3 and s["outcome"] == "left_x", (s["outcome_line"], err[-800:])
+    m = re.search(r"left X at t_boot = ([\d.]+) s: p_x = ([\d.-]+) m, beyond X's \[-5, 5\] by ([\d.]+) of its "
+                  r"half-width \(> --abort-outside-x 0.1\)", s["message"])
+    assert m, s["message"]
+    t_abort, p, share = float(m.group(1)), float(m.group(2)), float(m.group(3))
+    assert p > 5.5 and share == pytest.approx((p - 5) / 5, abs=0.006)
+    last = rows[-1]  # the boundary before: within X's 10 % margin, one period earlier (the MPC answered it)
+    x = np.array([float(last[f"x{i}"]) for i in range(6)])
+    assert np.max(np.maximum(lo - x, x - hi) / half) <= 0.1 and int(last["time_boot_ms"]) == round(1000 * t_abort) - 100
+    assert "vehicle commanded to HOLD" in err and "vehicle in HOLD" in err and "Traceback" not in err
+    code_on, s_on, _, rows_on = runs["on"]
+    assert s_on["outcome"] == "completed" and s_on["violations"]["state"] > s["violations"]["state"]
+    assert len(rows_on) > len(rows) + 10  # flew on, outside X

@@ -51,7 +51,7 @@ def test_the_old_names_still_import():
 OLD_STRINGS = {
     Phase: ["connect", "startup", "arm", "takeoff", "offboard", "transit", "tube", "tube_done", "land", "landed",
             "stopped"],
-    Outcome: ["completed", "stale_state", "left_offboard", "interrupted", "hold", "refused", "not_ready",
+    Outcome: ["completed", "stale_state", "left_offboard", "interrupted", "hold", "left_x", "refused", "not_ready",
               "log_failed", "error"],
     Autopilot: ["px4", "ardupilot", "other"],
     SetpointMode: ["silent", "hold"],

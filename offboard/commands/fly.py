@@ -64,6 +64,10 @@ def add_parser(subparsers) -> None:
                    help="send each new acceleration setpoint N times back to back, 1..5 (default 1): on a link "
                         "that drops a share p of datagrams, a setpoint is then lost only with p^N, not acted on "
                         "late at its re-send")
+    p.add_argument("--abort-outside-x", type=finite_float(0.0, 10.0, what="a share of X's half-width"), default=None,
+                   metavar="F", help="in the tube phase, stop the MPC and hold (zero acceleration, then Hold/Brake; "
+                   "outcome left_x, exit 3) as soon as the estimate is beyond X by more than F of X's half-width on "
+                   "any component, e.g. 0.1 (default: fly on, and report X's violations at the end)")
     p.add_argument("--stale-timeout", type=seconds(0.1, 10), default=1.0, metavar="S",
                    help="no fresh state for this long (wall s, 0.1..10): zero acceleration, then Hold (default 1)")
     p.add_argument("--state", choices=("local_position_ned", "odometry"), default="local_position_ned",
@@ -155,7 +159,7 @@ async def fly(args) -> int:
 
     cfg = AgentConfig(controller=args.controller, references=refs, hold_s=args.hold, reference_ned=origin,
                       altitude_m=args.altitude, setpoint_rate_hz=args.rate, setpoint_copies=args.setpoint_copies,
-                      stale_timeout_s=args.stale_timeout,
+                      stale_timeout_s=args.stale_timeout, abort_outside_x=args.abort_outside_x,
                       land=not args.no_land, state_source=args.state, status=None if args.quiet else status,
                       log=log_all,
                       telemetry=telemetry if bridge is not None else None, ready_timeout_s=args.ready_timeout,
