@@ -15,6 +15,10 @@ then the totals per link. Nothing here is timed: the machine's load only shows i
 
 `fly --rate` is the re-send rate of the last setpoint between control periods (default 20 Hz): a setpoint
 the link lost is re-sent that much later, and until then the vehicle flies the one before.
+
+`--identify-arg=--link-jitter --identify-arg=0.01` gives W the worst-case term for setpoints up to ±10 ms off
+the time assumed (offboard/identify/link_timing.py); on the paper's geometry with the mocap estimate the design
+then refuses (its budget is about 1 ms), and the line after the identification says why.
 """
 
 from __future__ import annotations
