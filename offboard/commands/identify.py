@@ -310,7 +310,7 @@ def run(args) -> int:
     jitter = float(args.link_jitter or 0.0)
     link_half = None
     if jitter > 0:  # W ⊕ W_link (offboard/identify/link_timing.py)
-        from offboard.identify.link_timing import link_timing_box
+        from offboard.identify.link_timing import half_widths_text, link_timing_box
 
         link_half = link_timing_box(dt, chosen["tau_s"], base.u_lower, base.u_upper, jitter)
         lo, hi = lo - link_half, hi + link_half
@@ -331,9 +331,7 @@ def run(args) -> int:
     if link_half is not None:
         w_text += (f" Then ⊕ W_link, the link's timing: a setpoint taking effect up to ±{1e3 * jitter:g} ms off the "
                    "time assumed, at any change of command inside U (|w_v| <= 2 j Δu c, |w_p| <= that × dt; c "
-                   "for a lag's spread): half-widths " + ", ".join(
-                       f"{ax} {link_half[2 * i]:.3g} m, {link_half[2 * i + 1]:.3g} m/s"
-                       for i, ax in enumerate(("x", "y", "z"))) + " (link_jitter_s).")
+                   f"for a lag's spread): half-widths {half_widths_text(link_half)} (link_jitter_s).")
     comments = [
         f"Identified by `offboard identify` from {names}; dt {dt} s; base {base_name}.",
         w_text,
@@ -383,10 +381,9 @@ def run(args) -> int:
         design["feasibility"] = feasibility_lines(sc, design)
     budget = None
     if args.jitter_budget and sc is not None:
-        from offboard.identify.link_timing import jitter_budget
+        from offboard.identify.link_timing import jitter_budget, without_link
 
-        # on W without this run's link term: the jitter the design can take in all
-        budget = jitter_budget(sc if link_half is None else _without_link(sc, link_half))
+        budget = jitter_budget(without_link(sc))  # on the flights' W: the jitter the design can take in all
 
     res = {
         "dt": dt, "holdout": args.holdout, "window_steps": H, "coverage": args.coverage, "margin": args.margin,
@@ -414,15 +411,6 @@ def run(args) -> int:
     else:
         print(report_text(res))
     return 0
-
-
-def _without_link(sc, half: np.ndarray):
-    """sc with this run's W_link taken out of its W again (half: its half-widths)."""
-    from dataclasses import replace
-
-    d = sc.disturbance
-    return replace(sc, disturbance=replace(d, w_lower=np.asarray(d.w_lower) + half,
-                                           w_upper=np.asarray(d.w_upper) - half, link_jitter_s=0.0))
 
 
 def _warning(m, fit) -> str | None:

@@ -45,15 +45,29 @@ def link_timing_box(dt: float, tau_s, u_lower, u_upper, jitter_s: float) -> np.n
     return out
 
 
-def widened(sc, jitter_s: float):
-    """Scenario sc (its W given as a box) with W ⊕ W_link for ±jitter_s."""
+def half_widths_text(half) -> str:
+    """W_link's half-widths (6,) as one phrase: "x 0.0012 m, 0.012 m/s, y ..."."""
+    return ", ".join(f"{ax} {half[2 * i]:.3g} m, {half[2 * i + 1]:.3g} m/s" for i, ax in enumerate(("x", "y", "z")))
+
+
+def _shifted(sc, jitter_s: float, sign: float):
     d = sc.disturbance
     if d.w_lower is None or d.w_upper is None:
         raise ValueError("the scenario's W is not a box (w_lower/w_upper): no link term can be added to it")
-    half = link_timing_box(sc.dt, sc.tau_s, sc.u_lower, sc.u_upper, jitter_s)
+    half = sign * link_timing_box(sc.dt, sc.tau_s, sc.u_lower, sc.u_upper, jitter_s)
     dist = replace(d, w_lower=np.asarray(d.w_lower, float) - half, w_upper=np.asarray(d.w_upper, float) + half,
-                   link_jitter_s=d.link_jitter_s + jitter_s)
+                   link_jitter_s=d.link_jitter_s + sign * jitter_s)
     return replace(sc, disturbance=dist)
+
+
+def widened(sc, jitter_s: float):
+    """Scenario sc (its W given as a box) with W ⊕ W_link for ±jitter_s."""
+    return _shifted(sc, jitter_s, 1.0)
+
+
+def without_link(sc):
+    """Scenario sc with the link term its W holds (its link_jitter_s) taken out again: the W of the flights."""
+    return _shifted(sc, sc.disturbance.link_jitter_s, -1.0)
 
 
 def accepts(sc) -> bool:

@@ -213,9 +213,10 @@ def report_text(res: dict) -> str:
     L.append(f"scenario written: {res['out']} (base {res['base']})")
     half = res.get("W_link_half_widths")
     if half:
+        from offboard.identify.link_timing import half_widths_text
+
         L.append(f"  its W is the W above ⊕ W_link for a setpoint up to ±{1e3 * res['link_jitter_s']:g} ms off the "
-                 "time assumed (--link-jitter): half-widths "
-                 + ", ".join(f"{ax} {half[2 * i]:.3g} m, {half[2 * i + 1]:.3g} m/s" for i, ax in enumerate(AXES)))
+                 f"time assumed (--link-jitter): half-widths {half_widths_text(half)}")
     if res.get("jitter_budget_s") is not None:
         L.append(f"link jitter budget: the design accepts W ⊕ W_link up to ±{1e3 * res['jitter_budget_s']:.1f} ms "
                  "(fly over a link whose setpoints arrive within that of the time assumed, and give it as "
