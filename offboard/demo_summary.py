@@ -154,6 +154,16 @@ def format_summary(s: dict) -> str:
         lines += [f"  {line}" for line in format_tube_lines(s["tube"], s["link"])]
     lines.append(f"  wall time {s['wall_s']:.1f} s; logs in {s['out_dir']} (flight.tlog, steps.csv, summary.json"
                  + (", plots" if s.get("plots") else "") + ")")
+    ne = s.get("netem")
+    if ne:
+        imp, cnt = ne["impairment"], ne["counters"]
+        st = s.get("sim_stats") or {}
+        lines.append(f"  netem: loss {100 * imp['loss']:g} %, delay {1e3 * imp['delay_s']:g} +- "
+                     f"{1e3 * imp['jitter_s']:g} ms each way; dropped {cnt['forward']['dropped_loss']} of "
+                     f"{cnt['forward']['received']} from the vehicle, {cnt['reverse']['dropped_loss']} of "
+                     f"{cnt['reverse']['received']} to it"
+                     + (f"; lockstep states re-sent {st['lockstep_resends']}, misses {st['lockstep_misses']}"
+                        if st.get("lockstep") else ""))
     sg = s.get("signing") or {}
     if sg.get("enabled"):
         rejected = sg.get("vehicle_rejected")

@@ -29,6 +29,7 @@ from offboard.errors import ConfigError
 from offboard.montecarlo_loops import linear_run, sample_initial_state, udp_run
 from offboard.montecarlo_report import format_table as format_table  # re-exported: benchmarks import it here
 from offboard.montecarlo_stats import RunStats, Summary
+from offboard.netem_model import Impairment
 from offboard.progress import Progress
 
 CONTROLLERS = ("tube", "modified")
@@ -55,6 +56,7 @@ class RunTask:
     out_dir: str | None = None
     estimate_noise: str = "off"
     sim_extra: tuple = ()
+    netem: Impairment | None = None  # udp loop: the impaired link between simulator and agent (each way)
 
 
 _DESIGNS: dict = {}  # design_key -> TubeDesign, per process
@@ -133,16 +135,20 @@ def run_task(t: RunTask) -> list[RunStats]:
     for s in t.seeds:
         with tempfile.TemporaryDirectory(prefix="montecarlo-") as tmp:
             d = (Path(t.out_dir) if t.out_dir is not None else Path(tmp)) / f"{t.controller}-{s}"
-            r = run_async(udp_run(design, t.controller, s, t.duration_s, d, path, t.estimate_noise, t.sim_extra))
+            r = run_async(udp_run(design, t.controller, s, t.duration_s, d, path, t.estimate_noise, t.sim_extra,
+                                  netem=t.netem))
         out.append(r)
         if r.outcome == "interrupted":
             break
     return out
 
 
-def _check_options(loop, runs, controllers, disturbance, x0, estimate_noise, duration_s) -> float:
+def _check_options(loop, runs, controllers, disturbance, x0, estimate_noise, duration_s, netem=None) -> float:
     if loop not in ("linear", "udp"):
         raise ConfigError(f"--loop: must be 'linear' or 'udp', got {loop!r}")
+    if netem is not None and loop != "udp":
+        raise ConfigError("--netem-loss/--netem-delay/--netem-jitter: apply to --loop udp only (the link between "
+                          "the simulator and the agent); drop them or use --loop udp")
     if estimate_noise not in ("off", "px4-sih", "mocap"):
         raise ConfigError(f"--estimate-noise: must be off, px4-sih or mocap, got {estimate_noise!r}")
     if loop != "udp" and estimate_noise != "off":
@@ -169,14 +175,17 @@ def _check_options(loop, runs, controllers, disturbance, x0, estimate_noise, dur
 def run_montecarlo(design, controllers=CONTROLLERS, runs: int = 100, loop: str = "linear", seed: int = 0,
                    disturbance: str = "model", duration_s: float | None = None, x0: str = "scenario",
                    scenario_path=None, out_dir=None, progress: bool | None = None, estimate_noise: str = "off",
-                   sim_extra=(), workers: int | None = None, scheduler: str | None = None) -> list[Summary]:
+                   sim_extra=(), workers: int | None = None, scheduler: str | None = None,
+                   netem: Impairment | None = None) -> list[Summary]:
     """runs seeded closed loops per controller (seeds seed .. seed + runs - 1); one Summary per controller.
-    estimate_noise, sim_extra: the udp loop's simulator (python -m sim --estimate-noise ..., extra flags).
+    estimate_noise, sim_extra: the udp loop's simulator (python -m sim --estimate-noise ..., extra flags);
+    netem: the udp loop's link impaired so, each way (offboard.netem.UdpProxy, seeded per run).
     workers: local processes (None or 1: in this process); scheduler: a dask.distributed scheduler address
     instead. The Summaries are the same whatever workers or scheduler (runs are aggregated in seed order)."""
     return run_grid([(scenario_path, design)], controllers, runs=runs, loop=loop, seed=seed,
                     disturbance=disturbance, duration_s=duration_s, x0=x0, out_dir=out_dir, progress=progress,
-                    estimate_noise=estimate_noise, sim_extra=sim_extra, workers=workers, scheduler=scheduler)[0]
+                    estimate_noise=estimate_noise, sim_extra=sim_extra, workers=workers, scheduler=scheduler,
+                    netem=netem)[0]
 
 
 def _scenario_dirs(paths: list) -> list[str]:
@@ -188,7 +197,7 @@ def _scenario_dirs(paths: list) -> list[str]:
 def run_grid(scenarios: list, controllers=CONTROLLERS, runs: int = 100, loop: str = "linear", seed: int = 0,
              disturbance: str = "model", duration_s: float | None = None, x0: str = "scenario", out_dir=None,
              progress: bool | None = None, estimate_noise: str = "off", sim_extra=(), workers: int | None = None,
-             scheduler: str | None = None) -> list[list[Summary]]:
+             scheduler: str | None = None, netem: Impairment | None = None) -> list[list[Summary]]:
     """Scenarios x controllers x seeds: scenarios is a list of (scenario_path or None, TubeDesign); one list
     of Summaries (one per controller) per scenario. With one scenario, out_dir holds DIR/<ctrl>-<seed>;
     with several, DIR/<scenario stem>/<ctrl>-<seed>."""
@@ -196,7 +205,7 @@ def run_grid(scenarios: list, controllers=CONTROLLERS, runs: int = 100, loop: st
 
     from offboard.runner import Runner
 
-    duration_s = _check_options(loop, runs, controllers, disturbance, x0, estimate_noise, duration_s)
+    duration_s = _check_options(loop, runs, controllers, disturbance, x0, estimate_noise, duration_s, netem)
     if not scenarios:
         raise ConfigError("--scenario: no scenario given; give one or more TOML files")
     sub: list[str | None] = [*_scenario_dirs([p for p, _ in scenarios])] if len(scenarios) > 1 else [None]
@@ -229,7 +238,8 @@ def run_grid(scenarios: list, controllers=CONTROLLERS, runs: int = 100, loop: st
                     seeds = tuple(range(seed + k, seed + min(k + chunk, runs)))
                     tasks.append(RunTask(**b, controller=c, loop=loop, seeds=seeds, steps=steps,
                                          duration_s=duration_s, disturbance=disturbance, x0=x0,
-                                         estimate_noise=estimate_noise, sim_extra=tuple(sim_extra)))
+                                         estimate_noise=estimate_noise, sim_extra=tuple(sim_extra),
+                                         netem=netem))
         for i, stats in runner.map(run_task, tasks):
             t = tasks[i]
             if any(r.outcome == "interrupted" for r in stats):  # Ctrl-C: the flight was ended; stop the loop

@@ -144,12 +144,13 @@ LOCKSTEP_TIMEOUT_S = 10.0  # wall seconds the simulator waits for each setpoint 
 
 
 async def udp_run(design, controller: str, seed: int, duration_s: float, out_dir: Path,
-                  scenario_path=None, estimate_noise: str = "off", sim_extra=()) -> RunStats:
-    """One demo flight (simulator process over UDP, lockstep) and its RunStats."""
+                  scenario_path=None, estimate_noise: str = "off", sim_extra=(), netem=None) -> RunStats:
+    """One demo flight (simulator process over UDP, lockstep; through netem, an offboard.netem_model.Impairment
+    applied each way, when given) and its RunStats."""
     from offboard.commands.demo import DemoConfig, fly_demo
 
     config = DemoConfig(controller=controller, seed=seed, out=out_dir, scenario_path=scenario_path,
-                        duration_s=duration_s, plots=False, estimate_noise=estimate_noise,
+                        duration_s=duration_s, plots=False, estimate_noise=estimate_noise, netem=netem,
                         # a loaded machine must not break lockstep (the simulator would run on without our
                         # setpoint: a disturbance of the harness, not of the vehicle)
                         sim_extra=("--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S), *sim_extra))

@@ -8,7 +8,9 @@ Loop (sim time in integer microseconds, physics on the 1 ms grid):
     at a lockstep boundary send LOCAL_POSITION_NED (once the estimator offers one) and a TIMESYNC request
       (tc1 = 0, ts1 = boundary ns) on every control link and, if engaged, hold the clock until the answer
       arrives (a setpoint stamped >= the boundary or a TIMESYNC reply with ts1 >= it; select() on the sockets)
-      or the wall timeout passes,
+      or the wall timeout passes, sending both again every 0.1 s of wall time meanwhile (a lossy link; while
+      a setpoint stream is live a TIMESYNC reply waits 0.25 s for the setpoint it may have overtaken:
+      sim.clock.Lockstep),
     run the autopilot tick (mode logic -> acceleration and yaw setpoint),
     wait (select() on the sockets) until the wall clock allows the next event, unless lockstep is engaged
       (a quiet event, the bare autopilot tick, does not wake the process: it runs when the event after it is due

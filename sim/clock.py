@@ -75,16 +75,30 @@ class Lockstep:
     time_boot_ms >= that stamp, or a TIMESYNC reply with ts1 >= the boundary) or `timeout_s` of wall time passes
     (`timed_out`: a miss; the gate disengages and the clock free-runs paced until a setpoint answering the
     latest boundary arrives, which re-engages it). Before any answer ever arrives the gate is disengaged.
+
+    On a lossy or reordering link (offboard netem): while holding, the vehicle sends the boundary's state and
+    TIMESYNC request again every `resend_s` of wall time (a lost state would otherwise hold it until the
+    timeout), and while a setpoint stream is live (the previous boundary was answered by a setpoint) a TIMESYNC
+    reply answers only after `sync_grace_s` of wall time without the setpoint: the client sends the setpoint
+    first, so a reply that overtook it on the link, or whose setpoint was lost until its re-send, does not let
+    the vehicle fly the old setpoint through the period. Once the stream has ended (the client went silent, e.g.
+    for a landing) the reply answers after that grace once, then at once again.
     """
 
     period_us: int = 100_000
     timeout_s: float = 0.5
+    resend_s: float = 0.1
+    sync_grace_s: float = 0.5
     engaged: bool = False
     waiting_ms: int | None = None  # boundary stamp the clock is held at, or None
     last_boundary_ms: int = -1
-    answered_ms: int = -1  # newest setpoint time_boot_ms seen on the offboard link
+    answered_ms: int = -1  # newest answer's stamp (a setpoint's time_boot_ms, or a TIMESYNC reply's ts1 in ms)
+    setpoint_ms: int = -1  # newest setpoint's time_boot_ms seen on the offboard link
+    sync_wall: float | None = None  # wall time a TIMESYNC reply answering the held boundary waits from (grace)
+    resend_due: bool = False  # a deferred reply asks for the boundary state to be sent again at once
     misses: int = 0
     holds: int = 0
+    released: dict = field(default_factory=lambda: {"setpoint": 0, "timesync": 0, "timesync_after_grace": 0})
     wait_started: float = 0.0
     wait_wall_total_s: float = field(default=0.0)
 
@@ -106,15 +120,46 @@ class Lockstep:
         self.waiting_ms = None
         return False
 
-    def answer(self, setpoint_time_boot_ms: int, wall: float) -> None:
-        """An answer (setpoint or TIMESYNC reply) arrived on a control link stamped with the state time it answers."""
-        if setpoint_time_boot_ms > self.answered_ms:
-            self.answered_ms = int(setpoint_time_boot_ms)
+    def answer(self, setpoint_time_boot_ms: int, wall: float, setpoint: bool = True,
+               offboard: bool = True) -> None:
+        """An answer arrived on a control link stamped with the state time it answers: a setpoint, or (setpoint
+        False) a TIMESYNC reply, which waits for sync_grace_s while the setpoint stream is live: the vehicle is
+        under offboard control (`offboard`: its mode takes setpoints) and a setpoint answered the previous
+        boundary (class doc)."""
+        stamp = int(setpoint_time_boot_ms)
+        if setpoint:
+            self.setpoint_ms = max(self.setpoint_ms, stamp)
+        elif (offboard and self.waiting_ms is not None and stamp >= self.waiting_ms
+              and 0 <= self.waiting_ms - self.period_us // 1000 <= self.setpoint_ms):
+            if self.sync_wall is None:
+                self.sync_wall = wall
+                self.resend_due = True  # the reply may mean that the state was lost: send it again now
+            if wall - self.sync_wall < self.sync_grace_s:
+                return  # the stream is live: its setpoint, not this reply, answers (unless the grace passes)
+        if stamp > self.answered_ms:
+            self.answered_ms = stamp
         if not self.engaged and self.answered_ms >= max(self.last_boundary_ms, 0):
             self.engaged = True
         if self.waiting_ms is not None and self.answered_ms >= self.waiting_ms:
             self.wait_wall_total_s += wall - self.wait_started
             self.waiting_ms = None
+            how = "setpoint" if setpoint else "timesync" if self.sync_wall is None else "timesync_after_grace"
+            self.released[how] += 1
+            self.sync_wall = None
+
+    def sync_grace_passed(self, wall: float) -> None:
+        """While holding: a TIMESYNC reply that waited its grace without the setpoint now answers."""
+        if self.sync_wall is not None and self.waiting_ms is not None and wall - self.sync_wall >= self.sync_grace_s:
+            self.answer(self.waiting_ms, wall, setpoint=False)
+
+    def resend_interval(self) -> float:
+        """Wall seconds between re-sends of the held boundary's state: resend_s, a quarter of it while a TIMESYNC
+        reply waits for its setpoint (the state or the setpoint may be lost: more tries within the grace)."""
+        return self.resend_s if self.sync_wall is None else self.resend_s / 4
+
+    def grace_deadline(self) -> float | None:
+        """Wall time the held boundary's waiting TIMESYNC reply answers at, or None."""
+        return None if self.sync_wall is None else self.sync_wall + self.sync_grace_s
 
     @property
     def holding(self) -> bool:
@@ -128,4 +173,5 @@ class Lockstep:
         self.misses += 1
         self.wait_wall_total_s += wall - self.wait_started
         self.waiting_ms = None
+        self.sync_wall = None
         self.engaged = False

@@ -30,6 +30,8 @@ class SimStats:
     chunks: int = 0
     lockstep_holds: int = 0
     lockstep_misses: int = 0
+    lockstep_resends: int = 0  # boundary states sent again while a hold waited for its answer
+    lockstep_stale_setpoint: int = 0  # holds a live setpoint stream ended without the boundary's setpoint
     overruns: int = 0
     foreign_stamps: int = 0  # setpoints stamped later than the vehicle's clock (not lockstep answers)
 
@@ -54,7 +56,8 @@ class VehicleReport:
         s = self.stats
         print(f"sim: stopped at t={self.clock.t_s:.3f} s; loop wall {wall:.3f} s "
               f"cpu {cpu:.3f} s; messages in {s.messages_in} out {s.messages_out}; "
-              f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses}; overruns {s.overruns}; "
+              f"lockstep holds {s.lockstep_holds} misses {s.lockstep_misses} resends {s.lockstep_resends}; "
+              f"overruns {s.overruns}; "
               f"handler errors {s.handler_errors}", file=sys.stderr, flush=True)
         if self.signing is not None:
             print(f"sim: {self.signing.summary()}", file=sys.stderr, flush=True)
@@ -77,6 +80,7 @@ class VehicleReport:
                   "links": links, "autopilot": str(self.flavour), "lockstep": bool(self.cfg.lockstep),
                   "instance": int(self.cfg.instance), "system_id": self.system_id}
         record.update({k: val for k, val in asdict(s).items() if k != "overruns"})
+        record["lockstep_released_by"] = dict(self.lockstep.released)  # what ended each hold
         return record
 
 def freeze_heap() -> None:

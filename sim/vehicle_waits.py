@@ -12,7 +12,7 @@ from sim import telemetry
 from sim.autopilot import MAV_SEVERITY_WARNING
 from sim.clock import wall_now
 from sim.config import MAX_LAG_S, TICK_US
-from sim.modes import Flavour
+from sim.modes import Flavour, Mode
 from sim.streams import LinkKind
 
 if TYPE_CHECKING:
@@ -65,10 +65,23 @@ class VehicleWaits:
         if t == 0 and self.cfg.lockstep_wait_start:
             self._wait_for_first_setpoint()
         if not self.lockstep.at_boundary(t // 1000, wall_now()):
+            self._count_stale_setpoint(t)
             return
         self.stats.lockstep_holds += 1
-        while self.lockstep.holding and not self._stop:
-            remaining = self.lockstep.wall_deadline() - wall_now()
+        ls_ = self.lockstep
+        next_send = wall_now() + ls_.resend_s
+        while ls_.holding and not self._stop:
+            now = wall_now()
+            remaining = ls_.wall_deadline() - now
+            ls_.sync_grace_passed(now)
+            if not ls_.holding:
+                break
+            if ls_.resend_due or now >= next_send:  # a lost state (or TIMESYNC request) would hold until the timeout
+                ls_.resend_due = False
+                self._lpn_sent_at.clear()
+                self._send_boundary_state()
+                self.stats.lockstep_resends += 1
+                next_send = now + ls_.resend_interval()
             if remaining <= 0:
                 self.lockstep.timed_out(wall_now())
                 self.stats.lockstep_misses += 1
@@ -77,7 +90,19 @@ class VehicleWaits:
                                             f"Lockstep: no setpoint for t={t // 1000} ms, real time", every_s=5.0)
                 self.flush_events()
                 break
-            self.poll(min(remaining, 0.05), until_answer=True)
+            grace = ls_.grace_deadline()
+            wake = min(next_send, grace if grace is not None else next_send) - now
+            self.poll(max(0.0, min(remaining, wake, 0.05)), until_answer=True)
+        self._count_stale_setpoint(t)
+
+    def _count_stale_setpoint(self, t: int) -> None:
+        """A boundary the vehicle flies on from while its setpoint stream is live (offboard mode, a setpoint
+        answered the boundary before) with an older setpoint than the boundary's: the period no tube model
+        covers; counted (sim: stats lockstep_stale_setpoint), as it should never happen in lockstep."""
+        sp, ls_ = self.autopilot.setpoint, self.lockstep
+        if (ls_.engaged and sp is not None and sp.time_boot_ms < t // 1000 <= ls_.setpoint_ms + ls_.period_us // 1000
+                and self.autopilot.mode in (Mode.OFFBOARD, Mode.GUIDED)):
+            self.stats.lockstep_stale_setpoint += 1
 
     def _send_boundary_state(self) -> None:
         """On every control link: the boundary LOCAL_POSITION_NED (once the estimator offers one), then a TIMESYNC

@@ -4,7 +4,8 @@ those flights lies in the identified W, every step in the tube, no violation.
 
 Two vehicles: no estimate noise, on the paper's scenario; and the motion-capture-like estimate (sigma 1 cm,
 2 cm/s, smooth as an EKF's), on the paper's scenario with K poles (0.8, 0.7) — with the paper's (0.7, 0.6) the
-estimator's share of W makes KZ overflow U, which identify reports (and the design then refuses)."""
+estimator's share of W makes KZ overflow U, which identify reports (and the design then refuses). The mocap loop
+is flown again through `offboard netem` (10 % loss, 20 ± 10 ms each way), with the same result."""
 
 import csv
 import json
@@ -61,6 +62,26 @@ def test_identified_W_holds_every_residual_of_the_udp_monte_carlo(tmp_path, caps
         assert s["outside_tube"] == 0 and s["residual_outside_W"] == 0
         assert s["residual_steps"] >= 0.9 * s["steps"]  # the residuals were really computed
         assert np.isfinite(s["max_z_gauge"]) and s["max_z_gauge"] <= 1 + 1e-6
+    if noise != "mocap":
+        return
+    # the same loop through offboard netem, 10 % loss and 20 +- 10 ms each way (it reorders too): in lockstep the
+    # vehicle holds each boundary until its setpoint arrives, re-sending a lost state, so the guarantee holds
+    # on every step and every residual stays in W while a tenth of the datagrams are lost
+    code = main(["montecarlo", "--scenario", str(out), "--loop", "udp", "--runs", "1", "--seed", "7",
+                 "--controller", "both", "--estimate-noise", noise, "--startup", "instant", "--strict", "--json",
+                 "--netem-loss", "10%", "--netem-delay", "20ms", "--netem-jitter", "10ms",
+                 "--out", str(tmp_path / "mc")])
+    mc = json.loads(capsys.readouterr().out)
+    assert code == 0 and mc["tube_held"] is True and mc["netem"]["loss"] == 0.1
+    for name, s in mc["controllers"].items():
+        assert s["failed_runs"] == 0 and s["state_violations"] == 0 and s["input_violations"] == 0
+        assert s["outside_tube"] == 0 and s["residual_outside_W"] == 0 and s["stale_periods"] == 0
+        assert s["residual_steps"] >= 0.9 * s["steps"]
+        assert 0.05 < s["worst_loss_fraction"] < 0.15  # the link really lost a tenth of the vehicle's messages
+        flight = json.loads((tmp_path / "mc" / f"{name}-7" / "summary.json").read_text())
+        lost = flight["netem"]["counters"]
+        assert lost["forward"]["dropped_loss"] > 0 and lost["reverse"]["dropped_loss"] > 0
+        assert flight["sim_stats"]["lockstep_misses"] == 0 and flight["sim_stats"]["lockstep_resends"] > 0
 
 
 @pytest.mark.slow

@@ -135,6 +135,13 @@ def test_cli_table_and_bad_flag(capsys):
     err = capsys.readouterr().err
     assert code == 2 and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1 and "--disturbance" in err
+    for bad, word in ((["--netem-loss", "10%"], "--loop udp only"),
+                      (["--loop", "udp", "--netem-loss", "1.5"], "[0, 1]"),
+                      (["--loop", "udp", "--netem-delay", "20 parsecs"], "not a time")):
+        code = main(["montecarlo", *bad])
+        err = capsys.readouterr().err
+        assert code == 2 and "Traceback" not in err, err
+        assert len(err.strip().splitlines()) == 1 and word in err, err
 
 
 @pytest.mark.slow

@@ -88,6 +88,44 @@ def test_lockstep_engages_holds_answers_and_misses():
     assert ls.engaged
 
 
+def test_lockstep_timesync_reply_waits_for_the_live_streams_setpoint():
+    """A TIMESYNC reply answers at once while no setpoint stream is live (take-off, landing); while one is (the
+    previous boundary was answered by a setpoint) it answers only after sync_grace_s without the setpoint: on a
+    reordering or lossy link the reply can overtake its setpoint, and the vehicle must not fly the old one."""
+    ls = Lockstep(period_us=100_000, timeout_s=10.0, sync_grace_s=0.25)
+    assert ls.at_boundary(0, wall=0.0) is False
+    ls.answer(0, wall=0.0, setpoint=False)  # a reply, no stream: engages
+    assert ls.engaged
+    assert ls.at_boundary(100, wall=1.0) is True
+    ls.answer(100, wall=1.01, setpoint=False)  # no setpoint ever: the reply answers at once
+    assert not ls.holding
+    assert ls.at_boundary(200, wall=2.0) is True
+    ls.answer(200, wall=2.01)  # the setpoint answers boundary 200: the stream is live from here
+    assert not ls.holding
+    assert ls.at_boundary(300, wall=3.0) is True
+    ls.answer(300, wall=3.01, setpoint=False)  # the reply overtook the setpoint: not yet
+    assert ls.holding and ls.grace_deadline() == pytest.approx(3.26)
+    assert ls.resend_due and ls.resend_interval() == pytest.approx(ls.resend_s / 4)  # the state may be lost
+    ls.sync_grace_passed(wall=3.2)
+    assert ls.holding
+    ls.answer(300, wall=3.22)  # the setpoint arrives within the grace: it answers
+    assert not ls.holding and ls.grace_deadline() is None
+    assert ls.at_boundary(400, wall=4.0) is True
+    ls.answer(400, wall=4.01, setpoint=False)  # the stream ended (a landing): the reply answers after the grace
+    ls.sync_grace_passed(wall=4.2)
+    assert ls.holding
+    ls.sync_grace_passed(wall=4.27)
+    assert not ls.holding and ls.misses == 0
+    assert ls.at_boundary(500, wall=5.0) is True
+    ls.answer(500, wall=5.01, setpoint=False)  # no setpoint answered 400: at once again
+    assert not ls.holding
+    assert ls.at_boundary(600, wall=6.0) is True
+    ls.answer(600, wall=6.01)
+    assert ls.at_boundary(700, wall=7.0) is True
+    ls.answer(700, wall=7.01, setpoint=False, offboard=False)  # the client switched the mode (a landing): at once
+    assert not ls.holding and ls.released == {"setpoint": 3, "timesync": 3, "timesync_after_grace": 1}
+
+
 def test_streams_fall_on_multiples_of_their_interval():
     s = Stream("LOCAL_POSITION_NED", 20_000, -1)
     times = []

@@ -27,7 +27,8 @@ from typing import Any
 
 from offboard.demo_summary import format_summary, signing_summary, strict_broken, summarize
 from offboard.errors import ConfigError
-from offboard.simproc import SimProcess, _vec
+from offboard.netem_model import Impairment
+from offboard.simproc import SimProcess, _vec, free_udp_port
 from offboard.simproc import free_udp_port as _free_udp_port  # noqa: F401 - older callers import it from here
 
 DEFAULT_OUT = "demo-out"
@@ -36,6 +37,7 @@ ESTIMATE_NOISE = ("off", "px4-sih", "mocap")  # the simulator's --estimate-noise
 
 def add_parser(subparsers) -> None:
     from offboard.checks import finite_float, integer, metres, seconds
+    from offboard.commands.netem import add_netem_flags
 
     p = subparsers.add_parser("demo", help="fly the tube MPC against the bundled simulator and write the logs",
                               description=__doc__.split("\n\n")[0])
@@ -64,6 +66,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--estimate-noise", choices=ESTIMATE_NOISE, default="off",
                    help="noise on the simulator's published estimate (python -m sim --estimate-noise): off "
                         "(default), px4-sih or mocap")
+    add_netem_flags(p, "the simulator's link")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing on both sides: the simulator and the agent get this key (32 raw bytes "
                         "or a passphrase, mode 600); the agent then requires signing")
@@ -114,6 +117,9 @@ class DemoConfig:
     signing_key_path: str | Path | None = None
     require_log: bool = False
     estimate_noise: str = "off"
+    # an impaired link between the simulator and the agent (offboard.netem.UdpProxy in this process, the same
+    # impairment each way, seeded from `seed`); None: the direct loopback link
+    netem: Impairment | None = None
 
     @property
     def lockstep(self) -> bool:
@@ -182,20 +188,39 @@ async def fly_demo(config: DemoConfig | None = None, /, *, design=None, log=None
         sim_extra += ["--signing-key", str(Path(c.signing_key_path).resolve())]  # noqa: ASYNC240 -- before start
     if c.estimate_noise != "off":
         sim_extra += ["--estimate-noise", c.estimate_noise]
+    if c.netem is not None and c.transport != "udp":
+        raise ConfigError("netem: only on the UDP link (transport udp)")
+    proxy_port = free_udp_port() if c.netem is not None else None  # the simulator sends here, the proxy on
     sim = SimProcess(autopilot=c.autopilot, lockstep=c.lockstep, speedup=c.speedup, seed=c.seed,
                      period_s=scenario.dt, extra=[*sim_disturbance_args(scenario, frame), *sim_extra],
-                     start_ned=c.start_ned, transport=c.transport)
+                     start_ned=c.start_ned, transport=c.transport, agent_port=proxy_port)
+    url = sim.url
+    proxy = None
+    if c.netem is not None:
+        from offboard.netem import UdpProxy
+
+        agent_port = free_udp_port()
+        url = f"udpin:127.0.0.1:{agent_port}"
+        proxy = UdpProxy(("127.0.0.1", sim.agent_port), ("127.0.0.1", agent_port), forward=c.netem,
+                         reverse=c.netem, seed=c.seed)
     tlog_path = out_dir / "flight.tlog"
     log_failures = LogFailures(log, require=c.require_log)  # a failing log never raises into control
     # x0 in X_N, references admissible (FlightRefused, a ConfigError): the agent's own check, on an agent that
     # never flies, before any process is started or any log opened
-    Agent(Link(sim.url), design, cfg).preflight_check()
+    Agent(Link(url), design, cfg).preflight_check()
     design.require_invariant_terminal_set()  # X̄_f proved invariant, else refused before the simulator starts
     tlog = open_log(TlogWriter, tlog_path, "--out", overwrite=True, on_failure=log_failures)
     steplog = open_log(StepLog, out_dir / "steps.csv", "--out", overwrite=True, on_failure=log_failures)
-    await sim.start()
+    if proxy is not None:
+        await proxy.start()
     try:
-        link = Link(sim.url, tlog=tlog, signing_key=signing_key, require_signing=signing_key is not None)
+        await sim.start()
+    except BaseException:
+        if proxy is not None:
+            await proxy.stop()
+        raise
+    try:
+        link = Link(url, tlog=tlog, signing_key=signing_key, require_signing=signing_key is not None)
         await link.open()
         try:
             agent = Agent(link, design, cfg, steplog=steplog)
@@ -214,11 +239,17 @@ async def fly_demo(config: DemoConfig | None = None, /, *, design=None, log=None
         tlog.close()
         steplog.close()
         await sim.stop()
+        if proxy is not None:
+            await proxy.stop()
     sim_stats = sim.stats()  # None from a simulator that does not print its exit statistics
     summary = summarize(report, scenario, frame, seed=c.seed, tlog_path=tlog_path, out_dir=out_dir, mode=c.mode,
                         wall_s=time.monotonic() - t_wall)
     summary["tube_wall_s"] = report.tube_wall_s
     summary["estimate_noise"] = c.estimate_noise
+    summary["netem"] = None
+    if proxy is not None and c.netem is not None:
+        summary["netem"] = {"impairment": dataclasses.asdict(c.netem),
+                            "counters": {d: proxy.counters[d].as_dict() for d in ("forward", "reverse")}}
     summary["sim_stats"] = sim_stats
     summary["signing"] = signing_summary(report, signing_key is not None, sim_stats)
     summary["log_failures"] = log_failures.failures  # the live list: failures after the flight land in it too
@@ -318,6 +349,7 @@ def run(args) -> int:
     def status(line):
         print("\r  " + line[:148].ljust(148), end="", file=sys.stderr, flush=True)
 
+    from offboard.commands.netem import netem_from_args
     from offboard.logs import demo_out_dir
     from offboard.mqtt_config import config_from_args as mqtt_config
 
@@ -326,7 +358,8 @@ def run(args) -> int:
         controller=args.controller, autopilot=args.autopilot, speedup=args.speedup, seed=args.seed,
         out=demo_out_dir(args.out, DEFAULT_OUT, overwrite=args.overwrite), require_log=args.require_log,
         scenario_path=args.scenario, duration_s=args.duration, altitude_m=args.altitude, plots=not args.no_plots,
-        signing_key_path=args.signing_key, estimate_noise=getattr(args, "estimate_noise", "off"))
+        signing_key_path=args.signing_key, estimate_noise=getattr(args, "estimate_noise", "off"),
+        netem=netem_from_args(args))
     callbacks = {"log": None if quiet else log, "status": status if tty else None}
     if mqtt_cfg is None:
         summary = asyncio.run(fly_demo(config, **callbacks))

@@ -24,6 +24,7 @@ from offboard.errors import ConfigError
 
 def add_parser(subparsers) -> None:
     from offboard.checks import integer, seconds
+    from offboard.commands.netem import add_netem_flags
 
     p = subparsers.add_parser("montecarlo", help="many seeded closed loops: violations, tube and margins table",
                               description=__doc__.split("\n\n")[0])
@@ -67,6 +68,7 @@ def add_parser(subparsers) -> None:
                    help="udp loop: the simulator's start-up (python -m sim --startup): realistic (the estimator's "
                         "warm-up before arming, default) or instant (ready at t = 0: the runs fly only what the "
                         "table measures, the tube phase, with its take-off and landing)")
+    add_netem_flags(p, "udp loop")
     p.set_defaults(func=run)
 
 
@@ -75,8 +77,16 @@ def _scenario_object(args, path, summaries) -> dict:
             "duration_s": args.duration, "x0": args.x0, "disturbance": args.disturbance,
             "estimate_noise": getattr(args, "estimate_noise", "off"),
             "startup": getattr(args, "startup", "realistic"),
+            "netem": _netem_dict(args),
             "tube_held": all(s.tube_held for s in summaries),
             "controllers": {s.controller: s.as_dict() for s in summaries}}
+
+
+def _netem_dict(args) -> dict | None:
+    from offboard.commands.netem import netem_from_args
+
+    imp = netem_from_args(args)
+    return None if imp is None else {"loss": imp.loss, "delay_s": imp.delay_s, "jitter_s": imp.jitter_s}
 
 
 def run(args) -> int:
@@ -90,6 +100,9 @@ def run(args) -> int:
         raise ConfigError(f"--seed: must be in 0..2147483647, got {args.seed}")
     if args.loop != "udp" and getattr(args, "startup", "realistic") != "realistic":
         raise ConfigError("--startup: applies to --loop udp only (the simulator's start-up); drop it or add --loop udp")
+    from offboard.commands.netem import netem_from_args
+
+    netem = netem_from_args(args)  # ConfigError on a bad value, before any design is built
     controllers = ("tube", "modified") if args.controller == "both" else (args.controller,)
     paths = args.scenario if isinstance(args.scenario, list) else [args.scenario]
     csv_path = getattr(args, "csv", None)
@@ -104,7 +117,8 @@ def run(args) -> int:
                        disturbance=args.disturbance, duration_s=args.duration, x0=args.x0, out_dir=args.out,
                        estimate_noise=getattr(args, "estimate_noise", "off"),
                        sim_extra=("--startup", getattr(args, "startup", "realistic")),
-                       workers=getattr(args, "workers", None), scheduler=getattr(args, "scheduler", None))
+                       workers=getattr(args, "workers", None), scheduler=getattr(args, "scheduler", None),
+                       netem=netem)
     if csv_path is not None:
         try:
             with open(csv_path, "w", encoding="utf-8", newline="") as f:

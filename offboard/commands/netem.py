@@ -31,6 +31,28 @@ from offboard.netem_model import DIRECTIONS, Impairment, parse_hostport
 MAX_TIME_S = 86400  # delays, jitters, partition starts and lengths: at most a day
 
 
+def add_netem_flags(p, where: str) -> None:
+    """--netem-loss/--netem-delay/--netem-jitter on another command (demo, montecarlo): fly through this proxy,
+    in that command's process, with the same impairment each way."""
+    p.add_argument("--netem-loss", default=None, metavar="P",
+                   help=f"{where}: fly through offboard netem (in this process) dropping this share of the "
+                        "datagrams each way (0.1 or 10%%)")
+    p.add_argument("--netem-delay", default=None, metavar="S",
+                   help=f"{where}: netem's one-way delay each way (0.02 or 20ms)")
+    p.add_argument("--netem-jitter", default=None, metavar="S",
+                   help=f"{where}: netem's delay is uniform in delay +- this (0.01 or 10ms; it reorders too)")
+
+
+def netem_from_args(args) -> Impairment | None:
+    """The Impairment of --netem-loss/--netem-delay/--netem-jitter (each way), or None when none is given."""
+    loss, delay, jitter = (getattr(args, k, None) for k in ("netem_loss", "netem_delay", "netem_jitter"))
+    if loss is None and delay is None and jitter is None:
+        return None
+    return Impairment(loss=parse_probability(loss, "--netem-loss") if loss is not None else 0.0,
+                      delay_s=parse_seconds(delay, "--netem-delay") if delay is not None else 0.0,
+                      jitter_s=parse_seconds(jitter, "--netem-jitter") if jitter is not None else 0.0)
+
+
 def parse_probability(text: str, what: str = "probability") -> float:
     t = str(text).strip()
     try:
