@@ -9,7 +9,7 @@ Loop (sim time in integer microseconds, physics on the 1 ms grid):
       (tc1 = 0, ts1 = boundary ns) on every control link and, if engaged, hold the clock until the answer
       arrives (a setpoint stamped >= the boundary or a TIMESYNC reply with ts1 >= it; select() on the sockets)
       or the wall timeout passes, sending both again every 0.1 s of wall time meanwhile (a lossy link; while
-      a setpoint stream is live a TIMESYNC reply waits 0.25 s for the setpoint it may have overtaken:
+      a setpoint stream is live a TIMESYNC reply waits up to 0.5 s for the setpoint it may have overtaken:
       sim.clock.Lockstep),
     run the autopilot tick (mode logic -> acceleration and yaw setpoint),
     wait (select() on the sockets) until the wall clock allows the next event, unless lockstep is engaged

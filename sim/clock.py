@@ -78,11 +78,13 @@ class Lockstep:
 
     On a lossy or reordering link (offboard netem): while holding, the vehicle sends the boundary's state and
     TIMESYNC request again every `resend_s` of wall time (a lost state would otherwise hold it until the
-    timeout), and while a setpoint stream is live (the previous boundary was answered by a setpoint) a TIMESYNC
-    reply answers only after `sync_grace_s` of wall time without the setpoint: the client sends the setpoint
-    first, so a reply that overtook it on the link, or whose setpoint was lost until its re-send, does not let
-    the vehicle fly the old setpoint through the period. Once the stream has ended (the client went silent, e.g.
-    for a landing) the reply answers after that grace once, then at once again.
+    timeout; a quarter of that while a reply waits, below), and while a setpoint stream is live (the vehicle is
+    in offboard or guided mode and a setpoint answered the previous boundary) a TIMESYNC reply answers only
+    after `grace_s` of wall time without the setpoint (`sync_grace_s`, 0.5 s, at most half the timeout): the
+    client sends the setpoint first, so a reply that overtook it on the link, or that came while the state or the
+    setpoint was lost, does not let the vehicle fly the old setpoint through the period. When the stream ends
+    with a mode change the reply answers at once; when the client goes silent in offboard mode, after that
+    grace once.
     """
 
     period_us: int = 100_000
@@ -123,7 +125,7 @@ class Lockstep:
     def answer(self, setpoint_time_boot_ms: int, wall: float, setpoint: bool = True,
                offboard: bool = True) -> None:
         """An answer arrived on a control link stamped with the state time it answers: a setpoint, or (setpoint
-        False) a TIMESYNC reply, which waits for sync_grace_s while the setpoint stream is live: the vehicle is
+        False) a TIMESYNC reply, which waits for grace_s while the setpoint stream is live: the vehicle is
         under offboard control (`offboard`: its mode takes setpoints) and a setpoint answered the previous
         boundary (class doc)."""
         stamp = int(setpoint_time_boot_ms)
@@ -134,7 +136,7 @@ class Lockstep:
             if self.sync_wall is None:
                 self.sync_wall = wall
                 self.resend_due = True  # the reply may mean that the state was lost: send it again now
-            if wall - self.sync_wall < self.sync_grace_s:
+            if wall - self.sync_wall < self.grace_s:
                 return  # the stream is live: its setpoint, not this reply, answers (unless the grace passes)
         if stamp > self.answered_ms:
             self.answered_ms = stamp
@@ -149,7 +151,7 @@ class Lockstep:
 
     def sync_grace_passed(self, wall: float) -> None:
         """While holding: a TIMESYNC reply that waited its grace without the setpoint now answers."""
-        if self.sync_wall is not None and self.waiting_ms is not None and wall - self.sync_wall >= self.sync_grace_s:
+        if self.sync_wall is not None and self.waiting_ms is not None and wall - self.sync_wall >= self.grace_s:
             self.answer(self.waiting_ms, wall, setpoint=False)
 
     def resend_interval(self) -> float:
@@ -159,7 +161,12 @@ class Lockstep:
 
     def grace_deadline(self) -> float | None:
         """Wall time the held boundary's waiting TIMESYNC reply answers at, or None."""
-        return None if self.sync_wall is None else self.sync_wall + self.sync_grace_s
+        return None if self.sync_wall is None else self.sync_wall + self.grace_s
+
+    @property
+    def grace_s(self) -> float:
+        """The grace in use: sync_grace_s, at most half the timeout (the reply answers before a miss would)."""
+        return min(self.sync_grace_s, 0.5 * self.timeout_s)
 
     @property
     def holding(self) -> bool:

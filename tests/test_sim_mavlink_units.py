@@ -124,6 +124,7 @@ def test_lockstep_timesync_reply_waits_for_the_live_streams_setpoint():
     assert ls.at_boundary(700, wall=7.0) is True
     ls.answer(700, wall=7.01, setpoint=False, offboard=False)  # the client switched the mode (a landing): at once
     assert not ls.holding and ls.released == {"setpoint": 3, "timesync": 3, "timesync_after_grace": 1}
+    assert Lockstep(timeout_s=0.5).grace_s == 0.25 and Lockstep(timeout_s=10.0).grace_s == 0.5  # before a miss
 
 
 def test_streams_fall_on_multiples_of_their_interval():
