@@ -42,6 +42,8 @@ _MANUAL_INPUT = frozenset((Mode.POSCTL, Mode.ALT_HOLD, Mode.LOITER, Mode.STABILI
 _GUIDED = frozenset((Mode.POSCTL, Mode.HOLD, Mode.TAKEOFF, Mode.RTL, Mode.LAND, Mode.OFFBOARD, Mode.GUIDED,
                      Mode.LOITER, Mode.BRAKE))
 _AUTO = frozenset((Mode.HOLD, Mode.TAKEOFF, Mode.RTL, Mode.LAND, Mode.OFFBOARD))
+# modes that fly the companion's setpoints (PX4 Offboard, ArduPilot Guided)
+SETPOINT_MODES = frozenset((Mode.OFFBOARD, Mode.GUIDED))
 
 
 class RtlPhase(StrEnum):
@@ -163,6 +165,11 @@ class AutopilotBase:
         if self.mode == Mode.LAND or (self.mode == Mode.RTL and self.rtl_phase == RtlPhase.LAND):
             return M.MAV_LANDED_STATE_LANDING
         return M.MAV_LANDED_STATE_IN_AIR
+
+    @property
+    def flies_setpoints(self) -> bool:
+        """In a mode that flies the companion's setpoints (SETPOINT_MODES)."""
+        return self.mode in SETPOINT_MODES
 
     @property
     def mode_name(self) -> str:

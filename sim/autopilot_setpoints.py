@@ -19,7 +19,7 @@ from sim.autopilot_base import (
     M,
     Setpoint,
 )
-from sim.modes import Flavour, Mode
+from sim.modes import Flavour
 
 # Setpoint sanity bounds (NED, SI): a used field beyond these is refused as absurd ("Setpoint rejected: absurd
 # value", STATUSTEXT rate-limited), like NaN/inf. Far beyond any multirotor (10 g, 100 m/s, 10 km, two turns).
@@ -90,7 +90,7 @@ class SetpointIntake(AutopilotBase):
             accel_only = (float(A[0]), float(A[1]), float(A[2]))
         self.setpoint = Setpoint(self.now_us, int(msg_time_boot_ms), P, V, A, Y, YR, accel_only)
         self.counters.setpoints_accepted += 1
-        if self.mode in (Mode.OFFBOARD, Mode.GUIDED):
+        if self.flies_setpoints:
             self.guided_stopped = False
             if Y is not None:
                 self.yaw_sp = Y

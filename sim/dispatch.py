@@ -129,7 +129,7 @@ def _timesync(v, m, ls) -> None:
         # a reply to our request stamped ts1 = boundary ns answers that boundary like a setpoint does
         if 0 <= m.ts1 <= v.clock.t_us * 1000:
             v.lockstep.answer(int(m.ts1 // 1_000_000), wall_now(), setpoint=False,
-                              offboard=v.autopilot.mode in (Mode.OFFBOARD, Mode.GUIDED))
+                              offboard=v.autopilot.flies_setpoints)
         else:
             v.stats.foreign_stamps += 1
 

@@ -12,7 +12,7 @@ from sim import telemetry
 from sim.autopilot import MAV_SEVERITY_WARNING
 from sim.clock import wall_now
 from sim.config import MAX_LAG_S, TICK_US
-from sim.modes import Flavour, Mode
+from sim.modes import Flavour
 from sim.streams import LinkKind
 
 if TYPE_CHECKING:
@@ -101,7 +101,7 @@ class VehicleWaits:
         covers; counted (sim: stats lockstep_stale_setpoint), as it should never happen in lockstep."""
         sp, ls_ = self.autopilot.setpoint, self.lockstep
         if (ls_.engaged and sp is not None and sp.time_boot_ms < t // 1000 <= ls_.setpoint_ms + ls_.period_us // 1000
-                and self.autopilot.mode in (Mode.OFFBOARD, Mode.GUIDED)):
+                and self.autopilot.flies_setpoints):
             self.stats.lockstep_stale_setpoint += 1
 
     def _send_boundary_state(self) -> None:

@@ -72,21 +72,15 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _scenario_object(args, path, summaries) -> dict:
+def _scenario_object(args, path, summaries, netem) -> dict:
     return {"scenario": path, "loop": args.loop, "seed": args.seed, "runs": args.runs,
             "duration_s": args.duration, "x0": args.x0, "disturbance": args.disturbance,
             "estimate_noise": getattr(args, "estimate_noise", "off"),
             "startup": getattr(args, "startup", "realistic"),
-            "netem": _netem_dict(args),
+            "netem": None if netem is None else {"loss": netem.loss, "delay_s": netem.delay_s,
+                                                 "jitter_s": netem.jitter_s},
             "tube_held": all(s.tube_held for s in summaries),
             "controllers": {s.controller: s.as_dict() for s in summaries}}
-
-
-def _netem_dict(args) -> dict | None:
-    from offboard.commands.netem import netem_from_args
-
-    imp = netem_from_args(args)
-    return None if imp is None else {"loss": imp.loss, "delay_s": imp.delay_s, "jitter_s": imp.jitter_s}
 
 
 def run(args) -> int:
@@ -126,7 +120,7 @@ def run(args) -> int:
         except OSError as exc:
             raise ConfigError(f"--csv: cannot write {csv_path} ({exc.strerror or exc}); give a writable file") from None
     if args.json:
-        objs = [_scenario_object(args, p, sums) for p, sums in zip(paths, results, strict=True)]
+        objs = [_scenario_object(args, p, sums, netem) for p, sums in zip(paths, results, strict=True)]
         print(json.dumps(objs[0] if len(objs) == 1 else {"scenarios": objs}))
     else:
         cmd = "offboard montecarlo " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "offboard montecarlo"
