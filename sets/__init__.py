@@ -4,6 +4,9 @@ Public API:
     Polytope, hausdorff_distance, rpi_sequence, mrpi_outer, max_positive_invariant, feasible_set,
     is_rpi, is_invariant, template_rpi, default_template  (+ result types ChebyshevBall, MRPIResult, MPIResult,
     FeasibleSetResult, TemplateRPIResult).
+
+Imports: numpy, scipy, pycddlib (cdd), qpsolvers, and matplotlib when a set is drawn; never `sim` or `offboard`.
+Imported by: offboard (the tube and terminal-set design), the tests and the benchmarks. The modules: README.md.
 """
 from .invariance import (
                          FeasibleSetResult,

@@ -1,5 +1,6 @@
-"""Euclidean metric queries on polytopes: the largest inscribed (Chebyshev) ball, the distance of points to a
-polytope (exact in 1-D and 2-D, Wolfe's minimum-norm point or a QP in n-D) and the Hausdorff distance of two.
+"""Euclidean metric queries on polytopes: the largest inscribed (Chebyshev) ball and the distance of points to a
+polytope (exact in 1-D and 2-D, Wolfe's minimum-norm point or a QP in n-D); the Hausdorff distance of two polytopes
+(sets/polytope.py `hausdorff_distance`) is built on the latter.
 """
 from __future__ import annotations
 
@@ -129,17 +130,3 @@ def _qp_distance(x: np.ndarray, A: np.ndarray, b: np.ndarray) -> float:
         if np.all(mu >= -1e-12) and np.all(A @ y2 <= b + 1e-12 * s):
             y = y2
     return float(np.linalg.norm(y - x))
-
-
-def hausdorff_distance(P: Polytope, Q: Polytope) -> float:
-    """Exact Hausdorff distance max(max_{v∈vert P} d(v, Q), max_{v∈vert Q} d(v, P)) (section 6.2 test)."""
-    from .polytope import Polytope  # here, not at the top: polytope.py imports this module
-
-    if not isinstance(P, Polytope) or not isinstance(Q, Polytope):
-        raise TypeError("hausdorff_distance needs two Polytopes")
-    P._check_same_dim(Q, "hausdorff_distance")
-    VP = P._need_vertices("hausdorff_distance")
-    VQ = Q._need_vertices("hausdorff_distance")
-    if len(VP) == 0 or len(VQ) == 0:
-        raise ValueError("hausdorff_distance needs nonempty polytopes")
-    return float(max(distance_to_polytope(VP, Q).max(), distance_to_polytope(VQ, P).max()))

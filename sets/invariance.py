@@ -67,7 +67,7 @@ def is_invariant(S: Polytope, A_cl: ArrayLike, tol: float = CONTAINS_TOL) -> boo
         raise ValueError(f"S must be a {n}-D Polytope")
     if S.is_empty:
         return True
-    if _nd.FAST and n <= 4 and S.is_bounded:
+    if _nd.KERNELS.fast and n <= 4 and S.is_bounded:
         # vertices first: their hull gives the facets without one LP per row, and h_S(A_cl^T a_i) is
         # the largest a_i . A_cl v over the vertices v
         V = S.vertices

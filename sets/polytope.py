@@ -1,6 +1,7 @@
 """The Polytope class: convex polytopes {x : A x <= b} with lazy H- and V-representations (2-D fast path, n-D via
 cdd/qhull), their construction, conversions (sets/_convert.py) and predicates.  The set operations behind its
-operators live in sets/_algebra.py, distances and the Chebyshev ball in sets/distance.py, drawing in sets/_plot.py.
+operators live in sets/_algebra.py, distances and the Chebyshev ball in sets/distance.py, drawing in sets/_plot.py;
+all of them take the Polytope they work on and make new ones with its class, so none of them imports this module.
 
 Tolerances: rows of A are scaled to unit norm, so b and every ``tol`` below are Euclidean distances.
 Vertices closer than ``REL_TOL * scale`` and facets within that of each other are merged
@@ -17,26 +18,14 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from . import _algebra, _convert, _nd, _planar, _plot, distance
-from .distance import ChebyshevBall, distance_to_polytope, hausdorff_distance
+from ._checks import as_matrix
+from .distance import ChebyshevBall, distance_to_polytope
 
 __all__ = ["CONTAINS_TOL", "REL_TOL", "ChebyshevBall", "Polytope", "distance_to_polytope", "hausdorff_distance"]
 
 REL_TOL = _planar.REL_TOL
 CONTAINS_TOL = 1e-9
 """Default absolute slack (distance units) of contains / is_rpi / is_invariant."""
-
-
-def _as_matrix(M: ArrayLike, name: str) -> np.ndarray:
-    M = np.asarray(M, dtype=float)
-    if M.ndim == 0:
-        M = M.reshape(1, 1)
-    if M.ndim == 1:
-        M = M.reshape(1, -1) if name == "A" else M.reshape(-1, 1)
-    if M.ndim != 2:
-        raise ValueError(f"{name} must be a 2-D array, got shape {M.shape}")
-    if not np.all(np.isfinite(M)):
-        raise ValueError(f"{name} contains NaN or inf entries; pass finite numbers")
-    return M
 
 
 class Polytope:
@@ -56,7 +45,7 @@ class Polytope:
     # ------------------------------------------------------------------ construction
     def __init__(self, A: ArrayLike, b: ArrayLike) -> None:
         """P = {x : A x <= b}; A (m, n), b (m,), finite."""
-        A = _as_matrix(A, "A")
+        A = as_matrix(A, "A")
         b = np.asarray(b, dtype=float).reshape(-1)
         if b.shape[0] != A.shape[0]:
             raise ValueError(f"A has {A.shape[0]} rows but b has {b.shape[0]} entries; they must match")
@@ -160,13 +149,13 @@ class Polytope:
     def product(cls, parts: Sequence[Polytope]) -> Polytope:
         """P_1 × ... × P_k from the parts' minimal H-representations (block-diagonal rows; no vertices
         are enumerated: for the 6-D Z and W of the coupled model). See cartesian_product for two sets."""
-        return _algebra.product(parts)
+        return _algebra.product(cls, parts)
 
     @classmethod
     def minkowski_sum(cls, parts: Sequence[Polytope]) -> Polytope:
         """P_1 ⊕ ... ⊕ P_k (e.g. F_s = ⊕_{i<s} A_K^i W of mrpi_outer); in 2-D one edge merge of all the
         polygons, which is cheaper than k - 1 pairwise sums."""
-        return _algebra.minkowski_sum_many(parts)
+        return _algebra.minkowski_sum_many(cls, parts)
 
     # ------------------------------------------------------------------ representations
     @property
@@ -227,7 +216,7 @@ class Polytope:
             return len(self._need_vertices("is_empty")) == 0
         if self._V is not None:
             return len(self._V) == 0
-        if self._feasible and _nd.FAST:  # an earlier LP found a point
+        if self._feasible and _nd.KERNELS.fast:  # an earlier LP found a point
             return False
         empty = not _nd.is_feasible(*self._raw())
         if empty:
@@ -329,6 +318,8 @@ class Polytope:
 
     def __add__(self, other: Polytope | ArrayLike) -> Polytope:
         """Minkowski sum P ⊕ Q (paper eq. (9) tube {x̄} ⊕ Z); a vector is a translation."""
+        if not isinstance(other, Polytope):
+            return self.translate(other)
         return _algebra.minkowski_sum(self, other)
 
     def __radd__(self, other: Polytope | ArrayLike) -> Polytope:
@@ -336,6 +327,8 @@ class Polytope:
 
     def __sub__(self, other: Polytope | ArrayLike) -> Polytope:
         """Pontryagin difference P ⊖ Q = {x : x + Q ⊆ P} (paper eqs. (10), (11)); a vector translates."""
+        if not isinstance(other, Polytope):
+            return self.translate(-self._vector(other, "translate"))
         return _algebra.pontryagin_difference(self, other)
 
     def __neg__(self) -> Polytope:
@@ -440,3 +433,15 @@ class Polytope:
     def plot(self, ax: Any = None, **kwargs: Any) -> Any:
         """Draw a 2-D polytope (filled) or a 1-D interval on a matplotlib axis; returns the artist."""
         return _plot.plot(self, ax, **kwargs)
+
+
+def hausdorff_distance(P: Polytope, Q: Polytope) -> float:
+    """Exact Hausdorff distance max(max_{v∈vert P} d(v, Q), max_{v∈vert Q} d(v, P)) (section 6.2 test)."""
+    if not isinstance(P, Polytope) or not isinstance(Q, Polytope):
+        raise TypeError("hausdorff_distance needs two Polytopes")
+    P._check_same_dim(Q, "hausdorff_distance")
+    VP = P._need_vertices("hausdorff_distance")
+    VQ = Q._need_vertices("hausdorff_distance")
+    if len(VP) == 0 or len(VQ) == 0:
+        raise ValueError("hausdorff_distance needs nonempty polytopes")
+    return float(max(distance_to_polytope(VP, Q).max(), distance_to_polytope(VQ, P).max()))

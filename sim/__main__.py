@@ -34,15 +34,15 @@ def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
     p.add_argument("--fleet", type=number(1, 100, "vehicles", integer=True), default=None, metavar="N",
                    help="serve N vehicles from this one process: vehicle k is exactly `--instance I+k` (its own "
                         "ports and system id; I = --instance); every other flag applies to all; not with "
-                        "--lockstep or explicit ports (sim/fleet.py)")
+                        "--lockstep or explicit ports (sim/vehicle/fleet.py)")
     return p
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The sim's options (shared with `offboard sim`, which passes them through unchanged)."""
+    from sim.autopilot.modes import Flavour
+    from sim.autopilot.startup import StartupKind
     from sim.checks import number
-    from sim.modes import Flavour
-    from sim.startup import StartupKind
 
     g = p.add_argument_group("autopilot and links")
     g.add_argument("--autopilot", choices=[f.value for f in Flavour], default=Flavour.PX4.value,
@@ -106,16 +106,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="no event log on stderr (the ready line and the one-line exit summary stay)")
     p.add_argument("--truth-log", metavar="FILE", default=None,
                    help="write the true state (vehicle time, NED position and velocity, the estimate's error) as "
-                        "CSV at 50 Hz of vehicle time (sim/truth_log.py); `offboard identify LOG FILE` pairs it")
-    from sim.mqtt_truth import add_arguments as add_mqtt_arguments
+                        "CSV at 50 Hz of vehicle time (sim/truth/csv_log.py); `offboard identify LOG FILE` pairs it")
+    from sim.truth.mqtt import add_arguments as add_mqtt_arguments
 
-    add_mqtt_arguments(p)  # --mqtt URL --mqtt-vehicle NAME --mqtt-rate HZ (vehicle truth; sim/mqtt_truth.py)
+    add_mqtt_arguments(p)  # --mqtt URL --mqtt-vehicle NAME --mqtt-rate HZ (vehicle truth; sim/truth/mqtt.py)
 
 
 def config_from_args(args):
-    """argparse namespace -> sim.config.SimConfig; ValueError with the option name on bad input."""
-    from sim.config import DEFAULT_HOME, SimConfig
-    from sim.mavlink_io import parse_hostport
+    """argparse namespace -> sim.vehicle.config.SimConfig; ValueError with the option name on bad input."""
+    from sim.vehicle.config import DEFAULT_HOME, SimConfig
+    from sim.wire.mavlink_io import parse_hostport
 
     def addr(value, what):
         return None if value is None else parse_hostport(value, what)
@@ -142,8 +142,8 @@ def config_from_args(args):
         if not (-90 <= home[0] <= 90 and -180 <= home[1] <= 180):
             raise ValueError("--home: latitude must be in [-90, 90] and longitude in [-180, 180] degrees")
     start = _vec3(args.start_ned, "--start-ned")
-    from sim.estimate_noise import check_preset
-    from sim.startup import check_startup
+    from sim.autopilot.estimate_noise import check_preset
+    from sim.autopilot.startup import check_startup
 
     check_startup(args.startup, args.estimator_warmup)
     check_preset(args.estimate_noise)
@@ -168,7 +168,7 @@ def _signing_key(args):
     """--signing-key FILE -> 32-byte key or None; ValueError (one line, exit 2) for a loose or unreadable file."""
     if getattr(args, "signing_key", None) is None:
         return None
-    from sim.signing import load_key
+    from sim.wire.signing import load_key
 
     return load_key(args.signing_key, "--signing-key")
 
@@ -188,9 +188,9 @@ def _disturbances(args):
     if not any_set:
         return None
     try:
-        from sim.disturbances import DisturbanceConfig
+        from sim.physics.disturbances import DisturbanceConfig
     except ImportError:
-        raise ValueError("disturbance flags: sim.disturbances is not available in this build") from None
+        raise ValueError("disturbance flags: sim.physics.disturbances is not available in this build") from None
     return DisturbanceConfig(
         wall_point_ned=_vec3(args.wall_point, "--wall-point") if args.wall_point else None,
         wall_normal_ned=_vec3(args.wall_normal, "--wall-normal") if args.wall_normal else None,
@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     fleet = None
     try:
         cfg = config_from_args(args)
-        from sim import mqtt_truth
+        from sim.truth import mqtt as mqtt_truth
 
         truth_cfg = mqtt_truth.config_from_args(args)  # None without --mqtt; ValueError (exit 2) without paho
         if getattr(args, "fleet", None) is not None:
@@ -220,25 +220,23 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"sim: error: {exc}", file=sys.stderr)
         return 2
+    from sim.vehicle.process import install_signal_handlers
+
     if fleet is not None:
-        from sim.fleet import install_signal_handlers as fleet_signal_handlers
-
-        fleet_signal_handlers(fleet)
+        install_signal_handlers(fleet)
         return fleet.run()
-    from sim.app import install_signal_handlers
-
     install_signal_handlers(vehicle)
     return vehicle.run()
 
 
 def _build_vehicle(args, cfg, truth_cfg):
     """One vehicle, with its --truth-log and --mqtt outputs."""
-    from sim import mqtt_truth
-    from sim.app import Vehicle
+    from sim.truth import mqtt as mqtt_truth
+    from sim.vehicle.vehicle import Vehicle
 
     vehicle = Vehicle(cfg)
     if getattr(args, "truth_log", None):
-        from sim.truth_log import TruthLog
+        from sim.truth.csv_log import TruthLog
 
         try:
             vehicle.truth_log = TruthLog(args.truth_log)
@@ -253,11 +251,11 @@ def _build_vehicle(args, cfg, truth_cfg):
 
 
 def _build_fleet(args, cfg, truth_cfg):
-    """--fleet N: the N vehicles of one process (sim/fleet.py); ValueError / OSError as for one vehicle."""
+    """--fleet N: the N vehicles of one process (sim/vehicle/fleet.py); ValueError / OSError as for one vehicle."""
     if truth_cfg is not None or getattr(args, "truth_log", None):
         raise ValueError("--fleet: not with --mqtt or --truth-log (one vehicle's outputs); run one process per "
                          "vehicle for those")
-    from sim.fleet import Fleet, fleet_configs
+    from sim.vehicle.fleet import Fleet, fleet_configs
 
     return Fleet(fleet_configs(cfg, args.fleet))
 

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from .. import _nd  # the package: _nd.FAST is read when called (reference_path switches it)
 from .merge import unique_rows
+from .switch import KERNELS  # read when called: reference_path() switches it
 
 
 def linprog(*args: Any, **kwargs: Any) -> Any:
@@ -35,7 +35,7 @@ def is_feasible(A: np.ndarray, b: np.ndarray) -> bool:
     """True when {x : A x <= b} is nonempty (LP; no LP when the origin already satisfies it)."""
     n = A.shape[1]
     slack = 1e-10 * max(1.0, float(np.abs(b).max(initial=0)))
-    if _nd.FAST and np.all(0.0 <= b + slack):
+    if KERNELS.fast and np.all(0.0 <= b + slack):
         return True
     res = linprog(np.zeros(n), A_ub=A, b_ub=b + 1e-10 * max(1.0, float(np.abs(b).max(initial=0))),
                   bounds=[(None, None)] * n, method="highs")
@@ -51,7 +51,7 @@ def lp_bounded(A: np.ndarray) -> bool:
     m, n = A.shape
     if m <= n or np.linalg.matrix_rank(A) < n:
         return False
-    if _nd.FAST and _has_box_rows(A):
+    if KERNELS.fast and _has_box_rows(A):
         return True
     res = linprog(np.zeros(m), A_eq=A.T, b_eq=np.zeros(n), bounds=[(1.0, None)] * m, method="highs")
     return bool(res.status == 0)

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import _nd  # the package: _nd.FAST is read when called (reference_path switches it)
 from .._planar import REL_TOL, scale_of
+from .switch import KERNELS  # read when called: reference_path() switches it
 
 
 def close_pairs(M: np.ndarray, tol: float, p: float = 2.0) -> np.ndarray:
@@ -35,7 +35,7 @@ _PROBE = np.array([1.0, 0.6180339887498949, 0.41421356237309515, 0.7320508075688
 
 def unique_rows(M: np.ndarray, tol: float) -> np.ndarray:
     """Indices of rows of M kept after merging rows within tol (max-norm) of an earlier kept row."""
-    if _nd.FAST:
+    if KERNELS.fast:
         m = len(M)
         pairs = close_pairs(M, tol, p=np.inf)
         if len(pairs) == 0:
@@ -65,10 +65,10 @@ def merge_close_points(V: np.ndarray) -> np.ndarray:
     tol = REL_TOL * scale_of(V)
     from scipy.spatial import cKDTree
 
-    pairs = close_pairs(V, tol) if _nd.FAST else cKDTree(V).query_pairs(tol, output_type="ndarray")
+    pairs = close_pairs(V, tol) if KERNELS.fast else cKDTree(V).query_pairs(tol, output_type="ndarray")
     if len(pairs) == 0:
         return V
-    if _nd.FAST:  # the union-find below keeps the smallest index of each cluster: so do components
+    if KERNELS.fast:  # the union-find below keeps the smallest index of each cluster: so do components
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components
 
@@ -98,7 +98,7 @@ def merge_close_points(V: np.ndarray) -> np.ndarray:
 
 def unique_points(V: np.ndarray) -> np.ndarray:
     """np.unique(V, axis=0) (distinct rows, lexicographic order), by one lexsort."""
-    if not _nd.FAST or len(V) < 2:
+    if not KERNELS.fast or len(V) < 2:
         return np.unique(V, axis=0)
     S = V[np.lexsort(V.T[::-1])]
     return S[np.r_[True, np.any(S[1:] != S[:-1], axis=1)]]
@@ -106,7 +106,7 @@ def unique_points(V: np.ndarray) -> np.ndarray:
 
 def _first_of_each_row(R: np.ndarray) -> np.ndarray:
     """np.unique(R, axis=0, return_index=True)[1]: the first index of each distinct row (stable lexsort)."""
-    if not _nd.FAST or len(R) < 2:
+    if not KERNELS.fast or len(R) < 2:
         return np.unique(R, axis=0, return_index=True)[1]
     o = np.lexsort(R.T[::-1])
     S = R[o]

@@ -6,10 +6,10 @@ from __future__ import annotations
 import cdd
 import numpy as np
 
-from .. import _nd  # the package: _nd.FAST is read when called (reference_path switches it)
 from .._planar import scale_of
 from .lp import is_feasible, lp_bounded, lp_max
 from .merge import merge_close_points
+from .switch import KERNELS  # read when called: reference_path() switches it
 
 
 def cdd_h_to_v(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -39,12 +39,12 @@ def h_to_v(A: np.ndarray, b: np.ndarray, bounded: bool | None = None) -> tuple[n
     from scipy.spatial import QhullError  # (here: scipy.spatial costs ~0.4 s of start-up)
 
     m, n = A.shape
-    if not (bounded is True and _nd.FAST) and not lp_bounded(A):
+    if not (bounded is True and KERNELS.fast) and not lp_bounded(A):
         if not is_feasible(A, b):
             return np.zeros((0, n)), True
         return np.zeros((0, n)), False
     s = max(1.0, float(np.abs(b).max()))
-    if _nd.FAST and m and float(b.min()) > 1e-7 * s and float(b.min()) >= ORIGIN_MARGIN * float(b.max()):
+    if KERNELS.fast and m and float(b.min()) > 1e-7 * s and float(b.min()) >= ORIGIN_MARGIN * float(b.max()):
         # the origin is well inside (sets about an equilibrium): the Chebyshev radius is at least
         # min b > 1e-7 s, so the LP below would choose qhull too; polished vertices do not depend on
         # which interior point qhull used
@@ -89,7 +89,7 @@ def refine_vertices(V: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
     n = V.shape[1]
     s = max(1.0, scale_of(V))
     out = V.copy()
-    if _nd.FAST:
+    if KERNELS.fast:
         T = tight(V, A, b, 1e-6 * s)
         cnt = T.sum(axis=1)
         idx = np.nonzero(cnt >= n)[0]
@@ -146,10 +146,10 @@ def extreme_points(V: np.ndarray, A: np.ndarray, b: np.ndarray, ftol: float | No
         return V
     if ftol is None:
         ftol = 1e-9 * scale_of(V)
-    T = tight(V, A, b, ftol) if _nd.FAST else np.abs(V @ A.T - b) <= ftol
+    T = tight(V, A, b, ftol) if KERNELS.fast else np.abs(V @ A.T - b) <= ftol
     cnt = T.sum(axis=1)
     ok = cnt >= n
-    if _nd.FAST:
+    if KERNELS.fast:
         idx = np.nonzero(ok)[0]
         for c0 in range(0, len(idx), 2048):  # the same padded stacks as below, built without a loop
             blk = idx[c0:c0 + 2048]
