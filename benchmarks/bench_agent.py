@@ -47,7 +47,7 @@ def pct(a, q):
 
 
 async def one_run(controller: str, seed: int, duration: float, design):
-    from offboard.commands.demo import fly_demo
+    from offboard.flights.demo import fly_demo
 
     with tempfile.TemporaryDirectory() as d:
         holder = {}

@@ -56,7 +56,7 @@ import psutil
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from offboard.procs import exit_with_parent  # noqa: E402
+from offboard.processes.children import exit_with_parent  # noqa: E402
 
 STATS_PREFIX = "sim: stats "
 
@@ -322,7 +322,7 @@ def scenario_for(choice: str, workdir: Path) -> Path | None:
     if choice != "identified":
         print(f"scenario: {choice}")
         return Path(choice)
-    from offboard.simproc import SimProcess
+    from offboard.processes.simulator import SimProcess
 
     out, truth = workdir / "identified.toml", workdir / "identify-truth.csv"
     t0 = time.monotonic()

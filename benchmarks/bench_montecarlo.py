@@ -3,7 +3,7 @@
     python benchmarks/bench_montecarlo.py [--runs 50]
         linear closed-loop runs per second, per controller, against a baseline in the same process (the bare
         closed_loop.simulate call, without the montecarlo bookkeeping): median and p99 seconds per 10 s run
-        (100 steps) and the overhead ratio of offboard.montecarlo.
+        (100 steps) and the overhead ratio of offboard.montecarlo.campaign.
 
     python benchmarks/bench_montecarlo.py --parallel [--loop udp] [--runs 10] [--workers 2]
         the whole table (both controllers, --runs each; udp: one simulator process per flight, lockstep) in
@@ -49,7 +49,7 @@ def _load() -> str:
 
 def parallel(args) -> None:
     from offboard import TubeDesign
-    from offboard.montecarlo import format_table, run_montecarlo
+    from offboard.montecarlo.campaign import format_table, run_montecarlo
 
     design = TubeDesign.from_scenario(None)  # once, outside the timings (both sides use it)
     print(f"machine: {_machine()}")
@@ -84,7 +84,7 @@ def main() -> None:
     args.runs = args.runs or 50
     from offboard import TubeDesign
     from offboard.control.closed_loop import simulate
-    from offboard.montecarlo import linear_run
+    from offboard.montecarlo.campaign import linear_run
 
     design = TubeDesign.from_scenario(None)
     for controller in ("tube", "modified"):

@@ -37,7 +37,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from offboard.simproc import SimProcess, free_udp_port  # noqa: E402
+from offboard.processes.simulator import SimProcess, free_udp_port  # noqa: E402
 
 PY = sys.executable
 

@@ -18,8 +18,8 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim.mavlink_io import MAVLink, pack_v2  # noqa: E402
-from sim.signing import SigningGuard  # noqa: E402
+from sim.wire.mavlink_io import MAVLink, pack_v2  # noqa: E402
+from sim.wire.signing import SigningGuard  # noqa: E402
 
 
 def _batches(fn, n: int, k: int = 20) -> list[float]:

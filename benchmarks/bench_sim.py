@@ -33,8 +33,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim.params import load_params  # noqa: E402
-from sim.quadrotor import Quadrotor  # noqa: E402
+from sim.physics.params import load_params  # noqa: E402
+from sim.physics.quadrotor import Quadrotor  # noqa: E402
 
 STEP = 0.001
 HOVER_S = 1.0

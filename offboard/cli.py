@@ -10,9 +10,15 @@ import argparse
 import importlib
 import sys
 
-from offboard.checks import OneLineParser
 from offboard.commands import COMMANDS
+from offboard.commands.checks import OneLineParser
 from offboard.errors import ConfigError
+
+
+def _version() -> str:
+    import offboard
+
+    return str(offboard.__version__)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,6 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="offboard",
         description="Robust tube MPC for multirotor UAVs, flown over MAVLink.",
     )
+    parser.add_argument("--version", action="version", version=f"offboard (tubeflight) {_version()}",
+                        help="print the installed version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for _name, modname in COMMANDS.items():

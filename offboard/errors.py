@@ -2,8 +2,9 @@
 
   ConfigError       bad configuration or arguments (also a ValueError); the CLI prints one line and exits 2
   FlightRefused     a ConfigError raised before arming: the flight cannot start safely (offboard.agent)
-  LinkError         (offboard.link) the MAVLink link or the vehicle did not do what was asked
-  CommandError      (offboard.mqtt) a bad MQTT command (also a ValueError); answered, never raised into the flight
+  LinkError         (offboard.link.connection) the MAVLink link or the vehicle did not do what was asked
+  CommandError      (offboard.mqtt.commands) a bad MQTT command (also a ValueError); answered, never raised into
+                    the flight
   ExcitationFailed  (offboard.identify.excite) the excitation flight of `offboard identify --connect` did not complete
 
 ``except TubeflightError`` catches every failure the project itself reports; anything else is a bug.

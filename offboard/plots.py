@@ -45,12 +45,15 @@ def tube_extent(design) -> np.ndarray | None:
 
 
 def _z_projection(design, dims=(2, 3)):
-    """Vertices of Z projected on the state dimensions ``dims`` (for the phase plot), or None."""
+    """Vertices of Z projected on the state dimensions ``dims`` (for the phase plot), or None. An axis's Z may
+    have more coordinates than its state_index names (a lag axis: p, v and the lagged acceleration a): the
+    projection keeps the named ones."""
     for a in getattr(design, "axes", None) or []:
         idx = list(a.state_index)
         if all(d in idx for d in dims):
             try:
-                Z = a.Z if len(idx) == 2 else a.Z.project([idx.index(d) for d in dims])
+                coords = [idx.index(d) for d in dims]
+                Z = a.Z if a.Z.dim == len(coords) and coords == list(range(len(coords))) else a.Z.project(coords)
                 return np.asarray(Z.vertices)
             except Exception:
                 return None

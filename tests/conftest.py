@@ -24,11 +24,12 @@ def udp_port() -> int:
 
 @pytest.fixture
 def sim_process():
-    """A factory of simulator processes (offboard.simproc.SimProcess: `python -m sim` on free loopback ports):
+    """A factory of simulator processes (offboard.processes.simulator.SimProcess: `python -m sim` on free
+    loopback ports):
     `sim = sim_process(autopilot="ardupilot", speedup=4.0, ...)` builds one, not started (`await sim.start()`
     or `sim.start_sync()`); `sim_process(..., start=True)` also starts it. Every one is stopped at teardown,
     whatever the test did."""
-    from offboard.simproc import SimProcess
+    from offboard.processes.simulator import SimProcess
 
     made = []
 

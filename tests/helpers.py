@@ -2,8 +2,8 @@
 tests, a pymavlink peer on its links, the demo's summary checked against its tlog, MAVSDK polling, and
 hypothesis strategies. Imported as `from helpers import ...` (tests/ is on sys.path, beside conftest.py).
 
-The simulator itself is `offboard.simproc.SimProcess`, one class for the demo, the Monte Carlo runs and every
-test; the `sim_process` fixture (conftest.py) starts one and always stops it."""
+The simulator itself is `offboard.processes.simulator.SimProcess`, one class for the demo, the Monte Carlo runs
+and every test; the `sim_process` fixture (conftest.py) starts one and always stops it."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from offboard.logs import read_tlog  # noqa: E402
-from offboard.simproc import SimProcess  # noqa: E402
+from offboard.processes.simulator import SimProcess  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 NAN = math.nan
@@ -40,8 +40,9 @@ def sim_flag_options(*flags: str, gcs: bool = False) -> dict:
 
 
 def sim_from_flags(*flags: str, gcs: bool = False, start: bool = True) -> SimProcess:
-    """offboard.simproc.SimProcess with sim_flag_options(flags, gcs), started (waited for) unless ``start`` is
-    False. The client listens on ``.remote_port`` (the simulator's --udp-remote), sends to ``.listen_port``."""
+    """offboard.processes.simulator.SimProcess with sim_flag_options(flags, gcs), started (waited for) unless
+    ``start`` is False. The client listens on ``.remote_port`` (the simulator's --udp-remote), sends to
+    ``.listen_port``."""
     sim = SimProcess(**sim_flag_options(*flags, gcs=gcs))
     return sim.start_sync() if start else sim
 

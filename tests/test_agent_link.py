@@ -1,6 +1,6 @@
 """The MAVLink link against the real simulator process (loopback): heartbeat and flavour detection,
 SET_MESSAGE_INTERVAL, COMMAND_ACK handling, every frame in the tlog, UDP and TCP; and the agent's
-newest-state-only rule through a real duplicating/reordering UDP proxy (offboard.netem)."""
+newest-state-only rule through a real duplicating/reordering UDP proxy (offboard.netem.proxy)."""
 
 import asyncio
 
@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.commands.demo import SimProcess, _free_udp_port
 from offboard.errors import ConfigError
-from offboard.link import CommandRejected, Link, parse_url
+from offboard.link.connection import CommandRejected, Link, parse_url
 from offboard.logs import TlogWriter, read_tlog
+from offboard.processes.simulator import SimProcess
+from offboard.processes.simulator import free_udp_port as _free_udp_port
 
 
 def test_parse_url_forms_and_errors():
@@ -115,7 +116,7 @@ def test_agent_keeps_only_newest_state_through_duplicating_reordering_proxy(tmp_
     older LOCAL_POSITION_NED and every bad frame (counted), keeps answering the vehicle, and flies."""
     from offboard import TubeDesign
     from offboard.agent import Agent, AgentConfig
-    from offboard.netem import Impairment, UdpProxy
+    from offboard.netem.proxy import Impairment, UdpProxy
 
     async def main():
         agent_port, proxy_port = _free_udp_port(), _free_udp_port()

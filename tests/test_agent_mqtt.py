@@ -13,7 +13,7 @@ aiomqtt = pytest.importorskip("aiomqtt")
 from mqtt_broker import Broker, default_kind  # noqa: E402
 from test_demo import tlog_facts  # noqa: E402
 
-from offboard.commands.demo import SimProcess  # noqa: E402
+from offboard.processes.simulator import SimProcess  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

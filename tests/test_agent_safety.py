@@ -14,7 +14,8 @@ import pytest
 from helpers import GcsListener, check_summary_against_tlog, tlog_facts
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.commands.demo import SimProcess, fly_demo
+from offboard.flights.demo import fly_demo
+from offboard.processes.simulator import SimProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 PX4_HOLD = (4 << 16) | (3 << 24)
@@ -249,7 +250,7 @@ def test_abort_outside_x_stops_the_mpc_and_holds_at_the_first_boundary_beyond(tm
 
     from offboard.cli import main
     from offboard.control.scenario import load_scenario
-    from offboard.simproc import SimProcess as Sim
+    from offboard.processes.simulator import SimProcess as Sim
 
     lo, hi = (np.array(v) for v in (load_scenario(None).x_lower, load_scenario(None).x_upper))
     half = 0.5 * (hi - lo)

@@ -18,9 +18,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 from offboard.agent import Agent, AgentConfig  # noqa: E402
 from offboard.autopilots import NotReady  # noqa: E402
 from offboard.autopilots.base import Deadline  # noqa: E402
-from offboard.commands.demo import SimProcess  # noqa: E402
-from offboard.link import Link  # noqa: E402
+from offboard.link.connection import Link  # noqa: E402
 from offboard.logs import TlogWriter, read_tlog  # noqa: E402
+from offboard.processes.simulator import SimProcess  # noqa: E402
 
 TAKEOFF_D = -2.5  # NED down of the take-off height (2.5 m above the ground at d = 0)
 
@@ -111,12 +111,12 @@ def test_vehicle_sleep_ends_at_the_state_that_reaches_its_vehicle_time(design, t
         async with session(design, tmp_path, "px4") as agent:
             await agent.start_up()
             states = []  # every state's stamp, as the reader takes it
-            orig = agent._on_state
+            orig = agent.reader.on_state
 
             def spy(tb, *a):
                 states.append(tb)
                 return orig(tb, *a)
-            agent._on_state = spy
+            agent.reader.on_state = spy
             ends = []
             for s in (0.3, 0.25, 1.0, 0.05, 0.42) * 4:
                 t0 = agent.state.time_boot_ms

@@ -78,7 +78,7 @@ def test_demo_cli_json_tube_seed0(tmp_path, design):
 def test_lockstep_flights(tmp_path, design, controller, seed, references, state):
     import asyncio
 
-    from offboard.commands.demo import fly_demo
+    from offboard.flights.demo import fly_demo
 
     hold = 5.0 if references is None else 4.0
     # ready at t = 0 (startup "instant"): these flights are about the tube phase; the start-up is flown by the
@@ -120,7 +120,7 @@ def test_lockstep_is_reproducible(tmp_path, design):
     import asyncio
     import csv
 
-    from offboard.commands.demo import fly_demo
+    from offboard.flights.demo import fly_demo
 
     runs = []
     for k in range(2):

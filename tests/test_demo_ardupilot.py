@@ -14,7 +14,7 @@ def test_ardupilot_lockstep_flight(tmp_path, controller):
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     from offboard import TubeDesign
-    from offboard.commands.demo import fly_demo
+    from offboard.flights.demo import fly_demo
 
     design = TubeDesign.from_scenario(None)
     s = asyncio.run(fly_demo(controller=controller, autopilot="ardupilot", seed=2, out=tmp_path, design=design,
@@ -34,7 +34,7 @@ def test_ardupilot_interrupt_brakes(tmp_path):
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     from offboard import TubeDesign
-    from offboard.commands.demo import fly_demo
+    from offboard.flights.demo import fly_demo
     from offboard.logs import read_tlog
 
     held = {}

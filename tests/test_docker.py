@@ -99,7 +99,7 @@ def test_agent_command_in_compose_parses_with_offboard_fly():
     if "--mqtt" not in options:
         pytest.skip("offboard fly has no --mqtt option yet (offboard.mqtt.add_mqtt_arguments adds it)")
     args = fly.parse_args(services()["agent"]["command"][2:])
-    from offboard.mqtt import config_from_args
+    from offboard.mqtt.bridge import config_from_args
 
     cfg = config_from_args(args)
     assert (cfg.host, cfg.port, cfg.prefix) == ("mosquitto", 1883, "tubeflight")

@@ -18,8 +18,8 @@ from offboard.vocab import COMMANDING_PHASES, MPC_PHASES, Autopilot, Outcome, Ph
 def error_kinds():
     from offboard.autopilots.base import NotReady
     from offboard.identify.excite import ExcitationFailed
-    from offboard.link import CommandRejected, LinkError
-    from offboard.mqtt import CommandError
+    from offboard.link.connection import CommandRejected, LinkError
+    from offboard.mqtt.bridge import CommandError
 
     return [ConfigError, FlightRefused, LinkError, CommandRejected, NotReady, CommandError, ExcitationFailed]
 
@@ -30,7 +30,7 @@ def test_every_error_kind_is_a_tubeflight_error(kind):
 
 
 def test_the_value_errors_stay_value_errors():
-    from offboard.mqtt import CommandError
+    from offboard.mqtt.bridge import CommandError
 
     for kind in (ConfigError, FlightRefused, CommandError):
         assert issubclass(kind, ValueError)
@@ -85,7 +85,7 @@ def test_flight_report_outcome_reads_as_before():
 def test_the_project_classes_fit_the_agent_protocols():
     from offboard import ModifiedTubeMPC, TubeDesign, TubeMPC
     from offboard.agent import TubeMission
-    from offboard.agent_types import Controller, Design, Mission
+    from offboard.agent.protocols import Controller, Design, Mission
     from offboard.identify.excite import ExcitationMission, Plan, _NoDesign
 
     design = TubeDesign.from_scenario(None)

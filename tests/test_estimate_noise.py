@@ -1,4 +1,4 @@
-"""The estimate's error process (sim/estimate_noise.py) and the split of W into the model's part and the
+"""The estimate's error process (sim/autopilot/estimate_noise.py) and the split of W into the model's part and the
 estimator's one-step change (offboard/identify/split_w.py), against their closed forms."""
 
 import math
@@ -9,7 +9,7 @@ import pytest
 from offboard.identify.readers import Flight, States
 from offboard.identify.residual_set import fit_set
 from offboard.identify.split_w import error_box, estimation_steps, gaussian_tail, summed_box
-from sim.estimate_noise import PRESETS, EstimateNoise, autocorrelation
+from sim.autopilot.estimate_noise import PRESETS, EstimateNoise, autocorrelation
 
 
 def _series(preset: str, seconds: float, dt: float = 0.01, seed: int = 4) -> np.ndarray:

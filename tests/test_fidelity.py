@@ -99,7 +99,7 @@ def test_the_fit_reproduces_the_table_scenario_W():
 
 
 def test_flight_scenario_keeps_the_derived_W_and_disturbs_the_simulator():
-    from offboard.commands.demo import sim_disturbance_args
+    from offboard.flights.demo import sim_disturbance_args
     from offboard.frames import ReferenceFrame
 
     sc = load_scenario()  # the default: what demo and fly use

@@ -31,7 +31,7 @@ from offboard.cli import build_parser
 from offboard.cli import main as offboard_main
 from offboard.control.scenario import load_scenario, parse_scenario
 from offboard.errors import ConfigError
-from offboard.simproc import SimProcess
+from offboard.processes.simulator import SimProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 # random examples per property test: modest in the suite; FUZZ_INPUTS_EXAMPLES=1000 for a long search

@@ -23,7 +23,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from offboard.simproc import SimProcess  # noqa: E402
+from offboard.processes.simulator import SimProcess  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ABSURD_FLOATS = [float("nan"), float("inf"), float("-inf"), 1e38, -1e38, 3.4e38, -0.0, 0.0, 1e-45, 12345.678]
@@ -171,8 +171,9 @@ def flood(n: int, seed: int) -> list[bytes]:
 
 # ------------------------------------------------------------------------------------------ the vehicle
 class SimUnderTest(SimProcess):
-    """The simulator (offboard.simproc.SimProcess) in real time on free loopback ports, NOT quiet (its stderr
-    names handler errors), with the offboard peer's socket ``rx`` bound where the vehicle sends, before it starts.
+    """The simulator (offboard.processes.simulator.SimProcess) in real time on free loopback ports, NOT quiet (its
+    stderr names handler errors), with the offboard peer's socket ``rx`` bound where the vehicle sends, before it
+    starts.
     ``listen``/``remote``/``tcp``: the vehicle's UDP port, the peer's, the ArduPilot flavour's TCP server."""
 
     def __init__(self, tmp_path: Path, autopilot: str = "px4"):

@@ -21,7 +21,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from realtime_lock import alone  # noqa: E402
 
 from offboard.cli import main  # noqa: E402
-from offboard.simproc import SimProcess  # noqa: E402
+from offboard.processes.simulator import SimProcess  # noqa: E402
 
 
 def _base(tmp_path, k_poles) -> list[str]:

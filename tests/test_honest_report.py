@@ -1,7 +1,7 @@
 """Honest reporting of the tube MPC flights: what the guarantee rests on, measured, and said.
 
 Real parts only: the simulator process over UDP on 127.0.0.1, the real agent and link, the netem proxy
-(offboard/netem.py) for a lossy, delayed link, the `offboard fly` / `demo` / `montecarlo` CLIs.
+(offboard/netem/proxy.py) for a lossy, delayed link, the `offboard fly` / `demo` / `montecarlo` CLIs.
 - a demo's summary (and summary.json) carries the tube figures (in-tube fraction, worst Z gauge, residuals
   outside W, stale periods) and the link's (loss by sequence number, latency, probes), each checked against
   the flight's own logs (steps.csv, the tlog re-read with pymavlink);
@@ -78,10 +78,10 @@ def tlog_seq_loss(tlog, system=1):
 @pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_demo_summary_carries_tube_and_link_figures_that_match_its_logs(tmp_path, design):
-    from offboard.commands.demo import fly_demo
-    from offboard.demo_summary import format_summary
+    from offboard.flights.demo import fly_demo
+    from offboard.flights.summary import format_summary
     from offboard.logs import read_steps
-    from offboard.montecarlo_stats import z_gauge
+    from offboard.montecarlo.stats import z_gauge
 
     s = asyncio.run(fly_demo(out=tmp_path, design=design, plots=False, duration_s=2.0,
                              sim_extra=("--startup", "instant")))
@@ -115,12 +115,12 @@ def test_demo_summary_carries_tube_and_link_figures_that_match_its_logs(tmp_path
 async def _proxy_flight(tmp_path, design, forward, reverse, hold_s, probe_hz, state_rate_hz=50.0):
     """A real-time flight (speedup 1, instant start-up) with every datagram through a netem UdpProxy."""
     from offboard.agent import Agent, AgentConfig, default_reference_ned
-    from offboard.commands.demo import sim_disturbance_args
+    from offboard.flights.demo import sim_disturbance_args
     from offboard.frames import ReferenceFrame
-    from offboard.link import Link
+    from offboard.link.connection import Link
     from offboard.logs import StepLog, TlogWriter
-    from offboard.netem import UdpProxy
-    from offboard.simproc import SimProcess
+    from offboard.netem.proxy import UdpProxy
+    from offboard.processes.simulator import SimProcess
 
     agent_port, proxy_port = free_port(), free_port()
     proxy = UdpProxy(("127.0.0.1", proxy_port), ("127.0.0.1", agent_port), forward=forward, reverse=reverse,
@@ -137,12 +137,12 @@ async def _proxy_flight(tmp_path, design, forward, reverse, hold_s, probe_hz, st
     try:
         await link.open()
         agent = Agent(link, design, cfg, steplog=StepLog(tmp_path / "steps.csv"))
-        orig = agent._ctrl_step
+        orig = agent.tube.ctrl_step
 
         def spy(x_rel, tb, age_s):  # what the controller is given
             seen_ages.append(age_s)
             return orig(x_rel, tb, age_s)
-        agent._ctrl_step = spy
+        agent.tube.ctrl_step = spy
         report = await agent.run()
     finally:
         await link.close()
@@ -155,8 +155,8 @@ async def _proxy_flight(tmp_path, design, forward, reverse, hold_s, probe_hz, st
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_netem_loss_and_latency_are_measured_and_the_age_is_given_to_the_controller(tmp_path, design):
-    from offboard.commands.fly import flight_summary, format_flight_summary
-    from offboard.netem import Impairment
+    from offboard.flights.summary import flight_summary, format_flight_summary
+    from offboard.netem.proxy import Impairment
 
     delay = 0.040
     fwd = Impairment(loss=0.10, delay_s=delay, duplicate=0.05)  # vehicle -> agent
@@ -207,7 +207,7 @@ def _frame(report, design):
 
 async def _fly_cli(tmp_path, scenario, *extra, name="fly"):
     """`offboard fly` (its own process) against the simulator (lockstep, instant start-up)."""
-    from offboard.simproc import SimProcess
+    from offboard.processes.simulator import SimProcess
 
     sim = SimProcess(lockstep=True, seed=0, startup="instant")
     await sim.start()
@@ -311,7 +311,7 @@ def test_outcome_line_names_the_steps_and_why():
 
 
 def test_outcome_line_names_the_constraint_violations_in_the_telemetry():
-    from offboard.agent_report import with_violations
+    from offboard.agent.report import with_violations
 
     line = "completed, tube NOT held on 99 steps (x - x̄ outside Z on 93)"
     counted = {"state": 0, "input": 0, "state_samples": 505, "input_samples": 100}

@@ -13,7 +13,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from offboard.cli import main  # noqa: E402
-from offboard.simproc import SimProcess  # noqa: E402
+from offboard.processes.simulator import SimProcess  # noqa: E402
 
 
 def fly_identify(tmp_path, sim_extra=(), args=(), seed=0, tag="a"):
@@ -118,8 +118,8 @@ def test_doublets_are_cut_to_stay_in_the_box(tmp_path, capsys):
     on them): the doublets are cut before the predicted position leaves the box, and the truth stays near it."""
     code, res, out, truth, err = fly_identify(tmp_path, sim_extra=["--wind", "1,0,0", "--drag", "0.3"],
                                               args=["--box", "0.6", "--duration", "0.8", "--rate", "50",
-                                                    "--setpoint-copies", "2"])
-    assert code == 0, err
+                                                    "--setpoint-copies", "2", "--allow-weak-excitation"])
+    assert code == 0, err  # (cut doublets excite little: the W is written only on request)
     ex = res["excitation"]
     # flown as `fly --rate 50 --setpoint-copies 2` would be: each new acceleration setpoint twice back to back
     # (the tlog holds every frame the agent sent; re-sends between periods are in wall time, and a lockstep

@@ -145,7 +145,7 @@ def _fly_killed(tmp_path):
     """`offboard fly` in real time against `python -m sim` through the relay, SIGKILLed in the tube phase."""
     import threading
 
-    from offboard.simproc import SimProcess
+    from offboard.processes.simulator import SimProcess
 
     agent_port = free_port()
     relay = Relay(agent_port)

@@ -1,4 +1,4 @@
-"""offboard/link_decode.py: the receive path's fast decoder gives exactly pymavlink's messages for datagrams of
+"""offboard/link/decode.py: the receive path's fast decoder gives exactly pymavlink's messages for datagrams of
 whole unsigned MAVLink 2 frames, and hands back (None) everything pymavlink must judge itself."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from offboard.link_decode import FrameDecoder  # noqa: E402
+from offboard.link.decode import FrameDecoder  # noqa: E402
 
 # what a PX4 or ArduPilot link carries, fixed fields and arrays/strings alike
 TYPES = ["LOCAL_POSITION_NED", "POSITION_TARGET_LOCAL_NED", "HEARTBEAT", "SYS_STATUS", "EXTENDED_SYS_STATE",
@@ -135,9 +135,9 @@ def test_the_agents_link_decodes_a_px4_vehicles_stream_fast(tmp_path):
     frame received, byte for byte as it arrived (the same count as the link's own)."""
     import asyncio
 
-    from offboard.link import Link
+    from offboard.link.connection import Link
     from offboard.logs import TlogWriter, read_tlog
-    from offboard.simproc import SimProcess
+    from offboard.processes.simulator import SimProcess
 
     async def main():
         with SimProcess(lockstep=False, startup="instant") as sim:

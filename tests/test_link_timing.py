@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from offboard.cli import main
-from offboard.commands.fly import format_tube_lines
 from offboard.control.scenario import load_scenario
+from offboard.flights.summary import format_tube_lines
 from offboard.identify.link_timing import accepts, jitter_budget, link_timing_box, widened
 
 DT = 0.1

@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.errors import ConfigError
 from offboard.logs import LogFailures, StepLog, TlogWriter, demo_out_dir, open_log, read_steps
-from offboard.simproc import SimProcess
+from offboard.processes.simulator import SimProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 FULL = "/dev/full"

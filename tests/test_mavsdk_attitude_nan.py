@@ -17,7 +17,7 @@ import math
 import pytest
 from helpers import sim_from_flags
 
-from offboard.simproc import SimProcess
+from offboard.processes.simulator import SimProcess
 
 pytest.importorskip("mavsdk")
 # mavsdk ships no type information (no stubs, no py.typed)

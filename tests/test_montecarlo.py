@@ -25,7 +25,7 @@ def design():
 def test_z_gauge_agrees_with_Z_membership(design):
     """gauge <= 1 exactly on Z: Z's vertices have gauge 1, scaled ones scale it, random points agree with
     Polytope.contains."""
-    from offboard.montecarlo_stats import z_gauge
+    from offboard.montecarlo.stats import z_gauge
 
     rng = np.random.default_rng(0)
     for a in design.axes:
@@ -46,7 +46,7 @@ def test_z_gauge_agrees_with_Z_membership(design):
 
 
 def test_margins_sign_matches_X_and_U(design):
-    from offboard.montecarlo_stats import input_margins, state_margins
+    from offboard.montecarlo.stats import input_margins, state_margins
 
     sc = design.scenario
     lo, hi = sc.x_lower, sc.x_upper
@@ -60,7 +60,7 @@ def test_margins_sign_matches_X_and_U(design):
 
 
 def test_random_x0_lies_in_each_controllers_start_set(design):
-    from offboard.montecarlo_loops import sample_initial_state
+    from offboard.montecarlo.loops import sample_initial_state
 
     rng = np.random.default_rng(3)
     for _ in range(20):
@@ -74,7 +74,7 @@ def test_random_x0_lies_in_each_controllers_start_set(design):
 @pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_linear_20_runs_both_controllers_hold_the_tube(design):
-    from offboard.montecarlo import run_montecarlo
+    from offboard.montecarlo.campaign import run_montecarlo
 
     for dist, x0 in (("model", "scenario"), ("extreme", "random")):
         sums = run_montecarlo(design, runs=20, loop="linear", seed=5, disturbance=dist, x0=x0, progress=False)
@@ -92,14 +92,14 @@ def test_linear_20_runs_both_controllers_hold_the_tube(design):
 
 
 def test_linear_runs_are_seeded(design):
-    from offboard.montecarlo_loops import linear_run
+    from offboard.montecarlo.loops import linear_run
 
     a, b, c = (linear_run(design, "tube", s, 30) for s in (7, 7, 8))
     assert a == b and a.max_z_gauge != c.max_z_gauge
 
 
 def test_bad_options_are_config_errors(design):
-    from offboard.montecarlo import run_montecarlo
+    from offboard.montecarlo.campaign import run_montecarlo
 
     for kw, word in (({"loop": "udp", "disturbance": "extreme"}, "--disturbance"), ({"runs": 0}, "--runs"),
                      ({"loop": "serial"}, "--loop"), ({"duration_s": -1.0}, "--duration"),

@@ -273,8 +273,8 @@ def test_bad_parallel_options_exit_2(tmp_path):
 
 @pytest.mark.timeout(60)
 def test_runner_orders_and_cancels():
-    """offboard.runner: every index once whatever the backend; a task's error reaches the caller."""
-    from offboard.runner import Runner
+    """offboard.processes.runner: every index once whatever the backend; a task's error reaches the caller."""
+    from offboard.processes.runner import Runner
 
     for workers in (1, 2):
         with Runner(workers=workers) as r:

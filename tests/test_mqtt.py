@@ -18,7 +18,7 @@ import pytest
 from mqtt_broker import Broker, available_kinds, default_kind, make_test_tls, mosquitto_path
 
 from offboard.errors import ConfigError
-from offboard.mqtt import (
+from offboard.mqtt.bridge import (
     Command,
     CommandError,
     MqttBridge,
@@ -194,7 +194,7 @@ def test_telemetry_status_and_events(kind):
 
 _KILLED_BRIDGE = """
 import asyncio, sys
-from offboard.mqtt import MqttBridge, MqttConfig
+from offboard.mqtt.bridge import MqttBridge, MqttConfig
 async def main():
     b = MqttBridge(MqttConfig.from_url(sys.argv[1], keepalive_s=60), "doomed")
     await b.start()
@@ -456,7 +456,7 @@ def test_a_late_offline_on_our_status_is_corrected_while_connected():
 def docstring_example() -> str:
     import textwrap
 
-    import offboard.mqtt as module
+    import offboard.mqtt.bridge as module
 
     doc = module.__doc__
     start = doc.index("    import asyncio\n")

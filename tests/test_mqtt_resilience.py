@@ -25,8 +25,8 @@ aiomqtt = pytest.importorskip("aiomqtt")
 from conftest import free_port  # noqa: E402
 from mqtt_broker import Broker, default_kind  # noqa: E402
 
-from offboard.commands.demo import SimProcess  # noqa: E402
-from offboard.mqtt import MqttBridge, MqttConfig  # noqa: E402
+from offboard.mqtt.bridge import MqttBridge, MqttConfig  # noqa: E402
+from offboard.processes.simulator import SimProcess  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_broker = pytest.mark.skipif(default_kind() is None, reason="no MQTT broker available")
@@ -253,7 +253,7 @@ def test_fly_with_the_broker_down_then_up_then_lost_flies_says_so_and_acts_on_co
 def test_a_command_that_fails_to_apply_does_not_make_later_hold_and_land_unavailable():
     """fly's command applier: one command whose application raises is reported (event command_failed) and the
     next ones are still applied."""
-    from offboard.commands.fly import _apply_commands
+    from offboard.flights.remote import apply_mqtt_commands
 
     broker = Broker.start()
 
@@ -274,7 +274,7 @@ def test_a_command_that_fails_to_apply_does_not_make_later_hold_and_land_unavail
         agent = Agent()
         b = MqttBridge(MqttConfig.from_url(broker.url), vehicle="uav3")
         await b.start()
-        applier = asyncio.create_task(_apply_commands(b, agent))
+        applier = asyncio.create_task(apply_mqtt_commands(b, agent))
         try:
             assert await b.wait_connected(10)
             events = []

@@ -14,7 +14,7 @@ import pytest
 
 from offboard.commands.netem import parse_partition, parse_probability, parse_seconds, parse_spec
 from offboard.errors import ConfigError
-from offboard.netem import Impairment, UdpProxy
+from offboard.netem.proxy import Impairment, UdpProxy
 
 REPO = Path(__file__).resolve().parents[1]
 HDR = struct.Struct("<Id")  # sequence number, loop time at send

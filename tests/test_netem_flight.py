@@ -1,4 +1,4 @@
-"""Flights through the netem fault-injection proxy (offboard/netem.py) over 127.0.0.1.
+"""Flights through the netem fault-injection proxy (offboard/netem/proxy.py) over 127.0.0.1.
 
     sim (python -m sim) --udp-remote--> [UdpProxy listen] ==impaired==> agent (udpin) ; replies go back the
     same way (the proxy is a NAT: the agent answers the proxy's upstream socket, the proxy the sim's port).
@@ -77,12 +77,12 @@ async def fly_through_proxy(tmp_path, design, controller, *, forward, reverse, s
     The vehicle is ready at t = 0 (startup "instant"): these flights are about the link, not the estimator's
     warm-up (35 s of real time with the realistic start-up)."""
     from offboard.agent import Agent, AgentConfig
-    from offboard.commands.demo import sim_disturbance_args
+    from offboard.flights.demo import sim_disturbance_args
     from offboard.frames import ReferenceFrame
-    from offboard.link import Link
+    from offboard.link.connection import Link
     from offboard.logs import StepLog, TlogWriter
-    from offboard.netem import UdpProxy
-    from offboard.simproc import SimProcess
+    from offboard.netem.proxy import UdpProxy
+    from offboard.processes.simulator import SimProcess
 
     agent_port, proxy_port = free_port(), free_port()
     proxy = UdpProxy(("127.0.0.1", proxy_port), ("127.0.0.1", agent_port), forward=forward, reverse=reverse,
@@ -105,12 +105,12 @@ async def fly_through_proxy(tmp_path, design, controller, *, forward, reverse, s
         await link.open()
         agent = Agent(link, design, cfg, steplog=StepLog(csv_path))
         if during_tube is not None:
-            orig = agent._start_tube
+            orig = agent.tube.start
 
             def start_tube(x_rel, tb):
                 orig(x_rel, tb)
                 during_tube(proxy, agent)
-            agent._start_tube = start_tube
+            agent.tube.start = start_tube
         report = await agent.run()
         await asyncio.sleep(1.5)  # the vehicle's mode after the agent is done
     finally:
@@ -124,7 +124,7 @@ async def fly_through_proxy(tmp_path, design, controller, *, forward, reverse, s
 
 def violations(report, design):
     from offboard.agent import default_reference_ned
-    from offboard.demo_summary import count_violations, state_input_boxes_ned
+    from offboard.flights.summary import count_violations, state_input_boxes_ned
     from offboard.frames import ReferenceFrame
 
     frame = ReferenceFrame(report.reference_ned or default_reference_ned(design.scenario.x0, 2.0))
@@ -136,7 +136,7 @@ def violations(report, design):
 @pytest.mark.realtime
 @pytest.mark.timeout(120)
 def test_lossy_delayed_link_both_controllers_no_violation(tmp_path, design):
-    from offboard.netem import Impairment
+    from offboard.netem.proxy import Impairment
 
     imp = Impairment(loss=0.10, delay_s=0.020, jitter_s=0.010)
 
@@ -146,7 +146,7 @@ def test_lossy_delayed_link_both_controllers_no_violation(tmp_path, design):
             for k, c in enumerate(("tube", "modified"))))
 
     from offboard.logs import read_steps
-    from offboard.montecarlo_stats import z_gauge
+    from offboard.montecarlo.stats import z_gauge
 
     for (report, proxy, _, _, csv), controller in zip(asyncio.run(main()), ("tube", "modified"), strict=True):
         assert report.outcome == "completed", (controller, report.message)
@@ -186,7 +186,7 @@ def answered_times(tlog_path):
 @pytest.mark.timeout(120)
 def test_duplicated_reordered_datagrams_never_make_the_agent_go_back_in_time(tmp_path, design):
     from offboard.logs import read_steps
-    from offboard.netem import Impairment
+    from offboard.netem.proxy import Impairment
 
     imp = Impairment(duplicate=0.5, reorder=0.4, reorder_delay_s=0.035, delay_s=0.005, jitter_s=0.005)
     report, proxy, _, tlog, csv = asyncio.run(fly_through_proxy(
@@ -212,7 +212,7 @@ def test_duplicated_reordered_datagrams_never_make_the_agent_go_back_in_time(tmp
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_partition_longer_than_offboard_loss_puts_vehicle_in_hold_agent_stays_out(tmp_path, design):
-    from offboard.netem import Impairment
+    from offboard.netem.proxy import Impairment
 
     loop_times = {}
 

@@ -14,7 +14,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from conftest import free_port  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
-from offboard.netem import Impairment, ProxyThread, UdpProxy  # noqa: E402
+from offboard.netem.proxy import Impairment, ProxyThread, UdpProxy  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

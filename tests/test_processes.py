@@ -125,7 +125,7 @@ def test_agent_udpin_on_a_busy_port_names_the_address_and_its_user(tmp_path):
 
 
 def test_port_owner_finds_udp_and_tcp_holders_and_says_nothing_when_free():
-    from offboard.procs import port_owner
+    from offboard.processes.children import port_owner
 
     u = _hold_udp_port()
     t = socket.socket(socket.AF_INET, socket.SOCK_STREAM)

@@ -30,7 +30,7 @@ def design():
 
 
 def fly(tmp_path, design, **kw):
-    from offboard.commands.demo import fly_demo
+    from offboard.flights.demo import fly_demo
 
     status = []
     kw.setdefault("duration_s", 3.0)
@@ -171,7 +171,7 @@ def test_recorded_px4_chunked_refusal_reassembles_whole():
         pytest.skip(f"the recorded flights are not here ({FLIGHTS})")
     from pymavlink import mavutil
 
-    from offboard.statustext import StatusTextAssembler
+    from offboard.link.statustext import StatusTextAssembler
 
     asm, texts = StatusTextAssembler(), []
     m = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
@@ -187,7 +187,7 @@ def test_recorded_px4_chunked_refusal_reassembles_whole():
 
 
 def test_chunks_out_of_order_duplicated_or_lost():
-    from offboard.statustext import StatusTextAssembler
+    from offboard.link.statustext import StatusTextAssembler
 
     now = [0.0]
     asm = StatusTextAssembler(max_age_s=1.0, clock=lambda: now[0])

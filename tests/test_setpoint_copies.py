@@ -14,7 +14,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from offboard.cli import main  # noqa: E402
 from offboard.logs import read_tlog  # noqa: E402
-from offboard.simproc import SimProcess  # noqa: E402
+from offboard.processes.simulator import SimProcess  # noqa: E402
 
 ACCEL_ONLY = 0x0C3F
 

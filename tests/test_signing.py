@@ -74,8 +74,8 @@ def _armed(c: Client) -> bool:
 
 # ------------------------------------------------------------------------------------------- key files
 def test_key_file_raw_bytes_passphrase_and_both_sides_agree(tmp_path):
-    from offboard.signing import load_key as agent_key
-    from sim.signing import load_key as vehicle_key
+    from offboard.link.signing import load_key as agent_key
+    from sim.wire.signing import load_key as vehicle_key
 
     raw = bytes(range(32))
     f = _key_file(tmp_path / "raw", raw)
@@ -91,8 +91,8 @@ def test_key_file_raw_bytes_passphrase_and_both_sides_agree(tmp_path):
 @pytest.mark.parametrize("mode", [0o640, 0o604, 0o660, 0o644])
 def test_loose_key_file_is_refused_on_both_sides(tmp_path, mode):
     from offboard.errors import ConfigError
-    from offboard.signing import load_key as agent_key
-    from sim.signing import load_key as vehicle_key
+    from offboard.link.signing import load_key as agent_key
+    from sim.wire.signing import load_key as vehicle_key
 
     f = _key_file(tmp_path / "key", b"secret\n", mode)
     with pytest.raises(ConfigError, match="chmod 600"):
@@ -103,7 +103,7 @@ def test_loose_key_file_is_refused_on_both_sides(tmp_path, mode):
 
 def test_empty_or_missing_key_file_is_refused(tmp_path):
     from offboard.errors import ConfigError
-    from offboard.signing import load_key
+    from offboard.link.signing import load_key
 
     with pytest.raises(ConfigError, match="empty"):
         load_key(str(_key_file(tmp_path / "empty", b"\n")))
@@ -112,7 +112,7 @@ def test_empty_or_missing_key_file_is_refused(tmp_path):
 
 
 def test_signing_timestamp_is_mavlinks_10us_since_2015():
-    from offboard.signing import signing_timestamp
+    from offboard.link.signing import signing_timestamp
 
     assert signing_timestamp(1420070400.0) == 0
     assert signing_timestamp(1420070401.5) == 150_000
@@ -259,7 +259,7 @@ def test_unsigned_heartbeat_is_allowed_and_counted_as_such(key_file):
 
 # ------------------------------------------------------------------------------------- the agent side
 async def _agent_link_against(sim: SimProcess, port: int, key: bytes, require: bool):
-    from offboard.link import Link, LinkError
+    from offboard.link.connection import Link, LinkError
 
     link = Link(f"udpin:127.0.0.1:{port}", signing_key=key, require_signing=require)
     await link.open()

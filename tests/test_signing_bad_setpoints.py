@@ -1,7 +1,7 @@
 """Untrusted setpoint values: the vehicle refuses NaN/inf and absurd magnitudes (rate-limited
 STATUSTEXT, the last good setpoint stays in force); the agent never sends a non-finite or out-of-U command.
 
-Bounds (sim/autopilot_setpoints.py): |a| <= 100 m/s^2, |v| <= 100 m/s, each |position| <= 10 km, |yaw| <= 4 pi,
+Bounds (sim/autopilot/setpoints.py): |a| <= 100 m/s^2, |v| <= 100 m/s, each |position| <= 10 km, |yaw| <= 4 pi,
 |yaw rate| <= 20 rad/s, on the fields the type_mask uses.
 """
 
@@ -103,7 +103,7 @@ def test_vehicle_accepts_a_large_but_sane_setpoint():
 def agent():
     from offboard import TubeDesign
     from offboard.agent import Agent, AgentConfig
-    from offboard.link import Link
+    from offboard.link.connection import Link
 
     return Agent(Link("udpin:127.0.0.1:9"), TubeDesign.from_scenario(None), AgentConfig())
 
@@ -126,7 +126,7 @@ wild = st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from([1e300, 
 @given(st.tuples(wild, wild, wild))
 def test_agent_command_is_finite_and_inside_U_whatever_the_controller_returns(agent, u):
     lo, hi = _u_box_ned(agent)
-    assert _inside(agent._safe_accel(u), lo, hi)
+    assert _inside(agent.safe_accel(u), lo, hi)
 
 
 @settings(max_examples=60, deadline=None)
@@ -139,11 +139,11 @@ def test_agent_transit_setpoint_is_finite_and_speed_limited_whatever_the_state(a
     s = State()
     s.pos, s.vel = np.array(pos, dtype=float), np.array(vel, dtype=float)
     agent.state.pos = np.zeros(3)
-    agent._start_transit()
-    prev = np.array(agent._carrot)
+    agent.control.start_transit()
+    prev = np.array(agent.control.transit.carrot)
     with np.errstate(all="ignore"):
         for k in range(3):
-            c = np.asarray(agent._advance_carrot(s, 100 * (k + 1)), dtype=float)
+            c = np.asarray(agent.control.advance_carrot(s, 100 * (k + 1)), dtype=float)
             assert np.all(np.isfinite(c))
             assert np.linalg.norm(c - prev) <= agent.cfg.transit_speed_mps * agent.dt_ms / 1000.0 + 1e-9
             prev = c
@@ -158,11 +158,11 @@ def test_agent_command_from_a_non_finite_state_is_finite_and_inside_U(agent, con
     lo, hi = _u_box_ned(agent)
     for x in (np.full(6, np.nan), np.array([np.inf, 0, 0, 0, 0, 0]), np.array([1e9, -1e9, 0, 0, 1e9, 0])):
         res = ctrl.step(x)
-        assert _inside(agent._safe_accel(res.u), lo, hi), (x, res.u, res.status)
+        assert _inside(agent.safe_accel(res.u), lo, hi), (x, res.u, res.status)
 
 
 async def _send_through_link(port: int, accels) -> dict:
-    from offboard.link import Link
+    from offboard.link.connection import Link
 
     link = Link(f"udpout:127.0.0.1:{port}")
     await link.open()

@@ -1,4 +1,4 @@
-"""The signing guards of both ends (sim/signing.py, offboard/signing.py) in one process, against stock pymavlink
+"""Both ends' signing guards (sim/wire/signing.py, offboard/link/signing.py) in one process, against stock pymavlink
 codecs signing the way mavutil's `setup_signing` does (an independent peer): what is accepted, what is dropped
 and how it is counted, and that a forged frame never moves a stream's timestamp (pymavlink's own check stores
 it before it looks at the signature)."""
@@ -10,9 +10,9 @@ import hashlib
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.signing import SigningGuard as AgentGuard
-from offboard.signing import signing_timestamp
-from sim.signing import SigningGuard as VehicleGuard
+from offboard.link.signing import SigningGuard as AgentGuard
+from offboard.link.signing import signing_timestamp
+from sim.wire.signing import SigningGuard as VehicleGuard
 
 KEY = hashlib.sha256(b"guard test").digest()
 OTHER = hashlib.sha256(b"not the key").digest()

@@ -18,8 +18,9 @@ os.environ.setdefault("MAVLINK20", "1")
 from conftest import free_port, run_vehicle_while  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from sim.app import Vehicle  # noqa: E402
-from sim.config import TICK_US, SimConfig  # noqa: E402
+from sim.clock.grid import TICK_US  # noqa: E402
+from sim.vehicle.config import SimConfig  # noqa: E402
+from sim.vehicle.vehicle import Vehicle  # noqa: E402
 
 ACCEL_ONLY = 0x0C3F
 

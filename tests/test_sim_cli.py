@@ -84,7 +84,7 @@ def test_offboard_sim_runs_the_simulator_with_the_same_options():
 
 
 def test_sim_and_offboard_never_import_each_other():
-    code = ("import sys, sim.app, sim.__main__, sim.autopilot, sim.mavlink_io, sim.clock, sim.params_mavlink; "
+    code = ("import sys, sim.__main__, sim.vehicle.vehicle, sim.vehicle.fleet, sim.truth.mqtt, sim.truth.csv_log; "
             "bad = [m for m in sys.modules if m == 'offboard' or m.startswith('offboard.')]; "
             "assert not bad, bad")
     assert _run("-c", code).returncode == 0
@@ -94,7 +94,7 @@ def test_sim_and_offboard_never_import_each_other():
 
 
 def test_instance_offsets_the_default_ports_and_system_id():
-    from sim.app import SimConfig
+    from sim.vehicle.config import SimConfig
 
     c = SimConfig(instance=2).resolved()
     assert c.udp_listen == ("127.0.0.1", 14582) and c.udp_remote == ("127.0.0.1", 14542)

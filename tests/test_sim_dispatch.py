@@ -25,8 +25,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # ---------------------------------------------------------------- tables (in-process)
 def test_handlers_are_keyed_by_pymavlink_message_and_command_ids():
-    from sim import dispatch
-    from sim.autopilot import _COMMANDS
+    from sim.autopilot.commands import COMMANDS as _COMMANDS
+    from sim.wire import dispatch
 
     names = {v: k for k, v in vars(mavlink).items() if k.startswith("MAVLINK_MSG_ID_")}
     for msg_id, handler in dispatch.MESSAGE_HANDLERS.items():
@@ -41,7 +41,7 @@ def test_handlers_are_keyed_by_pymavlink_message_and_command_ids():
 
 
 def test_mode_numbers_are_pymavlinks():
-    from sim.modes import ARDUPILOT_MODES, PX4_MODES, Mode, ardupilot_mode, px4_custom_mode, px4_mode
+    from sim.autopilot.modes import ARDUPILOT_MODES, PX4_MODES, Mode, ardupilot_mode, px4_custom_mode, px4_mode
 
     for mode, (main, sub) in PX4_MODES.items():
         assert px4_mode(main, sub) == mode
@@ -164,7 +164,7 @@ def test_stats_line_carries_the_signing_counts(tmp_path):
                                             ("ardupilot", mavlink.MAVLINK_MSG_ID_SET_MODE)])
 def test_set_mode_ack_names_what_each_autopilot_names(flavour, acked):
     """PX4 acks SET_MODE as the command it treats it as; ArduPilot puts the message id in the command field."""
-    from sim.modes import ARDUPILOT_MODES, PX4_MODES, Mode, px4_custom_mode
+    from sim.autopilot.modes import ARDUPILOT_MODES, PX4_MODES, Mode, px4_custom_mode
 
     custom = px4_custom_mode(*PX4_MODES[Mode.HOLD]) if flavour == "px4" else ARDUPILOT_MODES[Mode.LOITER]
     sim = Sim("--autopilot", flavour, duration=2.5)  # (ArduPilot: HEARTBEAT only, 1 Hz)

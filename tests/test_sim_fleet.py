@@ -65,8 +65,8 @@ class _no_raise:
 
 
 def test_fleet_configs_are_the_instances():
-    from sim.config import SimConfig
-    from sim.fleet import fleet_configs
+    from sim.vehicle.config import SimConfig
+    from sim.vehicle.fleet import fleet_configs
 
     cfgs = [c.resolved() for c in fleet_configs(SimConfig(instance=5, seed=3), 3)]
     assert [c.instance for c in cfgs] == [5, 6, 7]

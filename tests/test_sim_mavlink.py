@@ -383,7 +383,7 @@ def test_fast_framing_is_byte_identical_to_pymavlink():
     import os
 
     os.environ.setdefault("MAVLINK20", "1")
-    from sim.mavlink_io import MAVLink, pack_v2
+    from sim.wire.mavlink_io import MAVLink, pack_v2
 
     a, b = MAVLink(None, 1, 1), MAVLink(None, 1, 1)
     msgs = [a.local_position_ned_encode(100, 1.5, 2, 3, 4, 5, 6), a.heartbeat_encode(2, 12, 157, 50593792, 4, 3),

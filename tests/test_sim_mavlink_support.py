@@ -1,6 +1,6 @@
 """The simulator's tests' older import path: `from test_sim_mavlink_support import SimProcess, Client, ...`.
 New tests take the `sim_process` fixture (conftest.py) or `helpers.sim_from_flags`; everything here is the
-one `offboard.simproc.SimProcess` and the peers of tests/helpers.py. No tests here."""
+one `offboard.processes.simulator.SimProcess` and the peers of tests/helpers.py. No tests here."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import signal
 
 from helpers import HOLD, LAND, NAN, OFFBOARD, POSCTL, REPO, TAKEOFF, Client, px4_mode, sim_flag_options  # noqa: F401
 
-from offboard.simproc import SimProcess as _SimProcess
+from offboard.processes.simulator import SimProcess as _SimProcess
 
 
 class SimProcess(_SimProcess):
-    """`SimProcess("--speedup", "4", gcs=True)`: offboard.simproc.SimProcess with helpers.sim_flag_options
+    """`SimProcess("--speedup", "4", gcs=True)`: offboard.processes.simulator.SimProcess with helpers.sim_flag_options
     (the call style of the simulator's tests), started at construction, whose ``stop`` waits (SIGTERM)."""
 
     def __init__(self, *flags: str, gcs: bool = False):

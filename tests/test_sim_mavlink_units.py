@@ -9,17 +9,14 @@ import struct
 import numpy as np
 import pytest
 
-from sim.app import Stream
-from sim.autopilot import (
-    MAV_RESULT_ACCEPTED,
-    MAV_RESULT_DENIED,
-    MAV_RESULT_UNSUPPORTED,
-    Autopilot,
-)
-from sim.clock import Clock, Lockstep
-from sim.modes import px4_custom_mode, px4_decode_custom_mode
-from sim.params_mavlink import INT32, REAL32, ParamTable
-from sim.quadrotor import Quadrotor
+from sim.autopilot.autopilot import Autopilot
+from sim.autopilot.modes import px4_custom_mode, px4_decode_custom_mode
+from sim.autopilot.numbers import MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED
+from sim.autopilot.param_table import INT32, REAL32, ParamTable
+from sim.clock.lockstep import Lockstep
+from sim.clock.pacing import Clock
+from sim.physics.quadrotor import Quadrotor
+from sim.wire.streams import Stream
 
 
 def test_px4_custom_mode_word_round_trip():

@@ -21,7 +21,7 @@ from mqtt_broker import Broker, default_kind, make_test_tls, mosquitto_path
 
 mqtt = pytest.importorskip("paho.mqtt.client")
 
-from sim import mqtt_truth  # noqa: E402
+from sim.truth import mqtt as mqtt_truth  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_broker = pytest.mark.skipif(default_kind() is None, reason="no broker: neither mosquitto nor amqtt")
@@ -173,8 +173,8 @@ def test_url_and_options_parse_like_the_agents(tmp_path):
     pw = tmp_path / "pw"
     pw.write_text("secret\n")
     assert mqtt_truth.config_from_args(_ns(mqtt="mqtt://u@h", mqtt_password_file=str(pw))).password == "secret"
-    # the agent's parser (offboard/mqtt.py) reads the same URLs the same way
-    from offboard.mqtt import MqttConfig
+    # the agent's parser (offboard/mqtt/bridge.py) reads the same URLs the same way
+    from offboard.mqtt.bridge import MqttConfig
 
     for url in ("mqtt://127.0.0.1:1883", "mqtt://u:p@h:9/a/b", "mqtts://h/x"):
         a, s = MqttConfig.from_url(url), mqtt_truth.parse_url(url)

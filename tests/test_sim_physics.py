@@ -1,4 +1,4 @@
-"""Physics of the simulated quadrotor (sim/quadrotor.py and its parts): equilibrium, step response,
+"""Physics of the simulated quadrotor (sim/physics/quadrotor.py and its parts): equilibrium, step response,
 conservation laws, SO(3) integration, rotor saturation, ground contact, disturbances, parameter files."""
 
 from __future__ import annotations
@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.attitude import AttitudeController, tracking_lag_s
-from sim.disturbances import DisturbanceConfig
-from sim.params import VehicleParams, available_vehicles, load_params
-from sim.quadrotor import GRAVITY, Quadrotor
-from sim.rotors import allocate_thrusts, mixer_matrix, wrench_of
+from sim.physics.attitude import AttitudeController, tracking_lag_s
+from sim.physics.disturbances import DisturbanceConfig
+from sim.physics.params import VehicleParams, available_vehicles, load_params
+from sim.physics.quadrotor import GRAVITY, Quadrotor
+from sim.physics.rotors import allocate_thrusts, mixer_matrix, wrench_of
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -395,7 +395,7 @@ def test_parameter_files_load_with_units():
 
 def test_bad_parameter_file_is_named(tmp_path):
     f = tmp_path / "bad.toml"
-    f.write_text((ROOT / "sim/params/x500.toml").read_text().replace("mass_kg", "mass_lb"))
+    f.write_text((ROOT / "sim/physics/vehicles/x500.toml").read_text().replace("mass_kg", "mass_lb"))
     with pytest.raises(ValueError, match="mass_lb"):
         load_params(str(f))
 
@@ -431,8 +431,8 @@ def test_attitude_controller_reference_matches_eq5():
 def test_pure_python_fallback_matches_the_compiled_loop():
     script = (
         "import json, numpy as np\n"
-        "from sim.quadrotor import Quadrotor\n"
-        "from sim.disturbances import DisturbanceConfig\n"
+        "from sim.physics.quadrotor import Quadrotor\n"
+        "from sim.physics.disturbances import DisturbanceConfig\n"
         "d = DisturbanceConfig(wall_point_ned=(0, -0.8, 0), wall_normal_ned=(0, 1, 0), wall_accel_max_mps2=0.25,"
         " wall_decay_m=0.3, random_accel_max_mps2=0.1, wind_ned_mps=(1, 0, 0), drag_coeff=0.1)\n"
         "q = Quadrotor(seed=3, disturbances=d); q.armed = True\n"

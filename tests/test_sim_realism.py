@@ -343,7 +343,7 @@ def test_arming_denied_in_land_and_accepted_in_a_mode_that_can_arm():
 
 
 def test_statustext_chunking_as_each_autopilot_does():
-    from sim.mavlink_io import statustext_chunks
+    from sim.wire.mavlink_io import statustext_chunks
 
     text = PX4_DENIED.encode()
     assert statustext_chunks(text, "px4") == [(text[:50], 0), (b"t\t", 1)]

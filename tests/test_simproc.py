@@ -1,6 +1,6 @@
-"""offboard.simproc.SimProcess, the one way the demo, the Monte Carlo runs and the tests start the simulator:
-its exit statistics line ("sim: stats {JSON}") and what is said when it is absent, a refused start, and a real
-simulator started and stopped both ways (blocking and from asyncio)."""
+"""offboard.processes.simulator.SimProcess, the one way the demo, the Monte Carlo runs and the tests start the
+simulator: its exit statistics line ("sim: stats {JSON}") and what is said when it is absent, a refused start, and a
+real simulator started and stopped both ways (blocking and from asyncio)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from offboard.demo_summary import format_summary
-from offboard.demo_summary import signing_summary as _signing_summary
-from offboard.simproc import SimProcess, parse_stats
+from offboard.flights.summary import format_summary
+from offboard.flights.summary import signing_summary as _signing_summary
+from offboard.processes.simulator import SimProcess, parse_stats
 
 
 def test_parse_stats_reads_the_last_json_line_and_says_none_otherwise():

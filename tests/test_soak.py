@@ -48,7 +48,7 @@ def report_history_bytes(rep) -> int:
 def soak(tmp_path_factory):
     """Fly the soak once for the tests below: (summary, samples array, sim output lines, wall seconds)."""
     from offboard import TubeDesign
-    from offboard.commands.demo import fly_demo
+    from offboard.flights.demo import fly_demo
 
     n_refs = int(SIM_MINUTES * 60 / HOLD_S)
     refs = [CYCLE[k % len(CYCLE)] for k in range(n_refs)]
@@ -67,7 +67,7 @@ def soak(tmp_path_factory):
             await asyncio.sleep(0.5)
             if agent.phase in ("tube", "tube_done"):
                 st = agent.streamer
-                samples.append((time.monotonic(), rss_kib(), agent.link._queue.qsize(), len(agent._waiters),
+                samples.append((time.monotonic(), rss_kib(), agent.link._queue.qsize(), agent.reader.waiting,
                                 agent.state.time_boot_ms, st.time_boot_ms if st.time_boot_ms is not None else -1,
                                 report_history_bytes(agent.report)))
 

@@ -1,4 +1,4 @@
-"""`offboard tune` and offboard.tuning: determinism across backends, infeasible rows, CLI errors, plots."""
+"""`offboard tune` and offboard.tuning.sweep: determinism across backends, infeasible rows, CLI errors, plots."""
 
 import csv
 import io

@@ -1,4 +1,4 @@
-"""TubeMission: the flight `offboard fly` flies (the agent's default mission, see offboard.agent_types.Mission).
+"""TubeMission: the flight `offboard fly` flies (the agent's default mission, see offboard.agent.protocols.Mission).
 
   1. the autopilot's own sequence (offboard.autopilots): readiness, arming retried while refused, take-off to
      the start point's height, OFFBOARD (PX4) / GUIDED (ArduPilot); an airborne vehicle is picked up instead;
@@ -18,19 +18,19 @@ import numpy as np
 
 from offboard.errors import FlightRefused
 from offboard.frames import paper_state_relative
-from offboard.link import LinkError
+from offboard.link.connection import LinkError
 from offboard.vocab import Outcome, Phase
 
 if TYPE_CHECKING:
-    from offboard.agent import Agent
-    from offboard.agent_reader import State
+    from offboard.agent.agent import Agent
+    from offboard.agent.reader import State
 
 
 class TubeMission:
     """Fly the tube MPC over the references (``fly``); answer each tube-phase boundary with one MPC step."""
 
     def step(self, agent: Agent, state: State, time_boot_ms: int):
-        return agent._mpc_step(state, time_boot_ms)
+        return agent.tube.step(state, time_boot_ms)
 
     async def fly(self, agent: Agent) -> None:
         link, cfg = agent.link, agent.cfg
@@ -40,11 +40,8 @@ class TubeMission:
             await agent.wait_until(lambda: v.landed_state != 0, 1.0, 2.0)
         airborne = agent.is_airborne()
         self.check_transit_distance(agent)  # FlightRefused: before anything is armed
-        # build the QPs and do the first step's one-off work now, long before the control path needs them (the
-        # build blocks the loop for up to a few hundred ms: states then queue up; x̄_0 is reset at tube start)
-        x0_rel = paper_state_relative(agent.x0, agent.references[0])
-        agent._prebuilt = agent._make_controller(x0_rel)
-        agent._warm_up_controller(agent.state, agent.state.time_boot_ms, x_rel=x0_rel)
+        tube = agent.tube
+        tube.prepare(paper_state_relative(agent.x0, agent.references[0]), agent.state)  # long before the control path
         if airborne:
             agent.report.airborne_start = True
             agent.event(f"vehicle already armed and in the air ({v.mode}): picking it up")
@@ -64,11 +61,11 @@ class TubeMission:
         ok = await agent.wait_state(lambda s: link.vehicle.is_offboard(), 3.0, "mode switch")
         if not ok:
             raise LinkError(f"the vehicle did not enter {seq.offboard_mode} (mode {v.mode})")
-        agent._offboard_seen = True
-        agent._tube_done = asyncio.get_running_loop().create_future()
-        if agent._prebuilt is None:  # (built before arming)
-            agent._prebuilt = agent._make_controller(paper_state_relative(agent.x0, agent.references[0]))
-        length = agent._start_transit()
+        agent.reader.offboard_seen = True
+        done = tube.done = asyncio.get_running_loop().create_future()
+        if tube.prebuilt is None:  # (built before arming)
+            tube.prebuilt = tube.make_controller(paper_state_relative(agent.x0, agent.references[0]))
+        length = agent.control.start_transit()
         agent.phase = Phase.TRANSIT
         agent.event(f"{v.mode}: the MPC takes over once the state is in "
                     f"{'X̄_N' if cfg.controller == 'tube' else 'X_N'}; until then position setpoints toward x0 at "
@@ -77,8 +74,8 @@ class TubeMission:
         ok = await agent.wait_state(lambda s: agent.phase != Phase.TRANSIT, limit, "transit to the start point")
         if not ok:
             raise LinkError(f"the state did not enter the controller's feasible set within {limit:.0f} s of transit")
-        while not agent._tube_done.done():  # references may be added at run time (request_reference)
-            await agent.wait_state(lambda s: agent._tube_done.done(), cfg.hold_s * len(agent.references) + 5.0,
+        while not done.done():  # references may be added at run time (request_reference)
+            await agent.wait_state(lambda s: done.done(), cfg.hold_s * len(agent.references) + 5.0,
                                    "tube phase")
         assert agent.report.tube_end_ms is not None  # set when the tube phase ends
         agent.event(f"tube phase done at t_boot = {agent.report.tube_end_ms / 1000:.2f} s")

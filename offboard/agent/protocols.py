@@ -12,8 +12,8 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 if TYPE_CHECKING:
     import numpy as np
 
-    from offboard.agent import Agent
-    from offboard.agent_reader import State
+    from offboard.agent.agent import Agent
+    from offboard.agent.reader import State
     from offboard.control.mpc import StepResult
     from offboard.control.scenario import Scenario
 

@@ -13,14 +13,17 @@ from __future__ import annotations
 import asyncio
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.agent_base import AgentBase
 from offboard.frames import body_frd_to_ned
-from offboard.link_transport import LinkError
+from offboard.link.transport import LinkError
 from offboard.vocab import COMMANDING_PHASES, Outcome
+
+if TYPE_CHECKING:
+    from offboard.agent.flight import FlightState
 
 
 @dataclass
@@ -34,26 +37,42 @@ class State:
     rx_ns: int = 0
 
 
-class ReaderMixin(AgentBase):
-    """The reader task of offboard.agent.Agent and the waits on its state: wait_state (a predicate on each new
-    state), wait_until / vehicle_sleep (on each message, in vehicle time with a wall-time backstop)."""
+class StateReader:
+    """The reader task (``run``) and the waits on its state: wait_state (a predicate on each new state),
+    wait_until / vehicle_sleep (on each message, in vehicle time with a wall-time backstop). It owns the newest
+    state, the control boundaries (``boundary`` is set when a state crosses the next one; the control loop takes
+    it with ``take_boundary``), the TIMESYNC replies held for a boundary's answer, and what the vehicle said."""
 
-    def _init_reader(self) -> None:
+    def __init__(self, flight: FlightState):
+        self.flight = flight
+        self.link = flight.link
+        self.report = flight.report
         self.state = State()
         self.stale_drops = 0                # duplicate or older states dropped
-        self._odometry = self.cfg.state_source == "odometry"
+        self.odometry = flight.cfg.state_source == "odometry"
         self._odometry_seen = False         # until the first ODOMETRY, LOCAL_POSITION_NED stands in
         self._first_state_ms: int | None = None
-        self._boundary = asyncio.Event()    # a state crossed the next dt boundary: the control task answers
+        self.boundary = asyncio.Event()     # a state crossed the next dt boundary: the control task answers
         self._next_boundary_ms = 0
         self._waiters: list = []            # wait_state: (pred, deadline_ms, future)
         self._msg_waiters: list = []        # wait_until: [pred, deadline_ms, future, span_ms]
         self._timesync_pending: list = []   # ts1 of requests to answer after the boundary's setpoint
-        self._hb_vehicle_ms = -10**9        # vehicle time of our last heartbeat
         self._texts_logged = 0
         self._last_text_logged = None
-        self._home_amsl_m = None
-        self._offboard_seen = False
+        self.home_amsl_m: float | None = None  # from GLOBAL_POSITION_INT (m above mean sea level)
+        self.offboard_seen = False          # the vehicle has been in offboard control (leaving it now is an abort)
+
+    @property
+    def waiting(self) -> int:
+        """How many waits on the state are pending."""
+        return len(self._waiters) + len(self._msg_waiters)
+
+    def take_boundary(self, tb: int, dt_ms: int) -> bool:
+        """The state at vehicle time tb (ms) answers the next boundary: True, and the one after it is next."""
+        if tb < self._next_boundary_ms:
+            return False
+        self._next_boundary_ms = (tb // dt_ms + 1) * dt_ms
+        return True
 
     def has_state(self) -> bool:
         return self.state.time_boot_ms >= 0
@@ -80,8 +99,7 @@ class ReaderMixin(AgentBase):
         finally:
             if entry in self._msg_waiters:
                 self._msg_waiters.remove(entry)
-        if self._abort_reason is not None:
-            raise asyncio.CancelledError()
+        self.flight.raise_if_aborted()
         return ok
 
     async def vehicle_sleep(self, seconds: float) -> None:
@@ -104,8 +122,7 @@ class ReaderMixin(AgentBase):
                 await fut
         except TimeoutError:
             pass
-        if self._abort_reason is not None:
-            raise asyncio.CancelledError()
+        self.flight.raise_if_aborted()
 
     def _check_msg_waiters(self) -> None:
         vms = self.link.vehicle.vehicle_ms
@@ -124,54 +141,51 @@ class ReaderMixin(AgentBase):
                 keep.append(entry)
         self._msg_waiters[:] = keep
 
-    def _log_new_texts(self) -> None:
+    def log_new_texts(self) -> None:
         v = self.link.vehicle
         new = v.text_count - self._texts_logged
         if new > 0:
             for _, txt in list(v.texts)[-min(new, len(v.texts)):]:
                 if txt.text != self._last_text_logged:  # a refusal repeated at every retry is said once
-                    self._event(f"vehicle: {txt.text}")
+                    self.flight.event(f"vehicle: {txt.text}")
                     self._last_text_logged = txt.text
             self._texts_logged = v.text_count
 
     def _on_timesync_request(self, ts1: int) -> None:
         """Answer now, or (a boundary state is waiting for the control task) right after its setpoint."""
-        if self._boundary.is_set():
+        if self.boundary.is_set():
             self._timesync_pending.append(ts1)
             return
         if self.link.has_deferred():
             self.link.flush_deferred()  # this reply is the boundary's answer: commands go first
         self.link.send_timesync_reply(ts1)
-        vms = self.link.vehicle.vehicle_ms
-        if vms - self._hb_vehicle_ms >= 1000:  # our heartbeat also at 1 Hz of vehicle time
-            self._hb_vehicle_ms = vms
-            self.link.send_heartbeat()
+        self.flight.keep_heartbeat(self.link.vehicle.vehicle_ms)  # our heartbeat also at 1 Hz of vehicle time
 
-    def _flush_timesync(self) -> None:
+    def flush_timesync(self) -> None:
+        """The TIMESYNC replies held for this boundary's answer: now, right after it."""
         pending, self._timesync_pending = self._timesync_pending, []
         for ts1 in pending:
             self.link.send_timesync_reply(ts1)
 
-    async def _reader(self) -> None:
+    async def run(self) -> None:
         link = self.link
         while True:
             m = await link.recv()
             while m is not None:
                 try:
-                    self._dispatch(m)
+                    self.dispatch(m)
                     if self._msg_waiters:
                         self._check_msg_waiters()
                 except Exception as exc:  # noqa: BLE001 - bad traffic is dropped and counted, never a crash
-                    n = self.report.counters.get("dispatch_errors", 0)
-                    self.report.counters["dispatch_errors"] = n + 1
-                    if n == 0:
-                        self._event(f"dropped a {m._type} the agent could not use: {exc!r}")
+                    if self.flight.count("dispatch_errors") == 0:
+                        self.flight.event(f"dropped a {m._type} the agent could not use: {exc!r}")
                 m = link.recv_nowait()
             if link.closed_by_peer:
-                self.abort(Outcome.STALE_STATE, "the vehicle closed the connection")
+                self.flight.abort(Outcome.STALE_STATE, "the vehicle closed the connection")
                 return
 
-    def _dispatch(self, m) -> None:
+    def dispatch(self, m) -> None:
+        """One message from the vehicle (the state, its mode, the input's echo, texts, TIMESYNC)."""
         t = m._type
         if t == "LOCAL_POSITION_NED":
             tb = m.time_boot_ms
@@ -179,39 +193,38 @@ class ReaderMixin(AgentBase):
                 if not self.report.lpn or tb > self.report.lpn[-1][0]:
                     self.report.lpn.append((tb, m.x, m.y, m.z, m.vx, m.vy, m.vz))
                 return
-            if self._on_state(tb, np.array((m.x, m.y, m.z)), np.array((m.vx, m.vy, m.vz)), m._rx_ns):
+            if self.on_state(tb, np.array((m.x, m.y, m.z)), np.array((m.vx, m.vy, m.vz)), m._rx_ns):
                 self.report.lpn.append((tb, m.x, m.y, m.z, m.vx, m.vy, m.vz))
-        elif t == "ODOMETRY" and self._odometry:
+        elif t == "ODOMETRY" and self.odometry:
             self._odometry_seen = True  # until the first ODOMETRY, LOCAL_POSITION_NED stands in
             if m.frame_id != mavlink.MAV_FRAME_LOCAL_NED:
-                self.report.counters["odometry_frame_unsupported"] = \
-                    self.report.counters.get("odometry_frame_unsupported", 0) + 1
+                self.flight.count("odometry_frame_unsupported")
                 return
             vel = np.array((m.vx, m.vy, m.vz))
             if m.child_frame_id in (mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_BODY_NED):
                 vel = body_frd_to_ned(m.q, vel)
             elif m.child_frame_id != mavlink.MAV_FRAME_LOCAL_NED:
                 return
-            self._on_state(int(m.time_usec // 1000), np.array((m.x, m.y, m.z)), vel, m._rx_ns)
+            self.on_state(int(m.time_usec // 1000), np.array((m.x, m.y, m.z)), vel, m._rx_ns)
         elif t == "HEARTBEAT":
-            v = self.link.vehicle
-            if m._header.srcComponent == 1 and self.phase in COMMANDING_PHASES and not self._releasing:
+            v, flight = self.link.vehicle, self.flight
+            if m._header.srcComponent == 1 and flight.phase in COMMANDING_PHASES and not flight.releasing:
                 if v.is_offboard():
-                    self._offboard_seen = True
-                elif self._offboard_seen:
-                    self.abort(Outcome.LEFT_OFFBOARD, f"the vehicle left offboard control (now {v.mode}): "
+                    self.offboard_seen = True
+                elif self.offboard_seen:
+                    flight.abort(Outcome.LEFT_OFFBOARD, f"the vehicle left offboard control (now {v.mode}): "
                                "not fighting it; MPC stopped, no more setpoints")
         elif t == "POSITION_TARGET_LOCAL_NED":
             self.report.targets.append((m.time_boot_ms, m.afx, m.afy, m.afz, m.type_mask))
         elif t == "GLOBAL_POSITION_INT":
-            self._home_amsl_m = (m.alt - m.relative_alt) / 1000.0
+            self.home_amsl_m = (m.alt - m.relative_alt) / 1000.0
         elif t == "STATUSTEXT":
-            self._log_new_texts()  # complete texts only (the link reassembles the chunks)
+            self.log_new_texts()  # complete texts only (the link reassembles the chunks)
         elif t == "TIMESYNC":
             if m.tc1 == 0:
                 self._on_timesync_request(m.ts1)
 
-    def _on_state(self, tb: int, pos, vel, rx_ns: int) -> bool:
+    def on_state(self, tb: int, pos, vel, rx_ns: int) -> bool:
         """A state estimate stamped with vehicle time tb (ms): keep it only if it is the newest."""
         st = self.state
         if tb <= st.time_boot_ms and st.time_boot_ms - tb < 10_000:
@@ -227,7 +240,7 @@ class ReaderMixin(AgentBase):
         st.wall_s = time.monotonic()
         st.rx_ns = rx_ns
         if tb >= self._next_boundary_ms:
-            self._boundary.set()
+            self.boundary.set()
         if self._waiters:
             self._check_waiters()
         return True
@@ -262,8 +275,7 @@ class ReaderMixin(AgentBase):
                 ok = await fut
         except TimeoutError:
             raise LinkError(f"{what}: no progress in {wall:g} s of wall time") from None
-        if self._abort_reason is not None:  # belt and braces: never go on after an abort
-            raise asyncio.CancelledError()
+        self.flight.raise_if_aborted()
         return ok
 
     async def wait_vehicle_time(self, seconds: float) -> None:

@@ -108,6 +108,7 @@ class FlightReport:
     arming_tries: int = 0
     refusals: dict = field(default_factory=dict)   # the autopilot's own reasons ("arming: text") -> count
     airborne_start: bool = False       # picked up in the air (no arming, no take-off)
+    w_excess: dict = field(default_factory=dict)  # paper axis -> the largest W gauge of a residual outside W
 
     def tube_figures(self) -> dict:
         """The tube guarantee over the MPC steps of the tube window: in-tube fraction, worst Z gauge, the
@@ -131,6 +132,7 @@ class FlightReport:
             "tube_not_held_steps": broken, "tube_held": broken == 0,
             "stale_periods": self.stale_periods,
             "age_s": {"p50": ages[len(ages) // 2] if ages else None, "max": ages[-1] if ages else None},
+            "w_excess": dict(self.w_excess),
         }
 
     def outcome_line(self, figures: dict | None = None) -> str:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import asyncio
 import time
 
-from offboard.link import Link
+from offboard.link.connection import Link
 
 
 class SetpointStreamer:

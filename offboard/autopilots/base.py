@@ -22,9 +22,9 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.link_commands import CommandRejected
-from offboard.link_transport import LinkError
-from offboard.vocab import Autopilot, Phase
+from offboard.link.commands import CommandRejected
+from offboard.link.transport import LinkError
+from offboard.vocab import Phase
 
 RETRY_RESULTS = (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_FAILED)
 RETRY_EVERY_S = 1.0  # vehicle seconds between tries of a refused command
@@ -228,13 +228,6 @@ class AutopilotSequence:
                 await self.link.arm(False)
             except LinkError as exc:
                 ctx.event(f"disarm: {exc}")
-
-
-def sequence_for(autopilot: str, ctx) -> AutopilotSequence:
-    from offboard.autopilots.ardupilot import ArduPilotSequence
-    from offboard.autopilots.px4 import Px4Sequence
-
-    return ArduPilotSequence(ctx) if autopilot == Autopilot.ARDUPILOT else Px4Sequence(ctx)
 
 
 def finite(x) -> bool:

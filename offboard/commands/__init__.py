@@ -12,4 +12,5 @@ COMMANDS = {
     "tune": "offboard.commands.tune",
     "netem": "offboard.commands.netem",
     "identify": "offboard.commands.identify",
+    "calibrate": "offboard.commands.calibrate",
 }

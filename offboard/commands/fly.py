@@ -37,15 +37,33 @@ def _triple(text: str, what: str) -> tuple[float, float, float]:
     return v
 
 
+UNCERTIFIED_ABORT = 0.1  # --abort-outside-x when the tube is not certified on the vehicle flown
+
+
+def _abort_share(number):
+    """--abort-outside-x: a share of X's half-width, or "off" (returned as -1.0: never abort)."""
+    def parse(text: str) -> float:
+        return -1.0 if text.strip().lower() == "off" else number(text)
+    return parse
+
+
 def add_parser(subparsers) -> None:
-    from offboard.checks import finite_float, hertz, integer, metres, seconds, triple
+    from offboard.commands.checks import finite_float, hertz, integer, metres, seconds, triple
 
     p = subparsers.add_parser("fly", help="fly the tube MPC on a MAVLink vehicle", description=__doc__.split("\n\n")[0])
     p.add_argument("--connect", default="udpin:0.0.0.0:14540", metavar="URL",
                    help="udpin:HOST:PORT (default udpin:0.0.0.0:14540), udpout:HOST:PORT, tcp:HOST:PORT, DEV,BAUD")
     p.add_argument("--target-system", type=integer(1, 255, what="a MAVLink system id"), default=None, metavar="N",
                    help="fly only MAVLink system N (default: the first autopilot heard)")
-    p.add_argument("--scenario", default=None, metavar="FILE", help="scenario TOML (default: the paper's)")
+    p.add_argument("--scenario", default=None, metavar="FILE",
+                   help="scenario TOML (default: the vehicle's profile, made by `offboard calibrate`, else the "
+                        "paper's scenario, uncertified)")
+    p.add_argument("--profile", default=None, metavar="FILE",
+                   help="fly this vehicle profile (default: the one in the profile folder for the vehicle "
+                        "connected: $TUBEFLIGHT_PROFILES or ~/.config/tubeflight/profiles)")
+    p.add_argument("--require-certified", action="store_true",
+                   help="refuse (exit 2, before arming) unless the tube is certified on this vehicle: a profile "
+                        "made on it, with its firmware and parameters unchanged")
     p.add_argument("--controller", choices=("tube", "modified"), default="tube")
     p.add_argument("--reference", action="append", default=None, metavar="x,y,z",
                    type=triple("x,y,z", "m", bound=1e3, frame="paper axes, z up"),
@@ -64,10 +82,12 @@ def add_parser(subparsers) -> None:
                    help="send each new acceleration setpoint N times back to back, 1..5 (default 1): on a link "
                         "that drops a share p of datagrams, a setpoint is then lost only with p^N, not acted on "
                         "late at its re-send")
-    p.add_argument("--abort-outside-x", type=finite_float(0.0, 10.0, what="a share of X's half-width"), default=None,
-                   metavar="F", help="in the tube phase, stop the MPC and hold (zero acceleration, then Hold/Brake; "
-                   "outcome left_x, exit 3) as soon as the estimate is beyond X by more than F of X's half-width on "
-                   "any component, e.g. 0.1 (default: fly on, and report X's violations at the end)")
+    p.add_argument("--abort-outside-x", type=_abort_share(finite_float(0.0, 10.0, what="a share of X's half-width")),
+                   default=None, metavar="F|off",
+                   help="in the tube phase, stop the MPC and hold (zero acceleration, then Hold/Brake; outcome "
+                        f"left_x, exit 3) as soon as the estimate is beyond X by more than F of X's half-width on any "
+                        f"component; 'off': never (default: {UNCERTIFIED_ABORT:g} when the tube is not certified on "
+                        "this vehicle, off when it is)")
     p.add_argument("--stale-timeout", type=seconds(0.1, 10), default=1.0, metavar="S",
                    help="no fresh state for this long (wall s, 0.1..10): zero acceleration, then Hold (default 1)")
     p.add_argument("--state", choices=("local_position_ned", "odometry"), default="local_position_ned",
@@ -97,7 +117,7 @@ def add_parser(subparsers) -> None:
                         "everything sent is signed, badly signed or replayed frames are dropped")
     p.add_argument("--require-signing", action="store_true",
                    help="with --signing-key: drop unsigned frames and refuse an unsigned vehicle before arming")
-    from offboard.mqtt_config import add_mqtt_arguments
+    from offboard.mqtt.config import add_mqtt_arguments
 
     add_mqtt_arguments(p)
     from offboard.logs import add_log_arguments
@@ -109,9 +129,10 @@ def add_parser(subparsers) -> None:
 async def fly(args) -> int:
     from offboard import TubeDesign
     from offboard.agent import Agent, AgentConfig
-    from offboard.demo_summary import strict_broken
-    from offboard.link import Link
-    from offboard.link_transport import LinkError
+    from offboard.flights.remote import apply_mqtt_commands
+    from offboard.flights.summary import flight_summary, format_flight_summary, strict_broken
+    from offboard.link.connection import Link
+    from offboard.link.transport import LinkError
     from offboard.logs import LogFailures, StepLog, TlogWriter, open_log
     from offboard.vocab import Outcome
 
@@ -132,12 +153,12 @@ async def fly(args) -> int:
     def log(text):
         print(("\n" if tty else "") + text, file=sys.stderr, flush=True)
 
-    from offboard.mqtt_config import config_from_args
+    from offboard.mqtt.config import config_from_args
 
     mqtt_cfg = config_from_args(args)
     bridge = None
     if mqtt_cfg is not None:
-        from offboard.mqtt import MqttBridge
+        from offboard.mqtt.bridge import MqttBridge
 
         agent_ref: dict[str, Any] = {}  # "agent": the Agent, once it flies
 
@@ -153,22 +174,26 @@ async def fly(args) -> int:
             bridge.publish_event("agent", text=text)
 
     def telemetry(state):
-        from offboard.mqtt_telemetry import state_message
+        from offboard.mqtt.telemetry import state_message
 
         bridge.publish_state(state_message(**state))
 
+    if args.scenario and args.profile:
+        raise ConfigError("--profile: give either --scenario FILE or --profile FILE, not both")
+    chosen = args.scenario or args.profile
+    chosen_design = None
+    if chosen is not None:  # a bad file is refused before anything connects
+        chosen_design = TubeDesign.from_scenario(chosen)
+        chosen_design.require_invariant_terminal_set()
     cfg = AgentConfig(controller=args.controller, references=refs, hold_s=args.hold, reference_ned=origin,
                       altitude_m=args.altitude, setpoint_rate_hz=args.rate, setpoint_copies=args.setpoint_copies,
-                      stale_timeout_s=args.stale_timeout, abort_outside_x=args.abort_outside_x,
+                      stale_timeout_s=args.stale_timeout, abort_outside_x=None,
                       land=not args.no_land, state_source=args.state, status=None if args.quiet else status,
                       log=log_all,
                       telemetry=telemetry if bridge is not None else None, ready_timeout_s=args.ready_timeout,
                       transit_speed_mps=args.transit_speed, max_transit_m=args.max_transit,
                       timesync_probe_hz=getattr(args, "timesync_rate", 2.0))
-    design = TubeDesign.from_scenario(args.scenario)
-    design.require_invariant_terminal_set()  # X̄_f proved invariant, else refused before connecting/arming
-    _check_start_distance(design, cfg)
-    from offboard.signing import load_key
+    from offboard.link.signing import load_key
 
     if args.require_signing and not args.signing_key:
         raise ConfigError("--require-signing: needs the key; give --signing-key FILE")
@@ -178,14 +203,46 @@ async def fly(args) -> int:
     steplog = open_log(StepLog, args.steps, "--steps", overwrite=args.overwrite, on_failure=log_failures)
     link = Link(args.connect, tlog=tlog, target_system=args.target_system, signing_key=key,
                 require_signing=args.require_signing)
-    agent = Agent(link, design, cfg, steplog=steplog)
-    log_failures.attach(agent)
-    agent.preflight_check()  # x0 in X_N, references admissible: before connecting/arming
+
+    def make_agent(design):
+        _check_start_distance(design, cfg)
+        agent = Agent(link, design, cfg, steplog=steplog)
+        log_failures.attach(agent)
+        agent.preflight_check()  # x0 in X_N, references admissible: before arming
+        return agent
+
+    agent = make_agent(chosen_design) if chosen_design is not None else None  # a given scenario: before connecting
+    if chosen_design is None:  # the profile is known only once the vehicle is: its x0 is the paper's, checked now
+        from types import SimpleNamespace
+
+        from offboard.control.scenario import load_scenario
+
+        _check_start_distance(SimpleNamespace(scenario=load_scenario(None)), cfg)
     link.connect_wait_s = min(args.ready_timeout, 30.0)  # an autopilot started right before may not listen yet
     try:
         await link.open()
     except (LinkError, OSError) as exc:
         raise ConfigError(f"--connect: {exc}") from None
+    try:
+        try:
+            design, verdict, source = await _certified_design(link, args, chosen, chosen_design)
+        except LinkError as exc:  # no heartbeat: nothing was armed
+            print(f"offboard fly: error: flight stopped: {exc}", file=sys.stderr)
+            await link.close()
+            link.tlog.close()
+            return 3
+        if agent is None:
+            agent = make_agent(design)
+        cfg.abort_outside_x = (UNCERTIFIED_ABORT if not verdict.certified else None) \
+            if args.abort_outside_x is None else (None if args.abort_outside_x < 0 else args.abort_outside_x)
+        log_all(f"vehicle: {verdict.identity.describe()}; flying {source}: {verdict.line(design.scenario.name)}")
+        if cfg.abort_outside_x is not None:
+            log_all(f"abort armed: the MPC stops and holds if the estimate leaves X by more than "
+                    f"{cfg.abort_outside_x:g} of its half-width (--abort-outside-x)")
+    except BaseException:
+        await link.close()
+        link.tlog.close()
+        raise
     loop = asyncio.get_running_loop()
     loop.add_signal_handler(signal.SIGINT, agent.interrupt)
     loop.add_signal_handler(signal.SIGTERM, agent.interrupt)
@@ -193,7 +250,7 @@ async def fly(args) -> int:
     if bridge is not None:
         agent_ref["agent"] = agent
         await bridge.start()
-        commands = asyncio.create_task(_apply_commands(bridge, agent), name="mqtt-commands")
+        commands = asyncio.create_task(apply_mqtt_commands(bridge, agent), name="mqtt-commands")
     report = None
     try:
         report = await agent.run()
@@ -213,6 +270,8 @@ async def fly(args) -> int:
     if report.outcome == Outcome.REFUSED:  # before arming (e.g. a start point too far away): one line, exit 2
         raise ConfigError(report.message)
     summary = flight_summary(report, design, agent.frame)
+    summary["certification"] = {"status": verdict.status, "reasons": verdict.reasons, "scenario": source,
+                                "abort_outside_x": cfg.abort_outside_x}
     print(f"offboard fly: {summary['outcome_line']}: {report.message}", file=sys.stderr)
     for line in format_flight_summary(summary):
         print(f"offboard fly: {line}", file=sys.stderr)
@@ -225,6 +284,31 @@ async def fly(args) -> int:
         print(f"offboard fly: --strict: {summary['outcome_line']}", file=sys.stderr)
         return 1
     return code
+
+
+async def _certified_design(link, args, chosen, design):
+    """After the heartbeat: who the vehicle is, the scenario to fly (``design``, the one given, else the vehicle's
+    profile, else the paper's) and whether it is certified on this vehicle (the verdict; its ``identity`` is the
+    vehicle's). --require-certified refuses an uncertified one (ConfigError, exit 2). Returns (design, verdict,
+    the scenario's source)."""
+    from offboard import TubeDesign
+    from offboard.profiles import certify, find_profile, read_identity
+    from offboard.profiles.store import bundled_path
+
+    await link.wait_heartbeat(args.ready_timeout)
+    identity = await read_identity(link)
+    if design is None:
+        found = find_profile(identity)
+        chosen = (str(bundled_path(found)) if isinstance(found, str) else str(found)) if found is not None else None
+        design = TubeDesign.from_scenario(chosen)
+        design.require_invariant_terminal_set()  # X̄_f proved invariant, else refused before arming
+    verdict = certify(design.scenario, identity)
+    source = chosen or "the paper's scenario (offboard/scenarios/paper.toml)"
+    if args.require_certified and not verdict.certified:
+        raise ConfigError("--require-certified: the tube is not certified on this vehicle "
+                          f"({'; '.join(verdict.reasons)}); make its profile with `offboard calibrate --connect URL`, "
+                          "or drop --require-certified")
+    return design, verdict, source
 
 
 def _check_start_distance(design, cfg) -> None:
@@ -244,134 +328,6 @@ def _check_start_distance(design, cfg) -> None:
                           f"{tuple(round(float(c), 2) for c in start)} m, "
                           f"{dist:.4g} m from home, more than --max-transit {cfg.max_transit_m:g} m; choose an origin "
                           "nearer home, or allow more with --max-transit")
-
-
-def flight_summary(report, design, frame) -> dict:
-    """What `offboard fly` reports (and prints with --json): start-up (time to ready, arming tries, the
-    autopilot's refusal reasons), the tube phase (in-tube fraction, final error) and the constraint violations
-    in the vehicle's own telemetry (LOCAL_POSITION_NED against X, setpoints against U) during the tube phase."""
-    import numpy as np
-
-    from offboard.agent_report import with_violations
-    from offboard.demo_summary import count_violations, state_input_boxes_ned
-
-    X_ned, U_ned = state_input_boxes_ned(design.scenario, frame)
-    viol = count_violations(report, X_ned, U_ned)
-    t0, t1 = report.tube_start_ms, report.tube_end_ms
-    ref_ned = list(report.references_ned[-1]) if report.references_ned else list(frame.reference_ned)
-    final_err = None
-    if t0 is not None:
-        window = [r for r in report.lpn if t0 <= r[0] <= t1]
-        if window:
-            final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
-    tube = report.tube_figures()
-    dist = design.scenario.disturbance  # None: W is derived from accelerations (no link term can be in it)
-    tube["link_jitter_covered_s"] = float(dist.link_jitter_s) if dist.w_lower is not None else None
-    return {
-        "outcome": report.outcome, "outcome_line": with_violations(report.outcome_line(tube), viol),
-        "message": report.message,
-        "autopilot": report.autopilot, "controller": report.controller,
-        "time_to_ready_s": report.ready_wall_s,
-        "ready_boot_s": report.ready_boot_ms / 1000.0 if report.ready_boot_ms is not None else None,
-        "arming_tries": report.arming_tries, "picked_up_airborne": report.airborne_start,
-        "refusals": dict(report.refusals),
-        "tube_phase": {"start_boot_ms": t0, "end_boot_ms": t1, "steps": report.steps,
-                       "warm_step_ms": report.counters.get("warm_step_ms")},
-        "in_tube_fraction": float(np.mean(report.in_tube)) if report.in_tube else None,
-        "final_error_m": final_err,
-        "violations": {"state": viol["state"], "input": viol["input"]},
-        "telemetry_samples": {"state": viol["state_samples"], "input": viol["input_samples"],
-                              "input_source": viol["input_source"]},
-        "X_ned": X_ned, "U_ned": U_ned,
-        "not_optimal": sum(v for k, v in report.statuses.items() if k != "optimal"),
-        "tube": tube,
-        "link": link_figures(report),
-        "wall_s": report.wall_s,
-    }
-
-
-def link_figures(report) -> dict:
-    """The link under the flight: MAVLink loss (the vehicle's sequence numbers), one-way latency (RTT / 2 of
-    our TIMESYNC requests, ms), stale control periods of the tube window, and the link's counters."""
-    ls = report.link or {}
-    lat = ls.get("latency_ms") or {"samples": 0, "p50": None, "p99": None, "max": None}
-    return {"mavlink_received": ls.get("mavlink_received", 0), "mavlink_lost": ls.get("mavlink_lost", 0),
-            "loss_fraction": ls.get("loss_fraction"), "duplicates": ls.get("duplicates", 0),
-            "reordered": ls.get("reordered", 0), "per_component": ls.get("per_component", {}),
-            "latency_ms": lat, "timesync_probes": ls.get("timesync_probes", {}), "clock": ls.get("clock"),
-            "stale_periods": report.stale_periods,
-            **{k: report.counters.get(k, 0) for k in
-               ("sent", "received", "resent", "stale_drops", "bad_data", "other_system")}}
-
-
-def format_tube_lines(tube: dict, link: dict) -> list[str]:
-    """The guarantee's lines of the closing summary (fly and demo)."""
-    lines = []
-    if tube["steps"]:
-        g = tube["max_z_gauge"]
-        res = (f"{tube['residual_outside_W']} of {tube['residual_steps']} one-step residuals outside W"
-               if tube["residual_steps"] else "no one-step residuals from the controller")
-        lines.append(f"tube: in tube {100 * (tube['in_tube_fraction'] or 0):.1f}% of {tube['steps']} MPC steps, "
-                     f"worst Z gauge {'n/a' if g is None else f'{g:.3f}'} (<= 1 inside), {res}"
-                     + (f"; state age given p50 {1e3 * tube['age_s']['p50']:.1f} ms, max "
-                        f"{1e3 * tube['age_s']['max']:.1f} ms" if tube["age_s"]["max"] else ""))
-    lat = link["latency_ms"]
-    loss = link["loss_fraction"]
-    lines.append(f"link: MAVLink loss {'n/a' if loss is None else f'{100 * loss:.1f}%'} "
-                 f"({link['mavlink_lost']} lost of {link['mavlink_received'] + link['mavlink_lost']} by sequence "
-                 f"number; {link['duplicates']} duplicated, {link['reordered']} reordered), latency "
-                 + (f"p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms ({lat['samples']} TIMESYNC round trips / 2)"
-                    if lat["samples"] else "n/a (no TIMESYNC round trips)")
-                 + f", {link['stale_periods']} stale control periods")
-    if tube["steps"] and tube["residual_outside_W"] and lat["samples"] and tube.get("link_jitter_covered_s") \
-            is not None:  # an identified W (a box): its link term, or none, against this link
-        j = 1e3 * float(tube["link_jitter_covered_s"])
-        spread = lat["p99"] - lat["p50"]
-        if spread > j:
-            lines.append(f"  W holds a term for setpoints up to ±{j:g} ms off the time assumed; this link's latency "
-                         f"spread (p99 - p50) was {spread:.1f} ms: offboard identify --link-jitter S puts the link "
-                         "in W (--jitter-budget: how much the design takes)")
-    return lines
-
-
-def format_flight_summary(s: dict) -> list[str]:
-    lines = []
-    if s["time_to_ready_s"] is not None:
-        lines.append(f"ready after {s['time_to_ready_s']:.1f} s"
-                     + (f" (vehicle time {s['ready_boot_s']:.1f} s)" if s["ready_boot_s"] is not None else "")
-                     + (", picked up in the air" if s["picked_up_airborne"] else
-                        f", armed at try {s['arming_tries']}"))
-    for reason, n in s["refusals"].items():
-        lines.append(f"refused {n}x: {reason}")
-    t = s["tube_phase"]
-    if t["start_boot_ms"] is not None:
-        lines.append(f"tube phase boot {t['start_boot_ms']} .. {t['end_boot_ms']} ms, {t['steps']} MPC steps, "
-                     f"{s['not_optimal']} not optimal; in tube {100 * (s['in_tube_fraction'] or 0):.0f}% of steps"
-                     + (f"; final error {s['final_error_m']:.3f} m" if s["final_error_m"] is not None else ""))
-        v, n = s["violations"], s["telemetry_samples"]
-        lines.append(f"violations in the vehicle's telemetry: state {v['state']} ({n['state']} LOCAL_POSITION_NED), "
-                     f"input {v['input']} ({n['input']} "
-                     f"{'POSITION_TARGET_LOCAL_NED' if n['input_source'] == 'vehicle' else 'setpoints sent'})")
-    if "tube" in s:
-        lines += format_tube_lines(s["tube"], s["link"])
-    return lines
-
-
-async def _apply_commands(bridge, agent) -> None:
-    """MQTT commands (already validated by agent.refuse_reason) -> the agent's run-time requests."""
-    while True:
-        cmd = await bridge.commands.get()
-        try:  # one command that cannot be applied must not make the later ones (hold, land) unavailable
-            if cmd.kind == "reference":
-                agent.request_reference(cmd.reference)
-            elif cmd.kind == "land":
-                agent.request_land()
-            elif cmd.kind == "hold":
-                agent.request_hold()
-        except Exception as exc:  # noqa: BLE001
-            bridge.publish_event("command_failed", id=cmd.id, command=cmd.kind, reason=f"{type(exc).__name__}: {exc}")
-            continue
-        bridge.publish_event("command_applied", id=cmd.id, command=cmd.kind)
 
 
 def run(args) -> int:

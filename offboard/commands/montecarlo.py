@@ -1,7 +1,7 @@
 """`offboard montecarlo`: many seeded closed loops of the tube MPC and their worst cases, as a table.
 
 --loop linear: the sampled model in-process (fast: 1000 runs in about a minute); --loop udp: the real
-simulator process over UDP in lockstep (the demo's flight, a few seconds each). See offboard/montecarlo.py
+simulator process over UDP in lockstep (the demo's flight, a few seconds each). See offboard/montecarlo/campaign.py
 for what each column measures: besides violations and margins, the in-tube fraction, the worst Z gauge, the
 one-step residuals outside W and (udp) the link's loss, latency and stale control periods; each run whose tube
 broke is listed ("tube NOT held on N steps (...)"). Exit 0 when no run violated X or U and every run
@@ -23,14 +23,15 @@ from offboard.errors import ConfigError
 
 
 def add_parser(subparsers) -> None:
-    from offboard.checks import integer, seconds
+    from offboard.commands.checks import integer, seconds
     from offboard.commands.netem import add_netem_flags
 
     p = subparsers.add_parser("montecarlo", help="many seeded closed loops: violations, tube and margins table",
                               description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", nargs="+", default=None, metavar="FILE",
-                   help="scenario TOML (default: the paper's); several files: a grid of scenarios x controllers "
-                        "x seeds, one table per scenario (see --csv)")
+                   help="scenario TOML (default: --loop linear the paper's; --loop udp the bundled vehicle's own "
+                        "profile, certified on it); several files: a grid of scenarios x controllers x seeds, one "
+                        "table per scenario (see --csv)")
     p.add_argument("--controller", choices=("tube", "modified", "both"), default="both",
                    help="TubeMPC, ModifiedTubeMPC or both (default both)")
     p.add_argument("--runs", type=integer(1, 1_000_000, what="a number of runs"), default=100, metavar="N",
@@ -85,8 +86,8 @@ def _scenario_object(args, path, summaries, netem) -> dict:
 
 def run(args) -> int:
     from offboard import TubeDesign
-    from offboard.montecarlo import run_grid
-    from offboard.montecarlo_report import csv_text, format_table
+    from offboard.montecarlo.campaign import run_grid
+    from offboard.montecarlo.report import csv_text, format_table
 
     if args.runs < 1 or args.runs > 1_000_000:
         raise ConfigError(f"--runs: must be in 1..1000000, got {args.runs}; e.g. --runs 1000")
@@ -99,6 +100,10 @@ def run(args) -> int:
     netem = netem_from_args(args)  # ConfigError on a bad value, before any design is built
     controllers = ("tube", "modified") if args.controller == "both" else (args.controller,)
     paths = args.scenario if isinstance(args.scenario, list) else [args.scenario]
+    if paths == [None] and args.loop == "udp":  # the vehicle flown is the bundled one: its own profile
+        from offboard.flights.demo import bundled_profile
+
+        paths = [str(bundled_profile("px4"))]
     csv_path = getattr(args, "csv", None)
     if csv_path is not None:
         from pathlib import Path

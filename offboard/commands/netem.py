@@ -1,4 +1,4 @@
-"""`offboard netem`: a UDP fault-injection proxy between two endpoints (see offboard/netem.py).
+"""`offboard netem`: a UDP fault-injection proxy between two endpoints (see offboard/netem/proxy.py).
 
 Example, between the simulator (sends to 127.0.0.1:14541) and the agent (listens on 14540):
 
@@ -25,8 +25,8 @@ import signal
 import sys
 
 from offboard.errors import ConfigError
-from offboard.netem import UdpProxy
-from offboard.netem_model import DIRECTIONS, Impairment, parse_hostport
+from offboard.netem.model import DIRECTIONS, Impairment, parse_hostport
+from offboard.netem.proxy import UdpProxy
 
 MAX_TIME_S = 86400  # delays, jitters, partition starts and lengths: at most a day
 
@@ -150,7 +150,7 @@ def impairments_from_args(args: argparse.Namespace) -> dict[str, Impairment]:
 
 
 def add_parser(subparsers) -> None:
-    from offboard.checks import integer, seconds
+    from offboard.commands.checks import integer, seconds
 
     p = subparsers.add_parser(
         "netem", help="UDP fault-injection proxy (loss, delay, duplication, reordering, corruption, partitions)",

@@ -26,7 +26,7 @@ TABLE_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper_tabl
 
 
 def add_parser(subparsers) -> None:
-    from offboard.checks import integer
+    from offboard.commands.checks import integer
 
     p = subparsers.add_parser("reproduce", help="reproduce the paper's Figures 1-7 and |ū| table",
                               description="Write PNG figures 1-7 and report.md reproducing the paper.")

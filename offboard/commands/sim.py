@@ -14,7 +14,7 @@ import signal
 import subprocess
 import sys
 
-from offboard.procs import exit_with_parent
+from offboard.processes.children import exit_with_parent
 
 FORWARDED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 

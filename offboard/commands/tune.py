@@ -30,7 +30,7 @@ PLOTS = ("tune_z.png", "tune_u_bar.png", "tune_terminal.png", "tune_pareto.png")
 
 
 def add_parser(subparsers) -> None:
-    from offboard.checks import integer
+    from offboard.commands.checks import integer
 
     p = subparsers.add_parser("tune", help="sweep K / K_f poles: set metrics, closed-loop runs, Pareto-best",
                               description=__doc__.split("\n\n")[0])
@@ -139,7 +139,7 @@ def _f(v, fmt) -> str:
 
 def pareto_text(result) -> str:
     """The printed summary: the Pareto-best rows as a table, then the infeasible ones with their reasons."""
-    from offboard.tuning_rows import pareto_objectives
+    from offboard.tuning.rows import pareto_objectives
 
     a = result.spec.axis
     rows = result.rows
@@ -189,7 +189,7 @@ def _loop(V):
 def _reference_choice(rows, spec):
     """(K label, Z label) of the rows drawn as sets: the scenario's K if swept (else the first K with a
     feasible row), and the scenario's Z rule if swept (else the last one)."""
-    from offboard.tuning_rows import _poles_text
+    from offboard.tuning.rows import _poles_text
 
     sc = spec.scenario
     zl = [_z_label(r) for r in rows]

@@ -8,12 +8,16 @@
     axis_design.py  AxisDesign: one block's finished sets and gains
     design_checks.py  the refusals (Z ⊄ X, a reference outside X ⊖ Z, X̄_f not invariant)
     design_json.py  the --json object of `offboard design`
-    qp.py           the condensed parametric QPs of P_N and P̌_N, built once; QPBackend/make_solver;
-                    qp_daqp, qp_proxsuite, qp_qpsolvers
+    qp/             the condensed parametric QPs of P_N and P̌_N, built once (problem.py; QPBackend,
+                    make_solver), one module per backend: daqp.py, proxsuite.py, qpsolvers.py
     mpc.py          TubeMPC (4.1), ModifiedTubeMPC (4.2)
     tube_controller.py  the step both share: setup, the step, the safe fallback, reference changes
     prediction.py   delay compensation (the lag states, ZOH prediction maps) and the one-step residual
     step_maps.py    the QP blocks, the post-processing product P, the active-set batch
     step_result.py  StepResult (one step's u, status, tube margins, nominal arrays) and its layout
     closed_loop.py  simulate(design, "tube" | "modified", x0, steps, seed) on the linear model
+
+May import: sets, numpy, scipy and the QP solvers; offboard.errors. Nothing of the link, the agent or I/O.
+Imported by: everything above it: offboard.agent (the controllers), offboard.identify (the design check),
+offboard.montecarlo, offboard.tuning, offboard.flights, offboard.commands, benchmarks.
 """

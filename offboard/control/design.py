@@ -251,7 +251,7 @@ class TubeDesign:
     def _feasible_lp(self, a: AxisDesign, xa: np.ndarray) -> bool:
         from scipy.optimize import linprog
 
-        from offboard.control.qp import build_qp
+        from offboard.control.qp.problem import build_qp
 
         qp = build_qp(a.A, a.B, a.Q, a.P, a.Q_f, a.X_bar.hrep(), a.U_bar.hrep(), a.X_f.hrep(), self.N,
                       Z=(a._ZA, a._Zb))

@@ -9,8 +9,11 @@ B = (dt^2/2, dt). W is the outer polytope {w : c_k.w <= h(c_k)} for the normals 
 s_k = k dt / n (k = 0..n): the tangents where the bang-bang switch happens at s_k; k = 0 and k = n are the
 edges of the normal cones at the two corners (d constant at lo, at hi), so both corners are vertices of W.
 
-A scenario may instead give W directly as a box in (w_p, w_v) per axis ([disturbance] w_lower / w_upper): that
-is a W fitted to a published result, not derived from the vehicle (see axis_W).
+A scenario may instead give W directly as a box in (w_p, w_v) per axis ([disturbance] w_lower / w_upper): a W
+identified on the vehicle (offboard identify, calibrate) or fitted to a published result (see axis_W). With
+``box_plus_forces = true`` the accelerations above act on top of it: W = the box ⊕ their set. That is sound
+because the one-step residual is linear in the disturbance acceleration: the vehicle's own residual (in the box,
+as identified without these forces) plus int g(s) d(s) ds of the external forces (in their set) is in the sum.
 """
 
 from __future__ import annotations
@@ -56,9 +59,12 @@ def zoh_disturbance_hrep(lo: float, hi: float, dt: float, arc_facets: int = 4) -
 
 
 def wall_pull_bound(dist: Disturbance, x_lower: np.ndarray, x_upper: np.ndarray) -> float:
-    """Largest wall pull (m/s^2) anywhere in the state box X: wall_accel_max exp(-dmin / wall_decay)."""
+    """Largest wall pull (m/s^2) anywhere in the state box X: wall_accel_max exp(-dmin / wall_decay) (or the
+    scenario's wall_pull_max_mps2 when it sets one)."""
     if dist.wall_normal is None or dist.wall_accel_max_mps2 == 0:
         return 0.0
+    if dist.wall_pull_max_mps2 is not None:
+        return float(dist.wall_pull_max_mps2)
     n = dist.wall_normal
     dmin = sum(min(n[k] * x_lower[2 * k], n[k] * x_upper[2 * k]) for k in range(3)) - float(n @ dist.wall_point_m)
     if dmin <= 0:
@@ -88,6 +94,10 @@ def axis_W(scenario: Scenario, i: int) -> Polytope:
     else the outer polytope of the sampled acceleration box (module docstring)."""
     d = scenario.disturbance
     if d.w_lower is not None and d.w_upper is not None:
-        return Polytope.box(d.w_lower[2 * i:2 * i + 2], d.w_upper[2 * i:2 * i + 2])
+        box = Polytope.box(d.w_lower[2 * i:2 * i + 2], d.w_upper[2 * i:2 * i + 2])
+        if not d.box_plus_forces:
+            return box
+        lo, hi = accel_bounds(scenario)
+        return box + Polytope(*zoh_disturbance_hrep(lo[i], hi[i], scenario.dt, d.arc_facets))
     lo, hi = accel_bounds(scenario)
     return Polytope(*zoh_disturbance_hrep(lo[i], hi[i], scenario.dt, d.arc_facets))

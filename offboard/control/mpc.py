@@ -6,7 +6,7 @@ CURRENT REFERENCE and return a StepResult with u = ū_0 + K(x - x̄_0) (eq. 8) i
 The step they share is tube_controller.TubeController: the delay compensation and the one-step residual
 (prediction), the QPs and the post-processing product (step_maps), the safe fallback (the shifted previous
 plan). Everything that depends only on the design is built once; the default QP backend reuses the last
-optimal active set (see qp_daqp).
+optimal active set (see offboard.control.qp.daqp).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from offboard.control.design import TubeDesign
-from offboard.control.qp import DEFAULT_SOLVER, Array, StepStatus, build_qp
+from offboard.control.qp.problem import DEFAULT_SOLVER, Array, StepStatus, build_qp
 from offboard.control.step_result import StepLayout, StepResult
 from offboard.control.tube_controller import TubeController
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from offboard.control.design import TubeDesign
 from offboard.control.model import axis_model
-from offboard.control.qp import Array
+from offboard.control.qp.problem import Array
 from offboard.control.step_result import StepResult
 
 __all__ = ["A9", "AGE_RESOLUTION_S", "ONE", "PV9", "DelayPrediction"]

@@ -10,7 +10,9 @@ offboard/control/scenario_reader.py.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -57,6 +59,12 @@ class Disturbance:
     # the setpoint arrival jitter (s, ±) that W holds a term for (offboard identify --link-jitter); 0: none.
     # Informational: W already includes it; `offboard fly` compares it with the link it measures
     link_jitter_s: float = 0.0
+    # with the box: W = the box ⊕ the set derived from the accelerations above (wall pull, random, tracking), for
+    # forces met in flight on top of the vehicle the box was identified on (e.g. the demo's wall and gusts)
+    box_plus_forces: bool = False
+    # the largest wall pull to assume (m/s^2) instead of the one inside X (set on a copy whose X is widened to build
+    # only its tubes, e.g. offboard/identify/check.py; None: from X)
+    wall_pull_max_mps2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -75,7 +83,7 @@ class Scenario:
     u_upper: np.ndarray
     halfspaces_A: np.ndarray  # (h, 6) extra state half-spaces a.x <= b (coupled 6-D model when h > 0)
     halfspaces_b: np.ndarray  # (h,)
-    k_poles: tuple[float, float] | None  # None: LQR with (Q, P)
+    k_poles: tuple[float, float] | None  # None: LQR with (Q, P); every axis's, unless k_poles_axis says otherwise
     kf_poles: tuple[float, float] | None
     tube_method: str  # "rpi_sequence" | "mrpi_outer" | "template" (sets.template_rpi: a fixed template of normals)
     tube_iterations: int
@@ -95,6 +103,24 @@ class Scenario:
     # [estimation]: the estimation error set E (x_hat - x in E), a box in (p, v) per axis (6,); None: E = {0}
     e_lower: np.ndarray | None = None
     e_upper: np.ndarray | None = None
+    # [feedback.x] / [feedback.y] / [feedback.z]: one axis's own poles (None on an axis: the common ones above)
+    k_poles_axis: tuple[tuple[float, float] | None, ...] = (None, None, None)
+    kf_poles_axis: tuple[tuple[float, float] | None, ...] = (None, None, None)
+    # [vehicle]: who the scenario was identified on (a vehicle profile, offboard calibrate); None: no vehicle
+    vehicle: dict[str, Any] | None = None
+
+    def axis_k_poles(self, i: int) -> tuple[float, float] | None:
+        """The poles of A + BK on paper axis i (0, 1, 2): its own, else the common ones (None: LQR)."""
+        return self.k_poles_axis[i] if self.k_poles_axis[i] is not None else self.k_poles
+
+    def axis_kf_poles(self, i: int) -> tuple[float, float] | None:
+        """The poles of A + BK_f on paper axis i: its own, else the common ones (None: LQR)."""
+        return self.kf_poles_axis[i] if self.kf_poles_axis[i] is not None else self.kf_poles
+
+    @property
+    def per_axis_poles(self) -> bool:
+        """True when some axis has poles of its own."""
+        return any(p is not None for p in (*self.k_poles_axis, *self.kf_poles_axis))
 
     @property
     def n_axis(self) -> int:
@@ -108,12 +134,29 @@ class Scenario:
 
     def with_poles(self, k_poles: tuple[float, ...] | None = None,
                    kf_poles: tuple[float, ...] | None = None) -> Scenario:
-        """A copy with other pole sets for A + BK and/or A + BK_f (None keeps the current one)."""
+        """A copy with other pole sets for A + BK and/or A + BK_f on every axis (None keeps the current one; a
+        pole set given replaces the axes' own ones too)."""
         s = self
         if k_poles is not None:
-            s = replace(s, k_poles=check_poles(s.name, "feedback", "k_poles", k_poles))
+            s = replace(s, k_poles=check_poles(s.name, "feedback", "k_poles", k_poles), k_poles_axis=(None,) * 3)
         if kf_poles is not None:
-            s = replace(s, kf_poles=check_poles(s.name, "feedback", "kf_poles", kf_poles))
+            s = replace(s, kf_poles=check_poles(s.name, "feedback", "kf_poles", kf_poles), kf_poles_axis=(None,) * 3)
+        return s
+
+    def with_axis_poles(self, k_poles: Sequence[tuple[float, float] | None] | None = None,
+                        kf_poles: Sequence[tuple[float, float] | None] | None = None) -> Scenario:
+        """A copy with each axis's own poles (three entries, x, y, z; None on an axis: the common poles)."""
+        def checked(gain: str, poles: Sequence[tuple[float, float] | None]) -> tuple[tuple[float, float] | None, ...]:
+            if len(poles) != 3:
+                raise ConfigError(f"{gain}: one pole pair (or None) per axis x, y, z, got {len(poles)}")
+            return tuple(None if p is None else check_poles(self.name, f"feedback.{ax}", gain, p)
+                         for ax, p in zip(AXES, poles, strict=True))
+
+        s = self
+        if k_poles is not None:
+            s = replace(s, k_poles_axis=checked("k_poles", k_poles))
+        if kf_poles is not None:
+            s = replace(s, kf_poles_axis=checked("kf_poles", kf_poles))
         return s
 
 
@@ -230,6 +273,21 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         r.fail("feedback", key, f"missing; give {key} = [a, b] or {gain} = \"lqr\"")
 
     k_poles, kf_poles = gain_poles("k"), gain_poles("kf")
+    k_axis: list[tuple[float, float] | None] = [None, None, None]
+    kf_axis: list[tuple[float, float] | None] = [None, None, None]
+    for i, ax in enumerate(AXES):  # [feedback.x] k_poles = [a, b]: that axis's own poles
+        if ax not in f:
+            continue
+        sub = f[ax]
+        if not isinstance(sub, dict):
+            r.fail("feedback", ax, f"must be a table: write [feedback.{ax}] with k_poles and/or kf_poles")
+        r.check_keys(sub, "feedback.axis", where=f"[feedback.{ax}]")
+        if "k_poles" in sub:
+            k_axis[i] = check_poles(source, f"feedback.{ax}", "k_poles",
+                                    r.vector(sub, f"feedback.{ax}", "k_poles", (2,)))
+        if "kf_poles" in sub:
+            kf_axis[i] = check_poles(source, f"feedback.{ax}", "kf_poles",
+                                     r.vector(sub, f"feedback.{ax}", "kf_poles", (2,)))
 
     t = r.table("tube", required=False)
     r.check_keys(t, "tube")
@@ -305,7 +363,8 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     elif "link_jitter_s" in d:
         r.fail("disturbance", "link_jitter_s", "only with W given as a box (w_lower/w_upper), which holds its term "
                "(offboard identify --link-jitter writes both); drop it")
-    elif dist.random_accel_max_mps2 + dist.tracking_accel_max_mps2 <= 0:
+    if (dist.w_lower is None or dist.box_plus_forces) and \
+            dist.random_accel_max_mps2 + dist.tracking_accel_max_mps2 <= 0:
         r.fail("disturbance", "random_accel_max_mps2",
                "random + tracking allowance must be > 0 (W needs the origin in its interior)")
 
@@ -325,11 +384,45 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         r.fail("model", "kind", "the first-order lag is per axis; the coupled 6-D model (general half-spaces) uses "
                "the double integrator: drop [[constraints.halfspace]] or use kind = \"double_integrator\"")
 
+    vehicle = vehicle_section(r)
     # x0 (relative to the reference) is checked against X_N by the design, the reference by check_reference
     return Scenario(
         name=name, source=source, dt=dt, N=N, Q=Q, P=P, x_lower=xl, x_upper=xu, u_lower=ul, u_upper=uu,
         halfspaces_A=HA, halfspaces_b=Hb, k_poles=k_poles, kf_poles=kf_poles, tube_method=method,
         tube_iterations=iters, tube_eps=eps, terminal_rule=rule, terminal_tol=tol, terminal_max_iter=max_iter,
         x0=x0, reference=ref, disturbance=dist, model=model, axis_model=axis_kind, tau_s=tau_s, delay_s=delay_s,
-        e_lower=e_lower, e_upper=e_upper,
+        e_lower=e_lower, e_upper=e_upper, k_poles_axis=tuple(k_axis), kf_poles_axis=tuple(kf_axis), vehicle=vehicle,
     )
+
+
+def vehicle_section(r: Reader) -> dict[str, Any] | None:
+    """[vehicle]: who a vehicle profile was identified on (offboard calibrate writes it). autopilot, firmware,
+    airframe, calibrated, made_by and uid (hex) are text; system_id a whole number; parameters a table of the
+    autopilot parameters that shape the response (name = number). None when the scenario has none."""
+    v = r.table("vehicle", required=False)
+    if not v:
+        return None
+    r.check_keys(v, "vehicle")
+    out: dict[str, Any] = {}
+    for k in ("autopilot", "firmware", "airframe", "calibrated", "made_by", "uid"):
+        if k in v:
+            if not isinstance(v[k], str) or len(v[k]) > 200:
+                r.fail("vehicle", k, f"must be text (at most 200 characters), got {shown(v[k])}")
+            out[k] = v[k]
+    if "uid" in out and not re.fullmatch(r"[0-9a-f]{1,16}", out["uid"]):
+        r.fail("vehicle", "uid", f"must be the board's uid as hex text (AUTOPILOT_VERSION.uid), got "
+               f"{shown(out['uid'])}")
+    if "system_id" in v:
+        if not isinstance(v["system_id"], int) or isinstance(v["system_id"], bool) or not 1 <= v["system_id"] <= 255:
+            r.fail("vehicle", "system_id", f"must be a MAVLink system id 1..255, got {shown(v['system_id'])}")
+        out["system_id"] = v["system_id"]
+    params = v.get("parameters", {})
+    if not isinstance(params, dict):
+        r.fail("vehicle", "parameters", "must be a table of NAME = number")
+    for name, value in params.items():
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+            r.fail("vehicle", f"parameters.{name}", f"must be a finite number, got {shown(value)}")
+    out["parameters"] = {str(k): float(val) for k, val in params.items()}
+    if "autopilot" not in out:
+        r.fail("vehicle", "autopilot", 'missing; give the autopilot ("px4", "ardupilot") the profile was made on')
+    return out

@@ -18,19 +18,21 @@ from offboard.errors import ConfigError
 # every key a scenario may hold, per section ("" = top level); anything else is refused, naming the nearest
 KEYS = {
     "": ("name", "dt", "horizon", "model", "weights", "constraints", "feedback", "tube", "terminal", "initial",
-         "disturbance", "estimation"),
+         "disturbance", "estimation", "vehicle"),
     "model": ("kind", "tau_s", "delay_s", "structure"),
     "estimation": ("e_lower", "e_upper"),
     "weights": ("Q", "P"),
     "constraints": ("x_lower", "x_upper", "u_lower", "u_upper", "halfspace"),
     "constraints.halfspace": ("a", "b"),
-    "feedback": ("k_poles", "kf_poles", "k", "kf"),
+    "feedback": ("k_poles", "kf_poles", "k", "kf", "x", "y", "z"),
+    "feedback.axis": ("k_poles", "kf_poles"),
+    "vehicle": ("autopilot", "system_id", "uid", "firmware", "airframe", "calibrated", "made_by", "parameters"),
     "tube": ("method", "iterations", "eps"),
     "terminal": ("rule", "tol", "max_iter"),
     "initial": ("x0", "reference"),
     "disturbance": ("wall_axis", "wall_position_m", "wall_normal", "wall_point_m", "wall_accel_max_mps2",
                     "wall_decay_m", "random_accel_max_mps2", "random_hold_s", "tracking_accel_max_mps2",
-                    "arc_facets", "w_lower", "w_upper", "link_jitter_s"),
+                    "arc_facets", "w_lower", "w_upper", "link_jitter_s", "box_plus_forces"),
 }
 # names other texts use for a key of ours: (section, name) -> our key
 ALIASES = {("weights", "R"): "P", ("", "N"): "horizon", ("terminal", "iterations"): "max_iter"}
@@ -196,13 +198,20 @@ def w_box(r: Reader, d: dict[str, Any], dk: set[str]) -> dict[str, Any]:
     for k in ("w_lower", "w_upper"):
         if k not in d:
             r.fail("disturbance", k, "missing; give both w_lower and w_upper (the corners of the W box)")
-    accel = sorted(k for k in d if k in dk and not k.startswith("w_") and k not in ("arc_facets", "link_jitter_s"))
-    if accel:
+    plus = d.get("box_plus_forces", False)
+    if not isinstance(plus, bool):
+        r.fail("disturbance", "box_plus_forces", f"must be true or false, got {shown(plus)}")
+    accel = sorted(k for k in d if k in dk and not k.startswith("w_")
+                   and k not in ("arc_facets", "link_jitter_s", "box_plus_forces"))
+    if accel and not plus:
         r.fail("disturbance", accel[0], "cannot be combined with w_lower/w_upper (W given directly); give "
-               "either the box or the acceleration model")
+               "either the box or the acceleration model, or box_plus_forces = true for W = the box ⊕ the forces")
+    if plus and not accel:
+        r.fail("disturbance", "box_plus_forces", "names no force: give wall_* and/or random_accel_max_mps2 beside "
+               "the box, or drop it")
     lo, hi = (np.tile(v, 3) if len(v) == 2 else v
               for v in (r.vector(d, "disturbance", k, (2, 6), unit="m or m/s") for k in ("w_lower", "w_upper")))
     if np.any(lo >= 0) or np.any(hi <= 0):
         r.fail("disturbance", "w_lower/w_upper", f"the box must contain the origin in its interior: need "
                f"w_lower < 0 < w_upper, got {lo.tolist()} / {hi.tolist()}")
-    return dict(w_lower=lo, w_upper=hi)
+    return dict(w_lower=lo, w_upper=hi, box_plus_forces=plus)

@@ -14,7 +14,7 @@ import scipy.linalg  # type: ignore[import-not-found, import-untyped, unused-ign
 from offboard.control.axis_design import AxisDesign
 from offboard.control.design import TubeDesign
 from offboard.control.prediction import ONE, PV9
-from offboard.control.qp import (
+from offboard.control.qp.problem import (
     CHECK_TOL,
     AffineMap,
     Array,

@@ -7,7 +7,7 @@ to the reference.
 
 from __future__ import annotations
 
-from offboard.control.qp import Array, StepStatus
+from offboard.control.qp.problem import Array, StepStatus
 
 __all__ = ["StepLayout", "StepResult"]
 

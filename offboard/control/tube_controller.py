@@ -27,7 +27,7 @@ import scipy.linalg  # type: ignore[import-not-found, import-untyped, unused-ign
 
 from offboard.control.design import TubeDesign
 from offboard.control.prediction import ONE, DelayPrediction
-from offboard.control.qp import DEFAULT_SOLVER, SOLVERS, Array, Solution, StepStatus
+from offboard.control.qp.problem import DEFAULT_SOLVER, SOLVERS, Array, Solution, StepStatus
 from offboard.control.step_maps import QPBlock, StepMaps
 from offboard.control.step_result import StepLayout, StepResult
 

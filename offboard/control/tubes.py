@@ -87,7 +87,8 @@ def axis_tube(sc: Scenario, i: int) -> AxisTube:
     if n == 3:
         Q = scipy.linalg.block_diag(Q, [[Q_A_WEIGHT * float(np.min(np.diag(Q)))]])
     P = sc.P[i:i + 1, i:i + 1]
-    K = _timed(tm, "K", lambda: model.place_poles(A2, B2, _poles(sc.k_poles, lag_pole)) if sc.k_poles else
+    k_poles = sc.axis_k_poles(i)
+    K = _timed(tm, "K", lambda: model.place_poles(A2, B2, _poles(k_poles, lag_pole)) if k_poles else
                model.lqr_gain(A2, B2, Q, P))
     W_pv = axis_W(sc, i)
     W = W_pv if n == 2 else W_pv.cartesian_product(Polytope.box([-W_A_THICKNESS], [W_A_THICKNESS]))
@@ -163,7 +164,8 @@ def tube_blocks(sc: Scenario) -> list[TubeBlock]:
         t = axis_tube(sc, i)
         A2, B2, Q, P, Z = t.A, t.B, t.Q, t.P, t.Z
         lag_pole = [float(A2[2, 2])] if A2.shape[0] == 3 else []  # the lag's own mode is kept by K_f
-        K_f = (model.place_poles(A2, B2, _poles(sc.kf_poles, lag_pole)) if sc.kf_poles else
+        kf_poles = sc.axis_kf_poles(i)
+        K_f = (model.place_poles(A2, B2, _poles(kf_poles, lag_pole)) if kf_poles else
                model.lqr_gain(A2, B2, Q, P))
         ul, uu = sc.u_lower[i:i + 1], sc.u_upper[i:i + 1]
         if not (t.u_bar_lo[0] < 0 < t.u_bar_hi[0]):
@@ -185,12 +187,12 @@ def tube_blocks(sc: Scenario) -> list[TubeBlock]:
     # coupled 6-D model (double integrator only: the scenario refuses the lag with it)
     A6, B6 = model.coupled_model(sc.dt)
     tm = {k: sum(s.timings.get(k, 0.0) for s in per_axis) for k in ("K", "Z")}
-    if sc.k_poles:
+    if all(sc.axis_k_poles(i) for i in range(3)):
         K6 = scipy.linalg.block_diag(*[s.K for s in per_axis])
     else:
         raise ConfigError(f"scenario {sc.source}: [feedback] k: \"lqr\" is not supported by the coupled model "
                           "(its Z is the product of per-axis sets); give k_poles")
-    if sc.kf_poles:
+    if all(sc.axis_kf_poles(i) for i in range(3)):
         Kf6 = scipy.linalg.block_diag(*[s.K_f for s in per_axis])
     else:
         Kf6 = model.lqr_gain(A6, B6, sc.Q, sc.P)

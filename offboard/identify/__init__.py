@@ -9,4 +9,8 @@ One job per module:
 
 Frames: every log is NED on the wire or on disk; the readers convert to the paper's axes (x = N, y = E,
 z = up) at their boundary, so everything after them is in paper axes, SI units.
+
+May import: offboard.control (the scenario and the design check), offboard.agent, offboard.link and
+offboard.autopilots (the excitation flight of `identify --connect`), offboard.logs, offboard.errors.
+Imported by: offboard.commands.identify.
 """

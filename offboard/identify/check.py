@@ -35,9 +35,12 @@ def _tube_facts(sc, poles=None) -> dict:
     """Per axis: KZ range, Z's (p, v) bounding box and Z ⊕ (-E)'s, from the design itself on a copy of sc with U
     and X opened wide (and a horizon of 1: only K and Z are wanted). poles: other K poles (p1, p2)."""
     from offboard.control.design import TubeDesign
+    from offboard.control.disturbance import wall_pull_bound
 
-    wide = replace(sc, u_lower=np.full(3, -WIDE_U), u_upper=np.full(3, WIDE_U), x_lower=np.full(6, -WIDE_X),
-                   x_upper=np.full(6, WIDE_X), x0=np.zeros(6), reference=np.zeros(3), N=1,
+    # the wall pull of the real X (the wide copy's X would reach the wall)
+    dist = replace(sc.disturbance, wall_pull_max_mps2=wall_pull_bound(sc.disturbance, sc.x_lower, sc.x_upper))
+    wide = replace(sc, disturbance=dist, u_lower=np.full(3, -WIDE_U), u_upper=np.full(3, WIDE_U),
+                   x_lower=np.full(6, -WIDE_X), x_upper=np.full(6, WIDE_X), x0=np.zeros(6), reference=np.zeros(3), N=1,
                    halfspaces_A=np.zeros((0, 6)), halfspaces_b=np.zeros(0))
     if poles is not None:
         wide = wide.with_poles(k_poles=poles)

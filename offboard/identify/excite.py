@@ -15,13 +15,14 @@ The box: at every control period of a doublet the estimate (x̂, relative to H) 
 (0.3 s of reaction at the current speed, then 1 m/s^2); when either leaves ±--box on any axis, the doublet
 is cut at once and the position hold at H takes over. Cut doublets are counted and named in the report.
 Everything goes over the agent's own tasks (offboard.agent.Agent: reader, control, streamer, supervisor), with
-the excitation as the agent's mission (ExcitationMission, an offboard.agent_types.Mission), so lockstep
+the excitation as the agent's mission (ExcitationMission, an offboard.agent.protocols.Mission), so lockstep
 vehicles, TIMESYNC, stale-state and Ctrl-C safety behave as in `offboard fly`.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import signal
 import sys
@@ -32,6 +33,7 @@ import numpy as np
 from offboard.agent import Agent, AgentConfig
 from offboard.errors import ConfigError, TubeflightError
 from offboard.frames import ned_vector_to_paper, paper_vector_to_ned
+from offboard.profiles.identity import VehicleIdentity, identity_in_flight
 from offboard.vocab import Outcome, Phase
 
 SIGNS = (1.0, -1.0, -1.0, 1.0)
@@ -93,7 +95,7 @@ def plan_from_args(args, scenario) -> Plan:
 
 
 class _NoDesign:
-    """What the agent needs of a design (offboard.agent_types.Design) when no tube is flown: the scenario, and
+    """What the agent needs of a design (offboard.agent.protocols.Design) when no tube is flown: the scenario, and
     no limits on the references or the start point."""
 
     def __init__(self, scenario):
@@ -129,6 +131,7 @@ class ExcitationMission:
         self.cut: list[str] = []
         self.flown = 0
         self.doublet_windows: list = []  # (axis, amplitude, t0 ms, t1 ms, cut)
+        self.identity: VehicleIdentity | None = None  # who the vehicle is (offboard.profiles), read before arming
 
     # ---------------------------------------------------------------- the boundary answer in phase "tube"
     def step(self, agent: Agent, st, tb: int):
@@ -185,6 +188,7 @@ class ExcitationMission:
         agent.u_hi = np.maximum(agent.u_hi, plan.amplitude)
         seq, deadline = await agent.start_up()
         v = link.vehicle
+        self.identity = await identity_in_flight(agent)  # who was calibrated, before anything is armed
         if v.landed_state == 0:
             await agent.wait_until(lambda: v.landed_state != 0, 1.0, 2.0)
         if agent.is_airborne():
@@ -251,7 +255,7 @@ async def _fly(url: str, plan: Plan, tlog_path: str, args) -> dict:
 
     from offboard.control.scenario import parse_scenario
     from offboard.identify.report import base_text
-    from offboard.link import Link, LinkError
+    from offboard.link.connection import Link, LinkError
     from offboard.logs import LogFailures, TlogWriter, open_log
 
     text, name = base_text(args.base)
@@ -300,4 +304,5 @@ async def _fly(url: str, plan: Plan, tlog_path: str, args) -> dict:
             "max_excursion_m": mission.excursion_m, "amplitude_mps2": plan.amplitude.tolist(),
             "pulse_s": plan.pulse_s, "hold_ned": mission.hold_ned.tolist(), "setpoint_rate_hz": plan.rate_hz,
             "setpoint_copies": plan.setpoint_copies,
+            "identity": None if mission.identity is None else dataclasses.asdict(mission.identity),
             "windows": [(int(ax), float(a), int(t0), int(t1), bool(c)) for ax, a, t0, t1, c in mission.doublet_windows]}

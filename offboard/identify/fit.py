@@ -173,9 +173,14 @@ class AxisModel:
 MIN_EXCITATION = 0.05  # m/s^2: below it an axis was not excited and its model is not identified
 
 
+def command_per_interval(data: Data) -> np.ndarray:
+    """The mean commanded acceleration of each sampled interval, (n, 3), paper axes (m/s^2)."""
+    return _accel_integrals(data, np.zeros(3), 0.0)[0][data.valid] / data.dt
+
+
 def excitation(data: Data, axis: int) -> float:
     """Standard deviation of the commanded acceleration on one axis over the sampled intervals (m/s^2)."""
-    u = _accel_integrals(data, np.zeros(3), 0.0)[0][data.valid][:, axis] / data.dt
+    u = command_per_interval(data)[:, axis]
     return float(np.std(u)) if len(u) else 0.0
 
 

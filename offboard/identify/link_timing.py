@@ -1,7 +1,7 @@
 """W's term for the link's timing: a setpoint that takes effect up to ±j seconds off the time assumed.
 
 The controller predicts each state to the time its command takes effect on the vehicle (the state's age, from
-the vehicle's clock and the link's latency: offboard.agent_tube). On a link whose latency varies, or that drops
+the vehicle's clock and the link's latency: offboard.agent.tube). On a link whose latency varies, or that drops
 a setpoint until its re-send, a command takes effect up to j seconds earlier or later than that. Over one period
 the vehicle then flies the previous command for up to j at its start, and the next one for up to j at its end,
 so the acceleration differs from the model's by at most the change of command Δ on each: per axis

@@ -13,9 +13,9 @@ os.environ.setdefault("MAVLINK20", "1")  # mavutil's connections frame MAVLink 2
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from offboard import link_modes  # noqa: E402
-from offboard.link_send import LinkSender  # noqa: E402
-from offboard.link_transport import LinkError  # noqa: E402
+from offboard.link import modes as link_modes  # noqa: E402
+from offboard.link.send import LinkSender  # noqa: E402
+from offboard.link.transport import LinkError  # noqa: E402
 
 
 class CommandRejected(LinkError):

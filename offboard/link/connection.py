@@ -2,16 +2,16 @@
 
 ``Link(url)`` is built in layers, one module each:
 
-  link_transport  connection strings (udpin:, udpout:, tcp:, DEV,BAUD) and the UDP/TCP/serial transport;
-                  every frame sent and received is written to the tlog (if one is given)
-  link_receive    incoming frames -> ``link.vehicle`` (a VehicleStatus), COMMAND_ACKs, ``await link.recv()``;
-                  corrupt, foreign or badly signed traffic dropped and counted (``link.counters``)
-  link_send       our HEARTBEAT, TIMESYNC requests and replies, the NED setpoints
-  link_commands   COMMAND_LONG with ACK handling, and mode, arm, takeoff, land, hold
-  link_modes      PX4 and ArduCopter flight modes by name
-  link_stats      loss, latency and the vehicle's clock (``link.stats``)
+  transport  connection strings (udpin:, udpout:, tcp:, DEV,BAUD) and the UDP/TCP/serial transport;
+             every frame sent and received is written to the tlog (if one is given)
+  receive    incoming frames -> ``link.vehicle`` (a VehicleStatus), COMMAND_ACKs, ``await link.recv()``;
+             corrupt, foreign or badly signed traffic dropped and counted (``link.counters``)
+  send       our HEARTBEAT, TIMESYNC requests and replies, the NED setpoints
+  commands   COMMAND_LONG with ACK handling, and mode, arm, takeoff, land, hold
+  modes      PX4 and ArduCopter flight modes by name
+  stats      loss, latency and the vehicle's clock (``link.stats``)
 
-Signing (``signing_key``, offboard/signing.py): every frame sent is MAVLink 2 signed; received frames with a
+Signing (``signing_key``, offboard/link/signing.py): every frame sent is MAVLink 2 signed; received frames with a
 bad signature or a replayed/stale timestamp are dropped, and with ``require_signing`` an autopilot whose
 HEARTBEAT is unsigned or signed with another key is refused by ``wait_heartbeat`` (LinkError, before anything
 is armed).
@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import asyncio
 
-from offboard.link_commands import CommandRejected, LinkCommands, mavlink
-from offboard.link_receive import VehicleStatus
-from offboard.link_stats import LinkStats
-from offboard.link_transport import LinkError, parse_url
+from offboard.link.commands import CommandRejected, LinkCommands, mavlink
+from offboard.link.receive import VehicleStatus
+from offboard.link.stats import LinkStats
+from offboard.link.transport import LinkError, parse_url
 
 __all__ = ["CommandRejected", "Link", "LinkError", "LinkStats", "VehicleStatus", "parse_url"]
 

@@ -6,7 +6,7 @@ feed the statistics (sequence numbers, TIMESYNC replies), and are queued for the
 (``await link.recv()``). Traffic that is corrupt or from another system is dropped and counted
 (``link.counters``).
 
-Signing (``signing_key``, offboard/signing.py): received frames with a bad signature or a replayed/stale
+Signing (``signing_key``, offboard/link/signing.py): received frames with a bad signature or a replayed/stale
 timestamp are dropped (``signing_dropped_*`` counters). With ``require_signing`` unsigned frames are dropped
 too, and an autopilot whose HEARTBEAT is unsigned or signed with another key is refused by ``wait_heartbeat``
 (LinkError, before anything is armed).
@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import os
+import struct
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -26,11 +27,11 @@ os.environ.setdefault("MAVLINK20", "1")  # mavutil's connections frame MAVLink 2
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from offboard.link_decode import FrameDecoder  # noqa: E402
-from offboard.link_modes import ARDUCOPTER_MODES, px4_mode_name  # noqa: E402
-from offboard.link_stats import LinkStats  # noqa: E402
-from offboard.link_transport import LinkError, LinkTransport  # noqa: E402
-from offboard.statustext import StatusTextAssembler  # noqa: E402
+from offboard.link.decode import FrameDecoder  # noqa: E402
+from offboard.link.modes import ARDUCOPTER_MODES, px4_mode_name  # noqa: E402
+from offboard.link.stats import LinkStats  # noqa: E402
+from offboard.link.statustext import StatusTextAssembler  # noqa: E402
+from offboard.link.transport import LinkError, LinkTransport  # noqa: E402
 
 
 @dataclass
@@ -58,12 +59,36 @@ class VehicleStatus:
     sensors_enabled: int | None = None
     home_seen: bool = False              # HOME_POSITION received
     origin_seen: bool = False            # GPS_GLOBAL_ORIGIN received (ArduPilot: the EKF origin is set)
+    version: dict | None = None          # AUTOPILOT_VERSION: flight_sw_version, uid, capabilities, board_version
+    params: dict = field(default_factory=dict)  # PARAM_VALUE: name -> value (integers decoded as the flavour sends)
 
     def is_offboard(self) -> bool:
         """PX4: OFFBOARD main mode; ArduPilot: GUIDED."""
         if self.autopilot == "ardupilot":
             return self.custom_mode == ARDUCOPTER_MODES["GUIDED"]
         return ((self.custom_mode >> 16) & 0xFF) == mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD
+
+
+_INT_FORMATS = {mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
+                mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
+                mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i"}
+
+
+def _param_name(raw) -> str:
+    return (raw.decode("ascii", "replace") if isinstance(raw, bytes) else str(raw)).rstrip("\x00")
+
+
+def _param_number(value: float, param_type: int, v: VehicleStatus) -> float:
+    """A PARAM_VALUE's value as a number: PX4 copies an integer's bits into the float (bytewise encoding, its
+    AUTOPILOT_VERSION says so), ArduPilot casts it."""
+    fmt = _INT_FORMATS.get(param_type)
+    caps = (v.version or {}).get("capabilities", 0)
+    bytewise = bool(caps & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE) or (
+        not caps and v.autopilot == "px4")
+    if fmt is None or not bytewise:
+        return float(value)
+    raw = struct.pack("<f", value)
+    return float(struct.unpack(fmt, raw[:struct.calcsize(fmt)])[0])
 
 
 class LinkReceiver(LinkTransport):
@@ -168,6 +193,11 @@ class LinkReceiver(LinkTransport):
                 v.home_seen = True
             elif t == "GPS_GLOBAL_ORIGIN":
                 v.origin_seen = True
+            elif t == "AUTOPILOT_VERSION":
+                v.version = {"flight_sw_version": int(m.flight_sw_version), "uid": int(m.uid),
+                             "capabilities": int(m.capabilities), "board_version": int(m.board_version)}
+            elif t == "PARAM_VALUE":
+                v.params[_param_name(m.param_id)] = _param_number(m.param_value, m.param_type, v)
             tb = getattr(m, "time_boot_ms", None)
             if tb is not None:
                 self._vehicle_time(int(tb))

@@ -14,7 +14,7 @@ os.environ.setdefault("MAVLINK20", "1")  # mavutil's connections frame MAVLink 2
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from offboard.link_receive import LinkReceiver  # noqa: E402
+from offboard.link.receive import LinkReceiver  # noqa: E402
 
 TYPE_MASK_ACCEL = 0x0C3F  # ignore position, velocity, yaw, yaw rate: acceleration-only setpoint
 TYPE_MASK_POSITION = 0x0DF8  # ignore velocity, acceleration, yaw, yaw rate: position-only setpoint

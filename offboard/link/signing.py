@@ -15,7 +15,7 @@ a minute behind our clock). On top, this module
 - accepts unsigned frames (the agent still signs all it sends, so it flies an unsigned vehicle too) unless
   `require_signing`, then only RADIO_STATUS (the signing spec allows it: radios cannot sign); a frame with a bad
   signature or a stale timestamp is always dropped; drops are counted (`counters()`), and an unsigned or badly
-  signed autopilot HEARTBEAT makes offboard.link refuse the vehicle before arming.
+  signed autopilot HEARTBEAT makes offboard.link.connection refuse the vehicle before arming.
 This module imports nothing of sim (both ends read the same key file format).
 """
 

@@ -133,9 +133,9 @@ class LinkTransport:
         self.mav.robust_parsing = True
         if require_signing and signing_key is None:
             raise ConfigError("--require-signing: needs the key; give --signing-key FILE")
-        self.signing = None  # offboard.signing.SigningGuard when a key is given
+        self.signing = None  # offboard.link.signing.SigningGuard when a key is given
         if signing_key is not None:
-            from offboard.signing import SigningGuard
+            from offboard.link.signing import SigningGuard
 
             self.signing = SigningGuard(signing_key, require_signing=require_signing)
             self.signing.attach(self.mav, link_id=0)
@@ -163,7 +163,7 @@ class LinkTransport:
             except OSError as exc:
                 if exc.errno != errno.EADDRINUSE:
                     raise
-                from offboard.procs import port_in_use_message
+                from offboard.processes.children import port_in_use_message
 
                 raise LinkError(f"cannot listen: {port_in_use_message('udp', self.host, self.port)}; stop it or "
                                 "choose another port (udpin:HOST:PORT)") from None

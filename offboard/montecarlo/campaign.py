@@ -1,17 +1,17 @@
 """Monte Carlo proof that the tube holds: many seeded closed loops of a tube MPC, with their worst cases.
 
-Two loops (offboard/montecarlo_loops.py): "linear", the sampled model in this process, and "udp", the full
+Two loops (offboard/montecarlo/loops.py): "linear", the sampled model in this process, and "udp", the full
 simulator process over UDP in lockstep.
 
 The grid (scenarios x controllers x seeds, `run_grid`) is cut into picklable tasks (`RunTask`, a few seeds of
-one scenario and controller) run by the shared runner (offboard.runner: this process, local worker processes or
-a dask.distributed cluster) and summed in seed order, whatever ran them.
+one scenario and controller) run by the shared runner (offboard.processes.runner: this process, local worker
+processes or a dask.distributed cluster) and summed in seed order, whatever ran them.
 
 One job per module:
-  offboard/montecarlo.py         (this) options, tasks, dispatch to the runner, the Summaries
-  offboard/montecarlo_loops.py   one run of either loop -> RunStats
-  offboard/montecarlo_stats.py   RunStats, Summary and the margins/gauge they are measured by (the metrics)
-  offboard/montecarlo_report.py  the printed table and the CSV
+  offboard/montecarlo/campaign.py (this) options, tasks, dispatch to the runner, the Summaries
+  offboard/montecarlo/loops.py    one run of either loop -> RunStats
+  offboard/montecarlo/stats.py    RunStats, Summary and the margins/gauge they are measured by (the metrics)
+  offboard/montecarlo/report.py   the printed table and the CSV
 All in paper axes (x, y, z up) relative to the reference; the udp loop converts the NED telemetry.
 """
 
@@ -26,10 +26,10 @@ from typing import Any
 import numpy as np
 
 from offboard.errors import ConfigError
-from offboard.montecarlo_loops import linear_run, sample_initial_state, udp_run
-from offboard.montecarlo_report import format_table as format_table  # re-exported: benchmarks import it here
-from offboard.montecarlo_stats import RunStats, Summary
-from offboard.netem_model import Impairment
+from offboard.montecarlo.loops import linear_run, sample_initial_state, udp_run
+from offboard.montecarlo.report import format_table as format_table  # re-exported: benchmarks import it here
+from offboard.montecarlo.stats import RunStats, Summary
+from offboard.netem.model import Impairment
 from offboard.progress import Progress
 
 CONTROLLERS = ("tube", "modified")
@@ -37,7 +37,7 @@ CONTROLLERS = ("tube", "modified")
 
 @dataclass(frozen=True)
 class RunTask:
-    """Seeded runs of one (scenario, controller), picklable: what a worker runs (offboard.runner). The design
+    """Seeded runs of one (scenario, controller), picklable: what a worker runs (offboard.processes.runner). The design
     travels pickled (built once, in the caller; a worker keeps it by design_key) and the scenario as its
     text, so that a worker on another machine needs neither the file nor the design time."""
 
@@ -129,7 +129,7 @@ def run_task(t: RunTask) -> list[RunStats]:
                 x_init = sample_initial_state(design, t.controller, np.random.default_rng((s, 1)))
             out.append(linear_run(design, t.controller, s, t.steps, t.disturbance, x_init))
         return out
-    from offboard.runner import run_async
+    from offboard.processes.runner import run_async
 
     path = _task_scenario_path(t)
     for s in t.seeds:
@@ -203,7 +203,7 @@ def run_grid(scenarios: list, controllers=CONTROLLERS, runs: int = 100, loop: st
     with several, DIR/<scenario stem>/<ctrl>-<seed>."""
     import hashlib
 
-    from offboard.runner import Runner
+    from offboard.processes.runner import Runner
 
     duration_s = _check_options(loop, runs, controllers, disturbance, x0, estimate_noise, duration_s, netem)
     if not scenarios:
@@ -222,8 +222,8 @@ def run_grid(scenarios: list, controllers=CONTROLLERS, runs: int = 100, loop: st
     summaries = [[Summary(controller=c, loop=loop, disturbance=disturbance) for c in controllers]
                  for _ in scenarios]
     runner = Runner(workers=1 if workers is None else workers, scheduler=scheduler,
-                    preload=["offboard.montecarlo", "offboard.control.closed_loop"]
-                    + (["offboard.commands.demo", "offboard.agent"] if loop == "udp" else []))
+                    preload=["offboard.montecarlo.campaign", "offboard.control.closed_loop"]
+                    + (["offboard.flights.demo", "offboard.agent.agent"] if loop == "udp" else []))
     total = runs * len(controllers) * len(scenarios)
     results: dict = {}
     with runner, Progress(total, f"montecarlo {loop}", enabled=progress) as bar:

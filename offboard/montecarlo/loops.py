@@ -1,4 +1,4 @@
-"""The two closed loops of a Monte Carlo run, each giving its `RunStats` (offboard/montecarlo_stats.py).
+"""The two closed loops of a Monte Carlo run, each giving its `RunStats` (offboard/montecarlo/stats.py).
 
 Two loops:
   linear  the sampled model (eq. 6) x+ = A x + B u + w in-process (offboard.control.closed_loop), w drawn
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from offboard.errors import ConfigError
-from offboard.montecarlo_stats import RunStats, input_margins, state_margins, z_gauge
+from offboard.montecarlo.stats import RunStats, input_margins, state_margins, z_gauge
 
 
 def sample_initial_state(design, controller: str, rng: np.random.Generator, tries: int = 10_000) -> np.ndarray:
@@ -145,9 +145,9 @@ LOCKSTEP_TIMEOUT_S = 10.0  # wall seconds the simulator waits for each setpoint 
 
 async def udp_run(design, controller: str, seed: int, duration_s: float, out_dir: Path,
                   scenario_path=None, estimate_noise: str = "off", sim_extra=(), netem=None) -> RunStats:
-    """One demo flight (simulator process over UDP, lockstep; through netem, an offboard.netem_model.Impairment
+    """One demo flight (simulator process over UDP, lockstep; through netem, an offboard.netem.model.Impairment
     applied each way, when given) and its RunStats."""
-    from offboard.commands.demo import DemoConfig, fly_demo
+    from offboard.flights.demo import DemoConfig, fly_demo
 
     config = DemoConfig(controller=controller, seed=seed, out=out_dir, scenario_path=scenario_path,
                         duration_s=duration_s, plots=False, estimate_noise=estimate_noise, netem=netem,

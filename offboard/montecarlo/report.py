@@ -1,5 +1,5 @@
 """Monte Carlo results as text: the printed table (one row per controller, then the runs that broke the tube)
-and the CSV (one row per controller, then one per run) of `Summary`s (offboard/montecarlo_stats.py).
+and the CSV (one row per controller, then one per run) of `Summary`s (offboard/montecarlo/stats.py).
 """
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict
 
-from offboard.montecarlo_stats import RunStats, Summary, finite_fields
+from offboard.montecarlo.stats import RunStats, Summary, finite_fields
 
 
 def format_table(summaries: list[Summary]) -> str:

@@ -51,7 +51,7 @@ Use from the agent (complete and runnable against a broker on 127.0.0.1:1883; te
 runs this very text)::
 
     import asyncio
-    from offboard.mqtt import MqttBridge, MqttConfig, Command, state_message
+    from offboard.mqtt.bridge import MqttBridge, MqttConfig, Command, state_message
 
     URL = "mqtt://127.0.0.1:1883"
     STEPS = 100
@@ -102,11 +102,11 @@ from collections.abc import Mapping
 from typing import Any
 
 from offboard.errors import ConfigError
-from offboard.mqtt_commands import Command, CommandError, Validator, parse_command
-from offboard.mqtt_config import MqttConfig, add_mqtt_arguments, config_from_args
-from offboard.mqtt_incoming import MqttIncoming
-from offboard.mqtt_session import BridgeStats
-from offboard.mqtt_telemetry import encode, state_message, to_jsonable
+from offboard.mqtt.commands import Command, CommandError, Validator, parse_command
+from offboard.mqtt.config import MqttConfig, add_mqtt_arguments, config_from_args
+from offboard.mqtt.incoming import MqttIncoming
+from offboard.mqtt.session import BridgeStats
+from offboard.mqtt.telemetry import encode, state_message, to_jsonable
 
 __all__ = ["BridgeStats", "Command", "CommandError", "MqttBridge", "MqttConfig", "Validator", "add_mqtt_arguments",
            "config_from_args", "encode", "parse_command", "state_message", "to_jsonable"]

@@ -1,6 +1,6 @@
 """Where the MQTT bridge connects and on which topics: the broker URL and TLS settings (MqttConfig), the
 ``--mqtt`` command-line options, and the topic names under ``<prefix>/<vehicle>`` (Topics). The URL forms and
-the topics are described in offboard/mqtt.py.
+the topics are described in offboard/mqtt/bridge.py.
 """
 
 from __future__ import annotations

@@ -8,9 +8,9 @@ from __future__ import annotations
 import asyncio
 import time
 
-from offboard.mqtt_commands import Command, CommandError, parse_command
-from offboard.mqtt_session import STATUS_OFFLINE, STATUS_ONLINE, MqttSession, log
-from offboard.mqtt_telemetry import encode
+from offboard.mqtt.commands import Command, CommandError, parse_command
+from offboard.mqtt.session import STATUS_OFFLINE, STATUS_ONLINE, MqttSession, log
+from offboard.mqtt.telemetry import encode
 
 
 class MqttIncoming(MqttSession):

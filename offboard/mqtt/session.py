@@ -21,11 +21,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from offboard.errors import ConfigError
-from offboard.mqtt_commands import COMMAND_KINDS, Command, Validator
-from offboard.mqtt_config import DEFAULT_VEHICLE, MqttConfig, Topics, _check_topic_level
-from offboard.mqtt_telemetry import encode
+from offboard.mqtt.commands import COMMAND_KINDS, Command, Validator
+from offboard.mqtt.config import DEFAULT_VEHICLE, MqttConfig, Topics, _check_topic_level
+from offboard.mqtt.telemetry import encode
 
-log = logging.getLogger("offboard.mqtt")
+log = logging.getLogger("offboard.mqtt.bridge")
 
 MAX_INFLIGHT = 32  # QoS 1 publishes (acks, events) awaiting their PUBACK at once
 STATUS_ONLINE = "online"

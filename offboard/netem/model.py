@@ -1,4 +1,4 @@
-"""The impairment model of the UDP fault-injection proxy (offboard.netem): what happens to the datagrams of one
+"""The impairment model of the UDP fault-injection proxy (offboard.netem.proxy): what happens to the datagrams of one
 direction (`Impairment`: loss, delay and jitter, duplication, reordering, corruption, timed partitions, each
 checked on construction), the per-direction `Counters`, and the address helpers (`resolve_ipv4`,
 `parse_hostport`). The proxy loop that applies them is `offboard.netem.UdpProxy`.

@@ -18,7 +18,7 @@ Loopback only by default: the listen and target addresses must be loopback (127.
 ``allow_remote=True`` (``--allow-remote``).
 
 This module is the proxy loop (`UdpProxy`, `ProxyThread`); the impairment model it applies (`Impairment`,
-`Counters`, the address helpers) is offboard/netem_model.py.
+`Counters`, the address helpers) is offboard/netem/model.py.
 
 Use (the CLI is ``offboard netem``; see offboard/commands/netem.py)::
 
@@ -41,7 +41,7 @@ import random
 import socket
 
 from offboard.errors import ConfigError
-from offboard.netem_model import DIRECTIONS, Counters, Impairment, resolve_ipv4
+from offboard.netem.model import DIRECTIONS, Counters, Impairment, resolve_ipv4
 
 __all__ = ["Impairment", "ProxyThread", "UdpProxy"]  # Impairment: the model, re-exported for the API above
 

@@ -20,7 +20,7 @@ Cancellation (Ctrl-C in the caller, an exception out of a task, or leaving the l
   dask             the futures are cancelled; a running task sees its key cancelled on its worker within
                    0.2 s and is ended the same way (asyncio tasks run through `run_async`; plain
                    computations run to their end).
-Tasks that start processes of their own should start them with offboard.procs.exit_with_parent, so that a
+Tasks that start processes of their own should start them with offboard.processes.children.exit_with_parent, so that a
 worker killed outright takes them with it.
 """
 
@@ -136,7 +136,7 @@ def _on_sigterm(signum, frame) -> None:
         raise TaskCancelled("cancelled by the runner")
 
 
-_CANCELLED = "offboard.runner: cancelled"  # what a local worker returns for an item it was told to drop
+_CANCELLED = "offboard.processes.runner: cancelled"  # what a local worker returns for an item it was told to drop
 
 
 def _pool_call(fn, item):

@@ -24,7 +24,7 @@ import sys
 import threading
 import time
 
-from offboard.procs import exit_with_parent
+from offboard.processes.children import exit_with_parent
 
 STATS_PREFIX = "sim: stats "  # the simulator's exit line: this prefix, then one JSON object
 _OUTPUT_LINES = 400           # lines of both streams kept in ``output``

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from offboard.tuning_columns import COLUMNS, CONTROLLERS, RUN_METRICS
-from offboard.tuning_spec import SweepResult, SweepSpec
+from offboard.tuning.columns import COLUMNS, CONTROLLERS, RUN_METRICS
+from offboard.tuning.spec import SweepResult, SweepSpec
 
 
 def _aggregate(runs: list) -> dict:

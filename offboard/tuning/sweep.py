@@ -6,8 +6,8 @@ metrics of both controllers (TubeMPC = controller 1 of 4.1, ModifiedTubeMPC = co
 seeded disturbance runs of the sampled model (eq. 6) from the scenario's x0 (6.3).
 
 Pure computation: no CLI, no files. `run_sweep(spec)` evaluates the tasks serially, on local processes
-or on a dask.distributed cluster (offboard.runner, shared with `offboard montecarlo`), with the same rows whatever
-the backend or worker count: each run's disturbance seed comes from numpy's SeedSequence(seed,
+or on a dask.distributed cluster (offboard.processes.runner, shared with `offboard montecarlo`), with the same rows
+whatever the backend or worker count: each run's disturbance seed comes from numpy's SeedSequence(seed,
 spawn_key=(combination, run)) and the aggregation is in run order. Columns whose name contains "_time_" hold
 wall-clock timings (they differ from run to run; `TIMING_COLUMNS`); every other column is deterministic for a seed.
 
@@ -18,7 +18,7 @@ column of COLUMNS means, with units.
 
 The parts: tuning_spec (the grid, the spec, tasks, seeds), tuning_task (one task: design and closed loops),
 tuning_rows (aggregation, Pareto choice), tuning_columns (the CSV), tuning_args (the command-line values);
-the names used through `offboard.tuning` are re-exported here.
+the names used through `offboard.tuning.sweep` are re-exported here.
 """
 
 from __future__ import annotations
@@ -27,12 +27,12 @@ import math
 from collections.abc import Callable
 
 from offboard.errors import ConfigError
-from offboard.runner import cpu_count
-from offboard.tuning_args import parse_eps, parse_iterations, parse_pole_pairs
-from offboard.tuning_columns import COLUMN_HELP, COLUMNS, TIMING_COLUMNS, csv_text, without_timing
-from offboard.tuning_rows import assemble, non_dominated
-from offboard.tuning_spec import SweepResult, SweepSpec, Task, grid, run_seed
-from offboard.tuning_task import axis_tube, evaluate_task
+from offboard.processes.runner import cpu_count
+from offboard.tuning.args import parse_eps, parse_iterations, parse_pole_pairs
+from offboard.tuning.columns import COLUMN_HELP, COLUMNS, TIMING_COLUMNS, csv_text, without_timing
+from offboard.tuning.rows import assemble, non_dominated
+from offboard.tuning.spec import SweepResult, SweepSpec, Task, grid, run_seed
+from offboard.tuning.task import axis_tube, evaluate_task
 
 __all__ = ["COLUMNS", "COLUMN_HELP", "TIMING_COLUMNS", "SweepSpec", "assemble", "axis_tube", "cpu_count", "csv_text",
            "evaluate_task", "grid", "make_tasks", "non_dominated", "parse_eps", "parse_iterations",
@@ -78,12 +78,12 @@ def run_sweep(spec: SweepSpec, workers: int | None = None, scheduler: str | None
                           "sweeps per-axis scenarios (box X and U) only")
     if not spec.combinations:
         raise ConfigError("--k-poles/--kf-poles: the grid is empty; give at least one pole pair")
-    from offboard.runner import Runner
+    from offboard.processes.runner import Runner
 
     if scheduler is None and workers is not None and workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {workers}")
     with Runner(workers=workers, scheduler=scheduler, connect_timeout_s=connect_timeout_s,
-                preload=["offboard.tuning", "offboard.control.closed_loop"]) as runner:
+                preload=["offboard.tuning.sweep", "offboard.control.closed_loop"]) as runner:
         tasks = make_tasks(spec, runner.parallelism)
         results = [r for _, r in runner.map(evaluate_task, submission_order(tasks), on_done=on_task_done)]
     return assemble(spec, results)

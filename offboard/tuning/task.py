@@ -14,8 +14,8 @@ import numpy as np
 
 from offboard.control.scenario import AXES, Scenario
 from offboard.errors import ConfigError
-from offboard.tuning_columns import CONTROLLERS
-from offboard.tuning_spec import Task, run_seed
+from offboard.tuning.columns import CONTROLLERS
+from offboard.tuning.spec import Task, run_seed
 
 IN_Z_TOL = 1e-7  # a state counts as inside Z when every facet margin is below this (m or m/s)
 

@@ -24,7 +24,7 @@ import daqp  # type: ignore[import-not-found, import-untyped, unused-ignore]
 import numpy as np
 from scipy.linalg.lapack import dgesv as _gesv  # type: ignore[import-not-found, import-untyped, unused-ignore]
 
-from offboard.control.qp import CHECK_TOL, AffineMap, Array, ParametricQP, QPBackend, Solution, StepStatus
+from offboard.control.qp.problem import CHECK_TOL, AffineMap, Array, ParametricQP, QPBackend, Solution, StepStatus
 
 MAX_MAPS = 256  # affine maps kept per QP (one per active set seen)
 

@@ -9,8 +9,8 @@ Condensed (states eliminated, x̄_i = A^i x̄_0 + sum_j A^(i-1-j) B ū_j): per a
 variables for P_N and 17 for P̌_N (x̄_0 joins ū). benchmarks/bench_mpc.py compares it to cvxpy.
 
 The solvers are small classes behind one interface (QPBackend: built once on a ParametricQP, solve(p) ->
-Solution), one module per backend: qp_daqp (the default), qp_proxsuite, qp_qpsolvers (any other qpsolvers
-backend). make_solver(qp, name) builds one by name.
+Solution), one module per backend: offboard.control.qp.daqp (the default), .proxsuite, .qpsolvers (any other
+qpsolvers backend). make_solver(qp, name) builds one by name.
 """
 
 from __future__ import annotations
@@ -176,7 +176,7 @@ class QPBackend:
         self.max_iter = max_iter
         self.solver = solver  # the name it was made under (one of SOLVERS)
         # (M, c) with (z, checks) = M p + c near the last solution, valid where every check is >= -CHECK_TOL
-        # (a backend that knows its active set sets it; see qp_daqp); None: none
+        # (a backend that knows its active set sets it; see offboard.control.qp.daqp); None: none
         self.active_map: AffineMap | None = None
         self.calls = 0  # solves that called the solver (not answered by active_map)
 
@@ -198,13 +198,13 @@ class QPBackend:
 
 # name -> (module, class); each module is imported when its backend is first used
 _BACKENDS = {
-    "daqp": ("offboard.control.qp_daqp", "DaqpBackend"),
-    "proxsuite": ("offboard.control.qp_proxsuite", "ProxsuiteBackend"),
-    "clarabel": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
-    "osqp": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
-    "highs": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
-    "scs": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
-    "cvxopt": ("offboard.control.qp_qpsolvers", "QpsolversBackend"),
+    "daqp": ("offboard.control.qp.daqp", "DaqpBackend"),
+    "proxsuite": ("offboard.control.qp.proxsuite", "ProxsuiteBackend"),
+    "clarabel": ("offboard.control.qp.qpsolvers", "QpsolversBackend"),
+    "osqp": ("offboard.control.qp.qpsolvers", "QpsolversBackend"),
+    "highs": ("offboard.control.qp.qpsolvers", "QpsolversBackend"),
+    "scs": ("offboard.control.qp.qpsolvers", "QpsolversBackend"),
+    "cvxopt": ("offboard.control.qp.qpsolvers", "QpsolversBackend"),
 }
 SOLVERS = tuple(_BACKENDS)
 DEFAULT_SOLVER = "daqp"

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import proxsuite  # type: ignore[import-not-found, import-untyped, unused-ignore]
 
-from offboard.control.qp import Array, ParametricQP, QPBackend, Solution, StepStatus
+from offboard.control.qp.problem import Array, ParametricQP, QPBackend, Solution, StepStatus
 
 INF = 1e20  # proxsuite's "no lower bound" (it treats this as -infinity; -np.inf slows it down)
 

@@ -12,7 +12,7 @@ import numpy as np
 import qpsolvers  # type: ignore[import-not-found, import-untyped, unused-ignore]
 import scipy.sparse as sp  # type: ignore[import-not-found, import-untyped, unused-ignore]
 
-from offboard.control.qp import Array, ParametricQP, QPBackend, Solution, StepStatus
+from offboard.control.qp.problem import Array, ParametricQP, QPBackend, Solution, StepStatus
 
 SPARSE = ("clarabel", "osqp", "scs", "highs")  # backends that take scipy sparse matrices
 

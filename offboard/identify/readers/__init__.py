@@ -10,6 +10,9 @@ segments, only what was flown in the air, several logs of one flight merged). Th
 tells the format and calls its reader, and the entry points the rest of identification uses.
 Every reader returns a Flight; a file that is not a log, or a log without acceleration setpoints, is a
 ConfigError (one line).
+
+May import: offboard.logs (the tlog), offboard.frames, offboard.errors, pyulog, pymavlink.
+Imported by: offboard.identify, offboard.commands.identify.
 """
 
 from __future__ import annotations

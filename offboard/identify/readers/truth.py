@@ -1,6 +1,6 @@
 """The bundled simulator's truth log -> States, and truth given to the tlog of the same flight.
 
-The bundled simulator's `python -m sim --truth-log FILE` (sim/truth_log.py): its true NED state at
+The bundled simulator's `python -m sim --truth-log FILE` (sim/truth/csv_log.py): its true NED state at
 50 Hz on the vehicle's clock (time_us). Not a flight by itself: it gives truth to the tlog of the same
 flight (attach_truth), whose estimate is on the same clock (time_boot_ms).
 """

@@ -1,7 +1,9 @@
-"""What a demo flight's summary says: the summary object (`offboard demo --json`, DIR/summary.json) built from
-the agent's report, the state and input violations counted in the vehicle's own telemetry against X and U in
-absolute NED, the signing figures, and the text `offboard demo` prints. The flight itself is
-offboard/commands/demo.py (`fly_demo`).
+"""What a flight's summary says, and how it is printed.
+
+The demo's: the summary object (`offboard demo --json`, DIR/summary.json) built from the agent's report, the
+state and input violations counted in the vehicle's own telemetry against X and U in absolute NED, the signing
+figures, and the text `offboard demo` prints (the flight itself is offboard/flights/demo.py). `offboard fly`'s:
+``flight_summary`` (start-up, the tube phase, the violations, the link) and its lines.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from offboard.agent_report import with_violations
+from offboard.agent.report import with_violations
 
 
 def state_input_boxes_ned(scenario, frame) -> tuple[dict, dict]:
@@ -68,7 +70,6 @@ def summarize(report, scenario, frame, *, seed, tlog_path, out_dir, mode, wall_s
         if window:
             final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
     st = np.array(report.solve_times_s) * 1e3
-    from offboard.commands.fly import link_figures
 
     tube = report.tube_figures()
     return {
@@ -149,7 +150,6 @@ def format_summary(s: dict) -> str:
                      f"of steps; solve time median {s['solve_time_ms']['median']:.2f} ms, "
                      f"p99 {s['solve_time_ms']['p99']:.2f} ms")
     if "tube" in s:
-        from offboard.commands.fly import format_tube_lines
 
         lines += [f"  {line}" for line in format_tube_lines(s["tube"], s["link"])]
     lines.append(f"  wall time {s['wall_s']:.1f} s; logs in {s['out_dir']} (flight.tlog, steps.csv, summary.json"
@@ -173,3 +173,121 @@ def format_summary(s: dict) -> str:
     if s["outcome"] != "completed":
         lines.append(f"  {s['message']}")
     return "\n".join(lines)
+
+
+def flight_summary(report, design, frame) -> dict:
+    """What `offboard fly` reports (and prints with --json): start-up (time to ready, arming tries, the
+    autopilot's refusal reasons), the tube phase (in-tube fraction, final error) and the constraint violations
+    in the vehicle's own telemetry (LOCAL_POSITION_NED against X, setpoints against U) during the tube phase."""
+    import numpy as np
+
+    from offboard.agent.report import with_violations
+
+    X_ned, U_ned = state_input_boxes_ned(design.scenario, frame)
+    viol = count_violations(report, X_ned, U_ned)
+    t0, t1 = report.tube_start_ms, report.tube_end_ms
+    ref_ned = list(report.references_ned[-1]) if report.references_ned else list(frame.reference_ned)
+    final_err = None
+    if t0 is not None:
+        window = [r for r in report.lpn if t0 <= r[0] <= t1]
+        if window:
+            final_err = float(np.linalg.norm(np.array(window[-1][1:4]) - np.array(ref_ned)))
+    tube = report.tube_figures()
+    dist = design.scenario.disturbance  # None: W is derived from accelerations (no link term can be in it)
+    tube["link_jitter_covered_s"] = float(dist.link_jitter_s) if dist.w_lower is not None else None
+    return {
+        "outcome": report.outcome, "outcome_line": with_violations(report.outcome_line(tube), viol),
+        "message": report.message,
+        "autopilot": report.autopilot, "controller": report.controller,
+        "time_to_ready_s": report.ready_wall_s,
+        "ready_boot_s": report.ready_boot_ms / 1000.0 if report.ready_boot_ms is not None else None,
+        "arming_tries": report.arming_tries, "picked_up_airborne": report.airborne_start,
+        "refusals": dict(report.refusals),
+        "tube_phase": {"start_boot_ms": t0, "end_boot_ms": t1, "steps": report.steps,
+                       "warm_step_ms": report.counters.get("warm_step_ms")},
+        "in_tube_fraction": float(np.mean(report.in_tube)) if report.in_tube else None,
+        "final_error_m": final_err,
+        "violations": {"state": viol["state"], "input": viol["input"]},
+        "telemetry_samples": {"state": viol["state_samples"], "input": viol["input_samples"],
+                              "input_source": viol["input_source"]},
+        "X_ned": X_ned, "U_ned": U_ned,
+        "not_optimal": sum(v for k, v in report.statuses.items() if k != "optimal"),
+        "tube": tube,
+        "link": link_figures(report),
+        "wall_s": report.wall_s,
+    }
+
+
+def link_figures(report) -> dict:
+    """The link under the flight: MAVLink loss (the vehicle's sequence numbers), one-way latency (RTT / 2 of
+    our TIMESYNC requests, ms), stale control periods of the tube window, and the link's counters."""
+    ls = report.link or {}
+    lat = ls.get("latency_ms") or {"samples": 0, "p50": None, "p99": None, "max": None}
+    return {"mavlink_received": ls.get("mavlink_received", 0), "mavlink_lost": ls.get("mavlink_lost", 0),
+            "loss_fraction": ls.get("loss_fraction"), "duplicates": ls.get("duplicates", 0),
+            "reordered": ls.get("reordered", 0), "per_component": ls.get("per_component", {}),
+            "latency_ms": lat, "timesync_probes": ls.get("timesync_probes", {}), "clock": ls.get("clock"),
+            "stale_periods": report.stale_periods,
+            **{k: report.counters.get(k, 0) for k in
+               ("sent", "received", "resent", "stale_drops", "bad_data", "other_system")}}
+
+
+def format_tube_lines(tube: dict, link: dict) -> list[str]:
+    """The guarantee's lines of the closing summary (fly and demo)."""
+    lines = []
+    if tube["steps"]:
+        g = tube["max_z_gauge"]
+        res = (f"{tube['residual_outside_W']} of {tube['residual_steps']} one-step residuals outside W"
+               if tube["residual_steps"] else "no one-step residuals from the controller")
+        lines.append(f"tube: in tube {100 * (tube['in_tube_fraction'] or 0):.1f}% of {tube['steps']} MPC steps, "
+                     f"worst Z gauge {'n/a' if g is None else f'{g:.3f}'} (<= 1 inside), {res}"
+                     + (f"; state age given p50 {1e3 * tube['age_s']['p50']:.1f} ms, max "
+                        f"{1e3 * tube['age_s']['max']:.1f} ms" if tube["age_s"]["max"] else ""))
+    lat = link["latency_ms"]
+    loss = link["loss_fraction"]
+    lines.append(f"link: MAVLink loss {'n/a' if loss is None else f'{100 * loss:.1f}%'} "
+                 f"({link['mavlink_lost']} lost of {link['mavlink_received'] + link['mavlink_lost']} by sequence "
+                 f"number; {link['duplicates']} duplicated, {link['reordered']} reordered), latency "
+                 + (f"p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms ({lat['samples']} TIMESYNC round trips / 2)"
+                    if lat["samples"] else "n/a (no TIMESYNC round trips)")
+                 + f", {link['stale_periods']} stale control periods")
+    excess = tube.get("w_excess") or {}
+    if tube["steps"] and tube["residual_outside_W"] and excess:
+        worst = max(excess, key=lambda k: excess[k])
+        left = ", ".join(f"{ax} (up to {g:.2f} x W)" for ax, g in sorted(excess.items()))
+        lines.append(f"  residuals left W on {left}"
+                     + f": recalibrate (offboard calibrate --connect URL), or a W {100 * (excess[worst] - 1):.0f} % "
+                     f"wider on {worst} would have held this flight (offboard calibrate --update FLIGHT.tlog "
+                     "folds it into the profile)")
+    if tube["steps"] and tube["residual_outside_W"] and lat["samples"] and tube.get("link_jitter_covered_s") \
+            is not None:  # an identified W (a box): its link term, or none, against this link
+        j = 1e3 * float(tube["link_jitter_covered_s"])
+        spread = lat["p99"] - lat["p50"]
+        if spread > j:
+            lines.append(f"  W holds a term for setpoints up to ±{j:g} ms off the time assumed; this link's latency "
+                         f"spread (p99 - p50) was {spread:.1f} ms: offboard identify --link-jitter S puts the link "
+                         "in W (--jitter-budget: how much the design takes)")
+    return lines
+
+
+def format_flight_summary(s: dict) -> list[str]:
+    lines = []
+    if s["time_to_ready_s"] is not None:
+        lines.append(f"ready after {s['time_to_ready_s']:.1f} s"
+                     + (f" (vehicle time {s['ready_boot_s']:.1f} s)" if s["ready_boot_s"] is not None else "")
+                     + (", picked up in the air" if s["picked_up_airborne"] else
+                        f", armed at try {s['arming_tries']}"))
+    for reason, n in s["refusals"].items():
+        lines.append(f"refused {n}x: {reason}")
+    t = s["tube_phase"]
+    if t["start_boot_ms"] is not None:
+        lines.append(f"tube phase boot {t['start_boot_ms']} .. {t['end_boot_ms']} ms, {t['steps']} MPC steps, "
+                     f"{s['not_optimal']} not optimal; in tube {100 * (s['in_tube_fraction'] or 0):.0f}% of steps"
+                     + (f"; final error {s['final_error_m']:.3f} m" if s["final_error_m"] is not None else ""))
+        v, n = s["violations"], s["telemetry_samples"]
+        lines.append(f"violations in the vehicle's telemetry: state {v['state']} ({n['state']} LOCAL_POSITION_NED), "
+                     f"input {v['input']} ({n['input']} "
+                     f"{'POSITION_TARGET_LOCAL_NED' if n['input_source'] == 'vehicle' else 'setpoints sent'})")
+    if "tube" in s:
+        lines += format_tube_lines(s["tube"], s["link"])
+    return lines
