@@ -103,16 +103,18 @@ def write_plots(design, out: Path) -> None:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"--plot: cannot create {out} ({exc.strerror}); give a writable directory") from None
+    from offboard.control.axis_design import pv_plane
+
     for a in design.axes:
         if a.name == "coupled":
             continue
         fig, axs = plt.subplots(1, 3, figsize=(13, 4))
-        a.W.plot(axs[0], color="tab:gray")
+        pv_plane(a.W_pv if a.W_pv is not None else a.W).plot(axs[0], color="tab:gray")
         axs[0].set_title(f"W (axis {a.name})")
-        a.Z.plot(axs[1], color="tab:red")
-        axs[1].set_title("Z")
+        pv_plane(a.Z).plot(axs[1], color="tab:red")
+        axs[1].set_title("Z" + (" (projected on p, v)" if a.Z.dim == 3 else ""))
         for P, c, lab in ((a.X_bar, "lightgray", "X̄"), (a.X_N, "tab:blue", "X̄_N"), (a.X_f, "tab:green", "X̄_f")):
-            P.plot(axs[2], color=c, label=lab)
+            pv_plane(P).plot(axs[2], color=c, label=lab)
         axs[2].legend()
         axs[2].set_title("X̄, X̄_N, X̄_f")
         for ax in axs:

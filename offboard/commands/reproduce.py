@@ -86,6 +86,10 @@ def run(args) -> int:
     for s_, flag in ((sc, "--scenario"), (vsc, "--vehicle-scenario")):
         if s_.coupled:
             raise ConfigError(f"{flag}: reproduce needs a per-axis (box) scenario like the paper's")
+    if sc.n_axis != 2:  # the figures are the paper's, on its double integrator
+        raise ConfigError(f"--scenario {sc.source}: its [model] is {sc.axis_model} (3 states per axis); reproduce "
+                          "draws the paper's double-integrator figures: give a double-integrator scenario, or see this "
+                          "one's sets with `offboard design --scenario FILE --plot DIR`")
     design = TubeDesign(sc)
     ai = "xyz".index(args.axis)
     ax_design = design.axes[ai]

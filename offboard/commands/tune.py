@@ -126,7 +126,9 @@ def run(args) -> int:
 
 # --------------------------------------------------------------------------------------------- text
 def _z_label(row) -> str:
-    return f"Z_{row['z_iterations']}" if row["tube_method"] == "rpi_sequence" else f"eps={row['z_eps']:g}"
+    if row["tube_method"] == "rpi_sequence":
+        return f"Z_{row['z_iterations']}"
+    return f"eps={row['z_eps']:g}" if row["tube_method"] == "mrpi_outer" else str(row["tube_method"])
 
 
 def _f(v, fmt) -> str:

@@ -19,6 +19,12 @@ __all__ = ["AxisDesign", "SupportFn"]
 SupportFn = Callable[[np.ndarray], np.ndarray]  # directions (k, n) -> support values (k,)
 
 
+def pv_plane(P: Polytope) -> Polytope:
+    """A set of one axis in its (p, v) plane: itself for the double integrator, its projection for a lag axis
+    (p, v, a), whose a is the controller's own state."""
+    return P if P.dim == 2 else P.project([0, 1])
+
+
 @dataclass
 class AxisDesign:
     """The design of one block: an axis "x" | "y" | "z" (2-D) or "coupled" (6-D)."""

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from offboard.control.axis_design import pv_plane
 from offboard.control.scenario import AXES, Scenario
 from offboard.errors import ConfigError
 from offboard.tuning.columns import CONTROLLERS
@@ -84,7 +85,7 @@ def evaluate_task(task: Task) -> dict:
     reason, detail = _infeasibility(tubes)
     ai = AXES.index(task.axis)
     if reason:
-        out["plot"] = {"Z": tubes[ai]["Z"].vertices, "X_f": None, "X_N": None}
+        out["plot"] = {"Z": pv_plane(tubes[ai]["Z"]).vertices, "X_f": None, "X_N": None}
         return {**out, "status": "infeasible", "reason": reason, "detail": detail}
     t0 = time.perf_counter()
     try:
@@ -92,7 +93,7 @@ def evaluate_task(task: Task) -> dict:
     except (ConfigError, ValueError, ArithmeticError, RuntimeError) as exc:
         msg = str(exc)
         code = "Xf_empty" if "X̄_f is empty" in msg else "design_failed"
-        out["plot"] = {"Z": tubes[ai]["Z"].vertices, "X_f": None, "X_N": None}
+        out["plot"] = {"Z": pv_plane(tubes[ai]["Z"]).vertices, "X_f": None, "X_N": None}
         detail = msg.splitlines()[0] if msg else type(exc).__name__
         return {**out, "status": "infeasible", "reason": code, "detail": detail}
     out["design_time_s"] = time.perf_counter() - t0
@@ -110,11 +111,13 @@ def evaluate_task(task: Task) -> dict:
         out["sets"][f"Xf_iterations_{a}"] = int(ax.mpi_iterations)
         out["sets"][f"XN_area_{a}"] = float(X_N.volume)
     pa = design.axes[ai]
-    out["plot"] = {"Z": pa.Z.vertices, "X_f": pa.X_f.vertices, "X_N": XN[ai].vertices}
+    out["plot"] = {"Z": pv_plane(pa.Z).vertices, "X_f": pv_plane(pa.X_f).vertices,
+                   "X_N": pv_plane(XN[ai]).vertices}  # the (p, v) plane (a lag axis's sets are 3-D)
     x0 = np.asarray(sc.x0, float)
     out["x0_in_XN"] = bool(design.contains_initial_state(x0))  # controller 2 feasible (4.2)
     # controller 1 starts its nominal system at x̄[0] = x0: feasible when x0 ∈ X̄_N (else it falls back)
-    out["x0_in_XN_bar"] = all(bool(X.contains(x0[list(ax.state_index)], tol=1e-9))
+    x0_full = design.full_state(x0)  # the lag states (0) too
+    out["x0_in_XN_bar"] = all(bool(X.contains(x0_full[list(ax.full_index)], tol=1e-9))
                               for ax, X in zip(design.axes, XN, strict=True))
     if not out["x0_in_XN"]:
         return {**out, "status": "infeasible", "reason": "x0_not_in_XN",
@@ -143,8 +146,9 @@ def run_metrics(design, sim: dict) -> dict:
     in_z = np.ones(len(x), bool)
     for ax in design.axes:
         sx = list(ax.state_index)
-        nrm = np.linalg.norm(ax.Z.A, axis=1)
-        m = ((x[:, sx] @ ax.Z.A.T - ax.Z.b) / nrm).max(axis=1)  # facet margins with unit normals
+        Z = pv_plane(ax.Z)  # (p, v): a lag axis's a is the controller's own state
+        nrm = np.linalg.norm(Z.A, axis=1)
+        m = ((x[:, sx] @ Z.A.T - Z.b) / nrm).max(axis=1)  # facet margins with unit normals
         in_z &= m <= IN_Z_TOL
     if in_z[-1]:
         out_idx = np.flatnonzero(~in_z)
