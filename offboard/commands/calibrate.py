@@ -194,15 +194,11 @@ def run(args) -> int:
     from offboard.identify.excite import ExcitationFailed, fly_excitation, plan_from_args
     from offboard.identify.gains import choose_gains
     from offboard.identify.pipeline import identify_logs, json_default
-    from offboard.identify.report import base_text
+    from offboard.identify.report import load_base
     from offboard.profiles import VehicleIdentity, profile_path
     from offboard.profiles.write import profile_text
 
-    text, base_name = base_text(args.base)
-    try:
-        base = parse_scenario(tomllib.loads(text), base_name)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"--base {base_name}: not valid TOML ({exc}); fix the syntax") from None
+    text, base_name, base = load_base(args.base)
     forces = _forces_lines(base) if args.forces else []
     now = datetime.datetime.now(datetime.UTC)
     stamp = now.strftime("%Y%m%d-%H%M%S")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import sys
-import tomllib
 from pathlib import Path
 
 from offboard.errors import ConfigError
@@ -105,9 +104,8 @@ def add_excitation_options(g) -> None:
 
 
 def run(args) -> int:
-    from offboard.control.scenario import parse_scenario
     from offboard.identify.pipeline import identify_logs, json_default
-    from offboard.identify.report import base_text, report_text
+    from offboard.identify.report import load_base, report_text
 
     connect = getattr(args, "connect", None)
     if connect and args.logs:
@@ -128,11 +126,7 @@ def run(args) -> int:
                           "log); give them, or drop --same-flight")
     if args.same_flight and args.holdout == "last-flight":
         raise ConfigError("--same-flight with --holdout last-flight: the logs are one flight; use --holdout halves")
-    text, base_name = base_text(args.base)
-    try:
-        base = parse_scenario(tomllib.loads(text), base_name)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"--base {base_name}: not valid TOML ({exc}); fix the syntax") from None
+    text, base_name, base = load_base(args.base)
     flown = None
     if connect:
         from offboard.identify.excite import ExcitationFailed, fly_excitation, plan_from_args

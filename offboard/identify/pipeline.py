@@ -93,20 +93,30 @@ def choose_model(models, fit, est, dt: float, coverage: float, margin: float) ->
                            for sc, k, t, d, f in sorted(scored)]}
 
 
+def _per_axis(models, one: dict, fit, pick) -> tuple[list[float], list[float], list[str]]:
+    """Per axis (tau, delay, where from) = pick(axis model); an axis too weakly excited to be fitted keeps the
+    one-model choice ``one``."""
+    tau, delay, src = [], [], []
+    for m in models:
+        if m.excitation < fit.MIN_EXCITATION:
+            t, d, s = (float(one["tau_s"]) if one["kind"] == "first_order_lag" else 0.0, float(one["delay_s"]),
+                       f"{m.axis}: the one-model choice (too little excitation)")
+        else:
+            t, d, s = pick(m)
+        tau.append(t)
+        delay.append(d)
+        src.append(s)
+    return tau, delay, src
+
+
 def per_axis_model(models, one: dict, fit, dt: float) -> dict:
     """Each axis's own fitted model (an axis too weakly excited to be fitted keeps the one-model choice):
     kind "first_order_lag" when any axis has a lag (tau 0 on the others), tau_s and delay_s per axis."""
-    tau, delay, src = [], [], []
-    for _i, m in enumerate(models):
-        if m.excitation < fit.MIN_EXCITATION:
-            tau.append(float(one["tau_s"]) if one["kind"] == "first_order_lag" else 0.0)
-            delay.append(float(one["delay_s"]))
-            src.append(f"{m.axis}: the one-model choice (too little excitation)")
-            continue
+    def own(m) -> tuple[float, float, str]:
         lag = m.model in ("lag", "lag+delay") and m.tau_s >= 0.01 * dt
-        tau.append(round(float(m.tau_s), 6) if lag else 0.0)
-        delay.append(round(float(m.delay_s), 6))
-        src.append(f"{m.axis}: {m.model}")
+        return (round(float(m.tau_s), 6) if lag else 0.0), round(float(m.delay_s), 6), f"{m.axis}: {m.model}"
+
+    tau, delay, src = _per_axis(models, one, fit, own)
     kind = "first_order_lag" if any(t > 0 for t in tau) else "double_integrator"
     return {**one, "kind": kind, "tau_s": tau, "delay_s": delay, "from": "each axis's own fit (" + ", ".join(src)
             + ")", "one_model": {k: one[k] for k in ("kind", "tau_s", "delay_s", "from")}}
@@ -133,17 +143,13 @@ def smallest_w_model(models, one: dict, fit, est, dt: float, coverage: float, ma
                 score = float(half[0] / dt + half[1])
                 if score < best[i][0]:
                     best[i] = (score, tau, delay)
-    tau_s, delay_s, src = [], [], []
-    for i, m in enumerate(models):
-        if m.excitation < fit.MIN_EXCITATION:
-            tau_s.append(float(one["tau_s"]) if one["kind"] == "first_order_lag" else 0.0)
-            delay_s.append(float(one["delay_s"]))
-            src.append(f"{m.axis}: the one-model choice (too little excitation)")
-            continue
-        _, tau, delay = best[i]
-        tau_s.append(float(tau))
-        delay_s.append(float(delay))
-        src.append(f"{m.axis}: W {best[i][0]:.3g} m/s")
+    index = {m.axis: i for i, m in enumerate(models)}
+
+    def smallest(m) -> tuple[float, float, str]:
+        score, tau, delay = best[index[m.axis]]
+        return float(tau), float(delay), f"{m.axis}: W {score:.3g} m/s"
+
+    tau_s, delay_s, src = _per_axis(models, one, fit, smallest)
     kind = "first_order_lag" if any(t > 0 for t in tau_s) else "double_integrator"
     return {**one, "kind": kind, "tau_s": tau_s, "delay_s": delay_s,
             "from": "each axis's smallest W on a (tau, delay) grid (" + ", ".join(src) + ")",

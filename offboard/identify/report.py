@@ -41,6 +41,19 @@ def base_text(base: str | None) -> tuple[str, str]:
                           "check the path") from None
 
 
+def load_base(base: str | None):
+    """(text, name, Scenario) of the base scenario; ConfigError (one line) for a file that is not valid TOML."""
+    import tomllib
+
+    from offboard.control.scenario import parse_scenario
+
+    text, name = base_text(base)
+    try:
+        return text, name, parse_scenario(tomllib.loads(text), name)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"--base {name}: not valid TOML ({exc}); fix the syntax") from None
+
+
 def _fmt(v: np.ndarray) -> str:
     return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
 
