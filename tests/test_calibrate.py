@@ -240,3 +240,22 @@ def test_the_committed_bundled_profile_still_holds_the_bundled_vehicle(tmp_path)
     lo_old, hi_old = np.array(old["disturbance"]["w_lower"]), np.array(old["disturbance"]["w_upper"])
     # lockstep flights repeat to ~1e-8 m; a change of the physics moves W by far more than 0.1 %
     assert np.all(lo_new >= lo_old * 1.001) and np.all(hi_new <= hi_old * 1.001), (lo_new, lo_old, hi_new, hi_old)
+
+
+@pytest.mark.slow
+def test_an_excitation_cut_short_is_not_certified_and_installs_nothing(tmp_path, monkeypatch):
+    """A box too small for the doublets (as a GPS-grade estimate's noise does on PX4): every doublet is cut, the
+    certificate says W was not bounded (its tightest X is then a lower bound) and exit 1 installs no profile."""
+    monkeypatch.setenv("TUBEFLIGHT_PROFILES", str(tmp_path / "profiles"))
+    with SimProcess(autopilot="px4", seed=4, startup="instant", extra=LOCKSTEP) as sim:
+        code, out, err = run_cli(["calibrate", "--connect", sim.url, "--hold", "1", "--box", "0.25",
+                                  "--duration", "0.3", "--json"])
+    assert code == 1, err[-3000:]
+    res = json.loads(out)
+    assert res["certified"] is False and res["profile"].endswith(".refused.toml")
+    text = "\n".join(res["certificate"])
+    assert "did NOT bound W" in text and "NOT certified" in text and "tightest X" in text
+    assert not (tmp_path / "profiles" / "px4-sys1-7475626566000001.toml").exists()
+    from offboard.profiles import find_profile
+
+    assert find_profile(_identity()) == "bundled-px4.toml"  # the refused one is never found

@@ -230,7 +230,7 @@ class TubePhase:
             g = float(np.max(W.A @ w[idx] / W.b))
             names = [("x", "y", "z")[k // 2] for k in idx[::2]]
             key = names[0] if len(names) == 1 else "xyz"
-            if g > self.report.w_excess.get(key, 0.0):
+            if g > max(1.0, self.report.w_excess.get(key, 0.0)):  # the axes this residual left W on
                 self.report.w_excess[key] = round(g, 4)
 
     def _write_step(self, tb, in_window, res, x_rel, ref, accel) -> None:

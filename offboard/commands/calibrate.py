@@ -111,8 +111,9 @@ def _default_paths(args, stamp: str) -> tuple[Path | None, Path]:
     return out, tlog
 
 
-def certificate(identity, ident, choice, path: Path | None, accepted: bool) -> list[str]:
-    """The certificate's lines (the module docstring says what it states)."""
+def certificate(identity, ident, choice, path: Path | None, accepted: bool, weak=()) -> list[str]:
+    """The certificate's lines (the module docstring says what it states); ``weak``: the axes the excitation did
+    not excite enough to bound W (offboard/identify/sufficiency.py)."""
     chk = choice.check
     res = ident.result
     lines = [f"calibrated: {identity.describe()}"]
@@ -157,10 +158,18 @@ def certificate(identity, ident, choice, path: Path | None, accepted: bool) -> l
                          f"the scenario's X p [{sc.x_lower[2 * i]:g}, {sc.x_upper[2 * i]:g}], v "
                          f"[{sc.x_lower[2 * i + 1]:g}, {sc.x_upper[2 * i + 1]:g}]: "
                          + ("fits" if fits else "does NOT fit"))
+    for ax in weak:
+        f = res["excitation_check"][ax]
+        lines.append(f"the excitation did NOT bound W on {ax} ({100 * f['used_share']:.0f} % of U used, "
+                     f"{f['switches']} switches, {f['excited_s']:.1f} s excited: doublets cut short): the W above "
+                     "is a lower bound, so the true tightest X is at least the one above; give a larger --box, or a "
+                     "quieter estimate (an external pose)")
     if accepted:
         lines.append("guaranteed: for every one-step residual in W and estimate error in E, x̂ - x̄ stays in Z, so the "
                      "true state stays in X, with both controllers")
         lines.append(f"CERTIFIED: profile {path}; `offboard fly --connect URL` finds it")
+    elif choice.accepted:
+        lines.append("NOT certified: the excitation was too weak to trust W; nothing installed as the profile")
     else:
         lines.append(f"NOT certified: the design refuses ({chk.get('reason')}); nothing installed as the profile")
         from offboard.identify.check import feasibility_lines
@@ -217,9 +226,10 @@ def run(args) -> int:
         raise ConfigError("the vehicle did not say who it is (no heartbeat identity): cannot make its profile")
     identity = VehicleIdentity(**flown["identity"])
     path = out if out is not None else profile_path(identity)
-    fit_args = argparse.Namespace(**{**vars(args), "out": str(path), "allow_weak_excitation": False,
+    fit_args = argparse.Namespace(**{**vars(args), "out": str(path), "allow_weak_excitation": True,
                                      "model_by": "w"})
     ident = identify_logs(fit_args, [str(tlog)], text, base_name, base, flown, write=False)
+    weak = [ax for ax, f in ident.result["excitation_check"].items() if not f["sufficient"]]
     scen_text = insert_in_section(ident.text, "disturbance", forces) if forces else ident.text
     sc = parse_scenario(tomllib.loads(scen_text), path.name)
     choice = choose_gains(sc)
@@ -229,14 +239,14 @@ def run(args) -> int:
     comments = ["chosen by `offboard calibrate`: per axis the K poles of the largest guaranteed margin (the worse "
                 "of X's and U's room; offboard/identify/gains.py), then the first K_f the design accepts"]
     prof = profile_text(scen_text, choice.k_poles, choice.kf_poles, vehicle, comments, name=path.stem)
-    accepted = choice.accepted
+    accepted = choice.accepted and not weak
     written = path if accepted else path.with_suffix(".refused.toml")
     try:
         written.parent.mkdir(parents=True, exist_ok=True)
         written.write_text(prof, encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{written}: cannot write the profile ({exc.strerror}); give --profile-out FILE") from None
-    lines = certificate(identity, ident, choice, written, accepted)
+    lines = certificate(identity, ident, choice, written, accepted, weak)
     if args.json:
         print(json.dumps({"certified": accepted, "profile": str(written), "tlog": str(tlog),
                           "identity": flown["identity"], "gains": choice.rooms,

@@ -114,7 +114,7 @@ def check_design(sc) -> dict:
                 "kz_in_u": kz_ok, "z_in_x": z_ok, "poles_ok": None, "poles_kz_in_u": None,
                 "u_needed": float(max(-f["kz"][0], f["kz"][1]))}
         gl[s], gu[s] = f["g_lower"], f["g_upper"]
-        info["guaranteed_with"] = f"the scenario's K (poles {sc.k_poles or 'lqr'})"
+        info["guaranteed_with"] = f"the scenario's K (poles {sc.axis_k_poles(i) or 'lqr'})"
         if not (kz_ok and z_ok):
             both, kz_only = [], []
             for p in POLE_FAMILY:
@@ -137,7 +137,7 @@ def check_design(sc) -> dict:
                     gl[s], gu[s] = fp["g_lower"], fp["g_upper"]
                     info["guaranteed_with"] = f"K poles ({p:g}, {p - 0.1:.2g}), the fastest of the family with KZ ⊂ U"
             elif not kz_ok:
-                info["guaranteed_with"] = (f"the scenario's K (poles {sc.k_poles or 'lqr'}), once U holds KZ "
+                info["guaranteed_with"] = (f"the scenario's K (poles {sc.axis_k_poles(i) or 'lqr'}), once U holds KZ "
                                            f"(|u| > {info['u_needed']:.3g} m/s²)")
         info["guaranteed_lower"], info["guaranteed_upper"] = gl[s].tolist(), gu[s].tolist()
         out["axes"][ax] = info
@@ -181,10 +181,10 @@ def feasibility_lines(sc, chk: dict) -> list[str]:
     lines = []
     if chk.get("tube_error"):
         return [chk["tube_error"]]
-    poles = sc.k_poles or "lqr"
     for ax, a in chk["axes"].items():
         if a["kz_in_u"] and a["z_in_x"]:
             continue
+        poles = sc.axis_k_poles(AXES.index(ax)) or "lqr"
         ps = a["poles_ok"]
         fix_poles = f"K poles >= ({ps[0][0]:g}, {ps[0][1]:g})" if ps else None
         if not a["kz_in_u"]:

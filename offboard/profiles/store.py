@@ -2,7 +2,8 @@
 
 A profile is a scenario file with a [vehicle] section (offboard calibrate writes it). They are kept in one folder:
 ``$TUBEFLIGHT_PROFILES`` when set, else ``$XDG_CONFIG_HOME/tubeflight/profiles`` (``~/.config/tubeflight/profiles``
-when XDG_CONFIG_HOME is not set), one file a vehicle: ``<autopilot>-sys<system id>[-<uid>].toml``. The bundled
+when XDG_CONFIG_HOME is not set), one file a vehicle: ``<autopilot>-sys<system id>[-<uid>].toml``. A calibration
+the design refused is kept beside it as ``*.refused.toml``, for reading, and is never found. The bundled
 vehicle's own profiles ship in the package (offboard/scenarios/bundled-*.toml) and are found too, after the
 folder's: a profile you make for the bundled vehicle wins.
 """
@@ -69,6 +70,8 @@ def find_profile(identity: VehicleIdentity) -> Path | str | None:
         return own
     if folder.is_dir():
         for p in sorted(folder.glob("*.toml")):
+            if p.name.endswith(".refused.toml"):  # what calibrate made but could not certify: never flown by itself
+                continue
             try:
                 if _matches(_vehicle_of(p.read_text(encoding="utf-8")), identity):
                     return p
