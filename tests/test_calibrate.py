@@ -244,12 +244,14 @@ def test_the_committed_bundled_profile_still_holds_the_bundled_vehicle(tmp_path)
 
 @pytest.mark.slow
 def test_an_excitation_cut_short_is_not_certified_and_installs_nothing(tmp_path, monkeypatch):
-    """A box too small for the doublets (as a GPS-grade estimate's noise does on PX4): every doublet is cut, the
-    certificate says W was not bounded (its tightest X is then a lower bound) and exit 1 installs no profile."""
+    """Doublets cut short (here a steady wind pushes the vehicle out of a small box; on PX4 a GPS-grade estimate's
+    noise does it): the certificate says W was not bounded (its tightest X is then a lower bound), and exit 1
+    installs no profile."""
     monkeypatch.setenv("TUBEFLIGHT_PROFILES", str(tmp_path / "profiles"))
-    with SimProcess(autopilot="px4", seed=4, startup="instant", extra=LOCKSTEP) as sim:
-        code, out, err = run_cli(["calibrate", "--connect", sim.url, "--hold", "1", "--box", "0.25",
-                                  "--duration", "0.3", "--json"])
+    wind = ["--wind", "1,0,0", "--drag", "0.3"]
+    with SimProcess(autopilot="px4", seed=4, startup="instant", extra=[*LOCKSTEP, *wind]) as sim:
+        code, out, err = run_cli(["calibrate", "--connect", sim.url, "--hold", "1", "--box", "0.6",
+                                  "--duration", "0.8", "--json"])
     assert code == 1, err[-3000:]
     res = json.loads(out)
     assert res["certified"] is False and res["profile"].endswith(".refused.toml")
