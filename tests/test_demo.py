@@ -41,6 +41,10 @@ def test_demo_cli_json_tube_seed0(tmp_path, design):
     assert set(s["X_ned"]) == {"lower", "upper"} and len(s["X_ned"]["lower"]) == 6 and len(s["U_ned"]["upper"]) == 3
     assert set(s["solve_time_ms"]) >= {"median", "p99"} and s["solve_time_ms"]["p99"] >= s["solve_time_ms"]["median"]
     assert 0.0 <= s["in_tube_fraction"] <= 1.0
+    # the default is the bundled vehicle's own profile: certified on it, so the tube holds on every step
+    assert s["scenario"].endswith("bundled-px4.toml")
+    assert s["outcome_line"] == "completed" and s["tube"]["tube_held"] and s["in_tube_fraction"] == 1.0
+    assert s["tube"]["residual_outside_W"] == 0 and s["violations"] == {"state": 0, "input": 0}
     # the paper's wall: y = -0.5 m is the box edge about the reference, east = reference east - 0.5
     assert s["X_ned"]["lower"][1] == pytest.approx(s["reference_ned"][1] - 0.5)
     assert s["X_ned"]["upper"][2] == pytest.approx(s["reference_ned"][2] + 0.2)  # p_z >= -0.2 (z up)
