@@ -241,3 +241,45 @@ def test_arming_refused_until_the_deadline_names_ardupilots_reason(design, tmp_p
     text, tries, vms = asyncio.run(main())
     assert text.startswith("arming: ArduPilot still refuses after") and "its reason: \"Arm: " in text, text
     assert 2 <= tries <= 5 and vms < 6_000  # paced in vehicle time, about once a second
+
+
+class _GiveUpAfterArming:
+    """A mission that arms and then gives up on the ground, as a flight whose take-off ACKs were all lost does."""
+
+    def step(self, agent, state, time_boot_ms):
+        return agent.safe_accel((0.0, 0.0, 0.0)), None
+
+    async def fly(self, agent):
+        from offboard.link.transport import LinkError
+
+        seq, deadline = await agent.start_up()
+        agent.ground_d = float(agent.state.pos[2])
+        await seq.prepare_arming(deadline)
+        await seq.arm(deadline)
+        assert agent.link.vehicle.armed
+        raise LinkError("MAV_CMD_NAV_TAKEOFF: no COMMAND_ACK from the vehicle after 5 tries")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_a_flight_that_gives_up_after_arming_disarms_and_confirms_it(design, tmp_path, autopilot):
+    """Nothing left armed on the ground because of us: the safe stop disarms, confirmed by the heartbeat."""
+    async def main():
+        sim = SimProcess(autopilot=autopilot, transport="tcp" if autopilot == "ardupilot" else "udp",
+                         period_s=design.dt, startup="instant")
+        await sim.start()
+        link = Link(sim.url)
+        try:
+            await link.open()
+            agent = Agent(link, design, AgentConfig(), mission=_GiveUpAfterArming())
+            report = await agent.run()
+            return report, link.vehicle.armed
+        finally:
+            await link.close()
+            await sim.stop()
+
+    report, armed = asyncio.run(main())
+    events = [t for _, t in report.events]
+    assert report.outcome == "error" and "no COMMAND_ACK" in report.message
+    assert not armed and any("disarmed on the ground (confirmed by the vehicle's heartbeat)" in e for e in events), \
+        events

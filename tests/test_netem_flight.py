@@ -71,7 +71,7 @@ class Gcs:
 
 
 async def fly_through_proxy(tmp_path, design, controller, *, forward, reverse, seed=0, lockstep=False,
-                            hold_s=10.0, during_tube=None, agent_overrides=None, startup="instant"):
+                            hold_s=10.0, during_tube=None, agent_overrides=None, startup="instant", settle_s=1.5):
     """One flight of the agent against the simulator with every datagram through a UdpProxy.
     forward: sim -> agent impairment; reverse: agent -> sim. Returns (report, proxy, gcs, tlog, csv).
     The vehicle is ready at t = 0 (startup "instant"): these flights are about the link, not the estimator's
@@ -112,7 +112,7 @@ async def fly_through_proxy(tmp_path, design, controller, *, forward, reverse, s
                 during_tube(proxy, agent)
             agent.tube.start = start_tube
         report = await agent.run()
-        await asyncio.sleep(1.5)  # the vehicle's mode after the agent is done
+        await asyncio.sleep(settle_s)  # the vehicle's mode after the agent is done
     finally:
         await link.close()
         tlog.close()
@@ -252,3 +252,37 @@ def test_partition_longer_than_offboard_loss_puts_vehicle_in_hold_agent_stays_ou
     hold_requests = [m for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_DO_SET_MODE
                      and (int(m.param2), int(m.param3)) == (4, 3)]
     assert hold_requests  # the agent's own safe action: Hold
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+@pytest.mark.timeout(280)
+def test_at_half_loss_each_way_a_flight_either_flies_or_ends_disarmed_and_says_which(tmp_path, design):
+    """50 % of the datagrams lost each way, ACKs included: a flight that gives up after arming (every ACK of a
+    command lost) must not leave the vehicle armed and idle on the ground. The vehicle's own HEARTBEAT, heard on
+    its GCS link (not through the proxy), is the judge after the agent is done."""
+    from pymavlink import mavutil
+
+    from offboard.netem.proxy import Impairment
+
+    imp = Impairment(loss=0.5)
+
+    async def main():
+        return await asyncio.gather(*(
+            fly_through_proxy(tmp_path / f"s{seed}", design, "tube", forward=imp, reverse=imp, seed=seed, hold_s=3.0,
+                              settle_s=4.0)  # a landing the autopilot finishes: its auto-disarm 2 s after
+            for seed in (21, 22, 23)))
+
+    for seed in (21, 22, 23):
+        (tmp_path / f"s{seed}").mkdir()
+    for (report, _, gcs, _, _), seed in zip(asyncio.run(main()), (21, 22, 23), strict=True):
+        _, mode, armed = gcs.modes[-1]
+        own = ((mode >> 16) & 0xFF) == mavutil.PX4_CUSTOM_MAIN_MODE_AUTO  # PX4's own Hold, Land, take-off
+        events = " | ".join(t for _, t in report.events)
+        if report.outcome == "completed":
+            assert not armed, (seed, events)  # landed and disarmed by the autopilot
+            continue
+        # gave up: never armed, disarmed on the ground (and said so), or in the air under the autopilot's own
+        # Hold or Land: never armed on the ground because of us
+        assert not armed or own, (seed, report.outcome, report.message, mode, events)
+        print(f"\nseed {seed}: {report.outcome}: {report.message}; armed at the end: {armed}")

@@ -5,6 +5,9 @@
   in the MPC phases  zero acceleration, then Hold (PX4) / Brake (ArduPilot), confirmed from the heartbeat
   armed otherwise    a position setpoint where the vehicle is (the autopilot's own position control holds it),
                      then Hold / Brake while the agent was commanding it, or on Ctrl-C / a Hold request in the air
+  armed on the ground  (a flight that gave up after arming, e.g. every COMMAND_ACK of the take-off lost) disarm,
+                     confirmed from the HEARTBEAT's armed flag (the truth when an ACK is lost): never left armed
+                     and idle on the ground because of us
 """
 
 from __future__ import annotations
@@ -43,8 +46,10 @@ async def safe_stop(flight: FlightState, state: State, streamer: SetpointStreame
     elif v.armed:  # outside the tube phase the autopilot's own position control holds it where it is
         streamer.publish_position(state.time_boot_ms, state.pos)
     airborne = v.armed and v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
-    if phase in COMMANDING_PHASES or (reason in (Outcome.INTERRUPTED, Outcome.HOLD) and airborne
-                                      and phase not in (Phase.LANDED, Phase.LAND)):
+    if v.armed and on_ground(flight, state) and phase not in (Phase.LAND, Phase.LANDED):
+        await disarm_confirmed(flight)  # on the ground, a Hold would leave it armed and idle
+    elif phase in COMMANDING_PHASES or (reason in (Outcome.INTERRUPTED, Outcome.HOLD) and airborne
+                                        and phase not in (Phase.LANDED, Phase.LAND)):
         target = hold_mode(v.autopilot)
         try:
             await link.hold()
@@ -57,3 +62,37 @@ async def safe_stop(flight: FlightState, state: State, streamer: SetpointStreame
         except LinkError as exc:
             flight.event(f"could not command {target}: {exc}")
     streamer.stop()
+
+
+def on_ground(flight: FlightState, state: State) -> bool:
+    """The vehicle is on the ground: its EXTENDED_SYS_STATE says so, or (none yet) it is within 0.3 m of where
+    it was armed and not moving vertically."""
+    v = flight.link.vehicle
+    if v.landed_state:
+        return v.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+    ground = flight.ground_d
+    return ground is not None and state.time_boot_ms >= 0 and abs(float(state.pos[2]) - ground) < 0.3 \
+        and abs(float(state.vel[2])) < 0.2
+
+
+async def disarm_confirmed(flight: FlightState, confirm_s: float = 3.0) -> bool:
+    """Disarm, and confirm it from the vehicle's HEARTBEAT (its armed flag is the truth when the ACK is lost):
+    the command is sent again until the heartbeat shows the vehicle disarmed, for at most ``confirm_s`` s. Says
+    which it was."""
+    link = flight.link
+    v = link.vehicle
+    deadline = time.monotonic() + confirm_s
+    while v.armed and time.monotonic() < deadline:
+        try:
+            await link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, retries=0, timeout_s=0.5)
+        except LinkError:
+            pass  # no ACK: the heartbeat says whether it took
+        end = min(deadline, time.monotonic() + 1.2)  # a heartbeat comes at 1 Hz
+        while v.armed and time.monotonic() < end:  # noqa: ASYNC110 - polled for <= 1.2 s
+            await asyncio.sleep(0.02)
+    if v.armed:
+        flight.event("the vehicle is still ARMED on the ground: disarm was not confirmed by its heartbeat within "
+                     f"{confirm_s:g} s; its own auto-disarm is the backstop")
+        return False
+    flight.event("disarmed on the ground (confirmed by the vehicle's heartbeat): the flight gave up after arming")
+    return True

@@ -51,7 +51,7 @@ class ArduPilotSequence(AutopilotSequence):
         ctx.phase = Phase.TAKEOFF
         ctx.stream_silent()  # any setpoint now would end ArduPilot's take-off
         await self.retry_command("take-off", mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, height_m,
-                                 deadline=Deadline(ctx, MODE_TIMEOUT_S))
+                                 deadline=Deadline(ctx, MODE_TIMEOUT_S), took=self.climbing)
         ctx.event(f"taking off to {height_m:.2f} m above the ground")
         await self.wait_altitude(height_m, target_d)
 

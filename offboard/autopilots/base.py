@@ -128,11 +128,13 @@ class AutopilotSequence:
         return pick[-1].text if pick else ""
 
     async def retry_command(self, what: str, command: int, *params: float, deadline: Deadline,
-                            until=None, confirm_s: float = 3.0, count_arming: bool = False) -> int:
+                            until=None, confirm_s: float = 3.0, count_arming: bool = False, took=None) -> int:
         """Send ``command`` until the autopilot accepts it (and, with ``until``, until until() holds, e.g. the
         heartbeat shows the new mode), trying again every RETRY_EVERY_S vehicle seconds while it answers
         TEMPORARILY_REJECTED, DENIED or FAILED. Returns the number of tries. Raises NotReady at the deadline
-        with the autopilot's own last reason, CommandRejected on any other refusal."""
+        with the autopilot's own last reason, CommandRejected on any other refusal. When every ACK is lost, the
+        vehicle's own telemetry is the truth: ``until`` (or ``took``, a check for that case only, e.g. the
+        vehicle climbing after a take-off) holding means the command took."""
         ctx = self.ctx
         tries = 0
         while True:
@@ -140,7 +142,16 @@ class AutopilotSequence:
             if count_arming:
                 self.arming_tries = tries
             wall0 = time.monotonic()
-            result = await self.link.command_once(command, *params)
+            try:
+                result = await self.link.command_once(command, *params)
+            except LinkError:
+                # every ACK lost (a lossy link): the HEARTBEAT (armed flag, mode) is the truth of whether it took
+                check = took or until
+                if check is not None and (check() or await ctx.wait_until(check, 3.0, 4.0)):  # 1 Hz heartbeats
+                    ctx.event(f"{what}: no COMMAND_ACK came, but the vehicle's heartbeat shows it took")
+                    ctx.set_awaiting("")
+                    return tries
+                raise
             if result == mavlink.MAV_RESULT_ACCEPTED:
                 if until is None or until() or await ctx.wait_until(until, confirm_s, confirm_s + 2.0):
                     ctx.set_awaiting("")
@@ -197,6 +208,15 @@ class AutopilotSequence:
 
     async def take_off(self, height_m: float, target_d: float) -> None:
         raise NotImplementedError
+
+    def climbing(self) -> bool:
+        """The vehicle is 0.2 m above where it was armed, or its landed state says it is taking off or in the air:
+        a take-off took (the truth when its ACK is lost)."""
+        ctx, v = self.ctx, self.vehicle
+        if v.landed_state in (mavlink.MAV_LANDED_STATE_TAKEOFF, mavlink.MAV_LANDED_STATE_IN_AIR):
+            return True
+        ground = ctx.ground_d
+        return ground is not None and ctx.has_state() and float(ctx.state.pos[2]) < ground - 0.2
 
     async def wait_altitude(self, height_m: float, target_d: float) -> None:
         ctx = self.ctx

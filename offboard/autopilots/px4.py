@@ -52,7 +52,7 @@ class Px4Sequence(AutopilotSequence):
         home = ctx.home_amsl_m
         alt = (home + height_m) if home is not None else math.nan
         await self.retry_command("take-off", mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
-                                 alt, deadline=Deadline(ctx, MODE_TIMEOUT_S))
+                                 alt, deadline=Deadline(ctx, MODE_TIMEOUT_S), took=self.climbing)
         ctx.event(f"taking off to {height_m:.2f} m above the ground")
         await self.wait_altitude(height_m, target_d)
 
@@ -68,4 +68,6 @@ class Px4Sequence(AutopilotSequence):
         ctx.phase = Phase.LAND  # from now on the autopilot has the vehicle (leaving OFFBOARD is expected)
         ctx.stream_hold()  # until PX4 takes the command: hold here, not at an older point
         await self.retry_command("landing", mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan,
-                                 math.nan, deadline=Deadline(ctx, MODE_TIMEOUT_S))
+                                 math.nan, deadline=Deadline(ctx, MODE_TIMEOUT_S),
+                                 took=lambda: self.link.in_mode("LAND")
+                                 or self.vehicle.landed_state == mavlink.MAV_LANDED_STATE_LANDING)
