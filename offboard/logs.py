@@ -244,9 +244,15 @@ def open_log(kind, path: str | os.PathLike, flag: str, *, overwrite: bool = Fals
         raise ConfigError(f"{flag}: {p} already holds a previous run's log; give another path, or --overwrite "
                           "to replace it")
     try:
-        return kind(p, on_failure=on_failure)
+        log = kind(p, on_failure=None)
     except OSError as exc:
         raise ConfigError(f"{flag}: cannot write {p} ({_why(exc)}); give a writable path") from None
+    if log.failure is not None:  # its first write (steps.csv's header) failed: before anything is armed
+        log.close()
+        why = log.failure.split("write failed (", 1)[-1].split(")", 1)[0]
+        raise ConfigError(f"{flag}: cannot write {p} (its first write failed: {why}); give a writable path")
+    log.on_failure = on_failure
+    return log
 
 
 def read_steps(path: str | os.PathLike) -> dict:

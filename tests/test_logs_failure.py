@@ -290,3 +290,16 @@ def test_demo_out_that_cannot_be_written_is_one_line_exit_2(tmp_path, capsys, mo
         pytest.skip("no /sys")
     r = _demo_in_process(tmp_path, capsys, monkeypatch, "--out", "/sys/tubeflight-demo-out", "--no-plots")
     _one_line(r, "--out", "cannot write", "/sys/tubeflight-demo-out")
+
+
+def test_a_steps_file_whose_first_write_fails_is_refused_before_connecting(tmp_path):
+    """`--overwrite --steps /proc/version`: it opens, but its header cannot be written: one line, exit 2, before
+    anything connects or arms (not a flight flown without its log)."""
+    if not Path("/proc/version").exists():
+        pytest.skip("no /proc/version on this system")
+    r = subprocess.run([sys.executable, "-m", "offboard", "fly", "--connect", "udpin:127.0.0.1:9", "--overwrite",
+                        "--steps", "/proc/version", "--tlog", str(tmp_path / "f.tlog")],
+                       capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "--steps: cannot write /proc/version (its first write failed" in lines[0]

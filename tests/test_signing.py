@@ -454,3 +454,22 @@ def test_fly_requiring_signing_flies_a_signed_lockstep_vehicle_with_zero_rejecti
     assert "signing rejected 0 (" in sim_err, sim_err
     m = re.search(r"accepted (\d+) signed", sim_err)
     assert m and int(m.group(1)) > 50, sim_err
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(90)
+def test_fly_without_a_key_against_a_signed_vehicle_says_to_give_the_key_before_arming(tmp_path, key_file):
+    """A signed vehicle drops every unsigned command: `fly` without --signing-key sees its HEARTBEAT come signed
+    and refuses before arming with the reason and the fix (not "no COMMAND_ACK after 5 tries")."""
+    agent_port = free_port()
+    with SimProcess("--signing-key", str(key_file), "--udp-remote", f"127.0.0.1:{agent_port}") as sim:
+        r = subprocess.run([sys.executable, "-m", "offboard", "fly", "--connect", f"udpin:127.0.0.1:{agent_port}",
+                            "--quiet", "--tlog", str(tmp_path / "f.tlog"), "--steps", str(tmp_path / "s.csv")],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=80,
+                           env={**os.environ, "PYTHONPATH": str(REPO)})
+        sim.stop()
+        sim_err = sim.stderr()
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "signs its frames" in lines[0] and "--signing-key FILE" in lines[0], r.stderr
+    assert "Armed" not in sim_err, sim_err

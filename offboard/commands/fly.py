@@ -295,7 +295,11 @@ async def _certified_design(link, args, chosen, design):
     from offboard.profiles import certify, find_profile, read_identity
     from offboard.profiles.store import bundled_path
 
-    await link.wait_heartbeat(args.ready_timeout)
+    v = await link.wait_heartbeat(args.ready_timeout)
+    if v.signs and link.signing is None:  # every command would go unanswered: say why, before arming
+        from offboard.link.commands import UNSIGNED_REFUSED
+
+        raise ConfigError(f"--signing-key: {UNSIGNED_REFUSED}")
     identity = await read_identity(link)
     if design is None:
         found = find_profile(identity)

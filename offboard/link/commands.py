@@ -17,6 +17,9 @@ from offboard.link import modes as link_modes  # noqa: E402
 from offboard.link.send import LinkSender  # noqa: E402
 from offboard.link.transport import LinkError  # noqa: E402
 
+UNSIGNED_REFUSED = ("the vehicle signs its frames (MAVLink 2 signing) and rejects unsigned ones: give "
+                    "--signing-key FILE with its key")
+
 
 class CommandRejected(LinkError):
     def __init__(self, command: int, result: int):
@@ -89,6 +92,8 @@ class LinkCommands(LinkSender):
         if result is not None:
             raise CommandRejected(command, result)
         name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] else str(command)
+        if self.signing is None and v.signs:
+            raise LinkError(f"{name}: no COMMAND_ACK: {UNSIGNED_REFUSED}")
         raise LinkError(f"{name}: no COMMAND_ACK from the vehicle after {retries + 1} tries")
 
     async def command_once(self, command: int, *params: float, retries: int = 4, timeout_s: float = 1.0) -> int:

@@ -59,6 +59,7 @@ class VehicleStatus:
     sensors_enabled: int | None = None
     home_seen: bool = False              # HOME_POSITION received
     origin_seen: bool = False            # GPS_GLOBAL_ORIGIN received (ArduPilot: the EKF origin is set)
+    signs: bool = False                  # its HEARTBEAT comes MAVLink 2 signed (it then drops unsigned frames)
     version: dict | None = None          # AUTOPILOT_VERSION: flight_sw_version, uid, capabilities, board_version
     params: dict = field(default_factory=dict)  # PARAM_VALUE: name -> value (integers decoded as the flavour sends)
 
@@ -156,6 +157,7 @@ class LinkReceiver(LinkTransport):
                 v.mode = (mavutil.mode_mapping_acm.get(m.custom_mode, f"MODE{m.custom_mode}")
                           if v.autopilot == "ardupilot" else px4_mode_name(m.custom_mode, m.base_mode))
                 v.system_status = m.system_status
+                v.signs = bool(getattr(m._header, "incompat_flags", 0) & mavlink.MAVLINK_IFLAG_SIGNED)
                 v.heartbeat_wall_s = time.monotonic()
                 assert self._heartbeat_seen is not None  # made by open(), before any frame arrives
                 self._heartbeat_seen.set()
