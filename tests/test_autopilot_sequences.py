@@ -283,3 +283,26 @@ def test_a_flight_that_gives_up_after_arming_disarms_and_confirms_it(design, tmp
     assert report.outcome == "error" and "no COMMAND_ACK" in report.message
     assert not armed and any("disarmed on the ground (confirmed by the vehicle's heartbeat)" in e for e in events), \
         events
+
+
+@pytest.mark.slow
+def test_the_streams_quieted_for_the_flight_come_back_at_their_default_rates(tmp_path):
+    """quiet_streams stops ATTITUDE & co. on the agent's link; at the end of the flight they are asked back at
+    the vehicle's default rate (a GCS behind the same MAVLink instance, e.g. mavlink-router, relies on them),
+    and the vehicle sends them again: its own telemetry in the tlog says so."""
+    from offboard.flights.demo import fly_demo
+    from offboard.logs import read_tlog
+
+    said = []
+    s = asyncio.run(fly_demo(out=tmp_path / "demo", plots=False, log=said.append))
+    assert any("back at their default rates: ATTITUDE_QUATERNION, ATTITUDE" in line for line in said), said
+    assert s["outcome"] == "completed"
+    off, back, attitude = [], [], []
+    for m in read_tlog(tmp_path / "demo" / "flight.tlog", ["COMMAND_LONG", "ATTITUDE"]):
+        if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL \
+                and int(m.param1) == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            (off if m.param2 < 0 else back if m.param2 == 0 else []).append(m._timestamp)
+        elif m.get_type() == "ATTITUDE" and m.get_srcSystem() == 1:
+            attitude.append(m._timestamp)
+    assert off and back and back[0] > off[-1]  # stopped for the flight, asked back after it
+    assert any(t > back[0] for t in attitude), "the vehicle did not send ATTITUDE again after the restore"

@@ -53,7 +53,7 @@ from offboard.agent.reader import State, StateReader
 from offboard.agent.report import FlightReport
 from offboard.agent.safe_stop import safe_stop
 from offboard.agent.streamer import SetpointStreamer
-from offboard.agent.streams import request_streams
+from offboard.agent.streams import request_streams, restore_streams
 from offboard.agent.supervisor import Supervisor
 from offboard.agent.tube import TubePhase
 from offboard.autopilots import Deadline, NotReady, sequence_for
@@ -86,6 +86,7 @@ class Agent:
         self.steplog = steplog
         self.sequence = None           # the autopilot's sequence (offboard.autopilots), once the heartbeat is in
         self.awaiting = ""             # what the live status says is awaited
+        self.stopped_streams: list[int] = []  # streams quiet_streams stopped (restored at the end)
         self._awaiting_stage = ""
         if cfg.timesync_probe_hz and cfg.timesync_probe_hz > 0:
             link.timesync_probe_hz = float(cfg.timesync_probe_hz)
@@ -319,8 +320,8 @@ class Agent:
         else:
             self.stream_hold()  # PX4: a live position stream from the start (OFFBOARD needs one)
         deadline = Deadline(self, cfg.ready_timeout_s)
-        await request_streams(self.link, self.cfg, self.dt_ms, self.reader.odometry, self.event,
-                              seq.stream_requests())
+        self.stopped_streams = await request_streams(self.link, self.cfg, self.dt_ms, self.reader.odometry,
+                                                     self.event, seq.stream_requests())
         await seq.wait_ready(deadline)
         return seq, deadline
 
@@ -415,6 +416,12 @@ class Agent:
                         await safe_stop(self.flight, self.state, self.streamer, self.report.outcome)
                 except TimeoutError:
                     self.event("the safe stop did not finish within 10 s")
+            if self.stopped_streams and self.link.vehicle.system:
+                try:
+                    async with asyncio.timeout(5.0):
+                        await restore_streams(self.link, self.stopped_streams, self.event)
+                except (TimeoutError, LinkError):
+                    self.event("could not restore the streams stopped for the flight within 5 s")
         finally:
             for t in (mission, aborted, *tasks):
                 t.cancel()

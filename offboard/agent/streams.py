@@ -7,7 +7,10 @@
   + what the autopilot's sequence asks for (offboard.autopilots)
 
 With ``quiet_streams``, the high-rate streams the agent never reads (ATTITUDE, ATTITUDE_QUATERNION, HIGHRES_IMU,
-ODOMETRY) are asked to stop: half the traffic of a PX4 link.
+ODOMETRY) are asked to stop: half the traffic of a PX4 link. An autopilot applies the interval to the MAVLink
+instance the command came in on (PX4, ArduPilot, the bundled vehicle), so a ground station on another link keeps
+its streams; one behind the same instance (mavlink-router, a shared radio) would lose them, so at the end of
+the flight ``restore_streams`` asks for each stream that was stopped at its default rate again (interval 0).
 """
 
 from __future__ import annotations
@@ -31,8 +34,9 @@ def target_rate_hz(cfg: AgentConfig, dt_ms: int) -> float:
 
 
 async def request_streams(link: Link, cfg: AgentConfig, dt_ms: int, odometry: bool, event: Callable[[str], None],
-                          extra: Iterable[tuple[int, float]] = ()) -> None:
-    """Ask for the streams (see the module docstring); a refusal is said as an event, never a failure."""
+                          extra: Iterable[tuple[int, float]] = ()) -> list[int]:
+    """Ask for the streams (see the module docstring); a refusal is said as an event, never a failure. Returns
+    the ids of the streams the vehicle stopped at our request (for restore_streams)."""
     want = [(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, cfg.state_rate_hz),
             (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, target_rate_hz(cfg, dt_ms)),
             *([(mavlink.MAVLINK_MSG_ID_ODOMETRY, cfg.state_rate_hz)] if odometry else []),
@@ -42,7 +46,23 @@ async def request_streams(link: Link, cfg: AgentConfig, dt_ms: int, odometry: bo
         if not await link.set_message_interval(msg_id, hz):
             name = mavlink.mavlink_map[msg_id].msgname if msg_id in mavlink.mavlink_map else msg_id
             event(f"the vehicle refused SET_MESSAGE_INTERVAL for {name} at {hz:g} Hz")
+    stopped = []
     if cfg.quiet_streams:
         for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_ATTITUDE,
                        mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, *([] if odometry else [mavlink.MAVLINK_MSG_ID_ODOMETRY])):
-            await link.set_message_interval(msg_id, 0)  # refused (not streamed anyway): fine
+            if await link.set_message_interval(msg_id, 0):  # refused (not streamed anyway): fine
+                stopped.append(msg_id)
+    return stopped
+
+
+async def restore_streams(link: Link, stopped: Iterable[int], event: Callable[[str], None]) -> None:
+    """The streams ``request_streams`` stopped, at the vehicle's default rate again (interval 0), said once."""
+    back: list[str] = []
+    refused: list[str] = []
+    for msg_id in stopped:
+        name = mavlink.mavlink_map[msg_id].msgname if msg_id in mavlink.mavlink_map else str(msg_id)
+        (back if await link.default_message_interval(msg_id) else refused).append(name)
+    if back:
+        event(f"streams stopped for the flight back at their default rates: {', '.join(back)}")
+    if refused:
+        event(f"could not restore the default rate of {', '.join(refused)} (no COMMAND_ACK)")

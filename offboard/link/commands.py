@@ -120,6 +120,14 @@ class LinkCommands(LinkSender):
         except LinkError:
             return False
 
+    async def default_message_interval(self, msg_id: int) -> bool:
+        """MAV_CMD_SET_MESSAGE_INTERVAL with interval 0: the stream at the vehicle's default rate again."""
+        try:
+            await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 0, retries=2, timeout_s=0.5)
+            return True
+        except LinkError:
+            return False
+
     async def set_mode(self, name: str) -> None:
         """Switch flight mode by name: PX4 (OFFBOARD, HOLD, LAND, ...) or ArduCopter (GUIDED, BRAKE, LAND, ...)."""
         command, params = self.mode_command(name)
