@@ -202,6 +202,9 @@ def test_vehicle_leaving_offboard_is_not_fought(tmp_path, design):
                 and m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and offboard:
             after_hold = True
         elif after_hold and m.get_srcSystem() == 255 and m.get_type() not in ("HEARTBEAT", "TIMESYNC"):
+            if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL \
+                    and m.param2 == 0:
+                continue  # the streams stopped for the flight, back at their default rates: a GCS wants them
             sent_after.append(m.get_type())
     assert after_hold and sent_after == []  # no setpoint, no mode switch after the vehicle left offboard
 
