@@ -111,6 +111,14 @@ def _default_paths(args, stamp: str) -> tuple[Path | None, Path]:
     return out, tlog
 
 
+def _boxes_text(sets: dict, digits: int) -> str:
+    """Per axis the (p, v) box of a set ({"lower": [p, v], "upper": [p, v]}), ``digits`` significant digits."""
+    def box(s: dict) -> str:
+        (pl, vl), (pu, vu) = s["lower"][:2], s["upper"][:2]
+        return f"p [{pl:.{digits}g}, {pu:.{digits}g}] v [{vl:.{digits}g}, {vu:.{digits}g}]"
+    return "; ".join(f"{ax} {box(sets[ax])}" for ax in AXES)
+
+
 def certificate(identity, ident, choice, path: Path | None, accepted: bool, weak=()) -> list[str]:
     """The certificate's lines (the module docstring says what it states); ``weak``: the axes the excitation did
     not excite enough to bound W (offboard/identify/sufficiency.py)."""
@@ -129,14 +137,9 @@ def certificate(identity, ident, choice, path: Path | None, accepted: bool, weak
     W = res["W"]["scenario"]
     if choice.scenario.disturbance.box_plus_forces:
         lines.append("W = the box below ⊕ the base's forces (wall pull, random), which the vehicle meets in flight")
-    lines.append("W, one step (p m, v m/s): " + "; ".join(
-        f"{ax} p [{W[ax]['lower'][0]:.4g}, {W[ax]['upper'][0]:.4g}] v [{W[ax]['lower'][1]:.4g}, "
-        f"{W[ax]['upper'][1]:.4g}]" for ax in AXES))
+    lines.append(f"W, one step (p m, v m/s): {_boxes_text(W, 4)}")
     if res.get("E"):
-        E = res["E"]
-        lines.append("E, estimate - truth (p m, v m/s): " + "; ".join(
-            f"{ax} p [{E[ax]['lower'][0]:.3g}, {E[ax]['upper'][0]:.3g}] v [{E[ax]['lower'][1]:.3g}, "
-            f"{E[ax]['upper'][1]:.3g}]" for ax in AXES))
+        lines.append(f"E, estimate - truth (p m, v m/s): {_boxes_text(res['E'], 3)}")
     else:
         lines.append("E: no truth in this flight, so the estimate is taken as exact (E = {0})")
     lines.append("gains, by the largest guaranteed margin (the worse of X's and U's room, each a share of its "

@@ -23,6 +23,7 @@ AXES = ("x", "y", "z")
 
 def _identity_from_tlog(path: str):
     """The vehicle of a flight's tlog: its HEARTBEAT (system, autopilot) and AUTOPILOT_VERSION (uid)."""
+    from offboard.link.receive import autopilot_flavour
     from offboard.logs import read_tlog
     from offboard.profiles import VehicleIdentity
 
@@ -32,7 +33,7 @@ def _identity_from_tlog(path: str):
             continue
         if m.get_type() == "HEARTBEAT" and not system:
             system = m.get_srcSystem()
-            autopilot = {12: "px4", 3: "ardupilot"}.get(m.autopilot, "other")
+            autopilot = autopilot_flavour(m.autopilot)
         elif m.get_type() == "AUTOPILOT_VERSION":
             uid = int(m.uid)
     if not system:
@@ -40,15 +41,12 @@ def _identity_from_tlog(path: str):
     return VehicleIdentity(autopilot=autopilot, system_id=system, uid=uid)
 
 
-def _box_text(v: np.ndarray) -> str:
-    return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
-
-
 def run_update(args) -> int:
     from offboard.control.scenario import load_scenario, parse_scenario
     from offboard.identify import fit
     from offboard.identify.gains import choose_gains
     from offboard.identify.readers import read_flight
+    from offboard.identify.report import vector_text
     from offboard.profiles import find_profile
     from offboard.profiles.store import bundled_path
     from offboard.profiles.write import profile_text
@@ -80,8 +78,8 @@ def run_update(args) -> int:
     lo, hi = lo - args.margin * half, hi + args.margin * half
     new_lo, new_hi = np.minimum(d.w_lower, lo), np.maximum(d.w_upper, hi)
     text = path.read_text(encoding="utf-8")
-    text = re.sub(r"(?m)^w_lower\s*=.*$", f"w_lower = {_box_text(new_lo)}", text, count=1)
-    text = re.sub(r"(?m)^w_upper\s*=.*$", f"w_upper = {_box_text(new_hi)}", text, count=1)
+    text = re.sub(r"(?m)^w_lower\s*=.*$", f"w_lower = {vector_text(new_lo)}", text, count=1)
+    text = re.sub(r"(?m)^w_upper\s*=.*$", f"w_upper = {vector_text(new_hi)}", text, count=1)
     grown = [f"{AXES[k // 2]} {'pv'[k % 2]}" for k in range(6)
              if new_lo[k] < d.w_lower[k] - 1e-12 or new_hi[k] > d.w_upper[k] + 1e-12]
     sc2 = parse_scenario(tomllib.loads(text), path.name)

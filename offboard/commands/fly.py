@@ -205,7 +205,7 @@ async def fly(args) -> int:
                 require_signing=args.require_signing)
 
     def make_agent(design):
-        _check_start_distance(design, cfg)
+        _check_start_distance(design.scenario, cfg)
         agent = Agent(link, design, cfg, steplog=steplog)
         log_failures.attach(agent)
         agent.preflight_check()  # x0 in X_N, references admissible: before arming
@@ -213,11 +213,9 @@ async def fly(args) -> int:
 
     agent = make_agent(chosen_design) if chosen_design is not None else None  # a given scenario: before connecting
     if chosen_design is None:  # the profile is known only once the vehicle is: its x0 is the paper's, checked now
-        from types import SimpleNamespace
-
         from offboard.control.scenario import load_scenario
 
-        _check_start_distance(SimpleNamespace(scenario=load_scenario(None)), cfg)
+        _check_start_distance(load_scenario(None), cfg)
     link.connect_wait_s = min(args.ready_timeout, 30.0)  # an autopilot started right before may not listen yet
     try:
         await link.open()
@@ -315,7 +313,7 @@ async def _certified_design(link, args, chosen, design):
     return design, verdict, source
 
 
-def _check_start_distance(design, cfg) -> None:
+def _check_start_distance(scenario, cfg) -> None:
     """Before connecting: a start point farther than --max-transit from home (the local NED origin, where the
     vehicle usually stands) is refused (the check against the vehicle itself follows once it is known)."""
     import numpy as np
@@ -323,7 +321,7 @@ def _check_start_distance(design, cfg) -> None:
     from offboard.agent import default_reference_ned
     from offboard.frames import ReferenceFrame
 
-    x0 = np.asarray(design.scenario.x0, dtype=float)
+    x0 = np.asarray(scenario.x0, dtype=float)
     frame = ReferenceFrame(cfg.reference_ned or default_reference_ned(x0, cfg.altitude_m))
     start = frame.paper_position_to_ned(x0[0::2])
     dist = float(np.linalg.norm(start))

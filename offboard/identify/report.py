@@ -54,7 +54,8 @@ def load_base(base: str | None):
         raise ConfigError(f"--base {name}: not valid TOML ({exc}); fix the syntax") from None
 
 
-def _fmt(v: np.ndarray) -> str:
+def vector_text(v: np.ndarray) -> str:
+    """A vector as a TOML array of numbers, 6 significant digits."""
     return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
 
 
@@ -107,15 +108,15 @@ def scenario_text(text: str, name: str, w_lower: np.ndarray, w_upper: np.ndarray
             'method = "template"']
     blocks += [""] + ["[disturbance]"] + [f"# {c}" for c in comments] + [
         "# W as a box in (w_p [m], w_v [m/s]) per paper axis: (p_x, v_x, p_y, v_y, p_z, v_z)",
-        f"w_lower = {_fmt(w_lower)}",
-        f"w_upper = {_fmt(w_upper)}",
+        f"w_lower = {vector_text(w_lower)}",
+        f"w_upper = {vector_text(w_upper)}",
     ] + ([f"link_jitter_s = {link_jitter_s:.6g}   # s, ± setpoint arrival jitter that W holds a term for"]
          if link_jitter_s > 0 else [])
     if e_box is not None:
         blocks += [""] + ["[estimation]"] + [f"# {c}" for c in e_comments] + [
             "# E (estimate - truth) as a box in (p [m], v [m/s]) per paper axis: (p_x, v_x, p_y, v_y, p_z, v_z)",
-            f"e_lower = {_fmt(e_box[0])}",
-            f"e_upper = {_fmt(e_box[1])}",
+            f"e_lower = {vector_text(e_box[0])}",
+            f"e_upper = {vector_text(e_box[1])}",
         ]
     return "\n".join(out + kept + blocks) + "\n"
 

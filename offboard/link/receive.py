@@ -70,6 +70,12 @@ class VehicleStatus:
         return ((self.custom_mode >> 16) & 0xFF) == mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD
 
 
+def autopilot_flavour(mav_autopilot: int) -> str:
+    """A HEARTBEAT's MAV_AUTOPILOT as the flavour name: "px4", "ardupilot" or "other"."""
+    return {mavlink.MAV_AUTOPILOT_PX4: "px4", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}.get(mav_autopilot,
+                                                                                                 "other")
+
+
 _INT_FORMATS = {mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
                 mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
                 mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i"}
@@ -149,8 +155,7 @@ class LinkReceiver(LinkTransport):
                         continue
                     v.system = src
                     v.component = m._header.srcComponent
-                    v.autopilot = {mavlink.MAV_AUTOPILOT_PX4: "px4",
-                                   mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}.get(m.autopilot, "other")
+                    v.autopilot = autopilot_flavour(m.autopilot)
                 v.custom_mode = m.custom_mode
                 v.base_mode = m.base_mode
                 v.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
