@@ -96,9 +96,9 @@ def identity_from_status(vehicle, names: tuple[str, ...] = ()) -> VehicleIdentit
 
 
 class IdentityRequest:
-    """The requests for a vehicle's identity, sent again until answered (AUTOPILOT_VERSION up to three times a
-    second apart; each parameter up to three times, 0.5 s apart, eight outstanding at most: a lossy link, a slow
-    parameter server). ``send_due()`` sends what is due now; the answers land in the link's VehicleStatus."""
+    """The requests for a vehicle's identity: ``send_all_unanswered()`` asks for AUTOPILOT_VERSION and each
+    parameter not answered yet (a round; the callers make at most three, against a lossy link). The answers land
+    in the link's VehicleStatus."""
 
     def __init__(self, link: Link):
         self.link = link
@@ -107,61 +107,50 @@ class IdentityRequest:
         v.version = None
         for n in self.names:
             v.params.pop(n, None)
-        self._asked: dict[str, float] = {}
-        self._tries: dict[str, int] = {}
 
-    def _ask(self, key: str, now: float) -> None:
+    def _ask(self, key: str) -> None:
         v, mav = self.link.vehicle, self.link.mav
         if key == "":
             self.link.send(mav.command_long_encode(v.system, v.component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
                                                    mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
         else:
             self.link.send(mav.param_request_read_encode(v.system, v.component, key.encode(), -1))
-        self._asked[key] = now
-        self._tries[key] = self._tries.get(key, 0) + 1
 
     def answered(self, key: str) -> bool:
         v = self.link.vehicle
         return v.version is not None if key == "" else key in v.params
 
     def done(self) -> bool:
-        return all(self.answered(k) or self._tries.get(k, 0) >= 3 for k in ("", *self.names))
-
-    def send_due(self) -> None:
-        now = time.monotonic()
-        pending = sum(1 for k in self._asked if not self.answered(k) and now - self._asked[k] < 0.5)
-        for k in ("", *self.names):
-            if self.answered(k) or self._tries.get(k, 0) >= 3:
-                continue
-            gap = 1.0 if k == "" else 0.5
-            if now - self._asked.get(k, -10.0) > gap and pending < 8:
-                self._ask(k, now)
-                pending += 1
+        """Every request answered."""
+        return all(self.answered(k) for k in ("", *self.names))
 
     def send_all_unanswered(self) -> None:
-        now = time.monotonic()
         for k in ("", *self.names):
             if not self.answered(k):
-                self._ask(k, now)
+                self._ask(k)
 
     def identity(self) -> VehicleIdentity:
         return identity_from_status(self.link.vehicle, self.names)
 
 
-async def read_identity(link: Link, timeout_s: float = 5.0) -> VehicleIdentity:
-    """Ask the vehicle (heartbeat already in) who it is; at most ``timeout_s`` of wall time. Reads (and drops) the
-    link's messages meanwhile, so call it before an agent's reader runs on the link."""
+async def read_identity(link: Link, rounds: int = 3, round_s: float = 0.5) -> VehicleIdentity:
+    """Ask the vehicle (heartbeat already in) who it is: ``rounds`` rounds of the unanswered requests, ``round_s``
+    of wall time each. Reads (and drops) the link's messages meanwhile, so call it before an agent's reader runs
+    on the link."""
     req = IdentityRequest(link)
-    deadline = time.monotonic() + timeout_s
-    while not req.done() and time.monotonic() < deadline:
-        req.send_due()
-        try:
-            async with asyncio.timeout(0.05):
-                m = await link.recv()
-        except TimeoutError:
-            continue
-        while m is not None:  # the link filled VehicleStatus; nothing else is wanted before the flight
-            m = link.recv_nowait()
+    for _ in range(rounds):
+        req.send_all_unanswered()
+        end = time.monotonic() + round_s
+        while not req.done() and time.monotonic() < end:
+            try:
+                async with asyncio.timeout(0.05):
+                    m = await link.recv()
+            except TimeoutError:
+                continue
+            while m is not None:  # the link filled VehicleStatus; nothing else is wanted before the flight
+                m = link.recv_nowait()
+        if req.done():
+            break
     return req.identity()
 
 
